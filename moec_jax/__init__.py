@@ -1,0 +1,52 @@
+"""MoEC in JAX: expert memory, two-stage routing, growth and consolidation.
+
+Every function here is pure and jittable (the caller jits); memory capacity,
+embedding size and history length are static shapes.
+"""
+
+from moec_jax.bc import BCBatch, BCInfo, bc_loss, bc_refine, refine_merged
+from moec_jax.config import INIT_FROM, ROUTING_VARIANTS, MoECConfig
+from moec_jax.consolidation import (
+    MergeReport,
+    consolidate,
+    insert_or_consolidate,
+    merge_eligibility,
+    merge_lambda,
+    merge_pairs,
+    select_pairs,
+)
+from moec_jax.growth import GrowthDecision, grow_experts, growth_gate, initial_head_params, novelty
+from moec_jax.memory import (
+    NO_SUBGOAL,
+    ExpertMemory,
+    ExpertStats,
+    InsertInfo,
+    create_memory,
+    eviction_slot,
+    first_free_slot,
+    free,
+    get_head,
+    insert,
+    l2_normalize,
+    num_valid,
+    observe_context,
+    observe_contexts,
+    push_episode,
+    push_episodes,
+    record_usage,
+    set_head,
+    write_slot,
+)
+from moec_jax.routing import (
+    RouteResult,
+    candidate_mask,
+    cosine_to_keys,
+    expert_uncertainty,
+    gather_heads,
+    route,
+    routed_head_params,
+    select_head_params,
+)
+from moec_jax.uncertainty import history_mask, return_moments, rolling_success, uncertainty
+
+__all__ = [name for name in dir() if not name.startswith("_")]

@@ -1,0 +1,87 @@
+"""Uncertainty sigma_k (Eq. 16-17) and rolling success against NumPy references."""
+
+from collections import deque
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from moec_jax import create_memory, insert, push_episode, rolling_success, uncertainty
+
+N = 5
+EPS = 1e-6
+
+
+def np_sigma(history, eps=EPS, default=1.0):
+    """Eq. 16-17 on a list of returns (biased variance); default with no history."""
+    if len(history) == 0:
+        return default
+    r = np.asarray(history, np.float64)
+    return (np.sqrt(np.mean((r - r.mean()) ** 2)) + eps) / (r.mean() + eps)
+
+
+def ring(values, n=N):
+    """(buffer[N], count) after pushing ``values`` into a ring buffer of length n."""
+    buf = np.zeros(n, np.float32)
+    for t, v in enumerate(values):
+        buf[t % n] = v
+    return buf, len(values)
+
+
+@pytest.fixture(scope="module")
+def sigma_fn():
+    return jax.jit(uncertainty)
+
+
+def test_random_histories_match_reference(sigma_fn):
+    rng = np.random.default_rng(0)
+    histories = [list(rng.uniform(0, 1, size=rng.integers(0, 13))) for _ in range(32)]
+    bufs, counts = zip(*(ring(h) for h in histories))
+    got = np.asarray(sigma_fn(jnp.asarray(np.stack(bufs)), jnp.asarray(counts, jnp.int32)))
+    want = [np_sigma(h[-N:]) for h in histories]  # FIFO keeps the last N
+    np.testing.assert_allclose(got, want, rtol=2e-5)
+
+
+def test_empty_partial_and_constant_history(sigma_fn):
+    buf = np.zeros((4, N), np.float32)
+    buf[1, :2] = [1.0, 0.0]        # partial: only 2 samples, no zero padding
+    buf[2, :] = 1.0                # constant returns of 1 -> (0 + eps)/(1 + eps)
+    buf[3, :] = 0.0                # constant zero returns -> eps/eps = 1
+    got = np.asarray(sigma_fn(jnp.asarray(buf), jnp.asarray([0, 2, 7, N], jnp.int32)))
+    # history [1, 0]: mean 0.5, biased var 0.25 -> (0.5 + eps) / (0.5 + eps) = 1
+    np.testing.assert_allclose(got, [1.0, 1.0, EPS / (1 + EPS), 1.0], rtol=1e-5)
+    assert float(uncertainty(jnp.zeros((1, N)), jnp.zeros((1,), jnp.int32), default=3.0)[0]) == 3.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.sampled_from([0.0, 0.25, 1.0, 2.0]), max_size=12))
+def test_property_push_episode_matches_deque(sigma_fn, values):
+    # fixed shapes, so the jitted push is compiled once across examples
+    mem = _fresh()
+    dq = deque(maxlen=N)
+    for v in values:
+        mem = _push(mem, v)
+        dq.append(v)
+    st_ = mem.stats
+    got = float(sigma_fn(st_.returns, st_.count)[0])
+    np.testing.assert_allclose(got, np_sigma(list(dq)), rtol=2e-5)
+    succ = float(rolling_success(st_.successes, st_.count)[0])
+    want = np.mean([v > 0.5 for v in dq]) if dq else 0.0
+    np.testing.assert_allclose(succ, want, rtol=1e-6)
+    np.testing.assert_allclose(float(st_.success_rate[0]), want, rtol=1e-6)
+
+
+_push_jit = jax.jit(lambda m, v: push_episode(m, 0, v, v > 0.5))
+
+
+def _push(mem, v):
+    return _push_jit(mem, jnp.float32(v))
+
+
+def _fresh():
+    mem = create_memory(2, {"w": jnp.zeros(3)}, 4, N)
+    mem, _ = insert(mem, 0, jnp.ones(4), {"w": jnp.zeros(3)}, 0)
+    return mem
