@@ -89,6 +89,8 @@ def select_pairs(eligible: jnp.ndarray, cos: jnp.ndarray):
     """
     K = eligible.shape[0]
     P = K // 2
+    if P == 0:  # capacity 1: nothing to pair (static)
+        return jnp.zeros((0, 2), jnp.int32), jnp.zeros((0,), cos.dtype), jnp.zeros((0,), bool), jnp.int32(0)
     avail0 = eligible & jnp.triu(jnp.ones((K, K), bool), k=1)
     ar = jnp.arange(K)
 
@@ -184,8 +186,9 @@ def merge_pairs(memory: ExpertMemory, pairs: jnp.ndarray, mask: jnp.ndarray):
     zero_row = lambda x: jnp.where(rows(x, freed), jnp.zeros_like(x), x)  # noqa: E731
     returns, successes = zero_row(returns), zero_row(successes)
     count, usage, created = zero_row(count), zero_row(usage), zero_row(created)
+    rate = jnp.where(merged, rolling_success(successes, count), zero_row(st.success_rate))
     stats = st.replace(returns=returns, successes=successes, count=count, usage=usage,
-                       created_at=created, success_rate=rolling_success(successes, count))
+                       created_at=created, success_rate=rate)
     memory = memory.replace(
         g=jnp.where(freed, NO_SUBGOAL, memory.g),
         z=zero_row(z), z_mean=zero_row(z_mean), z_count=zero_row(z_count),

@@ -1,5 +1,6 @@
 """Uncertainty sigma_k (Eq. 16-17) and rolling success against NumPy references."""
 
+import functools
 from collections import deque
 
 import jax
@@ -81,7 +82,9 @@ def _push(mem, v):
     return _push_jit(mem, jnp.float32(v))
 
 
+@functools.lru_cache(maxsize=1)
 def _fresh():
+    """One live expert without history (immutable, so built once)."""
     mem = create_memory(2, {"w": jnp.zeros(3)}, 4, N)
-    mem, _ = insert(mem, 0, jnp.ones(4), {"w": jnp.zeros(3)}, 0)
+    mem, _ = jax.jit(insert)(mem, 0, jnp.ones(4), {"w": jnp.zeros(3)}, 0)
     return mem
