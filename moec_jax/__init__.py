@@ -38,12 +38,15 @@ from moec_jax.memory import (
     write_slot,
 )
 from moec_jax.routing import (
+    RouteCache,
     RouteResult,
     candidate_mask,
     cosine_to_keys,
+    empty_route_cache,
     expert_uncertainty,
     gather_heads,
     route,
+    route_decisions,
     routed_head_params,
     select_head_params,
 )

@@ -21,8 +21,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import typing
 from typing import Any, Iterable, Mapping
+
+import numpy as np
 
 ROUTING_VARIANTS = ("softmax", "uncertainty")
 INIT_FROM = ("base", "best")
@@ -81,17 +84,7 @@ class MoECConfig:
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            kind = hints[f.name]
-            ok = isinstance(value, bool) if kind is bool else (
-                isinstance(value, kind) and not isinstance(value, bool)
-                or (kind is float and isinstance(value, int) and not isinstance(value, bool)))
-            if not ok:
-                raise ValueError(f"MoECConfig.{f.name}={value!r}: expected {kind.__name__}")
-            if kind is float:
-                if not math.isfinite(value):
-                    raise ValueError(f"MoECConfig.{f.name}={value!r}: must be finite")
-                object.__setattr__(self, f.name, float(value))
+            object.__setattr__(self, f.name, _coerce(f.name, getattr(self, f.name), hints[f.name]))
         for name, (lo, lo_open, hi, hi_open) in _RANGES.items():
             _check_range(name, getattr(self, name), lo, lo_open, hi, hi_open)
         _check_choice("routing_variant", self.routing_variant, ROUTING_VARIANTS)
@@ -168,6 +161,25 @@ _RANGES: dict[str, tuple[Any, bool, Any, bool]] = {
     "step_limit_short": (1, False, None, False),
     "step_limit_long": (1, False, None, False),
 }
+
+
+def _coerce(name: str, value: Any, kind: type) -> Any:
+    """Check the type and return a plain Python value (numpy scalars accepted)."""
+    is_bool = isinstance(value, (bool, np.bool_))
+    if kind is bool:
+        ok = is_bool
+    elif kind is int:
+        ok = isinstance(value, numbers.Integral) and not is_bool
+    elif kind is float:
+        ok = isinstance(value, numbers.Real) and not is_bool
+    else:
+        ok = isinstance(value, kind)
+    if not ok:
+        raise ValueError(f"MoECConfig.{name}={value!r}: expected {kind.__name__}")
+    value = kind(value)
+    if kind is float and not math.isfinite(value):
+        raise ValueError(f"MoECConfig.{name}={value!r}: must be finite")
+    return value
 
 
 def _range_text(lo, lo_open, hi, hi_open) -> str:

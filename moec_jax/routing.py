@@ -166,3 +166,49 @@ def select_head_params(expert_params: PyTree, base_params: PyTree, used_base: jn
 def routed_head_params(memory: ExpertMemory, result: RouteResult, base_params: PyTree) -> PyTree:
     """``gather_heads`` then ``select_head_params``: leaves [B, ...]."""
     return select_head_params(gather_heads(memory.heads, result.index), base_params, result.used_base)
+
+
+@struct.dataclass
+class RouteCache:
+    """Per-world routing decision kept between decisions.
+
+    index: int32[B] k* of the current subgoal (-1: none). used_base: bool[B].
+    """
+
+    index: jnp.ndarray
+    used_base: jnp.ndarray
+
+
+def empty_route_cache(batch: int) -> RouteCache:
+    """All worlds on the base head."""
+    return RouteCache(index=jnp.full((batch,), -1, jnp.int32), used_base=jnp.ones((batch,), bool))
+
+
+def route_decisions(memory: ExpertMemory, cache: RouteCache, need: jnp.ndarray, g: jnp.ndarray,
+                    z: jnp.ndarray, cfg: MoECConfig, max_decisions: int):
+    """Route only the worlds that start a subgoal (Sec. 3.2: c_i is the context
+    "when subgoal g_i begins"), at most ``max_decisions`` per call.
+
+    The paper routes once per subgoal, not per environment step; this keeps
+    the per-step cost at [M, D] x [D, K] with M = max_decisions (static)
+    instead of [B, D] x [D, K]. Worlds that need a decision beyond the first
+    M (in world order) keep their cached decision and are returned in
+    ``pending``; pass them again (``need = pending | new``) next step.
+
+    Args:
+      cache: RouteCache for B worlds. need: bool[B]. g: int32[B]. z: float32[B, D].
+      max_decisions: M (static).
+    Returns:
+      (RouteCache, pending bool[B], RouteResult of the M routed rows; rows
+      beyond the number of needing worlds are padding).
+    """
+    B = need.shape[0]
+    sel = jnp.nonzero(need, size=max_decisions, fill_value=B)[0]
+    real = sel < B
+    rows = jnp.minimum(sel, B - 1)
+    result = route(memory, g[rows], z[rows], cfg)
+    dest = jnp.where(real, sel, B)  # padding rows are dropped by the scatter
+    cache = RouteCache(index=cache.index.at[dest].set(result.index, mode="drop"),
+                       used_base=cache.used_base.at[dest].set(result.used_base, mode="drop"))
+    routed = jnp.zeros((B,), bool).at[dest].set(True, mode="drop")
+    return cache, need & ~routed, result

@@ -78,3 +78,12 @@ def test_from_overrides_rejects_unknown_and_bad():
         MoECConfig.from_overrides(["tau"])
     with pytest.raises(ValueError, match="tau"):
         MoECConfig.from_overrides(["tau=-3"])
+
+
+def test_numpy_scalars_coerced_to_python():
+    import numpy as np
+    c = MoECConfig(capacity=np.int64(8), tau=np.float32(0.5), grow_on_fallback=np.bool_(False))
+    assert type(c.capacity) is int and type(c.tau) is float and c.grow_on_fallback is False
+    assert c == MoECConfig(capacity=8, tau=0.5, grow_on_fallback=False)
+    with pytest.raises(ValueError, match="expected bool"):
+        MoECConfig(grow_on_fallback=1)

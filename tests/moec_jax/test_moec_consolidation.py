@@ -224,3 +224,15 @@ def test_capacity_one_consolidates_to_nothing():
     mem, _ = INSERT(mem, 0, jnp.ones(D), TEMPLATE, 0)
     out, rep = CONSOLIDATE(mem, CFG.replace(capacity=1))
     assert rep.pairs.shape == (0, 2) and int(rep.count) == 0 and bool(out.valid[0])
+
+
+def test_vmap_over_memories_matches_single(consolidate_jit):
+    mems = [random_memory(0), random_memory(3)]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *mems)
+    out_v, rep_v = jax.jit(jax.vmap(lambda m: consolidate(m, CFG)))(stacked)
+    for b, mem in enumerate(mems):
+        out, rep = consolidate_jit(mem, CFG)
+        assert int(rep_v.count[b]) == int(rep.count)
+        np.testing.assert_array_equal(rep_v.pairs[b], rep.pairs)
+        for a, c in zip(jax.tree_util.tree_leaves(out_v), jax.tree_util.tree_leaves(out)):
+            np.testing.assert_allclose(a[b], c, rtol=1e-6, atol=1e-7)

@@ -93,7 +93,7 @@ def test_initial_head_params_base_and_best():
     g = jnp.asarray([int(mem.g[np.argmax(np.asarray(mem.valid))]), G], jnp.int32)  # 2nd: no candidate
     z = jnp.asarray(rng.normal(size=(2, D)), jnp.float32)
     base = {"w": jnp.full((2, 2), 5.0), "b": jnp.full(2, 5.0)}
-    r = route(mem, g, z, CFG)
+    r = jax.jit(route, static_argnums=3)(mem, g, z, CFG)
     fn = jax.jit(initial_head_params, static_argnums=3)
     h_base = fn(mem, r, base, CFG)
     assert h_base["w"].shape == (2, 2, 2) and bool((h_base["w"] == 5.0).all())

@@ -142,10 +142,10 @@ def test_jit_eager_and_vmap_agree(route_jit):
         np.testing.assert_allclose(a.best_score, b.best_score, rtol=1e-5, atol=1e-7)
 
 
-def test_gather_and_select_heads():
+def test_gather_and_select_heads(route_jit):
     mem = random_memory(10)
     g, z = queries(10)
-    r = route(mem, g, z, CFG)
+    r = route_jit(mem, g, z, CFG)
     base = jax.tree_util.tree_map(lambda x: jnp.full(x.shape[1:], -7.0), mem.heads)
     got = jax.jit(routed_head_params)(mem, r, base)
     idx, used = np.asarray(r.index), np.asarray(r.used_base)
@@ -172,3 +172,24 @@ def test_route_retrace_guard():
         g, z = queries(seed)
         f(random_memory(seed, valid_p=0.3 * (seed + 1)), g, z)
     assert n["traces"] == 1
+
+
+def test_route_decisions_matches_route_and_defers_overflow(route_jit):
+    from moec_jax import empty_route_cache, route_decisions
+    mem = random_memory(12)
+    g, z = queries(12)
+    full = route_jit(mem, g, z, CFG)
+    need = np.zeros(B, bool)
+    need[[1, 4, 5, 9, 11]] = True
+    f = jax.jit(route_decisions, static_argnums=(5, 6))
+    cache, pending, _ = f(mem, empty_route_cache(B), jnp.asarray(need), g, z, CFG, 3)
+    routed = np.array([1, 4, 5])  # first M = 3 needing worlds, in world order
+    np.testing.assert_array_equal(pending, np.isin(np.arange(B), [9, 11]))
+    np.testing.assert_array_equal(cache.index[routed], full.index[routed])
+    np.testing.assert_array_equal(cache.used_base[routed], full.used_base[routed])
+    others = np.setdiff1d(np.arange(B), routed)
+    assert (np.asarray(cache.index)[others] == -1).all() and bool(cache.used_base[others].all())
+    cache, pending, _ = f(mem, cache, pending, g, z, CFG, 3)  # the deferred ones next step
+    assert not bool(pending.any())
+    done = np.array([1, 4, 5, 9, 11])
+    np.testing.assert_array_equal(cache.index[done], full.index[done])
