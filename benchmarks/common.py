@@ -1,0 +1,58 @@
+"""Shared helpers for benchmarks: machine/version record, timing, JSON lines."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+
+def machine_info() -> dict:
+    import importlib.metadata as md
+
+    def ver(p):
+        try:
+            return md.version(p)
+        except md.PackageNotFoundError:
+            return None
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
+        "jax_backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+        "python": sys.version.split()[0],
+        "versions": {p: ver(p) for p in ("jax", "jaxlib", "flax", "optax", "brax", "numpy", "craftax")},
+    }
+
+
+def timed(fn, *args, repeats: int = 3):
+    """(first-call seconds incl. compile, median steady-state seconds, last output)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times)), out
+
+
+def emit(row: dict, path: str | None = None) -> None:
+    line = json.dumps(row, sort_keys=True)
+    print(line, flush=True)
+    if path:
+        with open(path, "a") as f:
+            f.write(line + "\n")

@@ -1,0 +1,86 @@
+"""Inventory arithmetic: tag counts, recipe feasibility, crafting, smelting fuel.
+
+All functions are branch-free over fixed-size tables (``content.TABLES``) so they
+vectorise across recipes and ``vmap`` across worlds.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import content
+
+T = {k: jnp.asarray(v) for k, v in content.TABLES.items()}
+SMELT_IDS = np.flatnonzero(content.TABLES["rec_furnace"])
+
+
+def tag_counts(inventory: jax.Array) -> jax.Array:
+    """``[NUM_TAGS]`` i32: how many items of each tag the ``[NUM_ITEMS]`` inventory holds."""
+    members = T["tag_members"]  # [T, M]
+    return jnp.where(members > 0, inventory[members], 0).sum(-1)
+
+
+def _take_amounts(inventory: jax.Array, tags: jax.Array, need: jax.Array):
+    """Greedy consumption of ``need[j]`` items of tag ``tags[j]``, members in tag order.
+
+    Returns member item ids ``[J, M]`` and amounts ``[J, M]`` to remove.
+    """
+    members = T["tag_members"][tags]  # [J, M]
+    avail = jnp.where(members > 0, inventory[members], 0)
+    before = jnp.cumsum(avail, -1) - avail
+    take = jnp.clip(need[:, None] - before, 0, avail)
+    return members, take
+
+
+def fuel_choice(inventory: jax.Array):
+    """First fuel in ``content.FUEL_ORDER`` that the inventory holds.
+
+    Returns (item id i32, value f32 items smelted per unit, available bool).
+    """
+    have = inventory[T["fuel_item"]] > 0
+    idx = jnp.argmax(have)
+    return T["fuel_item"][idx], T["fuel_value"][idx], have.any()
+
+
+def can_craft(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Array,
+              furnace_near: jax.Array) -> jax.Array:
+    """``[NUM_RECIPES]`` bool: which recipes can be executed now.
+
+    A recipe needs every input (tags count any member), a crafting table within reach
+    for 3x3 recipes, and for smelting a furnace within reach and fuel: either credit
+    left from fuel already burnt, or a fuel item that is not needed as an input.
+    """
+    counts = tag_counts(inventory)
+    have = (counts[T["rec_in_tag"]] >= T["rec_in_cnt"]).all(-1)
+    station = (~T["rec_table"] | table_near) & (~T["rec_furnace"] | furnace_near)
+    # Fuel left after the inputs are taken out (smelting recipes only).
+    after = jax.vmap(lambda tg, c: consume(inventory, tg, c))(
+        T["rec_in_tag"][SMELT_IDS], T["rec_in_cnt"][SMELT_IDS])
+    fuel_ok = (fuel_credit >= 1.0) | (after[:, T["fuel_item"]] > 0).any(-1)
+    fuel_ok = jnp.ones((content.NUM_RECIPES,), bool).at[SMELT_IDS].set(fuel_ok)
+    return have & station & fuel_ok
+
+
+def consume(inventory: jax.Array, tags: jax.Array, need: jax.Array) -> jax.Array:
+    """Inventory after removing ``need[j]`` of each tag ``tags[j]`` (``[J]`` i32 each)."""
+    members, take = _take_amounts(inventory, tags, need)
+    return inventory.at[members.reshape(-1)].add(-take.reshape(-1))
+
+
+def apply_recipe(inventory: jax.Array, fuel_credit: jax.Array, recipe: jax.Array, ok: jax.Array):
+    """Execute recipe ``recipe`` (i32) if ``ok``; returns (inventory, fuel_credit).
+
+    Smelting consumes one unit of fuel credit, burning the first fuel item of
+    ``content.FUEL_ORDER`` when the credit is below one (a plank adds 1.5, coal 8).
+    """
+    inv = consume(inventory, T["rec_in_tag"][recipe], T["rec_in_cnt"][recipe])
+    inv = inv.at[T["rec_out"][recipe]].add(T["rec_out_cnt"][recipe])
+    smelt = T["rec_furnace"][recipe]
+    burn = smelt & (fuel_credit < 1.0)
+    fuel_item, fuel_val, _ = fuel_choice(inv)
+    inv = inv.at[fuel_item].add(-burn.astype(jnp.int32))
+    credit = fuel_credit + jnp.where(burn, fuel_val, 0.0) - jnp.where(smelt, 1.0, 0.0)
+    inv = jnp.where(ok, inv, inventory)
+    credit = jnp.where(ok, credit, fuel_credit)
+    return inv, credit

@@ -1,0 +1,309 @@
+"""VoxelCraft: ``reset(key, params)`` and ``step(key, state, action, params)``.
+
+Pure functions over named pytrees, written for one world and ``vmap``-ped by the
+caller; nothing here is jitted.  The step reads in the game's turn order:
+movement, attack (mob first, else mine), place, use, equip, craft/smelt, gravity
+and damage, mobs, time, then termination.  Every branch is a ``jnp.where`` so a
+batch of worlds runs in lockstep; an action that cannot apply is a no-op.
+
+Observation: :class:`envs.types.Observation` (egocentric window of block ids,
+nearby mobs, inventory, equipment, agent features, action mask).
+Action: an ``int32`` in ``[0, NUM_ACTIONS)`` (see :mod:`envs.actions`).
+Reward: 1.0 on the step the task's success condition first holds (Eq. 13's sparse
+completion reward at the task level), else 0.  Termination: death or success;
+truncation: ``params.max_steps``.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs import actions as A
+from envs import content, crafting, mobs as mob_lib, observation, worldgen
+from envs.types import EnvParams, EnvState, StaticEnvParams, TimeStep
+
+T = crafting.T
+B = content.BLOCK
+UP = jnp.array([0, 1, 0], jnp.int32)
+DIRS = jnp.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 0, -1]], jnp.int32)
+# Cells an attack can hit / a block can be placed in, per pitch (up, level, down), as
+# (forward multiplier, dy) pairs relative to the feet cell, in priority order.
+ATTACK_CELLS = jnp.array([[[1, 2], [0, 2]], [[1, 1], [1, 0]], [[1, -1], [0, -1]]], jnp.int32)
+PLACE_CELLS = jnp.array([[[0, 2], [1, 2]], [[1, 0], [1, 1]], [[0, -1], [1, -1]]], jnp.int32)
+REPLACEABLE = jnp.zeros((content.NUM_BLOCKS,), bool).at[jnp.array(
+    [B["air"], B["water"], B["lava"], B["grass"], B["fern"], B["snow"]])].set(True)
+LAVA_DAMAGE = 4.0
+REGEN_EVERY = 40
+SAFE_FALL = 3
+
+
+def block_at(blocks, p):
+    return blocks[p[0], p[1], p[2]]
+
+
+def solid(blocks, p):
+    return T["blk_solid"][block_at(blocks, p)]
+
+
+def _cells(table, state):
+    d = DIRS[state.yaw]
+    rows = table[state.pitch]  # [2, 2]
+    return state.pos[None] + rows[:, :1] * d[None] + rows[:, 1:] * UP[None]
+
+
+def attack_target(state: EnvState):
+    """(cell [3] i32, valid bool): the first non-fluid, non-air cell along the gaze."""
+    cells = _cells(ATTACK_CELLS, state)
+    b = jax.vmap(lambda c: block_at(state.blocks, c))(cells)
+    hit = (b != B["air"]) & (b != B["water"]) & (b != B["lava"])
+    i = jnp.argmax(hit)
+    return cells[i], hit.any()
+
+
+def mob_in_front(state: EnvState):
+    """(slot i32, found bool): a mob in the cell in front of the feet (or below it when looking down)."""
+    d = DIRS[state.yaw]
+    front = state.pos + d
+    cells = jnp.stack([front, jnp.where(state.pitch == 2, front - UP, front + UP)])
+    m = state.mobs
+    match = (m.kind[:, None] > 0) & (m.pos[:, None, :] == cells[None]).all(-1)  # [M, 2]
+    any_m = match.any(-1)
+    return jnp.argmax(any_m), any_m.any()
+
+
+def place_cell(state: EnvState):
+    """(cell [3] i32, ok bool): where a placed block would go (replaceable, no mob in it)."""
+    cells = _cells(PLACE_CELLS, state)
+    m = state.mobs
+    mob_cells = jnp.concatenate([m.pos, m.pos + UP])
+    mob_alive = jnp.concatenate([m.kind > 0, m.kind > 0])
+
+    def free(c):
+        occupied = ((mob_cells == c[None]).all(-1) & mob_alive).any()
+        agent = (c == state.pos).all() | (c == state.pos + UP).all()
+        return REPLACEABLE[block_at(state.blocks, c)] & ~occupied & ~agent
+
+    ok = jax.vmap(free)(cells)
+    i = jnp.argmax(ok)
+    return cells[i], ok.any()
+
+
+def best_tool(inventory, tool_class):
+    """(tier, speed) of the best held tool of class ``tool_class`` (1 pickaxe, 2 axe, 3 shovel)."""
+    ci = jnp.clip(tool_class - 1, 0, 2)
+    held = inventory > 0
+    tier = jnp.max(jnp.where(held, T["tool_tier"][ci], 0))
+    speed = jnp.max(jnp.where(held, T["tool_speed"][ci], 1))
+    has_class = (tool_class >= 1) & (tool_class <= 3)
+    return jnp.where(has_class, tier, 0), jnp.where(has_class, speed, 1)
+
+
+def _recompute_column(blocks, heightmap, x, z):
+    col = T["blk_solid"][blocks[x, :, z]]
+    top = jnp.max(jnp.where(col, jnp.arange(1, col.shape[0] + 1), 0))
+    return heightmap.at[x, z].set(top)
+
+
+def _move(state: EnvState, action) -> EnvState:
+    blocks, pos = state.blocks, state.pos
+    d = DIRS[state.yaw]
+    on_ground = solid(blocks, pos - UP)
+    in_water = block_at(blocks, pos) == B["water"]
+
+    def walkable(p):
+        return ~solid(blocks, p) & ~solid(blocks, p + UP)
+
+    fwd, back = pos + d, pos - d
+    new = jnp.where((action == A.FORWARD) & walkable(fwd), fwd, pos)
+    new = jnp.where((action == A.BACK) & walkable(back), back, new)
+    # Jump: step up onto a one-block ledge in front, else jump in place (pillaring, swimming).
+    ledge = solid(blocks, fwd) & walkable(fwd + UP) & ~solid(blocks, pos + 2 * UP)
+    can_jump = (on_ground | in_water) & ~solid(blocks, pos + 2 * UP)
+    jump = action == A.JUMP
+    new = jnp.where(jump & can_jump & ledge, fwd + UP, jnp.where(jump & can_jump, pos + UP, new))
+    airborne = jnp.where(jump & can_jump & ~ledge, 1, state.airborne)
+    yaw = (state.yaw + (action == A.TURN_RIGHT) - (action == A.TURN_LEFT)) % 4
+    pitch = jnp.clip(state.pitch - (action == A.LOOK_UP) + (action == A.LOOK_DOWN), 0, 2)
+    moved = (new != pos).any()
+    return state.replace(pos=new, yaw=yaw, pitch=pitch, airborne=airborne,
+                         mine_hits=jnp.where(moved, 0, state.mine_hits))
+
+
+def _attack(key, state: EnvState, action) -> EnvState:
+    k_drop, k_mob = jax.random.split(key)
+    attack = action == A.ATTACK
+    slot, mob_hit = mob_in_front(state)
+    dmg = jnp.max(jnp.where(state.inventory > 0, T["weapon_damage"], 1)).astype(jnp.float32)
+    mobs, inv, killed = mob_lib.damage_mob(k_mob, state.mobs, state.inventory, slot, dmg, attack & mob_hit)
+    kills = state.kills.at[killed].add(jnp.where(killed > 0, 1, 0))
+    # Mining (only when no mob was hit).
+    cell, has_target = attack_target(state)
+    b = block_at(state.blocks, cell)
+    mine = attack & ~mob_hit & has_target & T["blk_breakable"][b]
+    tier, speed = best_tool(state.inventory, T["blk_tool"][b])
+    needed = jnp.maximum(1, -(-T["blk_hits"][b] // speed))  # ceil division
+    same = (state.mine_target == cell).all()
+    hits = jnp.where(same, state.mine_hits + 1, 1)
+    broken = mine & (hits >= needed)
+    drops = (tier >= T["blk_min_tier"][b]) & (jax.random.uniform(k_drop) < T["blk_drop_prob"][b])
+    drop_item = T["blk_drop"][b]
+    give = broken & drops & (drop_item > 0)
+    inv = inv.at[drop_item].add(jnp.where(give, T["blk_drop_cnt"][b], 0))
+    blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(broken, B["air"], b).astype(jnp.uint8))
+    heightmap = jnp.where(broken, _recompute_column(blocks, state.heightmap, cell[0], cell[2]), state.heightmap)
+    return state.replace(
+        blocks=blocks, heightmap=heightmap, inventory=inv, mobs=mobs, kills=kills,
+        mine_target=jnp.where(mine, cell, state.mine_target),
+        mine_hits=jnp.where(mine & ~broken, hits, jnp.where(attack, 0, state.mine_hits)),
+    )
+
+
+def _place(state: EnvState, action) -> EnvState:
+    idx = action - A.PLACE_START
+    is_place = (idx >= 0) & (idx < len(content.PLACEABLE))
+    idx = jnp.clip(idx, 0, len(content.PLACEABLE) - 1)
+    item, blk = T["place_item"][idx], T["place_block"][idx]
+    cell, ok = place_cell(state)
+    do = is_place & ok & (state.inventory[item] > 0)
+    old = block_at(state.blocks, cell)
+    blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(do, blk, old).astype(jnp.uint8))
+    heightmap = state.heightmap.at[cell[0], cell[2]].max(jnp.where(do, cell[1] + 1, 0))
+    return state.replace(blocks=blocks, heightmap=heightmap,
+                         inventory=state.inventory.at[item].add(-do.astype(jnp.int32)),
+                         placed=state.placed.at[idx].add(do.astype(jnp.int32)))
+
+
+def _use(key, state: EnvState, action) -> EnvState:
+    use = action == A.USE
+    slot, found = mob_in_front(state)
+    m = state.mobs
+    shear = use & found & (m.kind[slot] == content.MOB["sheep"]) & ~m.sheared[slot] & (
+        state.inventory[content.ITEM["shears"]] > 0)
+    wool = jax.random.randint(key, (), 1, 4)
+    inv = state.inventory.at[content.ITEM["white_wool"]].add(jnp.where(shear, wool, 0))
+    mobs = m.replace(sheared=m.sheared.at[slot].set(m.sheared[slot] | shear))
+    # Otherwise eat the first food held (cooked first) when hurt.
+    has = inv[T["food_item"]] > 0
+    f = jnp.argmax(has)
+    eat = use & ~shear & has.any() & (state.health < 20)
+    inv = inv.at[T["food_item"][f]].add(-eat.astype(jnp.int32))
+    health = jnp.where(eat, jnp.minimum(20.0, state.health + T["food_heal"][f]), state.health)
+    return state.replace(inventory=inv, mobs=mobs, health=health)
+
+
+def _equip(state: EnvState, action) -> EnvState:
+    idx = action - A.EQUIP_START
+    is_eq = (idx >= 0) & (idx < len(content.EQUIPPABLE))
+    idx = jnp.clip(idx, 0, len(content.EQUIPPABLE) - 1)
+    item, slot = T["equip_item"][idx], T["equip_slot"][idx]
+    do = is_eq & (state.inventory[item] > 0)
+    prev = state.equipped[slot]
+    inv = state.inventory.at[item].add(-do.astype(jnp.int32))
+    inv = inv.at[prev].add(jnp.where(do & (prev > 0), 1, 0))
+    equipped = state.equipped.at[slot].set(jnp.where(do, item, prev))
+    return state.replace(inventory=inv, equipped=equipped)
+
+
+def _craft(state: EnvState, action, sp: StaticEnvParams) -> EnvState:
+    r = action - A.CRAFT_START
+    is_craft = (r >= 0) & (r < content.NUM_RECIPES)
+    r = jnp.clip(r, 0, content.NUM_RECIPES - 1)
+    window = observation.local_window(state.blocks, state.pos, sp)
+    table, furnace = observation.stations_in_reach(window, sp)
+    ok = is_craft & crafting.can_craft(state.inventory, state.fuel_credit, table, furnace)[r]
+    inv, credit = crafting.apply_recipe(state.inventory, state.fuel_credit, r, ok)
+    return state.replace(inventory=inv, fuel_credit=credit)
+
+
+def _physics(state: EnvState) -> tuple[EnvState, jax.Array]:
+    """Gravity (one cell per step), fall damage on landing, lava. Returns (state, damage)."""
+    blocks, pos = state.blocks, state.pos
+    in_water = block_at(blocks, pos) == B["water"]
+    grounded = solid(blocks, pos - UP)
+    falls = (state.airborne == 0) & ~grounded
+    pos = jnp.where(falls, pos - UP, pos)
+    fall_dist = jnp.where(falls & ~in_water, state.fall_dist + 1, jnp.where(in_water, 0, state.fall_dist))
+    landed = solid(blocks, pos - UP)
+    damage = jnp.where(landed, jnp.maximum(fall_dist - SAFE_FALL, 0), 0).astype(jnp.float32)
+    fall_dist = jnp.where(landed, 0, fall_dist)
+    lava = (block_at(blocks, pos) == B["lava"]) | (block_at(blocks, pos + UP) == B["lava"])
+    damage = damage + jnp.where(lava, LAVA_DAMAGE, 0.0)
+    return state.replace(pos=pos, fall_dist=fall_dist, airborne=jnp.maximum(state.airborne - 1, 0)), damage
+
+
+def task_success(state: EnvState, params: EnvParams) -> jax.Array:
+    """bool: the task's target count is held (equipped items count), and equipped if required."""
+    held = state.inventory.at[state.equipped].add(jnp.where(state.equipped > 0, 1, 0))
+    count = crafting.tag_counts(held)[params.target_tag]
+    target_item = T["tag_members"][params.target_tag, 0]
+    equipped = (state.equipped == target_item).any()
+    return (count >= params.target_count) & (~params.require_equip | equipped)
+
+
+def armour_factor(equipped) -> jax.Array:
+    """Damage multiplier from armour points (4% per point, Minecraft) and a shield (halves)."""
+    points = T["armour_points"][equipped].sum()
+    shield = (equipped == content.ITEM["shield"]).any()
+    return (1.0 - 0.04 * points) * jnp.where(shield, 0.5, 1.0)
+
+
+def reset(key: jax.Array, params: EnvParams, sp: StaticEnvParams) -> tuple[EnvState, TimeStep]:
+    """A fresh world: biome drawn from ``params.biome_probs``, task inventory, mobs, spawn."""
+    kb, kw, km, ks = jax.random.split(key, 4)
+    biome = jax.random.categorical(kb, jnp.log(params.biome_probs + 1e-12)).astype(jnp.int32)
+    blocks, surface = worldgen.generate(kw, biome, params.ore_abundance, sp)
+    heightmap = worldgen.column_heights(blocks)
+    counts = worldgen.biome_mob_counts(biome) + params.task_mobs
+    mobs = mob_lib.spawn_initial(km, blocks, surface, counts, sp)
+    # Spawn on dry land, away from the world's edge.
+    cand = 32
+    kx, kz = jax.random.split(ks)
+    xs = jax.random.randint(kx, (cand,), 2, sp.size - 2)
+    zs = jax.random.randint(kz, (cand,), 2, sp.size - 2)
+    ys = surface[xs, zs] + sp.pad_y
+    ax, az = xs + sp.pad, zs + sp.pad
+    feet, head = blocks[ax, ys, az], blocks[ax, ys + 1, az]
+    good = ~T["blk_solid"][feet] & ~T["blk_solid"][head] & (feet != B["water"]) & (feet != B["lava"])
+    i = jnp.argmax(good)
+    pos = jnp.array([ax[i], ys[i], az[i]], jnp.int32)
+    state = EnvState(
+        blocks=blocks, heightmap=heightmap, pos=pos, yaw=jnp.int32(0), pitch=jnp.int32(1),
+        health=jnp.float32(20.0), inventory=params.init_inventory.astype(jnp.int32),
+        equipped=jnp.zeros((3,), jnp.int32), fuel_credit=jnp.float32(0.0),
+        mine_target=jnp.full((3,), -1, jnp.int32), mine_hits=jnp.int32(0),
+        airborne=jnp.int32(0), fall_dist=jnp.int32(0), mobs=mobs,
+        time=params.start_time.astype(jnp.int32) % params.day_length, step=jnp.int32(0), biome=biome,
+        kills=jnp.zeros((content.NUM_MOB_TYPES,), jnp.int32),
+        placed=jnp.zeros((len(content.PLACEABLE),), jnp.int32), success=jnp.bool_(False),
+    )
+    obs = observation.observe(state, params, sp, place_cell(state)[1])
+    zero = jnp.float32(0.0)
+    return state, TimeStep(obs, zero, jnp.bool_(False), jnp.bool_(False), jnp.bool_(False))
+
+
+def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
+         sp: StaticEnvParams) -> tuple[EnvState, TimeStep]:
+    """Advance one world by one step. ``action`` i32 scalar; invalid actions are no-ops."""
+    k_att, k_use, k_mob = jax.random.split(key, 3)
+    action = jnp.asarray(action, jnp.int32)
+    state = _move(state, action)
+    state = _attack(k_att, state, action)
+    state = _place(state, action)
+    state = _use(k_use, state, action)
+    state = _equip(state, action)
+    state = _craft(state, action, sp)
+    state, damage = _physics(state)
+    day = observation.is_day(state, params)
+    mobs, mob_damage = mob_lib.update(k_mob, state, day, params, sp)
+    damage = damage + mob_damage * armour_factor(state.equipped)
+    regen = (state.step % REGEN_EVERY == REGEN_EVERY - 1) & (state.health < 20)
+    health = jnp.clip(state.health - damage + regen.astype(jnp.float32), 0.0, 20.0)
+    state = state.replace(mobs=mobs, health=health, time=(state.time + 1) % params.day_length,
+                          step=state.step + 1)
+    solved = task_success(state, params)
+    reward = (solved & ~state.success).astype(jnp.float32)
+    state = state.replace(success=state.success | solved)
+    terminated = (health <= 0) | state.success
+    truncated = (state.step >= params.max_steps) & ~terminated
+    obs = observation.observe(state, params, sp, place_cell(state)[1])
+    return state, TimeStep(obs, reward, terminated, truncated, state.success)

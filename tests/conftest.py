@@ -1,0 +1,88 @@
+"""Shared fixtures: a tiny world and its compiled reset/step, compiled once per session."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import content, env as env_lib, tasks
+from envs.types import EnvParams, StaticEnvParams
+
+TINY = StaticEnvParams(size=12, height=24, sea_level=12, obs_radius=3, obs_half_height=3, mob_capacity=4, reach=2)
+
+
+@pytest.fixture(scope="session")
+def sp():
+    return TINY
+
+
+@pytest.fixture(scope="session")
+def params():
+    return tasks.task_params("wooden_pickaxe").replace(hostile_spawn_rate=jnp.float32(0.0))
+
+
+@pytest.fixture(scope="session")
+def jit_reset(sp):
+    return jax.jit(lambda k, p: env_lib.reset(k, p, sp))
+
+
+@pytest.fixture(scope="session")
+def jit_step(sp):
+    return jax.jit(lambda k, s, a, p: env_lib.step(k, s, a, p, sp))
+
+
+@pytest.fixture(scope="session")
+def jit_rollout(sp):
+    """(key, state, actions[T], params) -> stacked states over T steps (one jitted scan)."""
+    def rollout(key, state, acts, p):
+        def body(s, xs):
+            k, a = xs
+            s, ts = env_lib.step(k, s, a, p, sp)
+            return s, (s, ts)
+        return jax.lax.scan(body, state, (jax.random.split(key, acts.shape[0]), acts))[1]
+    return jax.jit(rollout)
+
+
+B = content.BLOCK
+
+
+def flat_state(state, sp, ground: int = 6, top: str = "grass_block", fill: str = "dirt"):
+    """Replace a world with a flat one: bedrock, stone up to ground-3, ``fill``, ``top``.
+
+    The agent stands at the centre on top of the ground facing +x, level; no mobs.
+    """
+    X, Y, Z = sp.shape
+    wy = np.arange(Y)[None, :, None] - sp.pad_y
+    blocks = np.where(wy < ground - 3, B["stone"], np.where(wy < ground - 1, B[fill], np.where(wy < ground, B[top], B["air"])))
+    blocks = np.where(wy < 0, B["bedrock"], blocks) * np.ones((X, 1, Z), int)
+    blocks[:, :, : sp.pad] = B["border"]
+    blocks[:, :, sp.pad + sp.size:] = B["border"]
+    blocks[: sp.pad] = B["border"]
+    blocks[sp.pad + sp.size:] = B["border"]
+    blocks = jnp.asarray(blocks, jnp.uint8)
+    c = sp.pad + sp.size // 2
+    from envs import worldgen
+    return state.replace(
+        blocks=blocks, heightmap=worldgen.column_heights(blocks),
+        pos=jnp.array([c, ground + sp.pad_y, c], jnp.int32), yaw=jnp.int32(0), pitch=jnp.int32(1),
+        mobs=state.mobs.replace(kind=jnp.zeros_like(state.mobs.kind)),
+        inventory=jnp.zeros_like(state.inventory), mine_target=jnp.full((3,), -1, jnp.int32),
+        mine_hits=jnp.int32(0),
+    )
+
+
+def give(state, **items):
+    inv = state.inventory
+    for n, c in items.items():
+        inv = inv.at[content.ITEM[n]].set(c)
+    return state.replace(inventory=inv)
+
+
+def set_block(state, cell, name):
+    x, y, z = (int(v) for v in cell)
+    return state.replace(blocks=state.blocks.at[x, y, z].set(B[name]))
+
+
+def count_blocks(state, name):
+    return int((np.asarray(state.blocks) == B[name]).sum())

@@ -1,0 +1,205 @@
+"""Game rules on hand-built flat worlds: tools, stations, fuel, conservation, no-ops."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import B, count_blocks, flat_state, give, set_block
+from envs import actions as A, content, crafting
+
+KEY = jax.random.PRNGKey(0)
+
+
+@pytest.fixture(scope="module")
+def base(jit_reset, params, sp):
+    st, _ = jit_reset(KEY, params)
+    return flat_state(st, sp)
+
+
+def act(jit_step, params, state, *names, key=KEY):
+    for i, n in enumerate(names):
+        state, ts = jit_step(jax.random.fold_in(key, i), state, jnp.int32(A.action_id(n)), params)
+    return state
+
+
+def front(state, dy=0):
+    d = {0: (1, 0, 0), 1: (0, 0, 1), 2: (-1, 0, 0), 3: (0, 0, -1)}[int(state.yaw)]
+    return np.asarray(state.pos) + np.array(d) + np.array([0, dy, 0])
+
+
+def test_every_primary_recipe_matches_the_data_file():
+    data = content.DATA["items"]
+    rows = [r for r in content.RECIPES if r.source == "data"]
+    assert len(rows) == 82
+    for r in rows:
+        it = data[r.output]
+        assert r.kind == it["kind"] and r.count == it["output"] and r.station == it["station"], r.name
+        assert [c for _, c in r.inputs] == list(it["inputs"].values()), r.name
+        for (tag, _), item in zip(r.inputs, it["inputs"]):
+            members = content.TABLES["tag_members"][content.tag_id(tag)]
+            assert content.ITEM[item] in members, (r.name, tag, item)
+    t = content.TABLES
+    for i, r in enumerate(content.RECIPES):
+        assert t["rec_out"][i] == content.ITEM[r.output] and t["rec_out_cnt"][i] == r.count
+
+
+@pytest.mark.parametrize("tool,block,drop", [
+    (None, "stone", None), ("wooden_pickaxe", "stone", "cobblestone"),
+    ("wooden_pickaxe", "iron_ore", None), ("stone_pickaxe", "iron_ore", "iron_ore"),
+    ("stone_pickaxe", "diamond_ore", None), ("iron_pickaxe", "diamond_ore", "diamond"),
+    ("golden_pickaxe", "iron_ore", None), (None, "dirt", "dirt"), (None, "oak_log", "oak_log"),
+])
+def test_tool_tiers_gate_drops(jit_step, params, base, tool, block, drop):
+    st = give(base, **({tool: 1} if tool else {}))
+    cell = front(st, dy=1)
+    st = set_block(st, cell, block)
+    for i in range(12):
+        st = act(jit_step, params, st, "attack", key=jax.random.PRNGKey(i))
+    assert int(st.blocks[tuple(cell)]) == B["air"], "the block always breaks"
+    inv = np.asarray(st.inventory)
+    held = {content.ITEM_NAMES[i] for i in np.flatnonzero(inv)} - ({tool} if tool else set())
+    assert held == ({drop} if drop else set())
+
+
+def test_hits_depend_on_tool_speed(jit_step, params, base):
+    cell = front(base, dy=1)
+    st = set_block(base, cell, "oak_log")
+    st1 = act(jit_step, params, st, "attack", "attack")
+    assert int(st1.blocks[tuple(cell)]) == B["oak_log"]  # 3 hits by hand
+    st2 = act(jit_step, params, give(st, iron_axe=1), "attack")
+    assert int(st2.blocks[tuple(cell)]) == B["air"]  # ceil(3 / 6) = 1 hit with an iron axe
+
+
+def test_mining_and_placing_conserve_blocks(jit_step, params, base):
+    st = act(jit_step, params, base, "look_down")  # target the block in front-below
+    n_dirt = count_blocks(st, "grass_block") + count_blocks(st, "dirt")
+    st = act(jit_step, params, st, "attack", "attack")
+    assert count_blocks(st, "grass_block") + count_blocks(st, "dirt") == n_dirt - 1
+    assert int(st.inventory[content.ITEM["dirt"]]) == 1
+    st = act(jit_step, params, st, "place_dirt")
+    assert count_blocks(st, "grass_block") + count_blocks(st, "dirt") == n_dirt
+    assert int(st.inventory[content.ITEM["dirt"]]) == 0
+
+
+def test_station_proximity(jit_step, params, base):
+    st = give(base, oak_planks=5, stick=2)
+    no_table = act(jit_step, params, st, "craft_wooden_pickaxe")
+    assert int(no_table.inventory[content.ITEM["wooden_pickaxe"]]) == 0
+    np.testing.assert_array_equal(no_table.inventory, st.inventory)  # a no-op
+    # A table far away does not count; one within reach does.
+    far = set_block(st, np.asarray(st.pos) + np.array([3, 0, 0]), "crafting_table")
+    assert int(act(jit_step, params, far, "craft_wooden_pickaxe").inventory[content.ITEM["wooden_pickaxe"]]) == 0
+    st = give(st, crafting_table=1)
+    st = act(jit_step, params, st, "place_crafting_table", "craft_wooden_pickaxe")
+    inv = np.asarray(st.inventory)
+    assert inv[content.ITEM["wooden_pickaxe"]] == 1
+    assert inv[content.ITEM["oak_planks"]] == 2 and inv[content.ITEM["stick"]] == 0
+    # 2x2 recipes need no table.
+    st2 = act(jit_step, params, give(base, oak_log=1), "craft_oak_planks")
+    assert int(st2.inventory[content.ITEM["oak_planks"]]) == 4
+
+
+def test_tag_inputs_accept_any_member(jit_step, params, base):
+    st = act(jit_step, params, give(base, birch_planks=2), "craft_stick")
+    assert int(st.inventory[content.ITEM["stick"]]) == 4
+    # oak_fence needs oak planks specifically.
+    st = give(base, birch_planks=8, stick=2, crafting_table=1)
+    st = act(jit_step, params, st, "place_crafting_table", "craft_oak_fence")
+    assert int(st.inventory[content.ITEM["oak_fence"]]) == 0
+
+
+def test_fuel_consumption(jit_step, params, base):
+    st = give(base, furnace=1, iron_ore=5, oak_planks=2)
+    st = act(jit_step, params, st, "place_furnace")
+    for i in range(5):
+        st = act(jit_step, params, st, "smelt_iron_ingot", key=jax.random.PRNGKey(i))
+    inv = np.asarray(st.inventory)
+    # 2 planks x 1.5 items each = 3 smelts; the rest are no-ops.
+    assert inv[content.ITEM["iron_ingot"]] == 3 and inv[content.ITEM["iron_ore"]] == 2
+    assert inv[content.ITEM["oak_planks"]] == 0 and float(st.fuel_credit) == pytest.approx(0.0)
+    st = act(jit_step, params, give(st, coal=1), "smelt_iron_ingot")
+    assert float(st.fuel_credit) == pytest.approx(7.0)  # coal smelts 8
+    # Fuel is not taken from the recipe's own input: one log cannot be both.
+    st = give(base, furnace=1, oak_log=1)
+    st = act(jit_step, params, st, "place_furnace", "smelt_charcoal")
+    assert int(st.inventory[content.ITEM["charcoal"]]) == 0
+
+
+def test_invalid_actions_are_noops(jit_step, params, base):
+    names = ["craft_diamond_pickaxe", "smelt_iron_ingot", "place_furnace", "equip_shield", "use"]
+    for n in names:
+        st = act(jit_step, params, base, n)
+        np.testing.assert_array_equal(st.inventory, base.inventory, err_msg=n)
+        np.testing.assert_array_equal(st.blocks, base.blocks, err_msg=n)
+        np.testing.assert_array_equal(st.pos, base.pos, err_msg=n)
+
+
+def test_action_mask_marks_feasible_recipes(jit_step, params, base):
+    st, ts = jit_step(KEY, give(base, oak_log=1), jnp.int32(A.NOOP), params)
+    mask = np.asarray(ts.observation.action_mask)
+    assert mask[A.action_id("craft_oak_planks")] and not mask[A.action_id("craft_stick")]
+    assert not mask[A.action_id("craft_wooden_pickaxe")]
+
+
+def test_equip_and_armour_success(jit_step, params, base):
+    from envs import tasks
+    p = tasks.task_params("iron_helmet")
+    st = give(base, iron_helmet=1)
+    st2, ts = jit_step(KEY, st, jnp.int32(A.action_id("noop")), p)
+    assert not bool(ts.success)  # held but not equipped
+    st3, ts = jit_step(KEY, st, jnp.int32(A.action_id("equip_iron_helmet")), p)
+    assert bool(ts.success) and float(ts.reward) == 1.0 and bool(ts.terminated)
+    assert int(st3.equipped[0]) == content.ITEM["iron_helmet"] and int(st3.inventory[content.ITEM["iron_helmet"]]) == 0
+
+
+def test_movement_jump_and_gravity(jit_step, params, base):
+    st = act(jit_step, params, base, "forward")
+    assert int(st.pos[0]) == int(base.pos[0]) + 1
+    # A one-block ledge: jump steps up onto it.
+    ledge = front(st)
+    st = set_block(st, ledge, "dirt")
+    blocked = act(jit_step, params, st, "forward")
+    np.testing.assert_array_equal(blocked.pos, st.pos)
+    up = act(jit_step, params, st, "jump")
+    np.testing.assert_array_equal(up.pos, ledge + np.array([0, 1, 0]))
+    # Pillar: look down, jump, place under the feet.
+    st = act(jit_step, params, give(base, dirt=1), "look_down", "jump", "place_dirt")
+    assert int(st.pos[1]) == int(base.pos[1]) + 1
+    # Digging the block below makes the agent fall one cell.
+    st = act(jit_step, params, base, "look_down")
+    below = np.asarray(st.pos) - np.array([0, 1, 0])
+    st = set_block(st, front(st, dy=-1), "air")  # make the front-down cell empty so the target is below
+    st = act(jit_step, params, st, "attack", "attack", "noop")
+    assert int(st.blocks[tuple(below)]) == B["air"] and int(st.pos[1]) == int(base.pos[1]) - 1
+
+
+def test_lava_hurts_and_kills(jit_step, params, base):
+    st = set_block(base, np.asarray(base.pos), "lava")
+    st, ts = jit_step(KEY, st, jnp.int32(A.NOOP), params)
+    assert float(st.health) == pytest.approx(16.0)
+    for i in range(5):
+        st, ts = jit_step(jax.random.PRNGKey(i), st, jnp.int32(A.NOOP), params)
+    assert bool(ts.terminated) and float(st.health) == 0.0
+
+
+def test_killing_a_sheep_drops_wool_and_mutton(jit_step, params, base):
+    st = give(base, iron_sword=1)
+    m = st.mobs
+    cell = front(st)
+    st = st.replace(mobs=m.replace(kind=m.kind.at[0].set(content.MOB["sheep"]), pos=m.pos.at[0].set(jnp.asarray(cell)),
+                                   health=m.health.at[0].set(8.0)))
+    hit = act(jit_step, params, st, "attack")  # iron sword: 6 damage, sheep 8 hp
+    assert float(hit.mobs.health[0]) == 2.0 and int(hit.mobs.kind[0]) == content.MOB["sheep"]
+    st = act(jit_step, params, st.replace(mobs=st.mobs.replace(health=st.mobs.health.at[0].set(2.0))), "attack")
+    inv = np.asarray(st.inventory)
+    assert inv[content.ITEM["white_wool"]] == 1 and 1 <= inv[content.ITEM["mutton"]] <= 2
+    assert int(st.kills[content.MOB["sheep"]]) == 1 and int(st.mobs.kind[0]) == 0
+
+
+def test_fuel_helper_and_tag_counts():
+    inv = jnp.zeros((content.NUM_ITEMS,), jnp.int32).at[content.ITEM["oak_log"]].set(2).at[content.ITEM["spruce_log"]].set(1)
+    assert int(crafting.tag_counts(inv)[content.tag_id("logs")]) == 3
+    item, val, ok = crafting.fuel_choice(inv)
+    assert int(item) == content.ITEM["oak_log"] and float(val) == 1.5 and bool(ok)
