@@ -47,19 +47,14 @@ def test_vmapped_step_equals_loop(jit_reset, jit_step, params, sp):
         assert tree_equal(jax.tree.map(lambda x: x[i], (vb, vts)), (si, tsi))
 
 
-def test_no_retracing_across_calls(params, sp):
-    traces = []
-
-    def f(k, s, a, p):
-        traces.append(1)
-        return env_lib.step(k, s, a, p, sp)
-
-    jf = jax.jit(f)
-    s, _ = jax.jit(lambda k, p: env_lib.reset(k, p, sp))(KEY, params)
+def test_no_retracing_across_calls(jit_reset, jit_step, params):
+    s, _ = jit_reset(KEY, params)
     other = tasks.task_params("iron_pickaxe")  # a different task: same shapes, no retrace
+    s, _ = jit_step(KEY, s, jnp.int32(0), params)
+    n = jit_step._cache_size()
     for i in range(4):
-        s, _ = jf(jax.random.PRNGKey(i), s, jnp.int32(i), params if i % 2 else other)
-    assert len(traces) == 1
+        s, _ = jit_step(jax.random.PRNGKey(i), s, jnp.int32(i), params if i % 2 else other)
+    assert jit_step._cache_size() == n
 
 
 @settings(max_examples=12, deadline=None)
@@ -92,9 +87,10 @@ def vec_fns(sp):
 def test_auto_reset_gives_fresh_worlds_and_leaves_others(vec_fns, params):
     vec, reset, step, step_no_reset = vec_fns
     p = batch_params(params, 6)
+    p = p.replace(init_inventory=p.init_inventory.at[3, content.ITEM["stick"]].set(5))  # world 3: another task
     s, _ = reset(KEY, p)
-    done_mask = np.array([True, False, True, False, False, False])
-    # Force worlds 0 and 2 to finish: put them on the step limit.
+    # Three worlds finish in one step with 2 resets per step: the third takes the overflow path.
+    done_mask = np.array([True, False, True, True, False, False])
     s = s.replace(step=jnp.where(jnp.asarray(done_mask), p.max_steps - 1, 0))
     a = jnp.zeros((6,), jnp.int32)
     s2, ts = step(KEY, s, a, p)
@@ -104,20 +100,21 @@ def test_auto_reset_gives_fresh_worlds_and_leaves_others(vec_fns, params):
         si = jax.tree.map(lambda x: x[i], s2)
         if done_mask[i]:
             assert int(si.step) == 0 and not np.array_equal(si.blocks, s.blocks[i]), "a fresh world"
+            np.testing.assert_array_equal(si.inventory, p.init_inventory[i])  # its own task's inventory
         else:
             assert tree_equal(si, jax.tree.map(lambda x: x[i], ref)), "others untouched"
     assert not np.array_equal(s2.blocks[0], s2.blocks[2]), "two finished worlds get different worlds"
 
 
-def test_optimistic_overflow_and_full_mode(sp, params):
-    for mode, R in (("optimistic", 1), ("full", 0)):
-        vec = VecEnv(4, sp, reset_mode=mode, num_resets=R)
-        p = batch_params(params, 4)
-        s, _ = jax.jit(vec.reset)(KEY, p)
-        s = s.replace(step=jnp.full((4,), p.max_steps[0] - 1))
-        s2, ts = jax.jit(vec.step)(KEY, s, jnp.zeros((4,), jnp.int32), p)
-        assert (np.asarray(s2.step) == 0).all() and bool(ts.truncated.all()), mode
-        assert (np.asarray(s2.inventory) == np.asarray(p.init_inventory)).all()
+@pytest.mark.slow
+def test_full_reset_mode(sp, params):
+    vec = VecEnv(4, sp, reset_mode="full")
+    p = batch_params(params, 4)
+    s, _ = jax.jit(vec.reset)(KEY, p)
+    s = s.replace(step=jnp.full((4,), p.max_steps[0] - 1))
+    s2, ts = jax.jit(vec.step)(KEY, s, jnp.zeros((4,), jnp.int32), p)
+    assert (np.asarray(s2.step) == 0).all() and bool(ts.truncated.all())
+    assert len({np.asarray(b).tobytes() for b in s2.blocks}) == 4
 
 
 def test_vecenv_validates_arguments(sp):
