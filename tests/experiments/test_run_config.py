@@ -1,0 +1,37 @@
+"""experiments.run: config validation, overrides, and the evaluation protocol on a tiny world."""
+from __future__ import annotations
+
+import pytest
+
+from experiments import config as C, run
+from experiments.evaluate import evaluate, markdown_table
+
+
+def test_presets_validate_and_overrides_convert():
+    for name in C.PRESETS:
+        assert C.preset(name).task_names()
+    cfg = C.apply_overrides(C.preset("default"), ["trials=3", "tasks=Wooden,stick", "seed=7"])
+    assert cfg.trials == 3 and cfg.seed == 7 and cfg.tasks == ("Wooden", "stick")
+    assert len(cfg.task_names()) == 13  # stick is in Wooden: no duplicates
+    with pytest.raises(KeyError, match="trials"):
+        C.apply_overrides(cfg, ["trails=3"])
+    with pytest.raises(ValueError, match="trials"):
+        C.apply_overrides(cfg, ["trials=0"])
+    with pytest.raises(ValueError, match="int"):
+        C.apply_overrides(cfg, ["trials=many"])
+    with pytest.raises(KeyError, match="Closest"):
+        C.preset("papr")
+
+
+def test_cli_rejects_bad_arguments_before_work(capsys):
+    with pytest.raises(SystemExit):
+        run.parse(["--tasks", "iron_pikaxe"])
+    assert "iron_pickaxe" in capsys.readouterr().err
+
+
+def test_evaluate_runs_one_episode_per_world(sp):
+    res = evaluate(["dirt"], trials=2, seed=0, sp=sp, chunk=750, desc="test")
+    r = res["tasks"]["dirt"]
+    assert r["trials"] == 2 and 0 <= r["successes"] <= 2 and r["max_steps"] == 1500
+    assert res["groups"]["Subgoal"]["tasks"] == 1
+    assert "| dirt | Subgoal | 2 |" in markdown_table(res, "t")
