@@ -75,11 +75,13 @@ def apply_recipe(inventory: jax.Array, fuel_credit: jax.Array, recipe: jax.Array
     ``content.FUEL_ORDER`` when the credit is below one (a plank adds 1.5, coal 8).
     """
     inv = consume(inventory, T["rec_in_tag"][recipe], T["rec_in_cnt"][recipe])
-    inv = inv.at[T["rec_out"][recipe]].add(T["rec_out_cnt"][recipe])
     smelt = T["rec_furnace"][recipe]
     burn = smelt & (fuel_credit < 1.0)
+    # Fuel goes in before the product comes out (a player never burns the fresh
+    # charcoal), so it is chosen from the inventory without the output.
     fuel_item, fuel_val, _ = fuel_choice(inv)
     inv = inv.at[fuel_item].add(-burn.astype(jnp.int32))
+    inv = inv.at[T["rec_out"][recipe]].add(T["rec_out_cnt"][recipe])
     credit = fuel_credit + jnp.where(burn, fuel_val, 0.0) - jnp.where(smelt, 1.0, 0.0)
     inv = jnp.where(ok, inv, inventory)
     credit = jnp.where(ok, credit, fuel_credit)
