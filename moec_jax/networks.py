@@ -111,7 +111,8 @@ class Head(nn.Module):
     """pi_k: (z_o [..., e], z_g [..., goal_dim], action_mask [..., A] bool) -> (logits [..., A], value [...]).
 
     Eq. 11: s_t = z_o + W_theta z_g + b_theta (``goal_proj``), then separate policy / value MLPs.
-    Invalid actions get ``MASKED_LOGIT``.
+    Invalid actions get ``MASKED_LOGIT``.  Both output layers start near 0 (orthogonal, scale 0.01): a
+    uniform policy over valid actions and V ~ 0, matching the sparse 0/1 completion reward (Eq. 13).
     """
 
     cfg: NetworkConfig
@@ -124,7 +125,7 @@ class Head(nn.Module):
         h = nn.relu(nn.Dense(c.head_hidden, name="pi_hidden", kernel_init=orth(np.sqrt(2)))(s))
         logits = nn.Dense(c.num_actions, name="pi_out", kernel_init=orth(0.01))(h)
         v = nn.relu(nn.Dense(c.head_hidden, name="v_hidden", kernel_init=orth(np.sqrt(2)))(s))
-        value = nn.Dense(1, name="v_out", kernel_init=orth(1.0))(v)[..., 0]
+        value = nn.Dense(1, name="v_out", kernel_init=orth(0.01))(v)[..., 0]
         return jnp.where(action_mask, logits, MASKED_LOGIT), value
 
 
@@ -178,6 +179,10 @@ class Policy:
     def apply_head(self, head_params, z_o, z_g, action_mask) -> tuple[jax.Array, jax.Array]:
         """(masked logits [..., A], value [...]) of one head (shared over the batch)."""
         return self.head.apply({"params": head_params}, z_o, z_g, action_mask)
+
+    def head_from_features(self, head_params, feats, obs: Observation) -> tuple[jax.Array, jax.Array]:
+        """``apply_head`` on ``feats = (z_o, z_g)`` with ``obs.action_mask`` (the PPO policy interface)."""
+        return self.apply_head(head_params, feats[0], feats[1], obs.action_mask)
 
     def apply(self, params: dict, obs: Observation, subgoal) -> tuple[jax.Array, jax.Array]:
         """(masked logits [..., A] f32, value [...] f32) with one head for the whole batch."""

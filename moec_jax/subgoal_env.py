@@ -1,0 +1,154 @@
+"""VoxelCraft as a subgoal-conditioned PPO environment (Sec. 3.3, Eq. 13).
+
+``N`` worlds in lockstep, world ``i`` conditioned on the subgoal row ``subgoal[i]`` (verb, tag, count).
+
+* Reward (Eq. 13): ``r_t = 1`` on the step where ``tasks.subgoal_done`` holds in the new state
+  (sparse completion).  Optional shaping, off by default: ``shaping="progress"`` adds
+  ``shaping_coef * subgoal_progress(before, after) / count`` (a heuristic, named as such).
+* Termination: the subgoal is complete (the executor moves on to the next subgoal), or the
+  world's own termination (death, or the EnvParams task succeeding; pick params whose task
+  does not end the episode early if that matters).
+* Truncation: ``ep_len >= episode_steps``, counted here from the episode's start.  The world's
+  own step limit (``state.step >= params.max_steps``) is *not* used: states restored from a
+  failure point carry the step count of the episode they failed in.
+* After an episode ends: ``reset_to="fresh"`` generates a new world with ``VecEnv``'s reset policy
+  (``"optimistic"``: at most N/64 new worlds per step, the rest copy those; or ``"full"``), or
+  ``reset_to="initial"`` restores world ``i``'s saved state ``initial_states[i]`` (the failure
+  point of Sec. 3.3: training resumes from the failure context).
+
+``step`` returns the episode's *final* observation next to the observation the policy acts on
+next (the new episode's first one for finished worlds), so PPO can bootstrap truncated episodes
+with V(final observation) (see ``ppo.compute_gae``).  Nothing here is jitted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs import env as env_lib, observation, tasks
+from envs.types import EnvParams, EnvState, Observation, StaticEnvParams
+from envs.wrappers import VecEnv
+
+RESET_TO = ("fresh", "initial")
+SHAPING = ("none", "progress")
+
+
+@struct.dataclass
+class SubgoalCarry:
+    """state EnvState [N]; params EnvParams [N]; subgoal i32 [N, 3]; ep_len i32 [N];
+    initial / initial_obs: saved states [N] and their observations (None unless reset_to='initial')."""
+
+    state: EnvState
+    params: EnvParams
+    subgoal: jax.Array
+    ep_len: jax.Array
+    initial: Optional[EnvState] = None
+    initial_obs: Optional[Observation] = None
+
+
+@struct.dataclass
+class StepOut:
+    """Per world, [N]: reward f32, terminated / truncated / success bool; final_obs Observation [N]
+    (the observation after this step, before any reset)."""
+
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    success: jax.Array
+    final_obs: Observation
+
+
+def observe_states(state: EnvState, params: EnvParams, sp: StaticEnvParams) -> Observation:
+    """Observations [N] of a batch of saved states (what ``reset`` would return for them)."""
+    def one(s, p):
+        return observation.observe(s, p, sp, env_lib.place_cell(s)[1])
+    return jax.vmap(one)(state, params)
+
+
+def _where(mask, new, old):
+    return jax.tree.map(lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (o.ndim - 1)), n, o), new, old)
+
+
+@dataclass(frozen=True)
+class SubgoalEnv:
+    num_envs: int
+    sp: StaticEnvParams = StaticEnvParams()
+    reset_to: str = "fresh"
+    reset_mode: str = "optimistic"
+    episode_steps: int = 1500
+    shaping: str = "none"
+    shaping_coef: float = 0.0
+
+    def __post_init__(self):
+        if self.reset_to not in RESET_TO:
+            raise ValueError(f"SubgoalEnv.reset_to={self.reset_to!r} must be one of {RESET_TO}")
+        if self.shaping not in SHAPING:
+            raise ValueError(f"SubgoalEnv.shaping={self.shaping!r} must be one of {SHAPING}")
+        if self.episode_steps < 1:
+            raise ValueError(f"SubgoalEnv.episode_steps={self.episode_steps} must be >= 1")
+
+    @property
+    def vec(self) -> VecEnv:
+        return VecEnv(self.num_envs, self.sp, reset_mode=self.reset_mode)
+
+    def init(self, key: jax.Array, params: EnvParams, subgoal, initial_states: Optional[EnvState] = None):
+        """-> (SubgoalCarry, obs [N]).  ``params`` leaves [N, ...]; ``subgoal`` i32 [N, 3] (or [3], broadcast);
+        ``initial_states`` EnvState [N] to start from (default: fresh worlds)."""
+        n = self.num_envs
+        subgoal = jnp.broadcast_to(jnp.asarray(subgoal, jnp.int32), (n, 3))
+        lead = jax.tree.leaves(params)[0].shape[:1]
+        if lead != (n,):
+            raise ValueError(f"params must be batched with leading axis num_envs={n} (use envs.batch_params); got {lead}")
+        if initial_states is None:
+            if self.reset_to == "initial":
+                raise ValueError("reset_to='initial' needs initial_states (an EnvState batch of num_envs saved worlds)")
+            state, ts = self.vec.reset(key, params)
+            obs = ts.observation
+            return SubgoalCarry(state, params, subgoal, jnp.zeros((n,), jnp.int32)), obs
+        lead = initial_states.pos.shape[:1]
+        if lead != (n,):
+            raise ValueError(f"initial_states must hold num_envs={n} worlds; got leading axis {lead}")
+        obs = observe_states(initial_states, params, self.sp)
+        keep = self.reset_to == "initial"
+        return SubgoalCarry(initial_states, params, subgoal, jnp.zeros((n,), jnp.int32),
+                            initial_states if keep else None, obs if keep else None), obs
+
+    def condition(self, carry: SubgoalCarry) -> jax.Array:
+        """The subgoal rows [N, 3] the policy is conditioned on."""
+        return carry.subgoal
+
+    def step(self, key: jax.Array, carry: SubgoalCarry, action: jax.Array):
+        """-> (carry, next_obs [N], StepOut).  ``action`` i32 [N]."""
+        k_step, k_reset = jax.random.split(key)
+        before = carry.state
+        state, ts = self.vec.step_no_reset(k_step, before, action, carry.params)
+        done_sub = jax.vmap(tasks.subgoal_done)(state, carry.subgoal)
+        reward = done_sub.astype(jnp.float32)  # Eq. 13
+        if self.shaping == "progress":
+            prog = jax.vmap(tasks.subgoal_progress)(before, state, carry.subgoal)
+            reward = reward + self.shaping_coef * prog / jnp.maximum(carry.subgoal[:, 2], 1)
+        ep_len = carry.ep_len + 1
+        terminated = done_sub | ts.terminated
+        truncated = ~terminated & (ep_len >= self.episode_steps)
+        done = terminated | truncated
+        out = StepOut(reward, terminated, truncated, done_sub, ts.observation)
+        if self.reset_to == "initial":
+            state = _where(done, carry.initial, state)
+            obs = _where(done, carry.initial_obs, ts.observation)
+        else:
+            vec = self.vec
+
+            def reset(args):
+                s, t = args
+                if vec.reset_mode == "full":
+                    return vec._full_reset(k_reset, s, t, done, carry.params)
+                return vec._optimistic_reset(k_reset, s, t, done, carry.params)
+
+            state, ts = jax.lax.cond(done.any(), reset, lambda a: a, (state, ts))
+            obs = ts.observation
+        carry = carry.replace(state=state, ep_len=jnp.where(done, 0, ep_len))
+        return carry, obs, out
