@@ -111,7 +111,7 @@ class Head(nn.Module):
     """pi_k: (z_o [..., e], z_g [..., goal_dim], action_mask [..., A] bool) -> (logits [..., A], value [...]).
 
     Eq. 11: s_t = z_o + W_theta z_g + b_theta (``goal_proj``), then separate policy / value MLPs.
-    Invalid actions get ``MASKED_LOGIT``.  Both output layers start near 0 (orthogonal, scale 0.01): a
+    Invalid actions get ``MASKED_LOGIT``.  Both output layers start near 0 (weights of std 0.01 / sqrt(fan_in)): a
     uniform policy over valid actions and V ~ 0, matching the sparse 0/1 completion reward (Eq. 13).
     """
 
@@ -121,11 +121,11 @@ class Head(nn.Module):
     def __call__(self, z_o, z_g, action_mask):
         c = self.cfg
         s = z_o + nn.Dense(c.torso, name="goal_proj")(z_g)  # Eq. 11
-        orth = nn.initializers.orthogonal
-        h = nn.relu(nn.Dense(c.head_hidden, name="pi_hidden", kernel_init=orth(np.sqrt(2)))(s))
-        logits = nn.Dense(c.num_actions, name="pi_out", kernel_init=orth(0.01))(h)
-        v = nn.relu(nn.Dense(c.head_hidden, name="v_hidden", kernel_init=orth(np.sqrt(2)))(s))
-        value = nn.Dense(1, name="v_out", kernel_init=orth(0.01))(v)[..., 0]
+        small = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")  # std 0.01 / sqrt(fan_in)
+        h = nn.relu(nn.Dense(c.head_hidden, name="pi_hidden")(s))
+        logits = nn.Dense(c.num_actions, name="pi_out", kernel_init=small)(h)
+        v = nn.relu(nn.Dense(c.head_hidden, name="v_hidden")(s))
+        value = nn.Dense(1, name="v_out", kernel_init=small)(v)[..., 0]
         return jnp.where(action_mask, logits, MASKED_LOGIT), value
 
 

@@ -375,7 +375,7 @@ class PPO:
             mb, a, t = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), flat)
             (_, info), grads = grad_fn(trainable, params, mb, a, t)
             updates, opt_state = opt.update(grads, opt_state, trainable)
-            return (optax.apply_updates(trainable, updates), opt_state), (info, optax.global_norm(grads))
+            return (optax.apply_updates(trainable, updates), opt_state), (info, optax.tree.norm(grads))
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, c.batch_size).reshape(c.num_minibatches, c.minibatch_size)

@@ -1,0 +1,185 @@
+"""PPO (Eq. 12-13, Table 5): GAE and loss against NumPy, head-only freezing, learning, retracing, NaN guard."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import batch_params, env as env_lib, tasks
+from moec_jax import MoECConfig
+from moec_jax.networks import Policy
+from moec_jax.ppo import NonFiniteLossError, PPOConfig, compute_gae, make_train, ppo_loss, train
+from tests.conftest import TINY, flat_state
+
+
+# --------------------------------------------------------------------------- config
+def test_defaults_are_table5():
+    c, m = PPOConfig(), MoECConfig()
+    assert (c.epochs, c.discount, c.gae_lambda, c.clip_eps, c.lr, c.vf_coef, c.ent_coef, c.rollout_len) == (
+        3, 0.99, 0.95, 0.2, 3e-4, 0.5, 0.01, 128)
+    assert PPOConfig.from_moec(m) == c.replace(episode_steps=m.step_limit_short)
+    assert PPOConfig.from_overrides(["lr=1e-3", "mode=full"]).lr == 1e-3
+
+
+@pytest.mark.parametrize("kw, match", [({"mode": "both"}, "mode"), ({"num_minibatches": 3}, "divisible"),
+                                       ({"discount": 1.5}, "discount"), ({"lr": 0.0}, "lr")])
+def test_bad_config_names_field(kw, match):
+    with pytest.raises(ValueError, match=match):
+        PPOConfig(**kw)
+    with pytest.raises(ValueError, match="valid keys"):
+        PPOConfig.from_overrides({"learning_rate": "1"})
+
+
+# --------------------------------------------------------------------------- GAE
+def gae_numpy(r, v, term, trunc, fv, last, g, lam):
+    T, N = r.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        a = 0.0
+        for t in reversed(range(T)):
+            nxt = last[n] if t == T - 1 else v[t + 1, n]
+            if trunc[t, n]:
+                nxt = fv[t, n]
+            if term[t, n]:
+                nxt = 0.0
+            delta = r[t, n] + g * nxt - v[t, n]
+            a = delta + (0.0 if (term[t, n] or trunc[t, n]) else g * lam * a)
+            adv[t, n] = a
+    return adv, adv + v
+
+
+def test_gae_matches_numpy_loop_with_termination_and_truncation():
+    rng = np.random.default_rng(0)
+    T, N = 9, 4
+    r = (rng.random((T, N)) < 0.3).astype(np.float32)
+    v = rng.normal(size=(T, N)).astype(np.float32)
+    term = rng.random((T, N)) < 0.15
+    trunc = (rng.random((T, N)) < 0.15) & ~term
+    term[3, 0], trunc[5, 0] = True, True  # both kinds in one world
+    fv = rng.normal(size=(T, N)).astype(np.float32)
+    last = rng.normal(size=(N,)).astype(np.float32)
+    adv, tgt = compute_gae(*map(jnp.asarray, (r, v, term, trunc, fv, last)), 0.99, 0.95)
+    ref_adv, ref_tgt = gae_numpy(r, v, term, trunc, fv, last, 0.99, 0.95)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(tgt, ref_tgt, rtol=1e-5, atol=1e-5)
+
+
+def test_gae_hand_computed_truncation_bootstraps_final_value():
+    # One world, T = 2, gamma = 0.5, lambda = 1.  Step 0 is truncated with V(final obs) = 4:
+    #   A_0 = r_0 + 0.5 * 4 - V_0 = 0 + 2 - 1 = 1 (no carry-over from step 1).
+    # Step 1 terminates with reward 1:  A_1 = 1 + 0 - V_1 = 1 - 3 = -2.
+    adv, tgt = compute_gae(jnp.array([[0.0], [1.0]]), jnp.array([[1.0], [3.0]]), jnp.array([[False], [True]]),
+                           jnp.array([[True], [False]]), jnp.array([[4.0], [0.0]]), jnp.array([9.0]), 0.5, 1.0)
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [1.0, -2.0])
+    np.testing.assert_allclose(np.asarray(tgt)[:, 0], [2.0, 1.0])
+
+
+# --------------------------------------------------------------------------- loss
+def test_ppo_loss_on_fixed_batch_matches_hand_computation():
+    # Two samples, three actions; action 2 of sample 1 is masked (-1e9).
+    logits = np.array([[0.0, np.log(3.0), 0.0], [np.log(2.0), np.log(2.0), -1e9]], np.float32)
+    # pi(.|0) = (0.2, 0.6, 0.2); pi(.|1) = (0.5, 0.5, 0)
+    action = np.array([1, 0])
+    old_logp = np.log(np.array([0.4, 0.5], np.float32))  # rho = (1.5, 1.0)
+    adv = np.array([2.0, -1.0], np.float32)  # unnormalised
+    value, target = np.array([0.5, 0.0], np.float32), np.array([1.5, 2.0], np.float32)
+    total, info = ppo_loss(jnp.asarray(logits), jnp.asarray(value), jnp.asarray(action), jnp.asarray(old_logp),
+                           jnp.asarray(adv), jnp.asarray(target), 0.2, 0.5, 0.01, normalize_advantages=False)
+    # L_pi = -mean(min(1.5*2, 1.2*2), min(1.0*-1, 1.0*-1)) = -mean(2.4, -1) = -0.7
+    # L_v = 0.5 * mean(1^2, 2^2) = 1.25
+    # H = mean(-(2*0.2 ln 0.2 + 0.6 ln 0.6), ln 2) = mean(0.950271, 0.693147) = 0.821709
+    ent = np.mean([-(2 * 0.2 * np.log(0.2) + 0.6 * np.log(0.6)), np.log(2.0)])
+    np.testing.assert_allclose(info.policy, -0.7, rtol=1e-5)
+    np.testing.assert_allclose(info.value, 1.25, rtol=1e-6)
+    np.testing.assert_allclose(info.entropy, ent, rtol=1e-5)
+    np.testing.assert_allclose(total, -0.7 + 0.5 * 1.25 - 0.01 * ent, rtol=1e-5)
+    np.testing.assert_allclose(info.clip_frac, 0.5)  # |1.5 - 1| > 0.2 for sample 0 only
+    kl = np.mean([(1.5 - 1) - np.log(1.5), 0.0])
+    np.testing.assert_allclose(info.approx_kl, kl, rtol=1e-4)
+    # With normalisation the advantages become (1, -1) (population std).
+    _, info_n = ppo_loss(jnp.asarray(logits), jnp.asarray(value), jnp.asarray(action), jnp.asarray(old_logp),
+                         jnp.asarray(adv), jnp.asarray(target), 0.2, 0.5, 0.01)
+    np.testing.assert_allclose(info_n.policy, -np.mean([1.2 * 1.0, -1.0]), rtol=1e-4)
+
+
+# --------------------------------------------------------------------------- training
+TRACES = []
+
+
+@dataclass(frozen=True)
+class CountingPolicy(Policy):
+    """Policy whose feature function records each trace (a Python side effect runs only when traced)."""
+
+    def features(self, bb, obs, cond):
+        TRACES.append(1)
+        return super().features(bb, obs, cond)
+
+
+N_ENVS = 16
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """Head-only PPO on ``mine dirt`` from a flat world saved state, the agent looking down (a short
+    subgoal: look at the grass block, attack twice); episodes restart from the saved state."""
+    cfg = PPOConfig(num_envs=N_ENVS, rollout_len=32, num_minibatches=2, updates_per_chunk=3, total_updates=6,
+                    mode="head_only", episode_steps=24, reset_to="initial", lr=1e-3)
+    ppo = make_train(cfg, TINY, policy=CountingPolicy(sp=TINY))
+    params = ppo.policy.init(jax.random.PRNGKey(0))
+    p = tasks.task_params("dirt").replace(hostile_spawn_rate=jnp.float32(0.0))
+    s0, _ = jax.jit(lambda k: env_lib.reset(k, p, TINY))(jax.random.PRNGKey(3))
+    s0 = flat_state(s0, TINY).replace(pitch=jnp.int32(2))
+    init = jax.tree.map(lambda x: jnp.broadcast_to(x, (N_ENVS,) + x.shape), s0)
+    runner = ppo.init(jax.random.PRNGKey(1), params, batch_params(p, N_ENVS), jnp.asarray(tasks.SUBGOALS["dirt"]),
+                      initial_states=init)
+    return ppo, jax.jit(ppo.update_chunk), runner
+
+
+@pytest.fixture(scope="module")
+def trained(setup):
+    ppo, chunk, runner0 = setup
+    traces = []
+    counting = lambda r: (out := chunk(r), traces.append(len(TRACES)))[0]
+    runner, hist = train(ppo, runner0, chunk_fn=counting)
+    return runner0, runner, hist, traces
+
+
+def test_learning_raises_subgoal_success(trained):
+    _, runner, hist, _ = trained
+    first, last = hist[0]["success_rate"], np.mean([h["success_rate"] for h in hist[-2:]])
+    assert last >= 0.8 and last > first + 0.3, [round(h["success_rate"], 3) for h in hist]
+    assert all(h["finite"] == 1.0 for h in hist) and int(runner.update) == 6
+
+
+def test_head_only_leaves_every_backbone_leaf_bit_identical(trained):
+    runner0, runner, _, _ = trained
+    b0, b1 = jax.tree.leaves(runner0.params["backbone"]), jax.tree.leaves(runner.params["backbone"])
+    assert len(b0) == len(b1) > 0
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(b0, b1))
+    h0, h1 = jax.tree.leaves(runner0.params["head"]), jax.tree.leaves(runner.params["head"])
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(h0, h1))
+    # the optimiser state covers the head only
+    n_opt = sum(np.size(x) for x in jax.tree.leaves(runner.opt_state))
+    n_head = sum(np.size(x) for x in h0)
+    assert n_opt < 3 * n_head
+
+
+def test_no_retracing_across_updates(trained):
+    *_, traces = trained
+    assert len(traces) == 2 and traces[0] > 0 and traces[1] == traces[0], traces
+
+
+def test_nonfinite_loss_stops_with_the_update_step_and_keeps_params(setup):
+    ppo, chunk, runner0 = setup
+    head = jax.tree.map(lambda x: x, runner0.params["head"])
+    head["pi_out"]["bias"] = head["pi_out"]["bias"].at[0].set(jnp.nan)
+    bad = runner0.replace(params={**runner0.params, "head": head}, update=jnp.int32(5))
+    with pytest.raises(NonFiniteLossError, match="PPO update 5") as e:
+        train(ppo, bad, num_updates=3, chunk_fn=chunk)
+    kept = e.value.runner
+    assert e.value.update == 5 and int(kept.nonfinite_at) == 5
+    for a, b in zip(jax.tree.leaves(bad.params), jax.tree.leaves(kept.params)):
+        assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
