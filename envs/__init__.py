@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from envs import actions, content, env as _env
+from envs import render
+from envs.render import RenderParams
 from envs.actions import ACTION_NAMES, NUM_ACTIONS, action_id
 from envs.tasks import (GROUPS, SUBGOALS, TASKS, BENCHMARK_TASKS, get_task, subgoal_done,
                         subgoal_progress, subgoal_row, task_params, tasks_in, stack_params)
@@ -49,5 +51,5 @@ __all__ = [
     "VoxelCraft", "VecEnv", "batch_params", "EnvParams", "EnvState", "Observation", "StaticEnvParams",
     "TimeStep", "BIOMES", "GROUPS", "TASKS", "BENCHMARK_TASKS", "SUBGOALS", "get_task", "task_params",
     "tasks_in", "stack_params", "subgoal_row", "subgoal_done", "subgoal_progress", "ACTION_NAMES",
-    "NUM_ACTIONS", "action_id", "AGENT_FEATURES", "actions", "content",
+    "NUM_ACTIONS", "action_id", "AGENT_FEATURES", "actions", "content", "RenderParams", "render",
 ]

@@ -5,6 +5,7 @@ embedding size and history length are static shapes.
 """
 
 from moec_jax.bc import BCBatch, BCInfo, bc_loss, bc_refine, refine_merged
+from moec_jax.clips import CLIP_LEN, clip_init, clip_push, clip_push_reset
 from moec_jax.config import INIT_FROM, ROUTING_VARIANTS, MoECConfig
 from moec_jax.consolidation import (
     MergeReport,
