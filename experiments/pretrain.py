@@ -1,0 +1,379 @@
+"""Pretrain the base controller: backbone phi + base head pi_base (Sec. 3.1; STEVE-1's role in the paper).
+
+    python -m experiments.pretrain [--demos PATH] [--out checkpoints/backbone] [--bc-steps N]
+        [--ppo-updates N] [--eval-worlds N] [--eval-steps N] [--seed S] [--set key=value ...]
+
+1. Goal-conditioned behaviour cloning of backbone + head on the teacher's demonstrations
+   (``experiments.demos`` format): cross-entropy of the masked logits (``moec_jax.bc.bc_loss``) on the
+   teacher's action given (observation, subgoal row); Adam, random minibatches, 5% held out.
+2. Optionally (``--ppo-updates N > 0``) multi-subgoal PPO with full fine-tuning (``moec_jax.ppo``,
+   mode ``full``) on the PPO mix: world i is conditioned on subgoal ``PPO_SUBGOALS[i % 4]`` in biome
+   ``PPO_BIOMES[(i // 4) % 2]`` -- plains and forest only.  Desert, taiga, mountains and flower_forest
+   get no RL on purpose (the paper's base controller is weak in some contexts, Fig. 1); their only
+   training signal is whatever the demo mix holds (see the card's ``demos.mix``).
+3. Evaluation: every subgoal of ``tasks.SUBGOALS`` in every biome of ``envs.types.BIOMES``,
+   ``--eval-worlds`` fresh worlds each, up to ``--eval-steps`` steps, actions sampled from the policy;
+   success = ``tasks.subgoal_done`` held at some step.
+
+Writes an orbax checkpoint (``moec_jax.checkpoint``; tree ``params`` = {"backbone", "head"}; config holds
+the NetworkConfig and StaticEnvParams) and ``<out>/card.json`` (data, steps, wall time, per-subgoal success
+by biome).  :func:`load_pretrained` reads it back.  ``--set`` takes PretrainConfig fields, ``net.<field>``
+(NetworkConfig) and ``ppo.<field>`` (PPOConfig).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+import typing
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from envs import env as env_lib, tasks
+from envs.types import BIOMES, StaticEnvParams
+from envs.wrappers import VecEnv
+from experiments.demos import DemoSet, load_demos
+from moec_jax import checkpoint as ckpt
+from moec_jax.bc import bc_loss
+from moec_jax.config import _convert
+from moec_jax.networks import NetworkConfig, Policy, param_report
+from moec_jax.ppo import PPOConfig, make_train, train
+
+SUBGOAL_TASK = {"seeds": "wheat_seeds", "dirt": "dirt", "flower": "flower", "log": "oak_log"}
+PPO_SUBGOALS = tuple(tasks.SUBGOALS)  # seeds, dirt, flower, log
+PPO_BIOMES = ("plains", "forest")  # the other four biomes are left thin on purpose
+DEFAULT_OUT = "checkpoints/backbone"
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """bc_*: behaviour cloning (steps, minibatch, Adam lr, held-out fraction); ppo_updates: multi-subgoal
+    PPO updates after BC (0 = none); eval_worlds / eval_steps: evaluation per (subgoal, biome); seed;
+    log_every: BC steps per jitted chunk (one log line each)."""
+
+    bc_steps: int = 3000
+    bc_batch: int = 256
+    bc_lr: float = 1e-3
+    holdout: float = 0.05
+    ppo_updates: int = 0
+    eval_worlds: int = 4
+    eval_steps: int = 1500
+    eval_chunk: int = 250
+    seed: int = 0
+    log_every: int = 250
+
+    def __post_init__(self):
+        for f in ("bc_steps", "ppo_updates", "eval_steps"):
+            if getattr(self, f) < 0:
+                raise ValueError(f"PretrainConfig.{f}={getattr(self, f)} must be >= 0")
+        for f in ("bc_batch", "eval_worlds", "eval_chunk", "log_every"):
+            if getattr(self, f) < 1:
+                raise ValueError(f"PretrainConfig.{f}={getattr(self, f)} must be >= 1")
+        if not 0.0 <= self.holdout < 0.5:
+            raise ValueError(f"PretrainConfig.holdout={self.holdout} must be in [0, 0.5)")
+        if not self.bc_lr > 0:
+            raise ValueError(f"PretrainConfig.bc_lr={self.bc_lr} must be > 0")
+
+
+def apply_overrides(items: list[str], cfg: PretrainConfig, net: NetworkConfig, ppo: PPOConfig):
+    """``key=value`` onto (PretrainConfig, NetworkConfig with ``net.``, PPOConfig with ``ppo.``)."""
+    groups = {"": [cfg, {}], "net.": [net, {}], "ppo.": [ppo, {}]}
+    for text in items:
+        if "=" not in text:
+            raise ValueError(f"--set {text!r} is not of the form key=value")
+        key, value = (s.strip() for s in text.split("=", 1))
+        prefix = "net." if key.startswith("net.") else "ppo." if key.startswith("ppo.") else ""
+        obj, changes = groups[prefix]
+        name = key[len(prefix):]
+        names = [f.name for f in dataclasses.fields(obj)]
+        if name not in names:
+            raise ValueError(f"unknown {type(obj).__name__} key {name!r} in --set {text!r}; valid: "
+                             f"{', '.join(prefix + n for n in names)}")
+        changes[name] = _convert(name, value, typing.get_type_hints(type(obj))[name])
+    return tuple(dataclasses.replace(obj, **ch) for obj, ch in groups.values())
+
+
+def static_params_for(demos: DemoSet) -> StaticEnvParams:
+    """The demos' StaticEnvParams (from ``meta``), checked against the stored observation shapes."""
+    meta = demos.meta
+    d = meta.get("static_env_params") or meta.get("static_params") or meta.get("sp")
+    sp = StaticEnvParams(**d) if isinstance(d, dict) else None
+    wx, wy, _ = demos.obs.blocks.shape[1:]
+    m = demos.obs.mob_kind.shape[1]
+    if sp is None:
+        sp = StaticEnvParams(obs_radius=(wx - 1) // 2, obs_half_height=(wy - 1) // 2, mob_capacity=m)
+    if sp.window != tuple(demos.obs.blocks.shape[1:]) or sp.mob_capacity != m:
+        raise ValueError(f"demos: static params give window {sp.window} / {sp.mob_capacity} mobs but the stored "
+                         f"observations are {tuple(demos.obs.blocks.shape[1:])} / {m}")
+    return sp
+
+
+def demo_mix(demos: DemoSet) -> dict:
+    """Transitions per subgoal name and biome (the documented data mix)."""
+    names = {tuple(int(x) for x in row): n for n, row in tasks.SUBGOALS.items()}
+    out: dict = {}
+    for row, b in zip(map(tuple, demos.subgoal.tolist()), demos.biome.tolist()):
+        n = names.get(row, f"verb{row[0]}_tag{row[1]}_x{row[2]}")
+        out.setdefault(n, {}).setdefault(BIOMES[b] if 0 <= b < len(BIOMES) else str(b), 0)
+        out[n][BIOMES[b] if 0 <= b < len(BIOMES) else str(b)] += 1
+    return out
+
+
+# --------------------------------------------------------------------------- behaviour cloning
+def make_bc(policy: Policy, lr: float, batch: int, steps_per_chunk: int):
+    """-> (opt, chunk(params, opt_state, key, data) -> (params, opt_state, (loss [S], acc [S])), evaluate)."""
+    opt = optax.adam(lr)
+
+    def apply_fn(p, o):
+        return policy.apply(p, o[0], o[1])
+
+    def loss_fn(p, obs, g, a):
+        logits = apply_fn(p, (obs, g))[0]
+        loss = bc_loss(apply_fn, p, (obs, g), a, obs.action_mask, jnp.ones(a.shape, jnp.float32))
+        return loss, jnp.mean((jnp.argmax(logits, -1) == a).astype(jnp.float32))
+
+    def chunk(params, opt_state, key, data):
+        obs, g, a = data
+        n = a.shape[0]
+
+        def step(carry, k):
+            p, s = carry
+            idx = jax.random.randint(k, (batch,), 0, n)
+            take = lambda x: jnp.take(x, idx, axis=0)
+            (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                p, jax.tree.map(take, obs), take(g), take(a))
+            upd, s = opt.update(grads, s, p)
+            return (optax.apply_updates(p, upd), s), (loss, acc)
+
+        (params, opt_state), out = jax.lax.scan(step, (params, opt_state), jax.random.split(key, steps_per_chunk))
+        return params, opt_state, out
+
+    def evaluate(params, data):
+        obs, g, a = data
+        return loss_fn(params, obs, g, a)
+
+    return opt, chunk, evaluate
+
+
+def _to_device(demos: DemoSet, idx: np.ndarray):
+    obs = demos.as_jax()
+    take = lambda x: jnp.asarray(np.asarray(x)[idx])
+    return (jax.tree.map(take, obs), jnp.asarray(demos.subgoal[idx], jnp.int32), jnp.asarray(demos.action[idx], jnp.int32))
+
+
+def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: PretrainConfig, key, log=print) -> tuple:
+    """BC of backbone + head.  Returns (params, info dict)."""
+    n = len(demos)
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(n)
+    n_hold = int(round(cfg.holdout * n)) if n >= 20 else 0
+    hold, tr = perm[:n_hold], perm[n_hold:]
+    train_data = _to_device(demos, np.sort(tr))
+    chunk_len = min(cfg.log_every, max(cfg.bc_steps, 1))
+    opt, chunk, evaluate = make_bc(policy, cfg.bc_lr, cfg.bc_batch, chunk_len)
+    chunk, evaluate = jax.jit(chunk), jax.jit(evaluate)
+    opt_state = opt.init(params)
+    done, hist, t0 = 0, [], time.perf_counter()
+    while done < cfg.bc_steps:
+        key, k = jax.random.split(key)
+        params, opt_state, (loss, acc) = chunk(params, opt_state, k, train_data)
+        done += chunk_len
+        hist.append({"step": done, "loss": float(loss.mean()), "acc": float(acc.mean())})
+        if not np.isfinite(hist[-1]["loss"]):
+            raise FloatingPointError(f"behaviour cloning: non-finite loss at step {done}")
+        log(f"bc step {done}/{cfg.bc_steps}: loss {hist[-1]['loss']:.4f} acc {hist[-1]['acc']:.3f} "
+            f"({time.perf_counter() - t0:.0f}s)")
+    info = {"steps": done, "batch": cfg.bc_batch, "lr": cfg.bc_lr, "train_transitions": int(tr.size),
+            "heldout_transitions": int(hold.size), "history": hist, "wall_s": time.perf_counter() - t0}
+    if n_hold:
+        hl, ha = evaluate(params, _to_device(demos, np.sort(hold)))
+        info.update(heldout_loss=float(hl), heldout_acc=float(ha))
+    return params, info
+
+
+# --------------------------------------------------------------------------- PPO and evaluation
+def subgoal_batch(names: list[str], biomes: list[str]):
+    """(EnvParams [N], subgoal rows [N, 3]) for world i: subgoal names[i] in biome biomes[i]."""
+    ps = [tasks.task_params(SUBGOAL_TASK[s], biome=b) for s, b in zip(names, biomes)]
+    return tasks.stack_params(ps), jnp.asarray(np.stack([tasks.SUBGOALS[s] for s in names]))
+
+
+def multi_subgoal_ppo(policy: Policy, params: dict, sp: StaticEnvParams, ppo_cfg: PPOConfig, updates: int, key,
+                      log=print):
+    """Full fine-tuning PPO on the PPO mix (module docstring).  Returns (params, info dict)."""
+    ppo_cfg = ppo_cfg.replace(mode="full")
+    n = ppo_cfg.num_envs
+    names = [PPO_SUBGOALS[i % len(PPO_SUBGOALS)] for i in range(n)]
+    biomes = [PPO_BIOMES[(i // len(PPO_SUBGOALS)) % len(PPO_BIOMES)] for i in range(n)]
+    env_params, rows = subgoal_batch(names, biomes)
+    ppo = make_train(ppo_cfg, sp, policy=policy)
+    runner = ppo.init(key, params, env_params, rows)
+    t0 = time.perf_counter()
+
+    def show(r):
+        log(f"ppo update {r['update']}: success {r['success_rate']:.3f} over {r['episodes']:.0f} episodes, "
+            f"entropy {r['entropy']:.3f}, kl {r['approx_kl']:.4f}, sps {r['sps']:.0f}")
+
+    runner, hist = train(ppo, runner, num_updates=updates, log=show)
+    info = {"updates": len(hist), "config": asdict(ppo_cfg), "subgoals": list(PPO_SUBGOALS),
+            "biomes": list(PPO_BIOMES), "history": hist, "wall_s": time.perf_counter() - t0,
+            "env_steps": len(hist) * ppo_cfg.batch_size}
+    return runner.params, info
+
+
+def make_eval(policy: Policy, sp: StaticEnvParams, steps: int):
+    """-> fn(params, key, env_params [N], rows [N, 3]) -> (state, solved [N] bool, first_step [N] i32) after
+    ``steps`` steps (jit it); ``run(...)`` continues from a carry."""
+    def init(key, env_params, rows):
+        vec = VecEnv(rows.shape[0], sp)
+        state, ts = vec.reset(key, env_params)
+        solved = jax.vmap(tasks.subgoal_done)(state, rows)
+        return (state, ts.observation, solved, jnp.where(solved, 0, -1).astype(jnp.int32))
+
+    def run(params, key, carry, env_params, rows):
+        vec = VecEnv(rows.shape[0], sp)
+
+        def body(c, k):
+            state, obs, solved, first = c
+            ka, ks = jax.random.split(k)
+            logits, _ = policy.apply(params, obs, rows)
+            a = jax.random.categorical(ka, logits).astype(jnp.int32)
+            state, ts = vec.step_no_reset(ks, state, a, env_params)
+            now = jax.vmap(tasks.subgoal_done)(state, rows)
+            first = jnp.where(now & ~solved, state.step, first)
+            return (state, ts.observation, solved | now, first), None
+
+        return jax.lax.scan(body, carry, jax.random.split(key, steps))[0]
+
+    return init, run
+
+
+def evaluate_subgoals(policy: Policy, params: dict, sp: StaticEnvParams, cfg: PretrainConfig, key, log=print) -> dict:
+    """Success per subgoal by biome: ``{"success": {subgoal: {biome: rate}}, "mean_steps": ..., ...}``."""
+    names = [s for s in tasks.SUBGOALS for b in BIOMES for _ in range(cfg.eval_worlds)]
+    biomes = [b for s in tasks.SUBGOALS for b in BIOMES for _ in range(cfg.eval_worlds)]
+    env_params, rows = subgoal_batch(names, biomes)
+    chunk = min(cfg.eval_chunk, max(cfg.eval_steps, 1))
+    init, run = make_eval(policy, sp, chunk)
+    init, run = jax.jit(init), jax.jit(run)
+    k0, key = jax.random.split(key)
+    carry = init(k0, env_params, rows)
+    t0, done = time.perf_counter(), 0
+    while done < cfg.eval_steps:
+        key, k = jax.random.split(key)
+        carry = run(params, k, carry, env_params, rows)
+        done += chunk
+        log(f"eval step {done}/{cfg.eval_steps}: solved {int(carry[2].sum())}/{len(names)} "
+            f"({time.perf_counter() - t0:.0f}s)")
+    solved, first = np.asarray(carry[2]), np.asarray(carry[3])
+    succ, steps = {}, {}
+    for s in tasks.SUBGOALS:
+        succ[s], steps[s] = {}, {}
+        for b in BIOMES:
+            m = np.array([(n == s) and (bb == b) for n, bb in zip(names, biomes)])
+            succ[s][b] = float(solved[m].mean())
+            steps[s][b] = float(first[m & solved].mean()) if (m & solved).any() else None
+    return {"success": succ, "mean_steps_to_success": steps, "worlds_per_cell": cfg.eval_worlds,
+            "max_steps": done, "policy": "sampled from the masked logits", "wall_s": time.perf_counter() - t0}
+
+
+# --------------------------------------------------------------------------- checkpoint I/O
+def save_pretrained(out: str | Path, params: dict, policy: Policy, run_state: dict, card: dict) -> Path:
+    config = {"network": asdict(policy.cfg), "static_env_params": asdict(policy.sp)}
+    path = ckpt.save_checkpoint(out, {"params": params}, run_state=run_state, config=config)
+    tmp = path / "card.json.tmp"
+    tmp.write_text(json.dumps(card, indent=1, sort_keys=True, default=float))
+    os.replace(tmp, path / "card.json")
+    return path
+
+
+def load_pretrained(path: str | Path = DEFAULT_OUT) -> tuple[Policy, dict]:
+    """(Policy, params {"backbone", "head"}) from a checkpoint written by this command."""
+    cfg = ckpt.load_manifest(path)["config"]
+    try:
+        policy = Policy(NetworkConfig(**cfg["network"]), StaticEnvParams(**cfg["static_env_params"]))
+    except (KeyError, TypeError) as e:
+        raise ckpt.CheckpointError(f"checkpoint {str(path)!r}: config lacks a valid network / static_env_params "
+                                   f"({e})") from e
+    template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    return policy, ckpt.restore_checkpoint(path, {"params": template})[0]["params"]
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: NetworkConfig, ppo_cfg: PPOConfig,
+             sp: StaticEnvParams | None = None, log=print) -> dict:
+    """The whole command; returns the card."""
+    t_start = time.perf_counter()
+    key = jax.random.PRNGKey(cfg.seed)
+    demos = load_demos(demos_path) if demos_path else None
+    if demos is None and cfg.bc_steps:
+        raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)")
+    sp = sp or (static_params_for(demos) if demos is not None else StaticEnvParams())
+    policy = Policy(net, sp)
+    k_init, k_bc, k_ppo, k_eval = jax.random.split(key, 4)
+    params = jax.jit(policy.init)(k_init)
+    card = {"command": " ".join(sys.argv), "git_commit": _git_commit(), "config": asdict(cfg),
+            "network": asdict(net), "params": param_report(params), "static_env_params": asdict(sp)}
+    if demos is not None:
+        card["demos"] = {"path": str(demos_path), "transitions": len(demos),
+                         "episodes": int(np.asarray(demos.episode_start).sum()), "mix": demo_mix(demos),
+                         "meta": demos.meta}
+    if cfg.bc_steps:
+        params, card["bc"] = behaviour_cloning(policy, params, demos, cfg, k_bc, log)
+    if cfg.ppo_updates:
+        params, card["ppo"] = multi_subgoal_ppo(policy, params, sp, ppo_cfg, cfg.ppo_updates, k_ppo, log)
+    if cfg.eval_steps:
+        card["eval"] = evaluate_subgoals(policy, params, sp, cfg, k_eval, log)
+    card["wall_s"] = time.perf_counter() - t_start
+    run_state = {"bc_steps": card.get("bc", {}).get("steps", 0), "ppo_updates": card.get("ppo", {}).get("updates", 0)}
+    path = save_pretrained(out, params, policy, run_state, card)
+    log(f"wrote {path} and {path / 'card.json'}")
+    return card
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", default=None, help="demo dataset (.npz, experiments.demos format)")
+    ap.add_argument("--out", default=DEFAULT_OUT)
+    ap.add_argument("--bc-steps", type=int, default=None)
+    ap.add_argument("--ppo-updates", type=int, default=None)
+    ap.add_argument("--eval-worlds", type=int, default=None)
+    ap.add_argument("--eval-steps", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="PretrainConfig field, net.<NetworkConfig field> or ppo.<PPOConfig field>")
+    a = ap.parse_args(argv)
+    try:
+        cfg, net, ppo_cfg = apply_overrides(a.set, PretrainConfig(), NetworkConfig(), PPOConfig())
+        flags = {"bc_steps": a.bc_steps, "ppo_updates": a.ppo_updates, "eval_worlds": a.eval_worlds,
+                 "eval_steps": a.eval_steps, "seed": a.seed}
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in flags.items() if v is not None})
+        if a.demos is None and cfg.bc_steps:
+            raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)"
+                             "; or pass --bc-steps 0")
+        if a.demos is not None and not Path(a.demos).exists():
+            raise ValueError(f"--demos {a.demos!r} does not exist")
+    except ValueError as e:
+        ap.error(str(e))
+    card = pretrain(a.demos, a.out, cfg, net, ppo_cfg)
+    if "eval" in card:
+        print(json.dumps(card["eval"]["success"], sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""Pretraining mechanics on a tiny synthetic demo set (random-policy transitions: a mechanics test, not a result)."""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import tasks
+from envs.types import BIOMES
+from experiments import pretrain as pt
+from experiments.demos import save_demos
+from moec_jax.networks import NetworkConfig
+from moec_jax.ppo import PPOConfig
+from tests.conftest import TINY
+
+T = 24
+
+
+def synthetic_obs(n: int, seed: int = 0):
+    """Random observations with the env's shapes and dtypes (no world needed)."""
+    rng = np.random.default_rng(seed)
+    obs = pt.Policy(NetworkConfig(), TINY).dummy_obs((n,))
+    mask = rng.random(obs.action_mask.shape) < 0.3
+    mask[:, :10] = True  # motor actions are always valid
+    return obs.replace(blocks=rng.integers(0, 30, obs.blocks.shape).astype(np.uint8),
+                       inventory=rng.integers(0, 4, obs.inventory.shape).astype(np.int32),
+                       agent=rng.random(obs.agent.shape).astype(np.float32), action_mask=mask)
+
+
+@pytest.fixture(scope="module")
+def demo_path(tmp_path_factory):
+    """T transitions: the 'teacher' attacks when block (0,0,0) is odd, else moves forward."""
+    obs = synthetic_obs(T)
+    acts = np.where(np.asarray(obs.blocks)[:, 0, 0, 0] % 2 == 1, 8, 1).astype(np.int32)
+    rows = np.stack([tasks.SUBGOALS["dirt"]] * (T // 2) + [tasks.SUBGOALS["log"]] * (T - T // 2))
+    start = np.zeros(T, bool)
+    start[[0, T // 2]] = True
+    path = tmp_path_factory.mktemp("demos") / "tiny.npz"
+    save_demos(path, jax.device_get(obs), acts, rows, start, np.zeros(T, np.int32),
+               {"static_env_params": dataclasses.asdict(TINY), "note": "synthetic, test only"})
+    return path
+
+
+NET = NetworkConfig(torso=32, head_hidden=32)
+
+
+def test_pretrain_bc_writes_checkpoint_and_card_and_loads_back(demo_path, tmp_path):
+    cfg = pt.PretrainConfig(bc_steps=40, bc_batch=8, log_every=20, eval_steps=0, bc_lr=3e-3)
+    out = tmp_path / "backbone"
+    lines = []
+    card = pt.pretrain(str(demo_path), str(out), cfg, NET, PPOConfig(), log=lines.append)
+    hist = card["bc"]["history"]
+    assert card["bc"]["steps"] == 40 and len(hist) == 2 and hist[-1]["loss"] < hist[0]["loss"]
+    assert card["demos"]["transitions"] == T and card["demos"]["mix"]["dirt"]["plains"] == T // 2
+    assert card["bc"]["heldout_transitions"] + card["bc"]["train_transitions"] == T
+    on_disk = json.loads((out / "card.json").read_text())
+    assert on_disk["bc"]["steps"] == 40 and on_disk["wall_s"] > 0
+    policy, params = pt.load_pretrained(out)
+    assert policy.cfg == NET and policy.sp == TINY and set(params) == {"backbone", "head"}
+    assert card["params"]["total"]["params"] == sum(np.size(x) for x in jax.tree.leaves(params))
+
+
+@pytest.mark.slow
+def test_pretrain_with_ppo_and_eval_reports_success_by_subgoal_and_biome(demo_path, tmp_path):
+    cfg = pt.PretrainConfig(bc_steps=10, bc_batch=8, log_every=10, ppo_updates=1, eval_worlds=1, eval_steps=6,
+                            eval_chunk=6)
+    ppo = PPOConfig(num_envs=8, rollout_len=8, num_minibatches=2)
+    card = pt.pretrain(str(demo_path), str(tmp_path / "b"), cfg, NET, ppo, log=lambda s: None)
+    assert card["ppo"]["updates"] == 1 and card["ppo"]["config"]["mode"] == "full"
+    succ = card["eval"]["success"]
+    assert set(succ) == set(tasks.SUBGOALS) and all(set(v) == set(BIOMES) for v in succ.values())
+    assert all(0.0 <= r <= 1.0 for v in succ.values() for r in v.values())
+
+
+def test_cli_rejects_bad_overrides_and_missing_demos(tmp_path):
+    with pytest.raises(SystemExit):
+        pt.main(["--bc-steps", "1", "--out", str(tmp_path / "x")])  # no --demos
+    with pytest.raises(SystemExit):
+        pt.main(["--set", "net.torsoo=3", "--bc-steps", "0"])
+    cfg, net, ppo = pt.apply_overrides(["bc_lr=0.01", "net.torso=64", "ppo.num_envs=8"], pt.PretrainConfig(),
+                                       NetworkConfig(), PPOConfig())
+    assert (cfg.bc_lr, net.torso, ppo.num_envs) == (0.01, 64, 8)
