@@ -177,8 +177,32 @@ def _tier_of(pickaxe: str) -> int:
     return int(content.TABLES["tool_tier"][0][content.ITEM[pickaxe]])
 
 
+# When a plan needs a specific wood (oak_planks, oak_log), all its wood is planned as
+# oak: generic planks are consumed oak-first, so mixing woods would starve the
+# oak-only recipe (barrel, composter, oak_fence, oak_boat).
+WOOD_SPECIFIC = {"planks": "oak_planks", "logs": "oak_log"}
+
+
 def _build(target: str, count: int, inv: np.ndarray, extra: dict) -> list[Subgoal]:
     order = _topo(target, inv)
+    if any(r in WOOD_SPECIFIC.values() for r in order) and any(r in WOOD_SPECIFIC for r in order):
+        return _build_subst(target, count, inv, extra, order)
+    return _build_order(target, count, inv, extra, order, {})
+
+
+def _build_subst(target, count, inv, extra, order):
+    sub = WOOD_SPECIFIC
+    merged = []
+    for r in order:
+        r2 = sub.get(r, r)
+        if r2 not in merged:
+            merged.append(r2)
+    # Producers must still come first: oak_log before oak_planks before their consumers.
+    merged.sort(key=lambda r: min(i for i, o in enumerate(order) if sub.get(o, o) == r))
+    return _build_order(target, count, inv, {sub.get(k, k): v for k, v in extra.items()}, merged, sub)
+
+
+def _build_order(target, count, inv, extra, order, sub) -> list[Subgoal]:
     need = {r: 0 for r in order}
     need[target] = count
     crafts = {}
@@ -190,11 +214,11 @@ def _build(target: str, count: int, inv: np.ndarray, extra: dict) -> list[Subgoa
             n = math.ceil(net / m[3])
             crafts[r] = n
             for d, c in m[2]:
-                need[d] += n * c
+                need[sub.get(d, d)] += n * c
             if m[4] != "none" and n > 0:
                 need[m[4]] = max(need[m[4]], 1)
             if m[1] == "smelt" and n > 0:
-                need[FUEL] += math.ceil(n / 1.5)
+                need[sub.get(FUEL, FUEL)] += math.ceil(n / 1.5)
         else:
             crafts[r] = net
             if m[2] > 0 and net > 0 and _held_tier(inv) < m[2]:
@@ -209,7 +233,7 @@ def _build(target: str, count: int, inv: np.ndarray, extra: dict) -> list[Subgoa
         virt[r] += gained
         if m[0] == "craft":
             for d, c in m[2]:
-                virt[d] -= crafts[r] * c
+                virt[sub.get(d, d)] -= crafts[r] * c
         plan.append(Subgoal(m[1], r, virt[r]))
     return plan
 
