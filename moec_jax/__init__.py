@@ -51,6 +51,9 @@ from moec_jax.routing import (
     routed_head_params,
     select_head_params,
 )
+from moec_jax.networks import NetworkConfig, Policy, param_report, stack_heads
+from moec_jax.ppo import NonFiniteLossError, PPO, PPOConfig, compute_gae, make_train, ppo_loss
+from moec_jax.checkpoint import CheckpointError, load_manifest, restore_checkpoint, save_checkpoint
 from moec_jax.uncertainty import history_mask, return_moments, rolling_success, uncertainty
 
 __all__ = [name for name in dir() if not name.startswith("_")]
