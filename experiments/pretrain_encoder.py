@@ -7,7 +7,8 @@ Data: ``--clips`` 16-frame clips from fresh worlds put into random contexts
 (``moec_jax.context_data``: 6 biomes, surface / underground / deep, day / night,
 9 subgoals played by a scripted heuristic), ``--worlds`` at a time, captioned from
 the true state.  Training: optax Adam on the symmetric InfoNCE loss
-(``encoder.clip_loss``), random horizontal flips.  Output: ``<out>/params``
+(``encoder.clip_loss``, soft targets: half identical captions, half same
+context), random horizontal flips.  Output: ``<out>/params``
 (orbax) with both the video encoder ("clip") and the symbolic encoder (its
 centring mean fitted on the same data), and ``<out>/card.json`` (config, steps,
 wall time, loss curve summary, data mix).  The encoder is then frozen.
@@ -62,12 +63,14 @@ def data_mix(data: dict) -> dict:
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="checkpoints/encoder")
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=1200)
     ap.add_argument("--clips", type=int, default=4096, help="training clips generated up front")
     ap.add_argument("--worlds", type=int, default=64, help="worlds generated per jitted call")
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--context-weight", type=float, default=0.5,
+                    help="share of the soft InfoNCE target on same-context captions (0 = plain CLIP)")
     ap.add_argument("--size", type=int, default=32, choices=(16, 24, 32, 40, 48, 64), help="frame height = width")
     a = ap.parse_args(argv)
     for name, lo in (("steps", 1), ("clips", 2), ("worlds", 1), ("batch", 2)):
@@ -75,6 +78,8 @@ def parse(argv=None):
             ap.error(f"--{name}={getattr(a, name)} must be >= {lo}")
     if a.batch > a.clips:
         ap.error(f"--batch={a.batch} must be <= --clips={a.clips}")
+    if not 0 <= a.context_weight <= 1:
+        ap.error(f"--context-weight={a.context_weight} must be in [0, 1]")
     if not 0 < a.lr < 1:
         ap.error(f"--lr={a.lr} must be in (0, 1)")
     return a
@@ -97,7 +102,7 @@ def main(argv=None) -> int:
     def train_step(params, opt_state, clips, tokens, k):
         flip = jax.random.bernoulli(k, 0.5, (clips.shape[0],))
         clips = jnp.where(flip[:, None, None, None, None], clips[:, :, :, ::-1], clips)
-        (_, m), g = jax.value_and_grad(enc.clip_loss, has_aux=True)(params, clips, tokens, cfg)
+        (_, m), g = jax.value_and_grad(enc.clip_loss, has_aux=True)(params, clips, tokens, cfg, a.context_weight)
         upd, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, upd), opt_state, m
 
@@ -124,7 +129,7 @@ def main(argv=None) -> int:
         "what": "context encoder f_enc (App. A.2): video branch of a CLIP-style video-text pair trained on "
                 "VoxelCraft clips (MineCLIP substitute); 'symbolic' is the random-projection alternative",
         "command": "python -m experiments.pretrain_encoder " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed,
+        "steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "context_weight": a.context_weight,
         "render": {"width": rp.width, "height": rp.height, "fov": rp.fov, "pitch_deg": rp.pitch_deg,
                    "max_dist": rp.max_dist, "lamp_range": rp.lamp_range},
         "world": {"size": sp.size, "height": sp.height, "sea_level": sp.sea_level},

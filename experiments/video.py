@@ -75,3 +75,61 @@ def text_overlay(lines: Sequence[str], colour=(255, 255, 255)) -> Callable:
             d.text((2, 1), str(lines[t]), fill=(0, 0, 0))
             d.text((1, 0), str(lines[t]), fill=colour)
     return draw
+
+
+def episode_frames(seed: int, biome: str, subgoal: str, steps: int, size: int, map_scale: int):
+    """Roll the scripted context policy (``context_data.scripted_action``) in a fresh
+    default world; -> (first-person ``[T, size, size, 3]``, top-down ``[T, S, S, 3]``,
+    action names ``[T]``)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import actions as A, env as env_lib, render, tasks
+    from envs.types import StaticEnvParams
+    from moec_jax import context_data as cd
+
+    sp, rp = StaticEnvParams(), render.RenderParams(width=size, height=size)
+    params = tasks.task_params("wooden_pickaxe", biome=biome)
+    sg = jnp.int32(cd.SUBGOALS.index(subgoal))
+
+    def run(key):
+        state, _ = env_lib.reset(key, params, sp)
+
+        def body(s, k):
+            ka, ks = jax.random.split(k)
+            a = cd.scripted_action(ka, s, sg, eps=0.1)
+            out = (render.render(s, params, sp, rp), render.top_down(s, sp, map_scale), a)
+            return env_lib.step(ks, s, a, params, sp)[0], out
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[1]
+
+    fp, td, acts = jax.jit(run)(jax.random.PRNGKey(seed))
+    return np.asarray(fp), np.asarray(td), [A.ACTION_NAMES[int(a)] for a in np.asarray(acts)]
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    from envs.types import BIOMES
+    from moec_jax.context_data import SUBGOAL_TARGETS
+
+    surface = [s for s, (band, _) in SUBGOAL_TARGETS.items() if band == "surface"]
+    ap = argparse.ArgumentParser(description="GIF of a scripted episode: first-person view | top-down map.")
+    ap.add_argument("--out", default="docs/episode.gif")
+    ap.add_argument("--biome", default="forest", choices=BIOMES)
+    ap.add_argument("--subgoal", default="log", choices=surface)
+    ap.add_argument("--steps", type=int, default=48)
+    ap.add_argument("--size", type=int, default=64, choices=(32, 48, 64, 96, 128))
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    if not 1 <= a.steps <= 2000:
+        ap.error(f"--steps={a.steps} must be in [1, 2000]")
+    fp, td, acts = episode_frames(a.seed, a.biome, a.subgoal, a.steps, a.size, 2)
+    frames = side_by_side(upscale(fp, 2), td)
+    save_gif(frames, a.out, fps=6, scale=2, overlay=text_overlay(acts))
+    print(f"[video] {a.steps} frames -> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

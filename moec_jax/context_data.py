@@ -41,7 +41,8 @@ SUBGOAL_TARGETS = {
 SUBGOALS = tuple(SUBGOAL_TARGETS)
 NUM_VIEW_BLOCKS = 5
 NUM_MOB_SLOTS = content.NUM_MOB_TYPES - 1
-CAPTION_LEN = 4 + NUM_VIEW_BLOCKS + NUM_MOB_SLOTS
+CONTEXT_TOKENS = 4  # the caption head: biome, depth band, light, subgoal
+CAPTION_LEN = CONTEXT_TOKENS + NUM_VIEW_BLOCKS + NUM_MOB_SLOTS
 
 VOCAB: tuple[str, ...] = (("<pad>",) + tuple(f"biome:{b}" for b in BIOMES) + tuple(f"depth:{d}" for d in DEPTH_BANDS)
                           + tuple(f"light:{x}" for x in LIGHTS) + tuple(f"subgoal:{s}" for s in SUBGOALS)

@@ -12,7 +12,7 @@ frozen:
   projected to ``D = 512`` and L2-normalised (Eq. 19).  :class:`TextEncoder` is the
   text branch (embedding bag of caption tokens + MLP -> 512, normalised), used only
   for training.  :func:`clip_loss` is CLIP's symmetric InfoNCE with a learnable
-  temperature; clips whose captions are identical count as positives of each other.
+  temperature; soft targets mix identical captions and same-context captions.
 * ``"symbolic"`` -- a cheap, training-free alternative for fast tests and ablations:
   the clip's mean symbolic features (``context_data.symbolic_features``), centred by
   a fitted mean, through a fixed Gaussian random projection to 512, normalised.
@@ -141,19 +141,28 @@ def encode_text(params: dict, tokens: jax.Array, cfg: EncoderConfig) -> jax.Arra
     return TextEncoder(cfg).apply({"params": params["text"]}, tokens)
 
 
-def clip_loss(params: dict, clips: jax.Array, tokens: jax.Array, cfg: EncoderConfig):
+def clip_loss(params: dict, clips: jax.Array, tokens: jax.Array, cfg: EncoderConfig, context_weight: float = 0.5):
     """Symmetric InfoNCE (CLIP) over a batch: ``clips [B, 16, H, W, 3]`` uint8,
-    ``tokens [B, L]`` i32 -> (scalar loss, metrics).  Rows with identical captions
-    are positives of each other (soft targets), so repeated contexts in a batch are
-    not pushed apart."""
+    ``tokens [B, L]`` i32 -> (scalar loss, metrics).
+
+    Soft targets: weight ``1 - context_weight`` on the captions identical to the
+    row's, ``context_weight`` on the captions whose context head (the first four
+    tokens: biome, depth band, light, subgoal) matches.  With ``context_weight = 0``
+    this is CLIP's loss (plus identical captions counted as positives); the context
+    term keeps clips of one context together instead of pushing every clip apart,
+    which is what the memory keys need (Eq. 21-23)."""
     v = encode_video(params, clips, cfg)
     t = encode_text(params, tokens, cfg)
     scale = jnp.exp(jnp.clip(params["logit_scale"], 0.0, np.log(100.0)))  # CLIP clips at 100
     logits = scale * v @ t.T
     same = (tokens[:, None, :] == tokens[None, :, :]).all(-1).astype(jnp.float32)
-    targets = same / same.sum(1, keepdims=True)
+    head = context_data.CONTEXT_TOKENS
+    ctx = (tokens[:, None, :head] == tokens[None, :, :head]).all(-1).astype(jnp.float32)
+    norm = lambda m: m / m.sum(1, keepdims=True)
+    targets = (1.0 - context_weight) * norm(same) + context_weight * norm(ctx)
+    targets_t = (1.0 - context_weight) * norm(same.T) + context_weight * norm(ctx.T)
     loss = 0.5 * (optax.softmax_cross_entropy(logits, targets).mean()
-                  + optax.softmax_cross_entropy(logits.T, targets.T / targets.T.sum(1, keepdims=True)).mean())
+                  + optax.softmax_cross_entropy(logits.T, targets_t).mean())
     acc = (same[jnp.arange(logits.shape[0]), jnp.argmax(logits, 1)] > 0).mean()
     return loss, {"loss": loss, "acc": acc, "temperature": 1.0 / scale}
 
