@@ -1,0 +1,186 @@
+"""PPO training throughput: env steps per second of rollout + update, compile excluded.
+
+    python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax]
+
+One jitted ``PPO.update_chunk`` (``--updates`` updates of ``num_envs x rollout_len`` steps) from
+``moec_jax.ppo``, timed with ``benchmarks.common.timed`` (first call = compile, then the median of
+``--repeats``).  VoxelCraft: ``networks.Policy`` (default NetworkConfig) on the subgoal ``log`` in
+plains/forest worlds of the default StaticEnvParams, fresh optimistic resets.  With ``--compare craftax``
+the *same* PPO code, config and head run Craftax-Classic-Symbolic-v1 in the same process: the backbone
+is an MLP of the same widths on Craftax's flat symbolic observation (Dense(torso) -> relu ->
+Dense(torso) -> relu), the subgoal embedding is a constant zero vector, all actions valid, and the
+same optimistic reset policy (N/64 fresh worlds per step) as ``benchmarks.env_throughput``.
+Prints one JSON line per (env, mode); VoxelCraft rows carry ``ratio_vs_craftax``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from benchmarks.common import emit, machine_info, timed
+from moec_jax.networks import Head, NetworkConfig, Policy, param_report
+from moec_jax.ppo import PPO, PPOConfig, make_train
+from moec_jax.subgoal_env import StepOut
+
+RESULTS = Path(__file__).parent / "results" / "ppo_throughput.json"
+
+
+# --------------------------------------------------------------------------- Craftax adapter
+class FlatBackbone(nn.Module):
+    cfg: NetworkConfig
+
+    @nn.compact
+    def __call__(self, obs):
+        x = nn.relu(nn.Dense(self.cfg.torso, name="torso_0")(obs.astype(jnp.float32)))
+        return nn.relu(nn.Dense(self.cfg.torso, name="torso_1")(x))
+
+
+@dataclass(frozen=True)
+class FlatPolicy:
+    """Same widths and the same Head as ``networks.Policy``, on a flat observation vector."""
+
+    cfg: NetworkConfig
+    obs_dim: int
+
+    def init(self, key):
+        kb, kh = jax.random.split(key)
+        bb = FlatBackbone(self.cfg).init(kb, jnp.zeros((self.obs_dim,)))["params"]
+        head = Head(self.cfg).init(kh, jnp.zeros((self.cfg.torso,)), jnp.zeros((self.cfg.goal_dim,)),
+                                   jnp.ones((self.cfg.num_actions,), bool))["params"]
+        return {"backbone": bb, "head": head}
+
+    def features(self, bb, obs, cond):
+        z_o = FlatBackbone(self.cfg).apply({"params": bb}, obs)
+        return z_o, jnp.zeros(z_o.shape[:-1] + (self.cfg.goal_dim,), jnp.float32)
+
+    def head_from_features(self, head, feats, obs):
+        mask = jnp.ones(obs.shape[:-1] + (self.cfg.num_actions,), bool)
+        return Head(self.cfg).apply({"params": head}, feats[0], feats[1], mask)
+
+
+@struct.dataclass
+class CraftaxCarry:
+    state: object
+
+
+@dataclass(frozen=True)
+class CraftaxEnv:
+    """Craftax-Classic-Symbolic as a PPO env adapter (done = terminated; no truncation inside 128 steps)."""
+
+    num_envs: int
+    resets_per_step: int
+
+    @property
+    def env(self):
+        from craftax.craftax_env import make_craftax_env_from_name
+        return make_craftax_env_from_name("Craftax-Classic-Symbolic-v1", auto_reset=False)
+
+    def init(self, key):
+        e = self.env
+        obs, state = jax.vmap(e.reset_env, (0, None))(jax.random.split(key, self.num_envs), e.default_params)
+        return CraftaxCarry(state), obs
+
+    def condition(self, carry):
+        return jnp.zeros((self.num_envs, 3), jnp.int32)
+
+    def step(self, key, carry, action):
+        e, N, R = self.env, self.num_envs, self.resets_per_step
+        p = e.default_params
+        ks, kr = jax.random.split(key)
+        obs, s, reward, done, _ = jax.vmap(e.step_env, (0, 0, 0, None))(jax.random.split(ks, N), carry.state, action, p)
+
+        def do_reset():
+            idx = jnp.nonzero(done, size=R, fill_value=N)[0]
+            f_obs, fresh = jax.vmap(e.reset_env, (0, None))(jax.random.split(kr, R), p)
+            put = lambda x, f: x.at[idx].set(f, mode="drop")
+            return jax.tree.map(put, s, fresh), put(obs, f_obs)
+
+        s2, obs2 = jax.lax.cond(done.any(), do_reset, lambda: (s, obs))
+        out = StepOut(reward.astype(jnp.float32), done, jnp.zeros_like(done), done, obs)
+        return CraftaxCarry(s2), obs2, out
+
+
+# --------------------------------------------------------------------------- runs
+def _voxelcraft(cfg: PPOConfig, net: NetworkConfig, key):
+    from envs import tasks
+    from envs.types import StaticEnvParams
+    sp = StaticEnvParams()
+    ppo = make_train(cfg, sp, net)
+    params = jax.jit(ppo.policy.init)(key)
+    n = cfg.num_envs
+    env_params = tasks.stack_params([tasks.task_params("oak_log", biome=("plains", "forest")[i % 2]) for i in range(n)])
+    runner = jax.jit(ppo.init)(key, params, env_params, jnp.asarray(tasks.SUBGOALS["log"]))
+    return ppo, runner, params
+
+
+def _craftax(cfg: PPOConfig, net: NetworkConfig, key, resets_per_step: int):
+    env = CraftaxEnv(cfg.num_envs, resets_per_step)
+    e = env.env
+    obs_dim = int(e.observation_space(e.default_params).shape[0])
+    pol = FlatPolicy(NetworkConfig(**{**asdict(net), "num_actions": int(e.action_space(e.default_params).n)}), obs_dim)
+    ppo = PPO(cfg, pol, env)
+    params = jax.jit(pol.init)(key)
+    runner = jax.jit(ppo.init)(key, params)
+    return ppo, runner, params
+
+
+def run_one(name, ppo, runner, params, repeats):
+    chunk = jax.jit(ppo.update_chunk)
+    first, med, (_, m) = timed(chunk, runner, repeats=repeats)
+    steps = ppo.cfg.updates_per_chunk * ppo.cfg.batch_size
+    rep = param_report(params)
+    return {"env": name, "mode": ppo.cfg.mode, "num_envs": ppo.cfg.num_envs, "rollout_len": ppo.cfg.rollout_len,
+            "updates_per_call": ppo.cfg.updates_per_chunk, "env_steps_per_call": steps, "sps": steps / med,
+            "seconds_per_update": med / ppo.cfg.updates_per_chunk, "compile_s": first - med,
+            "params": rep["total"]["params"], "head_params": rep["head"]["params"],
+            "finite": bool(jnp.all(m.finite == 1.0))}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--rollout-len", type=int, default=128)
+    ap.add_argument("--updates", type=int, default=2, help="updates per timed call")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--modes", nargs="+", choices=["head_only", "full"], default=["head_only", "full"])
+    ap.add_argument("--compare", choices=["craftax"], default=None)
+    ap.add_argument("--out", default=str(RESULTS), help="JSON file with all rows ('' = do not write)")
+    a = ap.parse_args(argv)
+    if min(a.num_envs, a.rollout_len, a.updates, a.repeats) < 1:
+        ap.error("--num-envs, --rollout-len, --updates and --repeats must be >= 1")
+    if a.compare == "craftax":
+        try:
+            import craftax  # noqa: F401
+        except ImportError:
+            ap.error("--compare craftax needs the craftax package: pip install -e '.[bench]'")
+    net = NetworkConfig()
+    key = jax.random.PRNGKey(0)
+    rows = []
+    for mode in a.modes:
+        cfg = PPOConfig(num_envs=a.num_envs, rollout_len=a.rollout_len, updates_per_chunk=a.updates, mode=mode)
+        row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats)
+        if a.compare == "craftax":
+            R = max(1, a.num_envs // 64)
+            crow = run_one("craftax-classic-symbolic", *_craftax(cfg, net, key, R), a.repeats)
+            emit(crow)
+            rows.append(crow)
+            row["ratio_vs_craftax"] = row["sps"] / crow["sps"]
+        emit(row)
+        rows.append(row)
+    if a.out:
+        result = {"command": "python -m benchmarks.ppo_throughput " + " ".join(argv or __import__("sys").argv[1:]),
+                  "network": asdict(net), "ppo": asdict(PPOConfig(num_envs=a.num_envs, rollout_len=a.rollout_len)),
+                  "rows": rows, "machine": machine_info()}
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(result, indent=1, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
