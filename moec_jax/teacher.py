@@ -39,8 +39,10 @@ UP = env_lib.UP
 NONE, BLOCK, MOB, EXPLORE = 0, 1, 2, 3
 EXPLORE_STEPS = 60  # steps spent walking to a random place before searching again
 STUCK_STEPS = 80  # steps without moving or progress before exploring
+NO_PROGRESS_STEPS = 400  # steps without subgoal progress (even while moving) before exploring
 EAT_BELOW = 8.0  # health at which food is eaten
 FIGHT_RANGE = 2  # horizontal L1 distance at which a hostile mob is fought
+DIRT_BLOCKS = np.isin(np.arange(content.NUM_BLOCKS), [B["dirt"], B["grass_block"], B["sand"]])
 PILLAR_ITEMS = np.array([content.ITEM["dirt"], content.ITEM["sand"]], np.int32)
 PILLAR_PLACE = np.array([A.PLACE_START + content.PLACEABLE.index(n) for n in ("dirt", "sand")], np.int32)
 # Blocks the teacher never mines as a target (our own stations, placed planks/cobblestone).
@@ -80,7 +82,8 @@ class TeacherState:
     target ``[3]`` i32 cell, target_kind i32 (NONE/BLOCK/MOB/EXPLORE), target_tag i32
     the subgoal tag it was chosen for, explore i32 steps left exploring; last_pos
     ``[3]`` i32 and last_measure i32 for stuck detection, idle i32 steps without
-    either changing; macro :class:`moec_jax.macro.MacroState`; failed bool (the macro
+    either changing, since_progress i32 steps without subgoal progress; pillar_jump bool the last
+    action was a pillar jump (place below now); macro :class:`moec_jax.macro.MacroState`; failed bool (the macro
     executor found a subgoal infeasible).
     """
 
@@ -94,6 +97,8 @@ class TeacherState:
     last_pos: jax.Array
     last_measure: jax.Array
     idle: jax.Array
+    since_progress: jax.Array
+    pillar_jump: jax.Array
     macro: macro_lib.MacroState
     failed: jax.Array
 
@@ -104,7 +109,7 @@ def init_teacher(plan_rows: jax.Array, plan_len: jax.Array, state: EnvState) -> 
         plan=jnp.asarray(plan_rows, jnp.int32), plan_len=jnp.asarray(plan_len, jnp.int32), ptr=jnp.int32(0),
         target=jnp.zeros((3,), jnp.int32), target_kind=jnp.int32(NONE), target_tag=jnp.int32(-1),
         explore=jnp.int32(0), last_pos=state.pos, last_measure=jnp.int32(0), idle=jnp.int32(0),
-        macro=macro_lib.MacroState.init(), failed=jnp.bool_(False))
+        since_progress=jnp.int32(0), pillar_jump=jnp.bool_(False), macro=macro_lib.MacroState.init(), failed=jnp.bool_(False))
 
 
 def current_row(ts: TeacherState) -> jax.Array:
@@ -186,8 +191,11 @@ def _pillar_item(state: EnvState):
     return jnp.asarray(PILLAR_PLACE)[jnp.argmax(have)], have.any()
 
 
-def navigate(state: EnvState, goal: jax.Array, attack_ok: jax.Array, walk_only: jax.Array) -> jax.Array:
-    """i32 action that brings the agent closer to breaking / hitting ``goal`` ``[3]``.
+def navigate(state: EnvState, goal: jax.Array, attack_ok: jax.Array, walk_only: jax.Array,
+             pillar_jump: jax.Array = False):
+    """(action i32, pillar_jump bool): the action that brings the agent closer to breaking /
+    hitting ``goal`` ``[3]``, and whether it is a jump that must be followed by placing a
+    block below (pass it back as ``pillar_jump`` on the next step).
 
     ``attack_ok`` bool: attacking now hits the goal (block or mob), so attack.
     ``walk_only`` bool: the goal is a place to walk to (exploring), not to break.
@@ -213,10 +221,22 @@ def navigate(state: EnvState, goal: jax.Array, attack_ok: jax.Array, walk_only: 
     def aim(c):
         return macro_lib.aim(state, c)[0]
 
-    # Climb in place: clear above the head, look down, jump, place a block below.
+    # Climb in place: clear above the head, look down, jump, place a block below.  From
+    # the ground, first dig enough dirt for the whole pillar out of the cells around.
+    n_pillar = state.inventory[jnp.asarray(PILLAR_ITEMS)].sum()
+    def diggable_ground(v):
+        c = p + v
+        return jnp.asarray(DIRT_BLOCKS)[env_lib.block_at(state.blocks, c - UP)] & ~_solid(state, c) & ~_solid(state, c + UP)
+
+    ground = jax.vmap(diggable_ground)(dirs)  # [4] per heading
+    ground_ahead = ground[state.yaw]
+    # Gather what the climb needs, topping up (for the trunk above) while dirt is at hand.
+    gather = grounded & ((n_pillar < dy - 2) | (ground.any() & (n_pillar < dy)))
+    dig_dirt = jnp.where(ground_ahead, jnp.where(state.pitch != 2, A.LOOK_DOWN, A.ATTACK), A.TURN_RIGHT)
     climb = jnp.where(_solid(state, h2), aim(h2),
-                      jnp.where(state.pitch != 2, A.LOOK_DOWN,
-                                jnp.where(grounded, A.JUMP, jnp.where(has_pillar, pillar_action, A.NOOP))))
+                      jnp.where(gather, dig_dirt,
+                                jnp.where(state.pitch != 2, A.LOOK_DOWN,
+                                          jnp.where(grounded, A.JUMP, jnp.where(has_pillar, pillar_action, A.NOOP)))))
     # Dig down in place unless lava is under the cell below.
     below = p - UP
     safe_down = ~_is(state, below - UP, "lava") & ~_is(state, below, "lava")
@@ -240,7 +260,14 @@ def navigate(state: EnvState, goal: jax.Array, attack_ok: jax.Array, walk_only: 
     vertical = jnp.where((dy == -1) | (dy == 2), aim(goal),
                          jnp.where(dy >= 3, climb, jnp.where(dy <= -2, dig_down, A.BACK)))
     action = jnp.where(horiz == 0, jnp.where(walk_only, A.NOOP, vertical), horizontal_move)
-    return jnp.where(attack_ok, A.ATTACK, action).astype(jnp.int32)
+    # Gathering dirt for a pillar looks around in any direction (before re-aligning).
+    climbing = ~walk_only & (dy >= 3) & (horiz <= 1)
+    action = jnp.where(climbing & gather & ~_solid(state, h2), dig_dirt, action)
+    action = jnp.where(attack_ok, A.ATTACK, action)
+    # The step after a pillar jump is the only one in which the block can go below.
+    place_now = pillar_jump & has_pillar & ~grounded & (state.pitch == 2)
+    action = jnp.where(place_now, pillar_action, action).astype(jnp.int32)
+    return action, climbing & ~place_now & (action == A.JUMP)
 
 
 def _mob_goal(state: EnvState, tag: jax.Array):
@@ -263,8 +290,8 @@ def _hostile_near(state: EnvState):
     return near.any(), i, m.pos[i]
 
 
-def motor_action(ts: TeacherState, state: EnvState, row: jax.Array) -> jax.Array:
-    """i32 action for a motor row, given the searched target in ``ts``."""
+def motor_action(ts: TeacherState, state: EnvState, row: jax.Array):
+    """(action i32, pillar_jump bool) for a motor row, given the searched target in ``ts``."""
     tag = jnp.clip(row[1], 0, content.NUM_TAGS - 1)
     is_kill = row[0] == task_lib.VERB["kill"]
     mob_found, mob_slot, mob_cell = _mob_goal(state, tag)
@@ -279,11 +306,11 @@ def motor_action(ts: TeacherState, state: EnvState, row: jax.Array) -> jax.Array
     hit_block = (ts.target_kind == BLOCK) & valid & (cell == ts.target).all() & ~any_front
     attack_ok = jnp.where(use_mob, hit_mob, hit_block)
     walk_only = ~use_mob & (ts.target_kind == EXPLORE)
-    action = navigate(state, goal, attack_ok, walk_only)
+    action, pillar_jump = navigate(state, goal, attack_ok, walk_only, ts.pillar_jump)
     food = state.inventory[crafting.T["food_item"]] > 0
     eat = (state.health < EAT_BELOW) & food.any() & ~fight
-    action = jnp.where(eat, A.USE, action)
-    return action.astype(jnp.int32)
+    action = jnp.where(eat & ~ts.pillar_jump, A.USE, action)
+    return action.astype(jnp.int32), pillar_jump & ~eat
 
 
 def _progress_bookkeeping(key, ts: TeacherState, state: EnvState, row, sp):
@@ -291,22 +318,29 @@ def _progress_bookkeeping(key, ts: TeacherState, state: EnvState, row, sp):
     measure = task_lib.subgoal_measure(state, row)
     moved = (state.pos != ts.last_pos).any() | (measure != ts.last_measure)
     idle = jnp.where(moved, 0, ts.idle + 1)
-    stuck = idle >= STUCK_STEPS
+    since = jnp.where(measure > ts.last_measure, 0, ts.since_progress + 1)
+    stuck = (idle >= STUCK_STEPS) | (since >= NO_PROGRESS_STEPS)
+    since = jnp.where(stuck, 0, since)
     # An explore goal counts as reached one column away.
     arrived = (ts.target_kind == EXPLORE) & (jnp.abs(ts.target - state.pos)[jnp.array([0, 2])].sum() <= 1)
     ts = ts.replace(explore=jnp.where(arrived, 0, ts.explore))
     goal = _explore_goal(key, state, sp)
-    ts = ts.replace(last_pos=state.pos, last_measure=measure, idle=jnp.where(stuck, 0, idle),
+    ts = ts.replace(last_pos=state.pos, last_measure=measure, idle=jnp.where(stuck, 0, idle), since_progress=since,
                     target=jnp.where(stuck, goal, ts.target),
                     target_kind=jnp.where(stuck, EXPLORE, ts.target_kind),
                     explore=jnp.where(stuck, EXPLORE_STEPS, jnp.maximum(ts.explore - 1, 0)))
     return ts
 
 
+ADVANCE_PER_STEP = 4  # subgoals that can be found already done in one step
+
+
 def _advance(ts: TeacherState, state: EnvState) -> TeacherState:
-    row = current_row(ts)
-    done = task_lib.subgoal_done(state, row) & (ts.ptr < ts.plan_len)
-    return ts.replace(ptr=ts.ptr + done.astype(jnp.int32))
+    """Move the plan pointer past subgoals that already hold (a few per step)."""
+    def body(_, t):
+        done = task_lib.subgoal_done(state, current_row(t)) & (t.ptr < t.plan_len)
+        return t.replace(ptr=t.ptr + done.astype(jnp.int32))
+    return jax.lax.fori_loop(0, ADVANCE_PER_STEP, body, ts)
 
 
 def _kill_explore(key, ts: TeacherState, state: EnvState, row, sp) -> TeacherState:
@@ -327,8 +361,9 @@ def act(key, ts: TeacherState, state: EnvState, sp: StaticEnvParams):
     ts = _kill_explore(k1, ts, state, row, sp)
     use_macro = ~macro_lib.is_motor(row) | macro_lib.busy(ts.macro)
     m_action, m_state, status = macro_lib.macro_step(state, row, ts.macro, sp)
-    motor = motor_action(ts, state, row)
+    motor, pillar_jump = motor_action(ts, state, row)
     action = jnp.where(use_macro, m_action, motor)
+    ts = ts.replace(pillar_jump=~use_macro & pillar_jump)
     ts = ts.replace(macro=jax.tree.map(lambda a, b: jnp.where(use_macro, a, b), m_state, ts.macro),
                     failed=ts.failed | (use_macro & (status == macro_lib.INFEASIBLE) & (ts.ptr < ts.plan_len)))
     ts = _progress_bookkeeping(k2, ts, state, row, sp)
