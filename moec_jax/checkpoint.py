@@ -112,14 +112,15 @@ def save_checkpoint(path: str | os.PathLike, trees: Mapping[str, PyTree], run_st
         manifest = {"format": FORMAT, "trees": {}, "run_state": _jsonable(dict(run_state or {})),
                     "config": _jsonable(dict(config or {}))}
         ckptr = ocp.StandardCheckpointer()
-        for name, tree in trees.items():
-            spec = tree_spec(tree)
-            manifest["trees"][name] = spec
-            leaves = jax.tree.leaves(tree)
-            if leaves:
-                ckptr.save(tmp / name, {_key(i): np.asarray(x) for i, x in enumerate(leaves)})
-        ckptr.wait_until_finished()
-        ckptr.close()
+        try:
+            for name, tree in trees.items():
+                manifest["trees"][name] = tree_spec(tree)
+                leaves = jax.tree.leaves(tree)
+                if leaves:
+                    ckptr.save(tmp / name, {_key(i): np.asarray(x) for i, x in enumerate(leaves)})
+            ckptr.wait_until_finished()
+        finally:
+            ckptr.close()
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True))
         old = None
         if path.exists():
