@@ -19,6 +19,8 @@ has the context weaknesses the paper measures for its base controller (Fig. 1);
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import sys
 import time
 from collections import Counter
@@ -102,6 +104,65 @@ def episode_params(sub: DemoSubgoal, biome: str, night: bool, steps: int):
         task_mobs=jnp.asarray(mobs), start_time=jnp.int32(int(0.7 * day_len) if night else 0))
 
 
+@functools.lru_cache(maxsize=8)
+def jitted_rollout(sp: StaticEnvParams, steps: int, max_searches: int, record: bool):
+    """Compiled ``(key, carry, params) -> (carry, trace)`` teacher rollout, shared per shape."""
+    return jax.jit(lambda k, c, p: teacher.rollout(k, c, p, sp, steps, max_searches, record=record))
+
+
+def collect(episodes, sp: StaticEnvParams, steps: int, worlds: int, seed: int, max_searches: int = 16,
+            keep_failed: bool = False, desc: str = "demos"):
+    """Run the teacher on ``episodes`` ((DemoSubgoal, biome, night) triples), ``worlds`` at a time.
+
+    Returns (parts, stats): per kept episode a tuple (obs, action, subgoal, episode_start,
+    biome) of numpy arrays over its recorded steps, and a Counter of
+    ``(subgoal, biome, "episodes"|"solved")``.
+    """
+    W = min(worlds, len(episodes))
+    init = jax.jit(lambda k, p, r, n: teacher.init_rollout(k, p, r, n, sp))
+    roll = jitted_rollout(sp, steps, max_searches, True)
+    parts, stats = [], Counter()
+    with Progress(len(episodes), desc) as bar:
+        for b0 in range(0, len(episodes), W):
+            batch = episodes[b0:b0 + W]
+            batch = batch + [batch[-1]] * (W - len(batch))  # pad the last batch (static shapes)
+            params = task_lib.stack_params([episode_params(s, bi, nt, steps) for s, bi, nt in batch])
+            rows = np.stack([planner.plan_array([planner.Subgoal(s.verb, s.target, s.count)])[0] for s, _, _ in batch])
+            keys = jax.random.split(jax.random.PRNGKey(seed * 100003 + b0), W)
+            carry = init(keys, params, jnp.asarray(rows), jnp.ones((W,), jnp.int32))
+            carry, (obs, act, sub, live) = roll(jax.random.PRNGKey(seed * 7919 + b0), carry, params)
+            obs, act, sub, live = jax.device_get((obs, act, sub, live))
+            success = np.asarray(carry.success)
+            motor = (sub[..., 0] >= 0) & (sub[..., 0] <= task_lib.VERB["kill"])
+            n_real = min(W, len(episodes) - b0)
+            for w in range(n_real):
+                s, bi, nt = batch[w]
+                stats[(s.name, bi, "episodes")] += 1
+                stats[(s.name, bi, "solved")] += int(success[w])
+                if not (success[w] or keep_failed):
+                    continue
+                m = live[:, w] & motor[:, w]
+                if not m.any():
+                    continue
+                idx = np.flatnonzero(m)
+                start = np.zeros(len(idx), bool)
+                start[0] = True
+                parts.append((jax.tree.map(lambda x: x[idx, w], obs), act[idx, w], sub[idx, w], start,
+                              np.full(len(idx), BIOMES.index(bi), np.int32)))
+            bar.update(n_real)
+    return parts, stats
+
+
+def assemble(parts, stats):
+    """Concatenate collected episodes: (obs, action, subgoal, episode_start, biome, success table)."""
+    obs = jax.tree.map(lambda *xs: np.concatenate(xs), *[p[0] for p in parts])
+    action, subgoal, start, biome = (np.concatenate([p[i] for p in parts]) for i in range(1, 5))
+    table = {}
+    for (name, bi, what), v in stats.items():
+        table.setdefault(name, {}).setdefault(bi, {"episodes": 0, "solved": 0})[what] = v
+    return obs, action, subgoal, start, biome, table
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="demos/demos.npz")
@@ -113,7 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keep-failed", action="store_true", help="also keep episodes that missed the subgoal")
     ap.add_argument("--max-searches", type=int, default=16)
     a = ap.parse_args(argv)
-    for name, v, lo in (("--episodes", a.episodes, 1), ("--worlds", a.worlds, 1), ("--steps", a.steps, 10)):
+    for name, v, lo in (("--episodes", a.episodes, 1), ("--worlds", a.worlds, 1), ("--steps", a.steps, 10),
+                        ("--max-searches", a.max_searches, 1)):
         if v < lo:
             ap.error(f"{name}={v} must be >= {lo}")
     if not a.out.endswith(".npz"):
@@ -121,54 +183,18 @@ def main(argv=None) -> int:
     sp = StaticEnvParams()
     rng = np.random.default_rng(a.seed)
     episodes = sample_episodes(a.episodes, a.mix, rng)
-    W = min(a.worlds, a.episodes)
-    init = jax.jit(lambda k, p, r, n: teacher.init_rollout(k, p, r, n, sp))
-    roll = jax.jit(lambda k, c, p: teacher.rollout(k, c, p, sp, a.steps, a.max_searches, record=True))
-    parts, stats = [], Counter()
     t0 = time.time()
-    kept = 0
-    with Progress(a.episodes, f"demos ({a.mix} mix)") as bar:
-        for b0 in range(0, a.episodes, W):
-            batch = episodes[b0:b0 + W]
-            batch = batch + [batch[-1]] * (W - len(batch))  # pad the last batch (static shapes)
-            params = task_lib.stack_params([episode_params(s, bi, nt, a.steps) for s, bi, nt in batch])
-            rows = np.stack([planner.plan_array([planner.Subgoal(s.verb, s.target, s.count)])[0] for s, _, _ in batch])
-            keys = jax.random.split(jax.random.PRNGKey(a.seed * 100003 + b0), W)
-            carry = init(keys, params, jnp.asarray(rows), jnp.ones((W,), jnp.int32))
-            carry, (obs, act, sub, live) = roll(jax.random.PRNGKey(a.seed * 7919 + b0), carry, params)
-            obs, act, sub, live = jax.device_get((obs, act, sub, live))
-            success = np.asarray(carry.success)
-            motor = (sub[..., 0] >= 0) & (sub[..., 0] <= task_lib.VERB["kill"])
-            n_real = min(W, a.episodes - b0)
-            for w in range(n_real):
-                s, bi, nt = batch[w]
-                stats[(s.name, bi, "episodes")] += 1
-                stats[(s.name, bi, "solved")] += int(success[w])
-                if not (success[w] or a.keep_failed):
-                    continue
-                m = live[:, w] & motor[:, w]
-                if not m.any():
-                    continue
-                idx = np.flatnonzero(m)
-                start = np.zeros(len(idx), bool)
-                start[0] = True
-                parts.append((jax.tree.map(lambda x: x[idx, w], obs), act[idx, w], sub[idx, w], start,
-                              np.full(len(idx), BIOMES.index(bi), np.int32)))
-                kept += 1
-            bar.update(n_real)
+    parts, stats = collect(episodes, sp, a.steps, a.worlds, a.seed, a.max_searches, a.keep_failed,
+                           desc=f"demos ({a.mix} mix)")
+    kept = len(parts)
     if not parts:
         print("[make_demos] no episode reached its subgoal; nothing written", file=sys.stderr)
         return 1
-    obs = jax.tree.map(lambda *xs: np.concatenate(xs), *[p[0] for p in parts])
-    action, subgoal, start, biome = (np.concatenate([p[i] for p in parts]) for i in range(1, 5))
-    table = {}
-    for (name, bi, what), v in stats.items():
-        table.setdefault(name, {}).setdefault(bi, {"episodes": 0, "solved": 0})[what] = v
+    obs, action, subgoal, start, biome, table = assemble(parts, stats)
     meta = {"mix": a.mix, "biome_mix": BIOME_MIX if a.mix == "default" else "uniform",
             "night_fraction": NIGHT_FRACTION if a.mix == "default" else 0.5, "seed": a.seed,
             "episodes": a.episodes, "kept_episodes": kept, "transitions": int(len(action)), "steps": a.steps,
-            "world": {"size": sp.size, "height": sp.height, "sea_level": sp.sea_level, "obs_radius": sp.obs_radius,
-                      "obs_half_height": sp.obs_half_height, "mob_capacity": sp.mob_capacity},
+            "static_env_params": dataclasses.asdict(sp),
             "subgoals": {s.name: {"row": s.row().tolist(), "inventory": dict(s.inventory), "mobs": dict(s.mobs),
                                   "weight": s.weight} for s in SUBGOALS},
             "teacher_success": table, "wall_s": time.time() - t0, "keep_failed": a.keep_failed}

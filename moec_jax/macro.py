@@ -100,11 +100,12 @@ def busy(mstate: MacroState) -> jax.Array:
     return mstate.pending.any()
 
 
-def aim(state: EnvState, cell: jax.Array):
+def aim(state: EnvState, cell: jax.Array, gaze=None):
     """(action i32, aimed bool): turn / look so that ``attack`` hits the adjacent ``cell``.
 
     ``cell`` must be the front column (feet level -1..+2) or directly above/below the
-    agent; ``aimed`` is true when the gaze already targets it.
+    agent; ``aimed`` is true when the gaze already targets it.  ``gaze`` optionally
+    passes ``env.attack_target(state)`` when the caller already has it.
     """
     d = cell - state.pos
     dirs = env_lib.DIRS
@@ -115,7 +116,7 @@ def aim(state: EnvState, cell: jax.Array):
     look = jnp.where(want_pitch < state.pitch, A.LOOK_UP, A.LOOK_DOWN)
     yaw_ok = ~horizontal | (state.yaw == want_yaw)
     action = jnp.where(~yaw_ok, turn, jnp.where(state.pitch != want_pitch, look, A.ATTACK))
-    target, valid = env_lib.attack_target(state)
+    target, valid = env_lib.attack_target(state) if gaze is None else gaze
     return action.astype(jnp.int32), valid & (target == cell).all()
 
 

@@ -218,8 +218,10 @@ def navigate(state: EnvState, goal: jax.Array, attack_ok: jax.Array, walk_only: 
     pillar_action, has_pillar = _pillar_item(state)
     grounded = _solid(state, p - UP)
 
+    gaze = env_lib.attack_target(state)
+
     def aim(c):
-        return macro_lib.aim(state, c)[0]
+        return macro_lib.aim(state, c, gaze)[0]
 
     # Climb in place: clear above the head, look down, jump, place a block below.  From
     # the ground, first dig enough dirt for the whole pillar out of the cells around.

@@ -9,6 +9,7 @@ import pytest
 from conftest import flat_state, give
 from envs import actions as A
 from envs import content, env as env_lib, tasks
+from experiments import demos, make_demos
 from moec_jax import macro, planner, teacher
 
 N_WORLDS, STEPS = 8, 300
@@ -17,7 +18,7 @@ N_WORLDS, STEPS = 8, 300
 @pytest.fixture(scope="module")
 def rollout_fn(sp):
     """Jitted (key, carry, params) -> (carry, trace) for 8 worlds x 300 steps (compiled once)."""
-    return jax.jit(lambda k, c, p: teacher.rollout(k, c, p, sp, STEPS, max_searches=4, record=True))
+    return make_demos.jitted_rollout(sp, STEPS, 4, True)
 
 
 def _carry(sp, keys, params, plans):
@@ -112,3 +113,26 @@ def test_block_match_tables():
     assert teacher.MOB_MATCH[content.tag_id("white_wool"), content.MOB["sheep"]]
     assert teacher.MOB_MATCH[content.tag_id("string"), content.MOB["spider"]]
     assert not teacher.MOB_MATCH[content.tag_id("beef"), content.MOB["pig"]]
+
+
+def test_make_demos_collects_a_loadable_dataset(sp, rollout_fn, tmp_path):
+    """Demonstrations: only motor steps of solved episodes, one start flag per episode, npz round trip."""
+    eps = [(make_demos.SUBGOAL[n], b, False) for n, b in
+           [("dirt", "plains"), ("seeds", "plains"), ("log", "forest"), ("flower", "flower_forest")] * 2]
+    parts, stats = make_demos.collect(eps, sp, STEPS, N_WORLDS, seed=0, max_searches=4)
+    assert sum(v for (_, _, k), v in stats.items() if k == "episodes") == 8
+    solved = sum(v for (_, _, k), v in stats.items() if k == "solved")
+    assert len(parts) == solved >= 6
+    obs, action, subgoal, start, biome, table = make_demos.assemble(parts, stats)
+    assert start.sum() == len(parts) and start[0]
+    assert (subgoal[:, 0] <= tasks.VERB["kill"]).all()
+    assert obs.blocks.shape == (len(action),) + sp.window and obs.blocks.dtype == np.uint8
+    assert np.take_along_axis(obs.action_mask, action[:, None], 1).all()
+    path = tmp_path / "d.npz"
+    demos.save_demos(path, obs, action, subgoal, start, biome, {"table": table})
+    back = demos.load_demos(path)
+    assert len(back) == len(action) and back.meta["table"] == table
+    np.testing.assert_array_equal(back.obs.blocks, obs.blocks)
+    np.testing.assert_array_equal(back.action, action)
+    with pytest.raises(FileNotFoundError, match="make_demos"):
+        demos.load_demos(tmp_path / "missing.npz")
