@@ -118,11 +118,16 @@ def analyse(z: np.ndarray, ctx: np.ndarray, cfg: MoECConfig) -> dict:
             "paper_delta_merge": {"value": cfg.delta_merge, "same_above": float((m_same > cfg.delta_merge).mean()),
                                   "diff_below": float((m_diff <= cfg.delta_merge).mean())},
         }
-    # Recommendation: novelty delta at the best separating distance; merge threshold
-    # at the best separating cosine of mean keys, kept above 1 - delta (no oscillation, App. A.4).
+    # Recommendation: novelty delta at the best separating distance (max balanced
+    # accuracy). Merging is irreversible, so its threshold is conservative: the 95th
+    # percentile of different-context mean-key cosines (<= 5% of unrelated expert
+    # pairs would merge), kept above 1 - delta (no grow/merge oscillation, App. A.4).
     rec_delta = thr
-    rec_merge = out.get("merge", {}).get("best_cos_threshold", 1 - thr)
+    rec_merge = out["merge"]["diff_cos"]["p95"] if "merge" in out else 1 - thr
     rec_merge = float(max(rec_merge, 1 - rec_delta + 0.05))
+    if "merge" in out:
+        out["merge"]["recommended_same_above"] = float((m_same > rec_merge).mean())
+        out["merge"]["recommended_diff_below"] = float((m_diff <= rec_merge).mean())
     paper_ok = (out["paper_delta"]["balanced_accuracy"] >= bal - 0.05) and (
         "merge" in out and out["merge"]["paper_delta_merge"]["same_above"] >= 0.5
         and out["merge"]["paper_delta_merge"]["diff_below"] >= 0.9)
@@ -226,7 +231,9 @@ def main(argv=None) -> int:
                   f"different median {m['diff_cos']['p50']:.3f} (p95 {m['diff_cos']['p95']:.3f}); "
                   f"paper delta_merge={mcfg.delta_merge}: same above {m['paper_delta_merge']['same_above']:.2f}, "
                   f"different below {m['paper_delta_merge']['diff_below']:.2f}")
-        print(f"[calibrate] {name:8s} paper values hold: {res['paper_values_hold']}; recommended {res['recommended']}")
+        print(f"[calibrate] {name:8s} paper values hold: {res['paper_values_hold']}; recommended {res['recommended']}"
+              + (f" (merge: same-context above {res['merge']['recommended_same_above']:.2f}, different below "
+                 f"{res['merge']['recommended_diff_below']:.2f})" if "merge" in res else ""))
     print(f"[calibrate] wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}", file=sys.stderr)
     return 0
 

@@ -64,6 +64,7 @@ def save_gif(frames, path: str | Path, fps: float = 8.0, scale: int = 4,
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".gif")
     os.close(fd)
     images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=loop)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600
     os.replace(tmp, path)
     return path
 
