@@ -55,5 +55,20 @@ from moec_jax.networks import NetworkConfig, Policy, param_report, stack_heads
 from moec_jax.ppo import NonFiniteLossError, PPO, PPOConfig, compute_gae, make_train, ppo_loss
 from moec_jax.checkpoint import CheckpointError, load_manifest, restore_checkpoint, save_checkpoint
 from moec_jax.uncertainty import history_mask, return_moments, rolling_success, uncertainty
+from moec_jax.failure import FailureConfig, FailureContext, FailureParams, FailureTracker, init_tracker, make_context
+from moec_jax.judge import (
+    PSI_CONTROL,
+    PSI_NONE,
+    PSI_PLANNING,
+    SUMMARY_CODES,
+    JudgeCallback,
+    JudgeOutput,
+    LLMJudge,
+    RuleJudge,
+    make_judge,
+)
+from moec_jax.llm_client import ChatClient, LLMConfig, LLMError
+from moec_jax.plan_errors import LLMPlanner, PlanErrorConfig, PlanErrorInjector, replan
+from moec_jax.attribution import AttributionLog
 
 __all__ = [name for name in dir() if not name.startswith("_")]
