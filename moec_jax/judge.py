@@ -30,6 +30,25 @@ steps on which no world failed make no host round trip (App. A.3: the judge is
 invoked only upon explicit failure signals).  Optionally it also replans the worlds
 judged psi = 0 from their current inventory (:func:`moec_jax.plan_errors.replan`) and
 returns their new fixed-shape plans.
+
+Wiring inside the controller's scan body (``N`` worlds, batch level, not under ``vmap``)::
+
+    fp = failure.FailureConfig().params()
+    cb = JudgeCallback(make_judge("rule"), sp, log=AttributionLog(), replan=default_replanner)
+    ...
+    tr_new, failed, reason, _ = jax.vmap(lambda t, s, r: failure.observe(t, s, r, fp, live_t))(
+        tr, state, row)                                     # live_t: episode running
+    ctx = jax.vmap(lambda s, t, r, rs, p: failure.make_context(s, t, r, rs, sp, p))(
+        state, tr, row, reason, ptr)
+    out = cb(failed, ctx, states=state, plan=plan, plan_len=plan_len,
+             goal=(params.target_tag, params.target_count, params.require_equip),
+             memory_size=memory.num_valid(mem))
+    plan, plan_len = out.plan, out.plan_len
+    ptr = jnp.where(out.replanned, 0, ptr)                  # psi = 0: follow the new plan
+    grow = out.psi == PSI_CONTROL                           # psi = 1: growth gate (Eq. 9-10)
+
+(``states`` is only transferred when the judge wants the text description, i.e. the
+LLM judge; the rule judge gets the small :class:`FailureContext` alone.)
 """
 from __future__ import annotations
 

@@ -428,3 +428,40 @@ def test_attribution_shares_by_memory_stage(tmp_path):
     assert attribution.AttributionLog.load(tmp_path / "attr.jsonl").shares() == log.shares()
     with pytest.raises(ValueError, match="psi"):
         log.add(2, "control")
+
+
+def test_tracker_context_and_callback_wired_in_one_scan():
+    """The controller's wiring: tracker -> failed -> C_fail -> callback (-> replan), on frozen states.
+
+    World 0 must mine cobblestone without a pickaxe (planning, replanned), world 1 holds the
+    pickaxe but makes no progress (control), world 2's subgoal is already done (never fails).
+    """
+    s = hand_state()
+    states = jax.tree.map(lambda *a: jnp.stack(a), s, give(s, wooden_pickaxe=1), give(s, oak_log=2))
+    rows = jnp.asarray(np.stack([Subgoal("mine", "cobblestone", 1).row()] * 2 + [Subgoal("mine", "logs", 1).row()]))
+    plan = jnp.asarray(np.stack([planner.plan_array([Subgoal("mine", "cobblestone", 1)])[0]] * 3))
+    plan_len = jnp.ones((3,), jnp.int32)
+    goal = (jnp.full((3,), content.TAG["cobblestone"]), jnp.ones((3,), jnp.int32), jnp.zeros((3,), bool))
+    fp = failure.FailureConfig.uniform(budget=100, window=3).params()
+    cb = judge.JudgeCallback(judge.RuleJudge(), sp=TINY, replan=judge.default_replanner)
+
+    @jax.jit
+    def run(states):
+        measure0 = jax.vmap(tasks.subgoal_measure)(states, rows)
+        tr0 = failure.init_tracker(rows, measure0, states.step, fp)
+
+        def body(tr, _):
+            tr_new, failed, reason, _ = jax.vmap(lambda t, st, r: failure.observe(t, st, r, fp))(tr, states, rows)
+            ctx = jax.vmap(lambda st, t, r, rs: failure.make_context(st, t, r, rs, TINY))(states, tr, rows, reason)
+            out = cb(failed, ctx, plan=plan, plan_len=plan_len, goal=goal)
+            return tr_new, (failed, out.psi, out.replanned, out.plan_len)
+
+        return jax.lax.scan(body, tr0, None, length=7)[1]
+
+    failed, psi, replanned, new_len = (np.asarray(a) for a in run(states))
+    assert failed[:, 0].tolist() == [False, False, True, False, False, True, False]
+    assert (failed[:, 1] == failed[:, 0]).all() and not failed[:, 2].any()
+    assert cb.calls == 2 and cb.judged == 4
+    assert psi[2].tolist() == [PSI_PLANNING, PSI_CONTROL, PSI_NONE]
+    assert replanned[2].tolist() == [True, False, False]
+    assert new_len[2, 0] == len(planner.plan_target("cobblestone")) and new_len[2, 1] == 1
