@@ -5,7 +5,9 @@ Eq. 20, temperature 0) and the optional LLM planner (:mod:`moec_jax.plan_errors`
 It is built so that a run never crashes or hangs because the endpoint is down:
 
 * every attempt has a socket timeout and a total deadline (``timeout_s``), the body
-  is read in chunks against that deadline;
+  is read in chunks against that deadline, and the attempt runs in a daemon thread
+  with a hard deadline (``2 * timeout_s + 1``) that bounds anything else that blocks
+  (e.g. name resolution);
 * transient errors (connection refused / reset, timeouts, HTTP 429 and 5xx) are
   retried ``retries`` times with exponential backoff (``backoff_s * 2**k``, capped);
 * after ``breaker_failures`` consecutive failed requests the client stops calling the
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import http.client
 import json
 import logging
 import os
@@ -210,7 +213,7 @@ class ChatClient:
             if attempt:
                 self._sleep(min(cfg.max_backoff_s, cfg.backoff_s * 2 ** (attempt - 1)))
             try:
-                text = self._post(data, headers)
+                text = self._post_bounded(data, headers)
                 reply = _content(text)
                 self._consecutive = 0
                 return reply
@@ -220,11 +223,37 @@ class ChatClient:
             except LLMError as e:  # not worth retrying (4xx, bad protocol)
                 last = str(e)
                 break
+            except Exception as e:  # anything else: never let it escape into the run
+                last = f"{type(e).__name__}: {e}"
+                break
         self.failures += 1
         self._consecutive += 1
         if self._consecutive >= cfg.breaker_failures:
             self._open_until = time.monotonic() + cfg.breaker_cooldown_s
         raise LLMError(f"{self.url}: {last}")
+
+    def _post_bounded(self, data: bytes, headers: dict) -> str:
+        """:meth:`_post` in a daemon thread with a hard deadline of ``2 * timeout_s + 1`` s.
+
+        Socket timeouts do not cover everything (e.g. a slow DNS lookup); the thread
+        bounds the wait whatever blocks.  A thread that overruns is abandoned.
+        """
+        box: dict = {}
+
+        def work():
+            try:
+                box["text"] = self._post(data, headers)
+            except BaseException as e:  # handed to the caller below
+                box["error"] = e
+
+        th = threading.Thread(target=work, name="llm-request", daemon=True)
+        th.start()
+        th.join(2 * self.config.timeout_s + 1.0)
+        if th.is_alive():
+            raise _Retryable(f"no reply within the hard deadline of {2 * self.config.timeout_s + 1.0:.1f} s")
+        if "error" in box:
+            raise box["error"]
+        return box["text"]
 
     def _post(self, data: bytes, headers: dict) -> str:
         cfg = self.config
@@ -247,7 +276,8 @@ class ChatClient:
             if e.code in _RETRY_HTTP:
                 raise _Retryable(msg) from None
             raise LLMError(msg) from None
-        except (urllib.error.URLError, socket.timeout, TimeoutError, ConnectionError, OSError) as e:
+        except (urllib.error.URLError, socket.timeout, TimeoutError, ConnectionError, OSError,
+                http.client.HTTPException) as e:
             reason = getattr(e, "reason", e)
             raise _Retryable(f"{type(e).__name__}: {reason}") from None
 

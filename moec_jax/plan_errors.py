@@ -288,7 +288,7 @@ class LLMPlanner:
             if text is None:
                 text, source = self.client.complete(msgs), "llm"
             plan = parse_plan_reply(text)
-        except (LLMError, ValueError, KeyError) as e:
+        except Exception as e:  # LLMError, malformed JSON, invalid rows: never fatal
             self.fallbacks += 1
             log.warning("LLM planner failed (%s); falling back to the graph planner", e)
             return replan(inv, g), "graph"

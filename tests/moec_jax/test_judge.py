@@ -465,3 +465,13 @@ def test_tracker_context_and_callback_wired_in_one_scan():
     assert psi[2].tolist() == [PSI_PLANNING, PSI_CONTROL, PSI_NONE]
     assert replanned[2].tolist() == [True, False, False]
     assert new_len[2, 0] == len(planner.plan_target("cobblestone")) and new_len[2, 1] == 1
+
+
+def test_llm_hard_deadline_bounds_anything_that_blocks(caplog, monkeypatch):
+    client = _client("http://127.0.0.1:9/v1", timeout_s=0.05)
+    monkeypatch.setattr(client, "_post", lambda data, headers: time.sleep(3.0))  # e.g. a stuck DNS lookup
+    j = judge.LLMJudge(client)
+    t0 = time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="moec_jax.judge"):
+        v = j.judge(HC)
+    assert time.monotonic() - t0 < 2.0 and v.source == "fallback" and "hard deadline" in caplog.text
