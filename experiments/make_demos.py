@@ -2,7 +2,7 @@
 
     python -m experiments.make_demos [--out demos/demos.npz] [--episodes N] [--worlds W]
                                      [--steps T] [--seed S] [--mix default|uniform]
-                                     [--keep-failed]
+                                     [--subgoals NAME ...] [--biomes BIOME ...] [--keep-failed]
 
 Each episode is one motor subgoal (mine / collect / kill) executed by the scripted
 teacher (:mod:`moec_jax.teacher`) in a fresh world of one biome; ``W`` episodes run
@@ -74,8 +74,17 @@ BIOME_MIX = {"plains": 0.3, "forest": 0.3, "flower_forest": 0.15, "taiga": 0.15,
 NIGHT_FRACTION = 0.1  # share of episodes that start at night in the default mix
 
 
-def sample_episodes(n: int, mix: str, rng: np.random.Generator):
-    """``n`` (DemoSubgoal, biome, night) triples drawn from the mix."""
+def sample_episodes(n: int, mix: str, rng: np.random.Generator, subgoals=None, biomes=None):
+    """``n`` (DemoSubgoal, biome, night) triples drawn from the mix.
+
+    ``subgoals`` / ``biomes`` (names) restrict the mix; the weights of the rest are kept.
+    """
+    for name in subgoals or ():
+        if name not in SUBGOAL:
+            raise content.unknown_name_error("demo subgoal", name, SUBGOAL)
+    for b in biomes or ():
+        if b not in BIOMES:
+            raise content.unknown_name_error("biome", b, BIOMES)
     if mix == "uniform":
         sub_w = np.ones(len(SUBGOALS))
         biome_w = np.ones(len(BIOMES))
@@ -84,6 +93,10 @@ def sample_episodes(n: int, mix: str, rng: np.random.Generator):
         sub_w = np.array([s.weight for s in SUBGOALS])
         biome_w = np.array([BIOME_MIX[b] for b in BIOMES])
         night = NIGHT_FRACTION
+    if subgoals:
+        sub_w = sub_w * np.array([s.name in subgoals for s in SUBGOALS])
+    if biomes:
+        biome_w = biome_w * np.array([b in biomes for b in BIOMES])
     subs = rng.choice(len(SUBGOALS), n, p=sub_w / sub_w.sum())
     biomes = rng.choice(len(BIOMES), n, p=biome_w / biome_w.sum())
     nights = rng.random(n) < night
@@ -171,6 +184,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=400, help="step limit of a demonstration episode")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--mix", choices=("default", "uniform"), default="default")
+    ap.add_argument("--subgoals", nargs="+", metavar="NAME", help=f"restrict to these of {list(SUBGOAL)}")
+    ap.add_argument("--biomes", nargs="+", metavar="BIOME", help=f"restrict to these of {list(BIOMES)}")
     ap.add_argument("--keep-failed", action="store_true", help="also keep episodes that missed the subgoal")
     ap.add_argument("--max-searches", type=int, default=16)
     a = ap.parse_args(argv)
@@ -182,7 +197,10 @@ def main(argv=None) -> int:
         ap.error(f"--out={a.out!r} must end in .npz")
     sp = StaticEnvParams()
     rng = np.random.default_rng(a.seed)
-    episodes = sample_episodes(a.episodes, a.mix, rng)
+    try:
+        episodes = sample_episodes(a.episodes, a.mix, rng, a.subgoals, a.biomes)
+    except KeyError as e:
+        ap.error(str(e).strip('"'))
     t0 = time.time()
     parts, stats = collect(episodes, sp, a.steps, a.worlds, a.seed, a.max_searches, a.keep_failed,
                            desc=f"demos ({a.mix} mix)")
@@ -191,7 +209,7 @@ def main(argv=None) -> int:
         print("[make_demos] no episode reached its subgoal; nothing written", file=sys.stderr)
         return 1
     obs, action, subgoal, start, biome, table = assemble(parts, stats)
-    meta = {"mix": a.mix, "biome_mix": BIOME_MIX if a.mix == "default" else "uniform",
+    meta = {"mix": a.mix, "subgoal_filter": a.subgoals, "biome_filter": a.biomes, "biome_mix": BIOME_MIX if a.mix == "default" else "uniform",
             "night_fraction": NIGHT_FRACTION if a.mix == "default" else 0.5, "seed": a.seed,
             "episodes": a.episodes, "kept_episodes": kept, "transitions": int(len(action)), "steps": a.steps,
             "static_env_params": dataclasses.asdict(sp),

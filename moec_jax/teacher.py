@@ -385,8 +385,9 @@ def teacher_step_batch(key, ts: TeacherState, state: EnvState, sp: StaticEnvPara
 
     The grid search runs for at most ``max_searches`` (static) of the worlds that need
     it this step, chosen in index order; the others search on a later step (they act
-    on their previous target meanwhile).  With ``max_searches >= N`` this equals
-    ``vmap(teacher_step)``.
+    on their previous target meanwhile).  With ``max_searches >= N`` every world
+    searches whenever it needs to, as in ``vmap(teacher_step)`` (random explore goals
+    come from differently split keys, so trajectories are not bit-identical).
     """
     n = ts.ptr.shape[0]
     keys = jax.random.split(key, 2 * n).reshape(2, n, -1)
