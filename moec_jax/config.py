@@ -31,6 +31,10 @@ ROUTING_VARIANTS = ("softmax", "uncertainty")
 INIT_FROM = ("base", "best")
 
 
+PAPER_DELTA_NOVEL = 0.25  # App. A.3 / B.1
+PAPER_DELTA_MERGE = 0.85  # App. B.1
+
+
 @dataclasses.dataclass(frozen=True)
 class MoECConfig:
     """All MoEC hyperparameters. Frozen and hashable, so it can be a static jit arg.
@@ -57,12 +61,19 @@ class MoECConfig:
 
     # --- growth (Eq. 9-10, 21-22) ----------------------------------------
     gamma_grow: float = 0.5  # low-confidence gate max alpha_k < gamma_grow (Eq. 9); not in paper
-    delta_novel: float = 0.25  # novelty: cosine distance > delta (Eq. 22, App. A.3 / B.1)
+    # Novelty: cosine distance > delta (Eq. 22, App. A.3 / B.1).  Paper: 0.25 (PAPER_DELTA_NOVEL);
+    # our default follows `python -m experiments.calibrate_encoder` for our clip encoder
+    # (benchmarks/results/encoder_calibration.json: the separating threshold is 0.78, where
+    # 0.25 separates same from different contexts with balanced accuracy 0.57 only).
+    delta_novel: float = 0.78
     grow_on_fallback: bool = True  # also count a base-head fallback as low confidence; see growth.py
     init_from: str = "base"  # new head from 'base' head or 'best' candidate (Sec. 3.3)
 
     # --- consolidation (Eq. 14-15, 23-24) --------------------------------
-    delta_merge: float = 0.85  # cosine of mean keys > delta_merge (Eq. 23, App. B.1)
+    # Merge: cosine of mean keys > delta_merge (Eq. 23, App. B.1).  Paper: 0.85 (PAPER_DELTA_MERGE);
+    # ours from the same calibration (95th percentile of different-context mean-key cosines,
+    # kept above 1 - delta_novel): at 0.85 only 45% of same-context key pairs would merge.
+    delta_merge: float = 0.58
     gamma_merge: float = 0.05  # |s_i - s_j| < gamma_merge (Eq. 23, App. B.1)
     consolidate_every: int = 5000  # T_c environment steps (App. A.4 / B.1)
     bc_lr: float = 1e-4  # behaviour-cloning refinement lr (App. A.4 / B.1)

@@ -11,7 +11,11 @@ def test_paper_defaults():
     c = MoECConfig()
     # App. A.1 / B.1
     assert c.history_len == 20
-    assert c.delta_novel == 0.25 and c.delta_merge == 0.85 and c.gamma_merge == 0.05
+    assert c.gamma_merge == 0.05
+    # delta / delta_merge follow our encoder's calibration (README, issue #6); the paper's are kept.
+    from moec_jax.config import PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL
+    assert PAPER_DELTA_NOVEL == 0.25 and PAPER_DELTA_MERGE == 0.85
+    assert c.delta_novel == 0.78 and c.delta_merge == 0.58
     assert c.consolidate_every == 5000 and c.bc_lr == 1e-4 and c.bc_epochs == 3
     assert c.uncertainty_eps == 1e-6 and c.default_sigma == 1.0
     assert c.embed_dim == 512

@@ -11,7 +11,7 @@ from moec_jax import (
 )
 
 K, D, N, G = 16, 8, 6, 2
-CFG = MoECConfig(capacity=K, embed_dim=D, history_len=N)  # delta_merge 0.85, gamma_merge 0.05
+CFG = MoECConfig(capacity=K, embed_dim=D, history_len=N, delta_merge=0.85)  # the paper's delta_merge, gamma_merge 0.05
 TEMPLATE = {"w": jnp.zeros((3, 2)), "b": jnp.zeros(2), "step": jnp.zeros((), jnp.int32)}
 INSERT = jax.jit(insert)
 CONSOLIDATE = jax.jit(consolidate, static_argnums=1)

@@ -10,7 +10,7 @@ from moec_jax import (
 )
 
 K, D, N, G = 12, 6, 4, 3
-CFG = MoECConfig(capacity=K, embed_dim=D, history_len=N, tau=0.1, beta=0.1, gamma_route=0.3,
+CFG = MoECConfig(capacity=K, embed_dim=D, history_len=N, delta_novel=0.25, tau=0.1, beta=0.1, gamma_route=0.3,
                  gamma_grow=0.9)
 TEMPLATE = {"w": jnp.zeros((2, 2)), "b": jnp.zeros(2)}
 
