@@ -1,0 +1,64 @@
+"""Controller scan: teacher-as-policy solves short tasks, the judge runs only on failure steps,
+routing serves a memory expert, the base head is the fallback."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import tasks
+from moec_jax import controller as C
+from moec_jax import encoder as enc_lib, failure, judge as judge_lib, memory as mem_lib, planner
+from moec_jax.config import MoECConfig
+from moec_jax.networks import Policy
+
+N, STEPS, K, D = 4, 200, 4, 512
+
+
+def _setup(sp, policy, names, biomes, fail_cfg=None):
+    net = Policy(sp=sp)
+    p = net.init(jax.random.PRNGKey(0))
+    spec = C.ControllerSpec(sp=sp, net=net, encoder="symbolic", policy=policy, max_routes=2,
+                            failure=fail_cfg or failure.FailureConfig(), moec=MoECConfig(capacity=K))
+    enc = enc_lib.init_symbolic(jax.random.PRNGKey(1), D)
+    cp = C.ControllerParams(backbone=p["backbone"], base_head=p["head"], encoder=enc)
+    mem = mem_lib.create_memory(K, p["head"], D, 20)
+    params = tasks.stack_params([tasks.task_params(n, biome=b).replace(hostile_spawn_rate=jnp.float32(0.0))
+                                 for n, b in zip(names, biomes)])
+    plans = [planner.plan_task(n) for n in names]
+    rows = jnp.asarray(np.stack([planner.plan_array(pl)[0] for pl in plans]))
+    lens = jnp.asarray([len(pl) for pl in plans], jnp.int32)
+    carry = C.init_carry(jax.random.split(jax.random.PRNGKey(2), N), params, rows, lens, spec, D)
+    return spec, cp, mem, params, carry
+
+
+def test_teacher_policy_solves_short_tasks_and_judge_runs_only_on_failures(sp):
+    names = ["dirt", "wheat_seeds", "oak_log", "flower"]
+    biomes = ["plains", "plains", "forest", "flower_forest"]
+    # A short no-progress window so that some subgoals fail on the way (the judge is exercised).
+    spec, cp, mem, params, carry = _setup(sp, "teacher", names, biomes, failure.FailureConfig.uniform(40, 15))
+    cb = judge_lib.JudgeCallback(judge_lib.make_judge("rule"), sp)
+    run = jax.jit(lambda k, c: C.run(k, c, params, cp, mem, spec, STEPS, judge=cb))
+    out, trace = run(jax.random.PRNGKey(3), carry)
+    assert np.asarray(out.success).all(), dict(zip(names, np.asarray(out.success)))
+    failed_steps = int(np.asarray(trace["failed"]).any(1).sum())
+    assert failed_steps > 0 and cb.calls == failed_steps
+    judged = np.asarray(trace["psi"]) >= 0
+    assert (judged == np.asarray(trace["failed"])).all()
+
+
+def test_heads_policy_routes_a_matching_expert_and_falls_back_to_base(sp):
+    names = ["dirt", "dirt", "wheat_seeds", "wheat_seeds"]
+    spec, cp, mem, params, carry = _setup(sp, "heads", names, ["plains"] * 4)
+    # One expert for "mine dirt", keyed by world 0's starting context: worlds on dirt route to it.
+    z0 = enc_lib.encode("symbolic", cp.encoder, carry.clip[0])
+    mem = mem_lib.insert(mem, jnp.int32(tasks.SUBGOALS["dirt"][1]), z0, cp.base_head, jnp.int32(0))[0]
+    run = jax.jit(lambda k, c, m: C.run(k, c, params, cp, m, spec, 30))
+    out, trace = run(jax.random.PRNGKey(3), carry, mem)
+    first = np.asarray(trace["expert"])[0]
+    assert first[0] == 0  # routed to slot 0 (same context, same subgoal)
+    assert (first[2:] == C.BASE).all()  # seeds: no candidate expert -> base head
+    usage = C.expert_usage(trace, K)
+    assert usage.shape == (N, K + 2) and usage.sum() == int(np.asarray(trace["live"]).sum())
+    assert np.isfinite(np.asarray(out.z)).all()
