@@ -118,7 +118,7 @@ class HostContext:
     equipped: np.ndarray
     fuel_credit: float
     stations: np.ndarray
-    reason: int = 1
+    reason: int = 2  # failure.REASON_TIMEOUT
     step: int = 0
     elapsed: int = 0
     measure: int = 0
