@@ -85,6 +85,9 @@ class FailureConfig:
     def __post_init__(self):
         self.params()  # validate eagerly
 
+    def __hash__(self):  # hashable despite the mappings, so that it can sit in a static jit argument
+        return hash(tuple(tuple(sorted(dict(getattr(self, f)).items())) for f in ("budget", "per_unit", "window")))
+
     @classmethod
     def uniform(cls, budget: int, window: int, per_unit: int = 0) -> "FailureConfig":
         """The same thresholds for every verb (handy for tests and ablations)."""

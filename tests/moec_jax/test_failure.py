@@ -135,6 +135,12 @@ def test_worlds_are_independent_in_a_batch(run_measures, fp):
     assert failed[:, 2].tolist().index(True) == 7
 
 
+def test_config_is_hashable_and_compares_by_value():
+    a, b = failure.FailureConfig(), failure.FailureConfig(budget=dict(failure.DEFAULT_BUDGET))
+    assert a == b and hash(a) == hash(b)
+    assert failure.FailureConfig.uniform(5, 3) != a
+
+
 def test_bad_config_is_rejected():
     with pytest.raises(KeyError, match="verb"):
         failure.FailureConfig(budget={**failure.DEFAULT_BUDGET, "dig": 3})
