@@ -211,7 +211,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     sampled = jnp.where(spec.greedy, jnp.argmax(logits, -1), jax.random.categorical(k_act, logits))
     teacher_state = carry.teacher
     if spec.policy == "teacher":
-        t_act, teacher_state = teacher_lib.teacher_step_batch(k_teach, carry.teacher.replace(ptr=ptr), state, sp)
+        synced = carry.teacher.replace(ptr=ptr, plan=carry.plan, plan_len=carry.plan_len)  # after replanning
+        t_act, teacher_state = teacher_lib.teacher_step_batch(k_teach, synced, state, sp)
         sampled = t_act
     # Macro executor for craft / smelt / place / equip (and station pick-up).
     m_act, m_state, m_status = jax.vmap(lambda s, r, ms: macro_lib.macro_step(s, r, ms, sp))(state, rows, carry.macro)

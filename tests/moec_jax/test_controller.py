@@ -16,7 +16,7 @@ from moec_jax.networks import Policy
 N, STEPS, K, D = 4, 200, 4, 512
 
 
-def _setup(sp, policy, names, biomes, fail_cfg=None):
+def _setup(sp, policy, names, biomes, fail_cfg=None, plans=None):
     net = Policy(sp=sp)
     p = net.init(jax.random.PRNGKey(0))
     spec = C.ControllerSpec(sp=sp, net=net, encoder="symbolic", policy=policy, max_routes=2,
@@ -26,19 +26,24 @@ def _setup(sp, policy, names, biomes, fail_cfg=None):
     mem = mem_lib.create_memory(K, p["head"], D, 20)
     params = tasks.stack_params([tasks.task_params(n, biome=b).replace(hostile_spawn_rate=jnp.float32(0.0))
                                  for n, b in zip(names, biomes)])
-    plans = [planner.plan_task(n) for n in names]
+    plans = plans or [planner.plan_task(n) for n in names]
     rows = jnp.asarray(np.stack([planner.plan_array(pl)[0] for pl in plans]))
     lens = jnp.asarray([len(pl) for pl in plans], jnp.int32)
     carry = C.init_carry(jax.random.split(jax.random.PRNGKey(2), N), params, rows, lens, spec, D)
     return spec, cp, mem, params, carry
 
 
-def test_teacher_policy_solves_short_tasks_and_judge_runs_only_on_failures(sp):
-    names = ["dirt", "wheat_seeds", "oak_log", "flower"]
-    biomes = ["plains", "plains", "forest", "flower_forest"]
+def test_teacher_policy_solves_short_tasks_judge_on_failures_only_and_replanning_recovers(sp):
+    names = ["dirt", "wheat_seeds", "flower", "stick"]
+    biomes = ["plains", "plains", "flower_forest", "forest"]
+    plans = [planner.plan_task(n) for n in names]
+    # An injected planning error: the stick plan drops "craft planks" (a missing prerequisite).
+    broken = [g for g in plans[3] if g.target != "planks"]
+    assert planner.replay(broken, tasks.inventory_vector({}))[2] is not None
+    plans[3] = broken
     # A short no-progress window so that some subgoals fail on the way (the judge is exercised).
-    spec, cp, mem, params, carry = _setup(sp, "teacher", names, biomes, failure.FailureConfig.uniform(40, 15))
-    cb = judge_lib.JudgeCallback(judge_lib.make_judge("rule"), sp)
+    spec, cp, mem, params, carry = _setup(sp, "teacher", names, biomes, failure.FailureConfig.uniform(40, 15), plans)
+    cb = judge_lib.JudgeCallback(judge_lib.make_judge("rule"), sp, replan=judge_lib.default_replanner)
     run = jax.jit(lambda k, c: C.run(k, c, params, cp, mem, spec, STEPS, judge=cb))
     out, trace = run(jax.random.PRNGKey(3), carry)
     assert np.asarray(out.success).all(), dict(zip(names, np.asarray(out.success)))
@@ -46,6 +51,9 @@ def test_teacher_policy_solves_short_tasks_and_judge_runs_only_on_failures(sp):
     assert failed_steps > 0 and cb.calls == failed_steps
     judged = np.asarray(trace["psi"]) >= 0
     assert (judged == np.asarray(trace["failed"])).all()
+    # The broken plan was judged a planning error (psi = 0) and replanned.
+    psi_stick = np.asarray(trace["psi"])[:, 3]
+    assert (psi_stick == 0).any() and int(out.planning[3]) >= 1
 
 
 def test_heads_policy_routes_a_matching_expert_and_falls_back_to_base(sp):
