@@ -48,7 +48,7 @@ class NetworkConfig:
     (``goal_dim = verb_embed + tag_embed + 1``); head_hidden: policy and value MLP widths.
     """
 
-    block_embed: int = 4
+    block_embed: int = 2  # 2 rather than 4: the first dense layer dominates full fine-tuning on CPU (see README)
     item_embed: int = 8
     mob_hidden: int = 32
     torso: int = 256
