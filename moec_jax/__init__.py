@@ -70,5 +70,9 @@ from moec_jax.judge import (
 from moec_jax.llm_client import ChatClient, LLMConfig, LLMError
 from moec_jax.plan_errors import LLMPlanner, PlanErrorConfig, PlanErrorInjector, replan
 from moec_jax.attribution import AttributionLog
+from moec_jax.planner import PlanningError, Subgoal, plan_array, plan_target, plan_task
+from moec_jax.macro import MacroState, macro_step
+from moec_jax.teacher import TeacherState, init_teacher, teacher_step, teacher_step_batch
+from moec_jax.controller import ControllerCarry, ControllerParams, ControllerSpec
 
 __all__ = [name for name in dir() if not name.startswith("_")]
