@@ -15,6 +15,25 @@ T = {k: jnp.asarray(v) for k, v in content.TABLES.items()}
 SMELT_IDS = np.flatnonzero(content.TABLES["rec_furnace"])
 
 
+def _recipes_by_tag() -> np.ndarray:
+    """``[NUM_TAGS, R_MAX]`` i32 ids of the recipes producing a member of each tag, primary
+    (data) rows first, padded with -1 (host-side table, shared by the planner and the macro executor)."""
+    rows = []
+    for tag in range(content.NUM_TAGS):
+        members = {int(m) for m in content.TABLES["tag_members"][tag] if m > 0}
+        ids = [j for j, r in enumerate(content.RECIPES) if content.ITEM[r.output] in members]
+        ids.sort(key=lambda j: content.RECIPES[j].source != "data")
+        rows.append(ids)
+    out = np.full((content.NUM_TAGS, max(1, max(map(len, rows)))), -1, np.int32)
+    for t, ids in enumerate(rows):
+        out[t, : len(ids)] = ids
+    out.setflags(write=False)
+    return out
+
+
+RECIPES_BY_TAG = _recipes_by_tag()
+
+
 def tag_counts(inventory: jax.Array) -> jax.Array:
     """``[NUM_TAGS]`` i32: how many items of each tag the ``[NUM_ITEMS]`` inventory holds."""
     members = T["tag_members"]  # [T, M]

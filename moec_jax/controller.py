@@ -29,14 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs import env as env_lib, observation, render as render_lib, tasks as task_lib
+from envs import env as env_lib, render as render_lib, tasks as task_lib
 from envs.types import EnvParams, EnvState, Observation, StaticEnvParams
 from moec_jax import clips as clip_lib
 from moec_jax import context_data, encoder as enc_lib, failure, macro as macro_lib, routing, teacher as teacher_lib
 from moec_jax.config import MoECConfig
 from moec_jax.memory import ExpertMemory
 from moec_jax.networks import Policy
-from moec_jax.planner import NOOP_ROW
 
 PyTree = Any
 BASE, MACRO = -1, -2  # expert codes in the trace besides memory slots
@@ -86,7 +85,8 @@ class ControllerCarry:
     """Scan carry for ``N`` worlds (leading axis ``[N]`` on every field).
 
     plan ``[N, P, 3]`` i32, plan_len, ptr i32; macro MacroState; route RouteCache
-    (k* and fallback of the current subgoal); clip ``[N, 16, ...]`` frames (uint8) or
+    (k* and fallback of the current subgoal); pending bool worlds whose subgoal started
+    but that were not routed yet (more than ``max_routes`` started on one step); clip ``[N, 16, ...]`` frames (uint8) or
     symbolic rows (f32); z ``[N, D]`` the context embedding at the current subgoal's
     start; tracker FailureTracker; done / success bool, steps i32 (frozen at the first
     done), ret f32 episode return; failures / planning / control i32 counts;
@@ -101,6 +101,7 @@ class ControllerCarry:
     ptr: jax.Array
     macro: macro_lib.MacroState
     route: routing.RouteCache
+    pending: jax.Array
     clip: jax.Array
     z: jax.Array
     tracker: failure.FailureTracker
@@ -126,16 +127,7 @@ def _frame_ndim(spec: ControllerSpec) -> int:
     return 3 if spec.encoder == "clip" else 1
 
 
-def _row(plan, ptr, plan_len):
-    live = ptr < plan_len
-    return jnp.where(live, plan[jnp.clip(ptr, 0, plan.shape[0] - 1)], jnp.asarray(NOOP_ROW))
-
-
-def _advance(plan, ptr, plan_len, state):
-    def body(_, p):
-        done = task_lib.subgoal_done(state, _row(plan, p, plan_len)) & (p < plan_len)
-        return p + done.astype(jnp.int32)
-    return jax.lax.fori_loop(0, teacher_lib.ADVANCE_PER_STEP, body, ptr)
+_row = teacher_lib.plan_row
 
 
 def init_carry(keys: jax.Array, params: EnvParams, plans: jax.Array, plan_lens: jax.Array,
@@ -162,27 +154,22 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         state=state, obs=obs, plan=jnp.asarray(plans, jnp.int32), plan_len=jnp.asarray(plan_lens, jnp.int32),
         ptr=jnp.full((n,), -1, jnp.int32),  # -1: the first step "starts" subgoal 0 and routes it
         macro=jax.vmap(lambda _: macro_lib.MacroState.init())(zeros_i), route=routing.empty_route_cache(n),
-        clip=clip, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
+        pending=jnp.zeros((n,), bool), clip=clip, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
         done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool), steps=zeros_i,
         ret=jnp.zeros((n,), jnp.float32), failures=zeros_i, planning=zeros_i, control=zeros_i,
         fail_state=state, has_fail=jnp.zeros((n,), bool), teacher=ts)
 
 
 def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, need, rows, spec: ControllerSpec):
-    """Route up to ``max_routes`` worlds that start a motor subgoal; encode only those clips."""
+    """``routing.route_decisions`` for the worlds that need a decision, encoding only the
+    clips of the (at most ``max_routes``) worlds it will route this step."""
     n = need.shape[0]
     m = min(spec.max_routes, n)
-    sel = jnp.nonzero(need, size=m, fill_value=n)[0]
-    real = sel < n
-    idx = jnp.minimum(sel, n - 1)
-    z = enc_lib.encode(spec.encoder, cp.encoder, carry.clip[idx], spec.enc_cfg)
-    res = routing.route(memory, rows[idx, 1], z, spec.moec)
-    dest = jnp.where(real, sel, n)
-    cache = routing.RouteCache(index=carry.route.index.at[dest].set(res.index, mode="drop"),
-                               used_base=carry.route.used_base.at[dest].set(res.used_base, mode="drop"))
-    zz = carry.z.at[dest].set(z, mode="drop")
-    routed = jnp.zeros((n,), bool).at[dest].set(True, mode="drop")
-    return cache, zz, need & ~routed
+    sel = jnp.nonzero(need, size=m, fill_value=n)[0]  # the rows route_decisions picks
+    z_sel = enc_lib.encode(spec.encoder, cp.encoder, carry.clip[jnp.minimum(sel, n - 1)], spec.enc_cfg)
+    z = carry.z.at[sel].set(z_sel, mode="drop")
+    cache, pending, _ = routing.route_decisions(memory, carry.route, need, rows[:, 1], z, spec.moec, m)
+    return cache, z, pending
 
 
 def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, memory: ExpertMemory,
@@ -197,18 +184,19 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     state, obs = carry.state, carry.obs
     ptr = _advance_batch(carry, state)
     rows = jax.vmap(_row)(carry.plan, ptr, carry.plan_len)
-    started = (ptr != carry.ptr) & jax.vmap(macro_lib.is_motor)(rows)
+    motor = jax.vmap(macro_lib.is_motor)(rows)
+    started = (ptr != carry.ptr) & motor
     # Context clip (App. A.2) and routing at subgoal start (Sec. 3.2).
     frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
     clip = clip_lib.clip_push(carry.clip, frames, _frame_ndim(spec))
     carry = carry.replace(clip=clip)
-    cache, z, pending = _route(carry, memory, cp, started, rows, spec)
-    del pending  # worlds beyond max_routes keep the base head for this subgoal (counted in the trace)
+    # A world still waiting from an earlier step is routed now (unless its subgoal ended).
+    cache, z, pending = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec)
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.clip(cache.index, 0, memory.capacity - 1)
     heads = routing.select_head_params(routing.gather_heads(memory.heads, expert), cp.base_head, cache.used_base)
     logits, _ = spec.net.apply_heads_per_world(cp.backbone, heads, obs, rows)
-    sampled = jnp.where(spec.greedy, jnp.argmax(logits, -1), jax.random.categorical(k_act, logits))
+    sampled = jnp.argmax(logits, -1) if spec.greedy else jax.random.categorical(k_act, logits)
     teacher_state = carry.teacher
     if spec.policy == "teacher":
         synced = carry.teacher.replace(ptr=ptr, plan=carry.plan, plan_len=carry.plan_len)  # after replanning
@@ -216,7 +204,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
         sampled = t_act
     # Macro executor for craft / smelt / place / equip (and station pick-up).
     m_act, m_state, m_status = jax.vmap(lambda s, r, ms: macro_lib.macro_step(s, r, ms, sp))(state, rows, carry.macro)
-    use_macro = ~jax.vmap(macro_lib.is_motor)(rows) | jax.vmap(macro_lib.busy)(carry.macro)
+    use_macro = ~motor | jax.vmap(macro_lib.busy)(carry.macro)
     action = jnp.where(use_macro, m_act, sampled).astype(jnp.int32)
     macro_state = jax.tree.map(lambda a, b: jnp.where(_bcast(use_macro, a), a, b), m_state, carry.macro)
     new_state, ts = jax.vmap(lambda k, s, a, p: env_lib.step(k, s, a, p, sp))(
@@ -247,7 +235,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     code = jnp.where(use_macro, MACRO, jnp.where(cache.used_base, BASE, cache.index))
     new = carry.replace(
         state=new_state, obs=ts.observation, plan=plan, plan_len=plan_len, ptr=ptr, macro=macro_state,
-        route=cache, z=z, tracker=tr, done=carry.done | ts.done,
+        route=cache, pending=pending, z=z, tracker=tr, done=carry.done | ts.done,
         success=jnp.where(live, ts.success, carry.success), steps=carry.steps + live.astype(jnp.int32),
         ret=carry.ret + jnp.where(live, ts.reward, 0.0), failures=carry.failures + (failed & live),
         planning=carry.planning + (failed & live & (psi == 0)), control=carry.control + (control & live),
@@ -259,7 +247,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
 def _advance_batch(carry: ControllerCarry, state: EnvState) -> jax.Array:
     """Plan pointers after skipping subgoals that hold.  A pointer of -1 (a fresh or
     replanned world) becomes its first undone subgoal, which counts as a subgoal start."""
-    return jax.vmap(_advance)(carry.plan, jnp.maximum(carry.ptr, 0), carry.plan_len, state)
+    return jax.vmap(teacher_lib.advance_pointer)(carry.plan, jnp.maximum(carry.ptr, 0), carry.plan_len, state)
 
 
 def _bcast(mask, x):

@@ -63,7 +63,7 @@ import numpy as np
 from flax import struct
 from jax.experimental import io_callback
 
-from envs import content, describe as describe_lib, tasks as task_lib
+from envs import content, crafting, describe as describe_lib, tasks as task_lib
 from envs.types import StaticEnvParams
 from moec_jax import planner
 from moec_jax.failure import REASONS, FailureContext
@@ -252,7 +252,7 @@ class RuleJudge:
         # craft / smelt
         if m[0] != "craft":
             return "bad_subgoal", {}, f"{sub}: {res} is gathered ({m[1]}), not crafted"
-        recipes = planner.RECIPES_FOR[content.TAG[res]]
+        recipes = [int(j) for j in crafting.RECIPES_BY_TAG[content.TAG[res]] if j >= 0]
         ok = planner.np_can_craft(inv.astype(np.int32), hc.fuel_credit, True, True)
         table_near, furnace_near = bool(hc.stations[0]), bool(hc.stations[1])
         runnable = [j for j in recipes if ok[j]]

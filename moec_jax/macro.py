@@ -46,22 +46,7 @@ PICKUP_PATIENCE = 40  # attacks tried on a placed station before giving up on it
 SEARCH_TURNS = 12  # turns / looks tried to find a free cell before clearing one
 
 
-def _recipes_by_tag() -> np.ndarray:
-    """``[NUM_TAGS, R_MAX]`` i32 recipe ids producing a member of each tag (primary first), -1 padded."""
-    rows = []
-    for tag in range(content.NUM_TAGS):
-        members = {int(m) for m in content.TABLES["tag_members"][tag] if m > 0}
-        ids = [j for j, r in enumerate(content.RECIPES) if content.ITEM[r.output] in members]
-        ids.sort(key=lambda j: content.RECIPES[j].source != "data")
-        rows.append(ids)
-    width = max(1, max(len(r) for r in rows))
-    out = np.full((content.NUM_TAGS, width), -1, np.int32)
-    for t, ids in enumerate(rows):
-        out[t, : len(ids)] = ids
-    return out
-
-
-RECIPES_BY_TAG = _recipes_by_tag()
+RECIPES_BY_TAG = crafting.RECIPES_BY_TAG
 _EQUIP_INDEX = np.full((content.NUM_TAGS,), -1, np.int32)
 _PLACE_INDEX = np.full((content.NUM_TAGS,), -1, np.int32)
 for _i, _n in enumerate(content.EQUIPPABLE):
@@ -130,9 +115,8 @@ def _pickup(state: EnvState, mstate: MacroState):
     return action, mstate.replace(pending=still, patience=patience)
 
 
-def _place_free(state: EnvState, mstate: MacroState, place_action):
-    """Place action when a free cell is in front; else turn / look / clear one."""
-    _, ok = env_lib.place_cell(state)
+def _place_free(state: EnvState, mstate: MacroState, place_action, ok):
+    """Place action when a free cell is in front (``ok``, from ``env.place_cell``); else turn / look / clear one."""
     s = mstate.search
     seek = jnp.where(s % 3 == 2, jnp.where(state.pitch == 1, A.LOOK_DOWN, A.LOOK_UP), A.TURN_RIGHT)
     seek = jnp.where(s >= SEARCH_TURNS, A.ATTACK, seek)
@@ -167,14 +151,14 @@ def macro_step(state: EnvState, row: jax.Array, mstate: MacroState, sp: StaticEn
     holds_station = inv[st_item] > 0
     can_make_table = feasible[A.action_id("craft_crafting_table") - A.CRAFT_START]
 
-    place_action, ms_place = _place_free(state, mstate, jnp.asarray(STATION_PLACE)[st])
     place_cell, place_ok = env_lib.place_cell(state)
+    place_action, ms_place = _place_free(state, mstate, jnp.asarray(STATION_PLACE)[st], place_ok)
 
     # Place / equip subgoals.
     p_idx = jnp.asarray(_PLACE_INDEX)[tag]
     e_idx = jnp.asarray(_EQUIP_INDEX)[tag]
     place_item = crafting.T["place_item"][jnp.clip(p_idx, 0)]
-    place_goal_action, ms_goal = _place_free(state, mstate, A.PLACE_START + jnp.clip(p_idx, 0))
+    place_goal_action, ms_goal = _place_free(state, mstate, A.PLACE_START + jnp.clip(p_idx, 0), place_ok)
     is_place, is_equip = verb == task_lib.VERB["place"], verb == task_lib.VERB["equip"]
     is_recipe = (verb == task_lib.VERB["craft"]) | (verb == task_lib.VERB["smelt"])
     equip_ok = (e_idx >= 0) & (inv[crafting.T["equip_item"][jnp.clip(e_idx, 0)]] > 0)

@@ -146,8 +146,7 @@ def _held_tier(inv: np.ndarray) -> int:
 
 
 def _tag_count(inv: np.ndarray, res: str) -> int:
-    members = content.TABLES["tag_members"][content.TAG[res]]
-    return int(sum(inv[m] for m in members if m > 0))
+    return int(np_tag_counts(inv)[content.TAG[res]])
 
 
 # --------------------------------------------------------------------------- planning
@@ -312,7 +311,7 @@ def replay(plan: list[Subgoal], inventory: np.ndarray):
             table = bool(inv[content.ITEM["crafting_table"]] > 0)
             furnace = bool(inv[content.ITEM["furnace"]] > 0)
             ok = np_can_craft(inv, credit, table, furnace)
-            cands = [j for j in RECIPES_FOR[tag] if ok[j]]
+            cands = [int(j) for j in crafting.RECIPES_BY_TAG[tag] if j >= 0 and ok[j]]
             if not cands:
                 return inv, credit, (i, _missing(inv, credit, res))
             inv, credit = np_apply_recipe(inv, credit, cands[0])
@@ -335,15 +334,6 @@ def _missing(inv: np.ndarray, credit: float, res: str) -> dict:
     return miss or {res: 1}
 
 
-def _recipes_for() -> dict[int, list[int]]:
-    out: dict[int, list[int]] = {}
-    for tag in range(content.NUM_TAGS):
-        members = {int(m) for m in content.TABLES["tag_members"][tag] if m > 0}
-        out[tag] = [j for j, r in enumerate(content.RECIPES) if content.ITEM[r.output] in members]
-    return out
-
-
-RECIPES_FOR = _recipes_for()  # tag id -> recipe ids producing a member (primary first)
 
 
 def plan_target(target: str, count: int = 1, inventory=None, equip: bool = False) -> list[Subgoal]:

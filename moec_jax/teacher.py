@@ -29,8 +29,8 @@ import numpy as np
 from flax import struct
 
 from envs import actions as A
-from envs import content, crafting, env as env_lib, observation, tasks as task_lib
-from envs.types import EnvState, StaticEnvParams
+from envs import content, crafting, env as env_lib, tasks as task_lib
+from envs.types import EnvState, Observation, StaticEnvParams
 from moec_jax import macro as macro_lib
 from moec_jax.planner import MAX_PLAN, NOOP_ROW
 
@@ -112,10 +112,26 @@ def init_teacher(plan_rows: jax.Array, plan_len: jax.Array, state: EnvState) -> 
         since_progress=jnp.int32(0), pillar_jump=jnp.bool_(False), macro=macro_lib.MacroState.init(), failed=jnp.bool_(False))
 
 
+def plan_row(plan: jax.Array, ptr: jax.Array, plan_len: jax.Array) -> jax.Array:
+    """``[3]`` i32 row ``ptr`` of a ``[P, 3]`` plan (:data:`NOOP_ROW` once the plan is done)."""
+    live = ptr < plan_len
+    return jnp.where(live, plan[jnp.clip(ptr, 0, plan.shape[0] - 1)], jnp.asarray(NOOP_ROW))
+
+
+ADVANCE_PER_STEP = 4  # subgoals that can be found already done in one step
+
+
+def advance_pointer(plan: jax.Array, ptr: jax.Array, plan_len: jax.Array, state: EnvState) -> jax.Array:
+    """i32 plan pointer moved past subgoals that already hold in ``state`` (a few per step)."""
+    def body(_, p):
+        done = task_lib.subgoal_done(state, plan_row(plan, p, plan_len)) & (p < plan_len)
+        return p + done.astype(jnp.int32)
+    return jax.lax.fori_loop(0, ADVANCE_PER_STEP, body, ptr)
+
+
 def current_row(ts: TeacherState) -> jax.Array:
     """``[3]`` i32 the subgoal being executed (:data:`NOOP_ROW` once the plan is done)."""
-    live = ts.ptr < ts.plan_len
-    return jnp.where(live, ts.plan[jnp.clip(ts.ptr, 0, ts.plan.shape[0] - 1)], jnp.asarray(NOOP_ROW))
+    return plan_row(ts.plan, ts.ptr, ts.plan_len)
 
 
 # --------------------------------------------------------------------------- target search
@@ -334,15 +350,8 @@ def _progress_bookkeeping(key, ts: TeacherState, state: EnvState, row, sp):
     return ts
 
 
-ADVANCE_PER_STEP = 4  # subgoals that can be found already done in one step
-
-
 def _advance(ts: TeacherState, state: EnvState) -> TeacherState:
-    """Move the plan pointer past subgoals that already hold (a few per step)."""
-    def body(_, t):
-        done = task_lib.subgoal_done(state, current_row(t)) & (t.ptr < t.plan_len)
-        return t.replace(ptr=t.ptr + done.astype(jnp.int32))
-    return jax.lax.fori_loop(0, ADVANCE_PER_STEP, body, ts)
+    return ts.replace(ptr=advance_pointer(ts.plan, ts.ptr, ts.plan_len, state))
 
 
 def _kill_explore(key, ts: TeacherState, state: EnvState, row, sp) -> TeacherState:
@@ -414,10 +423,12 @@ def teacher_step_batch(key, ts: TeacherState, state: EnvState, sp: StaticEnvPara
 class RolloutCarry:
     """A batch of ``N`` worlds run by the teacher, one episode each.
 
+    obs is the observation of ``state`` (recorded as the input of each action);
     done / success ``[N]`` bool frozen at the first ``done``; steps ``[N]`` i32 used.
     """
 
     state: EnvState
+    obs: Observation
     teacher: TeacherState
     done: jax.Array
     success: jax.Array
@@ -426,10 +437,10 @@ class RolloutCarry:
 
 def init_rollout(keys: jax.Array, params, plans: jax.Array, plan_lens: jax.Array, sp: StaticEnvParams) -> RolloutCarry:
     """Reset ``N`` worlds (per-world ``params``) and teachers for plans ``[N, P, 3]``."""
-    state, _ = jax.vmap(lambda k, p: env_lib.reset(k, p, sp))(keys, params)
+    state, first = jax.vmap(lambda k, p: env_lib.reset(k, p, sp))(keys, params)
     ts = jax.vmap(init_teacher)(plans, plan_lens, state)
     n = plan_lens.shape[0]
-    return RolloutCarry(state=state, teacher=ts, done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool),
+    return RolloutCarry(state=state, obs=first.observation, teacher=ts, done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool),
                         steps=jnp.zeros((n,), jnp.int32))
 
 
@@ -446,22 +457,13 @@ def rollout(key, carry: RolloutCarry, params, sp: StaticEnvParams, steps: int, m
 
     def body(c: RolloutCarry, k):
         k1, k2 = jax.random.split(k)
-        obs = jax.vmap(lambda s, p: _observe(s, p, sp))(c.state, params) if record else None
-        rows = jax.vmap(current_row)(_advanced(c.teacher, c.state)) if record else None
         a, ts = teacher_step_batch(k1, c.teacher, c.state, sp, max_searches)
         st, out = jax.vmap(lambda kk, s, aa, p: env_lib.step(kk, s, aa, p, sp))(jax.random.split(k2, n), c.state, a, params)
         live = ~c.done
-        new = RolloutCarry(state=st, teacher=ts, done=c.done | out.done,
+        # ts.ptr is the pointer the action was chosen with (acting never moves it).
+        trace = (c.obs, a, jax.vmap(current_row)(ts), live) if record else None
+        new = RolloutCarry(state=st, obs=out.observation, teacher=ts, done=c.done | out.done,
                            success=jnp.where(live, out.success, c.success), steps=c.steps + live.astype(jnp.int32))
-        trace = (obs, a, rows, live) if record else None
         return new, trace
 
     return jax.lax.scan(body, carry, jax.random.split(key, steps))
-
-
-def _advanced(ts: TeacherState, state: EnvState) -> TeacherState:
-    return jax.vmap(_advance)(ts, state)
-
-
-def _observe(state: EnvState, params, sp: StaticEnvParams):
-    return observation.observe(state, params, sp, env_lib.place_cell(state)[1])

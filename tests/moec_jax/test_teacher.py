@@ -8,7 +8,7 @@ import pytest
 
 from conftest import flat_state, give
 from envs import actions as A
-from envs import content, env as env_lib, tasks
+from envs import content, env as env_lib, observation, tasks
 from experiments import demos, make_demos
 from moec_jax import macro, planner, teacher
 
@@ -70,8 +70,9 @@ def test_macro_replay_from_raw_materials(sp, rollout_fn, jit_reset):
     params = tasks.stack_params(params)
     state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
     carry = _carry(sp, jax.random.split(jax.random.PRNGKey(0), N_WORLDS), params, plans)
-    carry = carry.replace(state=state, teacher=jax.vmap(teacher.init_teacher)(carry.teacher.plan,
-                                                                            carry.teacher.plan_len, state))
+    obs = jax.vmap(lambda s, p: observation.observe(s, p, sp, env_lib.place_cell(s)[1]))(state, params)
+    carry = carry.replace(state=state, obs=obs, teacher=jax.vmap(teacher.init_teacher)(carry.teacher.plan,
+                                                                                     carry.teacher.plan_len, state))
     out, (obs, act, rows, live) = rollout_fn(jax.random.PRNGKey(1), carry, params)
     assert np.asarray(out.success).all(), dict(zip(names, np.asarray(out.success)))
     moves = np.isin(np.asarray(act), [A.FORWARD, A.BACK, A.JUMP]) & np.asarray(live)
