@@ -1,7 +1,7 @@
 """Pretrain the base controller: backbone phi + base head pi_base (Sec. 3.1; STEVE-1's role in the paper).
 
     python -m experiments.pretrain [--demos PATH] [--out checkpoints/backbone] [--bc-steps N]
-        [--ppo-updates N] [--eval-worlds N] [--eval-steps N] [--seed S] [--set key=value ...]
+        [--ppo-updates N] [--eval-worlds N] [--eval-steps N] [--seed S] [--log-dir DIR] [--set key=value ...]
 
 1. Goal-conditioned behaviour cloning of backbone + head on the teacher's demonstrations
    (``experiments.demos`` format): cross-entropy of the masked logits (``moec_jax.bc.bc_loss``) on the
@@ -45,6 +45,7 @@ from experiments.demos import DemoSet, load_demos
 from moec_jax import checkpoint as ckpt
 from moec_jax.bc import bc_loss
 from moec_jax.config import _convert
+from moec_jax.metrics import NullLogger, log_ppo_row, open_logger
 from moec_jax.networks import NetworkConfig, Policy, param_report
 from moec_jax.ppo import PPOConfig, make_train, train
 
@@ -170,8 +171,11 @@ def _to_device(demos: DemoSet, idx: np.ndarray):
     return (jax.tree.map(take, obs), jnp.asarray(demos.subgoal[idx], jnp.int32), jnp.asarray(demos.action[idx], jnp.int32))
 
 
-def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: PretrainConfig, key, log=print) -> tuple:
-    """BC of backbone + head.  Returns (params, info dict)."""
+def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: PretrainConfig, key, log=print,
+                      metrics=None) -> tuple:
+    """BC of backbone + head.  Returns (params, info dict).  ``metrics``: a ``moec_jax.metrics`` logger
+    (``bc/loss``, ``bc/acc`` per chunk, ``bc/heldout_loss``, ``bc/heldout_acc`` at the end)."""
+    metrics = metrics or NullLogger()
     n = len(demos)
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(n)
@@ -190,6 +194,7 @@ def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: Pretrai
         hist.append({"step": done, "loss": float(loss.mean()), "acc": float(acc.mean())})
         if not np.isfinite(hist[-1]["loss"]):
             raise FloatingPointError(f"behaviour cloning: non-finite loss at step {done}")
+        metrics.scalars(done, {"loss": hist[-1]["loss"], "acc": hist[-1]["acc"]}, prefix="bc")
         log(f"bc step {done}/{cfg.bc_steps}: loss {hist[-1]['loss']:.4f} acc {hist[-1]['acc']:.3f} "
             f"({time.perf_counter() - t0:.0f}s)")
     info = {"steps": done, "batch": cfg.bc_batch, "lr": cfg.bc_lr, "train_transitions": int(tr.size),
@@ -197,6 +202,7 @@ def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: Pretrai
     if n_hold:
         hl, ha = evaluate(params, _to_device(demos, np.sort(hold)))
         info.update(heldout_loss=float(hl), heldout_acc=float(ha))
+        metrics.scalars(done, {"heldout_loss": info["heldout_loss"], "heldout_acc": info["heldout_acc"]}, prefix="bc")
     return params, info
 
 
@@ -208,8 +214,10 @@ def subgoal_batch(names: list[str], biomes: list[str]):
 
 
 def multi_subgoal_ppo(policy: Policy, params: dict, sp: StaticEnvParams, ppo_cfg: PPOConfig, updates: int, key,
-                      log=print):
-    """Full fine-tuning PPO on the PPO mix (module docstring).  Returns (params, info dict)."""
+                      log=print, metrics=None):
+    """Full fine-tuning PPO on the PPO mix (module docstring).  Returns (params, info dict).
+    ``metrics``: a ``moec_jax.metrics`` logger (``ppo/<UpdateMetrics field>`` and ``ppo/sps`` per update)."""
+    metrics = metrics or NullLogger()
     ppo_cfg = ppo_cfg.replace(mode="full")
     n = ppo_cfg.num_envs
     names = [PPO_SUBGOALS[i % len(PPO_SUBGOALS)] for i in range(n)]
@@ -222,6 +230,7 @@ def multi_subgoal_ppo(policy: Policy, params: dict, sp: StaticEnvParams, ppo_cfg
     def show(r):
         log(f"ppo update {r['update']}: success {r['success_rate']:.3f} over {r['episodes']:.0f} episodes, "
             f"entropy {r['entropy']:.3f}, kl {r['approx_kl']:.4f}, sps {r['sps']:.0f}")
+        log_ppo_row(metrics, r)
 
     runner, hist = train(ppo, runner, num_updates=updates, log=show)
     info = {"updates": len(hist), "config": asdict(ppo_cfg), "subgoals": list(PPO_SUBGOALS),
@@ -316,8 +325,10 @@ def _git_commit() -> str | None:
 
 
 def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: NetworkConfig, ppo_cfg: PPOConfig,
-             sp: StaticEnvParams | None = None, log=print) -> dict:
-    """The whole command; returns the card."""
+             sp: StaticEnvParams | None = None, log=print, metrics=None) -> dict:
+    """The whole command; returns the card.  ``metrics``: a ``moec_jax.metrics`` logger or None
+    (tags ``bc/*``, ``ppo/*``, ``eval/success/<subgoal>/<biome>``, ``eval/success_mean``)."""
+    metrics = metrics or NullLogger()
     t_start = time.perf_counter()
     key = jax.random.PRNGKey(cfg.seed)
     demos = load_demos(demos_path) if demos_path else None
@@ -334,11 +345,15 @@ def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: Network
                          "episodes": int(np.asarray(demos.episode_start).sum()), "mix": demo_mix(demos),
                          "meta": demos.meta}
     if cfg.bc_steps:
-        params, card["bc"] = behaviour_cloning(policy, params, demos, cfg, k_bc, log)
+        params, card["bc"] = behaviour_cloning(policy, params, demos, cfg, k_bc, log, metrics)
     if cfg.ppo_updates:
-        params, card["ppo"] = multi_subgoal_ppo(policy, params, sp, ppo_cfg, cfg.ppo_updates, k_ppo, log)
+        params, card["ppo"] = multi_subgoal_ppo(policy, params, sp, ppo_cfg, cfg.ppo_updates, k_ppo, log, metrics)
     if cfg.eval_steps:
         card["eval"] = evaluate_subgoals(policy, params, sp, cfg, k_eval, log)
+        succ = card["eval"]["success"]
+        cells = {f"success/{s}/{b}": r for s, row in succ.items() for b, r in row.items()}
+        metrics.scalars(card.get("bc", {}).get("steps", 0), {**cells, "success_mean": float(np.mean(list(cells.values())))},
+                        prefix="eval")
     card["wall_s"] = time.perf_counter() - t_start
     run_state = {"bc_steps": card.get("bc", {}).get("steps", 0), "ppo_updates": card.get("ppo", {}).get("updates", 0)}
     path = save_pretrained(out, params, policy, run_state, card)
@@ -355,6 +370,8 @@ def main(argv=None):
     ap.add_argument("--eval-worlds", type=int, default=None)
     ap.add_argument("--eval-steps", type=int, default=None)
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--log-dir", default=None, help="write scalars (bc/*, ppo/*, eval/*) as JSONL + TensorBoard "
+                    "events here (moec_jax.metrics)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="PretrainConfig field, net.<NetworkConfig field> or ppo.<PPOConfig field>")
     a = ap.parse_args(argv)
@@ -370,7 +387,9 @@ def main(argv=None):
             raise ValueError(f"--demos {a.demos!r} does not exist")
     except ValueError as e:
         ap.error(str(e))
-    card = pretrain(a.demos, a.out, cfg, net, ppo_cfg)
+    with open_logger(a.log_dir) as metrics:
+        metrics.text("command", " ".join(sys.argv))
+        card = pretrain(a.demos, a.out, cfg, net, ppo_cfg, metrics=metrics)
     if "eval" in card:
         print(json.dumps(card["eval"]["success"], sort_keys=True))
 

@@ -1,14 +1,16 @@
 """Pretrain the context encoder (our MineCLIP, App. A.2) with CLIP's contrastive loss.
 
 ``python -m experiments.pretrain_encoder [--out checkpoints/encoder] [--steps N] [--clips N]
-[--worlds N] [--batch N] [--lr LR] [--seed S]``
+[--worlds N] [--batch N] [--lr LR] [--seed S] [--log-dir DIR]``
 
 Data: ``--clips`` 16-frame clips from fresh worlds put into random contexts
 (``moec_jax.context_data``: 6 biomes, surface / underground / deep, day / night,
 9 subgoals played by a scripted heuristic), ``--worlds`` at a time, captioned from
 the true state.  Training: optax Adam on the symmetric InfoNCE loss
 (``encoder.clip_loss``, soft targets: half identical captions, half same
-context), random horizontal flips.  Output: ``<out>/params``
+context), random horizontal flips.  ``--log-dir``: ``encoder/loss``, ``encoder/acc``,
+``encoder/temperature`` every 25 steps and ``encoder/generate_s`` / ``encoder/train_s`` as JSONL +
+TensorBoard events (``moec_jax.metrics``).  Output: ``<out>/params``
 (orbax) with both the video encoder ("clip") and the symbolic encoder (its
 centring mean fitted on the same data), and ``<out>/card.json`` (config, steps,
 wall time, loss curve summary, data mix).  The encoder is then frozen.
@@ -28,6 +30,7 @@ from envs import render, tasks
 from envs.types import BIOMES, StaticEnvParams
 from experiments.io import Progress
 from moec_jax import context_data as cd, encoder as enc
+from moec_jax.metrics import open_logger
 
 
 def generate(n: int, seed: int, sp: StaticEnvParams, rp: render.RenderParams, worlds: int,
@@ -71,6 +74,7 @@ def parse(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--context-weight", type=float, default=0.5,
                     help="share of the soft InfoNCE target on same-context captions (0 = plain CLIP)")
+    ap.add_argument("--log-dir", default=None, help="write scalars as JSONL + TensorBoard events here")
     ap.add_argument("--size", type=int, default=32, choices=(16, 24, 32, 40, 48, 64), help="frame height = width")
     a = ap.parse_args(argv)
     for name, lo in (("steps", 1), ("clips", 2), ("worlds", 1), ("batch", 2)):
@@ -87,6 +91,11 @@ def parse(argv=None):
 
 def main(argv=None) -> int:
     a = parse(argv)
+    with open_logger(a.log_dir) as metrics:
+        return _main(a, argv, metrics)
+
+
+def _main(a, argv, metrics) -> int:
     sp, rp = StaticEnvParams(), render.RenderParams(width=a.size, height=a.size)
     cfg = enc.EncoderConfig(frame_height=a.size, frame_width=a.size)
     t0 = time.time()
@@ -120,8 +129,10 @@ def main(argv=None) -> int:
                     print(f"\n[pretrain_encoder] non-finite loss at step {step}; stopping", file=sys.stderr)
                     return 1
                 curve.append({"step": step, **m})
+                metrics.scalars(step, m, prefix="encoder")
             bar.update()
     train_s = time.time() - t1
+    metrics.scalars(a.steps, {"generate_s": gen_s, "train_s": train_s}, prefix="encoder")
     sym = enc.fit_symbolic(enc.init_symbolic(jax.random.PRNGKey(0), cfg.embed_dim), data["feats"])
     first, last = curve[0], curve[-1]
     tail = [c["loss"] for c in curve[-5:]]

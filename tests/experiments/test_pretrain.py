@@ -11,6 +11,7 @@ from envs import tasks
 from envs.types import BIOMES
 from experiments import pretrain as pt
 from experiments.demos import save_demos
+from moec_jax import metrics
 from moec_jax.networks import NetworkConfig
 from moec_jax.ppo import PPOConfig
 from tests.conftest import TINY
@@ -50,7 +51,8 @@ def test_pretrain_bc_writes_checkpoint_and_card_and_loads_back(demo_path, tmp_pa
     cfg = pt.PretrainConfig(bc_steps=40, bc_batch=8, log_every=20, eval_steps=0, bc_lr=3e-3)
     out = tmp_path / "backbone"
     lines = []
-    card = pt.pretrain(str(demo_path), str(out), cfg, NET, PPOConfig(), log=lines.append)
+    with metrics.MetricsLogger(tmp_path / "logs") as ml:
+        card = pt.pretrain(str(demo_path), str(out), cfg, NET, PPOConfig(), log=lines.append, metrics=ml)
     hist = card["bc"]["history"]
     assert card["bc"]["steps"] == 40 and len(hist) == 2 and hist[-1]["loss"] < hist[0]["loss"]
     assert card["demos"]["transitions"] == T and card["demos"]["mix"]["dirt"]["plains"] == T // 2
@@ -60,6 +62,11 @@ def test_pretrain_bc_writes_checkpoint_and_card_and_loads_back(demo_path, tmp_pa
     policy, params = pt.load_pretrained(out)
     assert policy.cfg == NET and policy.sp == TINY and set(params) == {"backbone", "head"}
     assert card["params"]["total"]["params"] == sum(np.size(x) for x in jax.tree.leaves(params))
+    # --log-dir / metrics: the BC curve as JSONL rows and TensorBoard scalars with the same tags and values.
+    js, tb = metrics.read_jsonl(tmp_path / "logs"), metrics.read_tensorboard(tmp_path / "logs")
+    assert set(js) == set(tb) == {"bc/loss", "bc/acc", "bc/heldout_loss", "bc/heldout_acc"}
+    assert [s for s, _ in js["bc/loss"]] == [20, 40] and js["bc/loss"] == tb["bc/loss"]
+    assert [v for _, v in js["bc/loss"]] == [h["loss"] for h in hist]
 
 
 @pytest.mark.slow
@@ -82,3 +89,19 @@ def test_cli_rejects_bad_overrides_and_missing_demos(tmp_path):
     cfg, net, ppo = pt.apply_overrides(["bc_lr=0.01", "net.torso=64", "ppo.num_envs=8"], pt.PretrainConfig(),
                                        NetworkConfig(), PPOConfig())
     assert (cfg.bc_lr, net.torso, ppo.num_envs) == (0.01, 64, 8)
+
+
+def test_cli_log_dir_opens_a_metrics_logger(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_pretrain(demos, out, cfg, net, ppo, metrics=None):
+        seen["logger"] = metrics
+        metrics.scalars(1, {"loss": 0.5}, prefix="bc")
+        return {}
+
+    monkeypatch.setattr(pt, "pretrain", fake_pretrain)
+    log_dir = tmp_path / "logs"
+    pt.main(["--bc-steps", "0", "--out", str(tmp_path / "b"), "--log-dir", str(log_dir)])
+    assert isinstance(seen["logger"], metrics.MetricsLogger) and seen["logger"]._closed
+    assert metrics.read_jsonl(log_dir) == metrics.read_tensorboard(log_dir) == {"bc/loss": [(1, 0.5)]}
+    assert json.loads((log_dir / "notes.jsonl").read_text().splitlines()[0])["tag"] == "command"
