@@ -1,43 +1,98 @@
-"""Typed, validated run configuration with presets and ``key=value`` overrides."""
+"""Typed, validated run configuration with presets and ``key=value`` overrides.
+
+Presets (``python -m experiments.run --preset NAME``):
+
+* ``default`` -- one or more tasks of every group, 4 trials, 2 adaptation rounds, the
+  symbolic context encoder and long tasks capped at 3000 steps: about 10 minutes on a
+  2-core CPU (the caps are this preset's deviations from Table 5, for CPU time).
+* ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
+  step limits, every baseline, ablation and study.
+* ``smoke`` -- two subgoal tasks, tiny budgets: a plumbing check in about a minute.
+* ``random`` -- the random agent (uniform over valid actions) on all tasks.
+"""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from envs import content, tasks as task_lib
 from envs.types import StaticEnvParams
+from moec_jax.config import CALIBRATED_THRESHOLDS, MoECConfig
+from moec_jax.encoder import ENCODERS
 
-AGENTS = ("random",)
+AGENTS = ("moec", "random")
+BASELINES = ("full_ft",)  # the frozen base controller always runs
+ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge")
+STUDIES = ("sequential", "head_vs_full", "spread")
+JUDGES = ("rule", "llm")
+MEMORY_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)  # Fig. 3
+
+DEFAULT_TASKS = ("wooden_pickaxe", "stone_pickaxe", "iron_pickaxe", "redstone_torch", "gold_ingot", "diamond_pickaxe",
+                 "iron_helmet", "yellow_dye", "cooked_beef", "wheat_seeds")
 
 
 @dataclass(frozen=True)
 class RunConfig:
     """What ``python -m experiments.run`` does.
 
-    agent: which controller plays (only ``random`` exists until the MoEC pipeline lands).
-    tasks: task selectors (``all``, a group name, or task names).
-    trials: worlds per task; seed: base PRNG seed; chunk: steps per jitted scan call.
-    world_size / world_height: StaticEnvParams of the evaluation worlds.
+    agent: ``moec`` (base controller + adaptation + evaluation) or ``random``.
+    tasks: task selectors (``all``, a group name, or task names); trials: evaluation worlds
+    per task (adaptation rounds use the same tasks and count on their own seeds); seed.
+    backbone / encoder_ckpt: shipped checkpoints; encoder: ``symbolic`` or ``clip``.
+    adapt_rounds: adaptation episodes over all tasks; ppo_envs / ppo_updates: each new
+    expert's head-only PPO (H = 128, Table 5); max_new_experts per round.
+    step_limit_short / step_limit_long: task step limits (Table 5: 1500 / 12000).
+    baselines / ablations / studies: what else runs (see BASELINES, ABLATIONS, STUDIES).
+    moec: MoECConfig overrides ``key=value`` (``--set moec.tau=0.2`` also works); the
+    novelty / merge thresholds default to the calibration of the chosen encoder.
+    judge: ``rule`` or ``llm`` (endpoint from ``MOEC_LLM_*``); chunk: controller steps
+    per jitted call; world_size / world_height: the random agent's worlds only (MoEC
+    runs in the backbone's world).
     """
 
     name: str = "default"
-    agent: str = "random"
-    tasks: tuple[str, ...] = ("all",)
-    trials: int = 2
+    agent: str = "moec"
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    trials: int = 4
     seed: int = 0
-    chunk: int = 500
+    chunk: int = 250
+    backbone: str = "checkpoints/backbone"
+    encoder_ckpt: str = "checkpoints/encoder"
+    encoder: str = "symbolic"
+    adapt_rounds: int = 2
+    ppo_envs: int = 16
+    ppo_updates: int = 8
+    max_new_experts: int = 8
+    capacity: int = 256
+    step_limit_short: int = 1500
+    step_limit_long: int = 3000
+    baselines: tuple[str, ...] = ("full_ft",)
+    ablations: tuple[str, ...] = ()
+    studies: tuple[str, ...] = ()
+    moec: tuple[str, ...] = ()
+    judge: str = "rule"
     world_size: int = StaticEnvParams.size
     world_height: int = StaticEnvParams.height
     out_root: str = "runs"
 
     def __post_init__(self):
-        if self.agent not in AGENTS:
-            raise ValueError(f"agent={self.agent!r} is not one of {AGENTS}")
-        for f, lo in (("trials", 1), ("chunk", 1), ("world_size", 8), ("world_height", 16)):
+        for f, allowed in (("agent", AGENTS), ("encoder", ENCODERS), ("judge", JUDGES)):
+            if getattr(self, f) not in allowed:
+                raise ValueError(f"{f}={getattr(self, f)!r} is not one of {allowed}")
+        for f, allowed in (("baselines", BASELINES), ("ablations", ABLATIONS), ("studies", STUDIES)):
+            for v in getattr(self, f):
+                if v not in allowed:
+                    raise ValueError(f"{f}: {v!r} is not one of {allowed}")
+        for f, lo in (("trials", 1), ("chunk", 1), ("world_size", 8), ("world_height", 16), ("adapt_rounds", 0),
+                      ("ppo_envs", 1), ("ppo_updates", 1), ("max_new_experts", 1), ("capacity", 2),
+                      ("step_limit_short", 1), ("step_limit_long", 1)):
             if getattr(self, f) < lo:
                 raise ValueError(f"{f}={getattr(self, f)} must be >= {lo}")
+        if not self.name or "/" in self.name:
+            raise ValueError(f"name={self.name!r} must be a non-empty directory name")
         for sel in self.tasks:
             task_lib.tasks_in(sel)  # raises with the closest valid names
+        self.moec_config()  # validates the overrides
 
     def task_names(self) -> list[str]:
         seen = []
@@ -47,6 +102,12 @@ class RunConfig:
                     seen.append(t.name)
         return seen
 
+    def moec_config(self) -> MoECConfig:
+        """MoECConfig: paper defaults, the encoder's calibrated thresholds, then ``moec`` overrides."""
+        novel, merge = CALIBRATED_THRESHOLDS[self.encoder]
+        base = MoECConfig(capacity=self.capacity, delta_novel=novel, delta_merge=merge)
+        return MoECConfig.from_overrides(list(self.moec), base=base)
+
     def static_params(self) -> StaticEnvParams:
         sea = max(4, round(self.world_height * StaticEnvParams.sea_level / StaticEnvParams.height))
         return StaticEnvParams(size=self.world_size, height=self.world_height, sea_level=sea)
@@ -54,8 +115,13 @@ class RunConfig:
 
 PRESETS = {
     "default": RunConfig(),
-    "smoke": RunConfig(name="smoke", tasks=("Subgoal",), trials=2, chunk=250),
-    "paper": RunConfig(name="paper", tasks=("all",), trials=10),
+    "smoke": RunConfig(name="smoke", tasks=("dirt", "wheat_seeds"), trials=2, adapt_rounds=1, chunk=100,
+                       ppo_envs=8, ppo_updates=2, max_new_experts=2, step_limit_short=300, step_limit_long=300,
+                       baselines=()),
+    "paper": RunConfig(name="paper", tasks=("all",), trials=10, encoder="clip", adapt_rounds=3,
+                       step_limit_long=12000, ablations=("groups", "memory_size", "no_merge", "llm_judge"),
+                       studies=STUDIES),
+    "random": RunConfig(name="random", agent="random", tasks=("all",), trials=2, chunk=500),
 }
 
 
@@ -66,13 +132,18 @@ def preset(name: str) -> RunConfig:
 
 
 def apply_overrides(cfg: RunConfig, pairs: list[str]) -> RunConfig:
-    """Apply ``key=value`` strings, converting to each field's type; unknown keys fail."""
+    """Apply ``key=value`` strings, converting to each field's type; unknown keys fail.
+    ``moec.KEY=VALUE`` adds a MoECConfig override (validated with the rest)."""
     fields = {f.name: f for f in dataclasses.fields(cfg)}
     updates = {}
+    moec = list(cfg.moec)
     for pair in pairs:
         if "=" not in pair:
             raise ValueError(f"--set {pair!r}: expected key=value")
         k, v = pair.split("=", 1)
+        if k.startswith("moec."):
+            moec.append(f"{k[5:]}={v}")
+            continue
         if k not in fields:
             raise content.unknown_name_error("config key", k, fields)
         cur = getattr(cfg, k)
@@ -85,4 +156,6 @@ def apply_overrides(cfg: RunConfig, pairs: list[str]) -> RunConfig:
                 updates[k] = type(cur)(v)
         except ValueError as e:
             raise ValueError(f"--set {k}={v!r}: not a valid {type(cur).__name__}") from e
-    return dataclasses.replace(cfg, **updates)
+    if "moec" in updates:
+        moec = list(updates.pop("moec")) + moec[len(cfg.moec):]
+    return dataclasses.replace(cfg, **updates, moec=tuple(moec))

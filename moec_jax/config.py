@@ -34,6 +34,11 @@ INIT_FROM = ("base", "best")
 PAPER_DELTA_NOVEL = 0.25  # App. A.3 / B.1
 PAPER_DELTA_MERGE = 0.85  # App. B.1
 
+# (delta_novel, delta_merge) measured per context encoder by `python -m experiments.calibrate_encoder`
+# (benchmarks/results/encoder_calibration.json, "recommended"); the MoECConfig defaults are the clip
+# encoder's, the encoder that plays MineCLIP's role.
+CALIBRATED_THRESHOLDS = {"clip": (0.783, 0.581), "symbolic": (0.917, 0.877)}
+
 
 @dataclasses.dataclass(frozen=True)
 class MoECConfig:

@@ -90,7 +90,10 @@ class ControllerCarry:
     symbolic rows (f32); z ``[N, D]`` the context embedding at the current subgoal's
     start; tracker FailureTracker; done / success bool, steps i32 (frozen at the first
     done), ret f32 episode return; failures / planning / control i32 counts;
-    fail_state EnvState the last control-failure snapshot (C_fail), has_fail bool;
+    fail_state EnvState the last control-failure snapshot (C_fail), with fail_row ``[N, 3]``
+    its subgoal g_i and fail_z ``[N, D]`` its context embedding z_i (for growth, Sec. 3.3),
+    has_fail bool; slot_z_sum ``[K, D]`` f32 / slot_z_n ``[K]`` i32 the sum and count of the
+    contexts each memory slot was routed in (folded into z_bar after the episode, Eq. 23);
     teacher TeacherState when ``spec.policy == "teacher"`` (else None).
     """
 
@@ -113,7 +116,11 @@ class ControllerCarry:
     planning: jax.Array
     control: jax.Array
     fail_state: EnvState
+    fail_row: jax.Array
+    fail_z: jax.Array
     has_fail: jax.Array
+    slot_z_sum: jax.Array
+    slot_z_n: jax.Array
     teacher: Any = None
 
 
@@ -140,7 +147,8 @@ def init_carry(keys: jax.Array, params: EnvParams, plans: jax.Array, plan_lens: 
 
 def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plans, plan_lens,
                       spec: ControllerSpec, embed_dim: int) -> ControllerCarry:
-    """A carry starting from given world states (e.g. saved failure contexts)."""
+    """A carry starting from given world states (e.g. saved failure contexts).
+    The memory capacity K of ``spec.moec`` sizes the per-slot context sums."""
     n = plan_lens.shape[0]
     frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
     clip = clip_lib.clip_init(frames, _frame_ndim(spec))
@@ -157,7 +165,9 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         pending=jnp.zeros((n,), bool), clip=clip, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
         done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool), steps=zeros_i,
         ret=jnp.zeros((n,), jnp.float32), failures=zeros_i, planning=zeros_i, control=zeros_i,
-        fail_state=state, has_fail=jnp.zeros((n,), bool), teacher=ts)
+        fail_state=state, fail_row=jnp.zeros((n, 3), jnp.int32), fail_z=jnp.zeros((n, embed_dim), jnp.float32),
+        has_fail=jnp.zeros((n,), bool), slot_z_sum=jnp.zeros((spec.moec.capacity, embed_dim), jnp.float32),
+        slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts)
 
 
 def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, need, rows, spec: ControllerSpec):
@@ -169,7 +179,12 @@ def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, n
     z_sel = enc_lib.encode(spec.encoder, cp.encoder, carry.clip[jnp.minimum(sel, n - 1)], spec.enc_cfg)
     z = carry.z.at[sel].set(z_sel, mode="drop")
     cache, pending, _ = routing.route_decisions(memory, carry.route, need, rows[:, 1], z, spec.moec, m)
-    return cache, z, pending
+    # Contexts in which each memory expert was chosen: summed per slot for z_bar (Eq. 23).
+    chosen = need & ~pending & ~cache.used_base
+    slot = jnp.where(chosen, jnp.clip(cache.index, 0, memory.capacity - 1), memory.capacity)
+    z_sum = carry.slot_z_sum.at[slot].add(z, mode="drop")
+    z_n = carry.slot_z_n.at[slot].add(1, mode="drop")
+    return cache, z, pending, z_sum, z_n
 
 
 def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, memory: ExpertMemory,
@@ -191,7 +206,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     clip = clip_lib.clip_push(carry.clip, frames, _frame_ndim(spec))
     carry = carry.replace(clip=clip)
     # A world still waiting from an earlier step is routed now (unless its subgoal ended).
-    cache, z, pending = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec)
+    cache, z, pending, z_sum, z_n = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec)
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.clip(cache.index, 0, memory.capacity - 1)
     heads = routing.select_head_params(routing.gather_heads(memory.heads, expert), cp.base_head, cache.used_base)
@@ -228,10 +243,11 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
             plan, plan_len = out.plan, out.plan_len
             ptr = jnp.where(out.replanned, -1, ptr)  # re-start at the new plan's first subgoal
     control = failed & (psi != 0)
-    fail_state = jax.lax.cond(control.any(),
-                              lambda: jax.tree.map(lambda a, b: jnp.where(_bcast(control, a), a, b),
-                                                   new_state, carry.fail_state),
-                              lambda: carry.fail_state)
+    snap = (new_state, rows, z)
+    fail_state, fail_row, fail_z = jax.lax.cond(
+        control.any(), lambda: jax.tree.map(lambda a, b: jnp.where(_bcast(control, a), a, b), snap,
+                                            (carry.fail_state, carry.fail_row, carry.fail_z)),
+        lambda: (carry.fail_state, carry.fail_row, carry.fail_z))
     code = jnp.where(use_macro, MACRO, jnp.where(cache.used_base, BASE, cache.index))
     new = carry.replace(
         state=new_state, obs=ts.observation, plan=plan, plan_len=plan_len, ptr=ptr, macro=macro_state,
@@ -239,7 +255,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
         success=jnp.where(live, ts.success, carry.success), steps=carry.steps + live.astype(jnp.int32),
         ret=carry.ret + jnp.where(live, ts.reward, 0.0), failures=carry.failures + (failed & live),
         planning=carry.planning + (failed & live & (psi == 0)), control=carry.control + (control & live),
-        fail_state=fail_state, has_fail=carry.has_fail | control, teacher=teacher_state)
+        fail_state=fail_state, fail_row=fail_row, fail_z=fail_z, has_fail=carry.has_fail | control,
+        slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state)
     trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live}
     return new, trace
 

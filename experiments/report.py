@@ -1,0 +1,240 @@
+"""``report.md`` and PNG figures of a run, from its ``results.json`` content (nothing recomputed).
+
+Tables: Table 1 (success % per group, mean +- std across tasks, one column per variant),
+per-task success (Tables 7-15 layout), Table 2 (expert groups), Fig. 3 (memory size),
+Fig. 4 / Table 6 (judge attribution by memory-size stage), Fig. 6 (expert count vs
+adaptation steps, with and without merging), and the adaptation log.
+"""
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from envs import tasks as task_lib
+from moec_jax.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
+
+LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _groups_in(evals: dict) -> list[str]:
+    seen = set()
+    for e in evals.values():
+        seen |= set(e.get("groups", {}))
+    return [g for g in task_lib.GROUPS if g in seen]
+
+
+def table1(evals: dict, names: list[str]) -> str:
+    names = [n for n in names if n in evals and "groups" in evals[n]]
+    head = "| group | tasks | " + " | ".join(LABELS.get(n, n) for n in names) + " |"
+    lines = [head, "|---|---:|" + "---:|" * len(names)]
+    for g in _groups_in(evals):
+        cells = []
+        for n in names:
+            r = evals[n]["groups"].get(g)
+            cells.append("-" if r is None else f"{100 * r['mean']:.1f} ± {100 * r['std']:.1f}")
+        k = evals[names[0]]["groups"][g]["tasks"]
+        lines.append(f"| {g} | {k} | " + " | ".join(cells) + " |")
+    avg = [np.mean([t["success_rate"] for t in evals[n]["tasks"].values()]) for n in names]
+    lines.append("| **all tasks** | " + str(len(evals[names[0]]["tasks"])) + " | "
+                 + " | ".join(f"**{100 * a:.1f}**" for a in avg) + " |")
+    return "\n".join(lines)
+
+
+def per_task(evals: dict, names: list[str]) -> str:
+    names = [n for n in names if n in evals and "tasks" in evals[n]]
+    lines = ["| task | group | trials | " + " | ".join(LABELS.get(n, n) for n in names) + " | MoEC steps on experts |",
+             "|---|---|---:|" + "---:|" * len(names) + "---:|"]
+    for t, r in evals[names[0]]["tasks"].items():
+        cells = [_pct(evals[n]["tasks"][t]["success_rate"]) for n in names]
+        m = evals.get("moec", {}).get("tasks", {}).get(t, {})
+        exp = m.get("expert_steps", 0)
+        tot = exp + m.get("base_steps", 0) + m.get("macro_steps", 0)
+        lines.append(f"| {t} | {r['group']} | {r['trials']} | " + " | ".join(cells)
+                     + f" | {exp}/{tot} |")
+    return "\n".join(lines)
+
+
+def verdict(evals: dict) -> str:
+    """Does MoEC reach at least the base controller in every group, and exceed it on average?"""
+    if "moec" not in evals or "base" not in evals:
+        return ""
+    worse = [g for g in _groups_in(evals)
+             if evals["moec"]["groups"][g]["mean"] < evals["base"]["groups"][g]["mean"] - 1e-9]
+    avg = {n: np.mean([t["success_rate"] for t in evals[n]["tasks"].values()]) for n in ("base", "moec")}
+    lines = [f"- Mean success over tasks: base {100 * avg['base']:.1f}%, MoEC {100 * avg['moec']:.1f}%."]
+    if worse:
+        lines.append(f"- **MoEC is below the base controller in {', '.join(worse)}**: the paper's claim "
+                     "(MoEC >= base in every group) does not hold in this run.")
+    else:
+        lines.append("- MoEC is at least the base controller in every group it ran.")
+    if avg["moec"] <= avg["base"]:
+        lines.append("- **MoEC is not higher on average** in this run.")
+    return "\n".join(lines)
+
+
+def fig_groups(evals: dict, names: list[str], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = [n for n in names if n in evals and "groups" in evals[n]]
+    groups = _groups_in(evals)
+    x = np.arange(len(groups))
+    w = 0.8 / max(1, len(names))
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups)), 3.6))
+    for i, n in enumerate(names):
+        m = [100 * evals[n]["groups"][g]["mean"] for g in groups]
+        s = [100 * evals[n]["groups"][g]["std"] for g in groups]
+        ax.bar(x + (i - (len(names) - 1) / 2) * w, m, w, yerr=s, capsize=2, label=LABELS.get(n, n))
+    ax.set_xticks(x, groups, rotation=30, ha="right")
+    ax.set_ylabel("success % (mean ± std over tasks)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.set_title("Table 1 in VoxelCraft: success by task group")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def fig_counts(adaptation: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for key, label in (("count_curve", "with merging (MoEC)"), ("count_curve_no_merge", "without merging")):
+        c = adaptation.get(key)
+        if c:
+            c = np.asarray([[0, 0]] + list(c))
+            ax.step(c[:, 0], c[:, 1], where="post", label=label)
+    ax.set_xlabel("adaptation environment steps")
+    ax.set_ylabel("live experts")
+    ax.set_title("Fig. 6: expert count during adaptation")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def attribution_log(adaptation: dict) -> AttributionLog:
+    log = AttributionLog()
+    for psi, code, size, rnd in adaptation.get("attribution", []):
+        log.add(psi, code, memory_size=size, stage=rnd)
+    return log
+
+
+def fig_attribution(log: AttributionLog, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    sh = log.shares()
+    stages = list(sh)
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    plan = [100 * sh[s]["planning"] for s in stages]
+    ctrl = [100 * sh[s]["control"] for s in stages]
+    ax.bar(stages, ctrl, label="control")
+    ax.bar(stages, plan, bottom=ctrl, label="planning")
+    ax.set_ylabel("% of judged failures")
+    ax.set_title("Fig. 4: judge attribution by stage")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def fig_memory_size(evals: dict, path: Path) -> list[tuple[int, float]]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    pts = sorted((int(n.rsplit("_", 1)[1]), e) for n, e in evals.items() if n.startswith("moec_mem_") and "tasks" in e)
+    if not pts:
+        return []
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    tasks = list(pts[0][1]["tasks"])
+    for t in tasks:
+        ax.plot([p for p, _ in pts], [100 * e["tasks"][t]["success_rate"] for _, e in pts], marker="o", label=t)
+    ax.set_xlabel("experts kept (%)")
+    ax.set_ylabel("success %")
+    ax.set_title("Fig. 3: expert-memory size")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [(p, float(np.mean([t["success_rate"] for t in e["tasks"].values()]))) for p, e in pts]
+
+
+def adaptation_table(adaptation: dict) -> str:
+    lines = ["| round | adaptation success % | control failures | planning failures | growth candidates | "
+             "trained | inserted | merges | experts | env steps |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for h in adaptation["rounds"]:
+        lines.append(f"| {h['round']} | {100 * h['success_rate']:.1f} | {h['control']} | {h['planning']} | "
+                     f"{h['growth_candidates']} | {len(h['trained'])} | {len(h['inserted'])} | {len(h['merges'])} | "
+                     f"{h['experts']} | {h['env_steps']} |")
+    return "\n".join(lines)
+
+
+def moec_report(results: dict, cfg, out: Path) -> str:
+    ev, ad, meta = results["evaluations"], results["adaptation"], results["meta"]
+    main = [n for n in ("base", "full_ft", "moec") if n in ev]
+    figs = []
+    fig_groups(ev, main, out / "fig_groups.png")
+    figs.append("fig_groups.png")
+    fig_counts(ad, out / "fig6_experts.png")
+    figs.append("fig6_experts.png")
+    md = [f"# MoEC in VoxelCraft: run `{cfg.name}`", "",
+          f"{len(cfg.task_names())} tasks x {cfg.trials} trials, seed {cfg.seed}, encoder `{cfg.encoder}`, "
+          f"{cfg.adapt_rounds} adaptation rounds, step limits {cfg.step_limit_short} (short) / "
+          f"{cfg.step_limit_long} (long). Wall time {meta['wall_s']:.0f} s on {meta['machine']} "
+          f"({meta['cpus']} CPUs, {meta['backend']}, jax {meta['jax']}), {meta['date']}.", "",
+          "Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds; "
+          "adaptation rollouts are never evaluated.", "",
+          "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
+          "![groups](fig_groups.png)", "", "## Per task (success %)", "", per_task(ev, main), "",
+          "## Adaptation", "", adaptation_table(ad), "",
+          f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
+          f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
+          "![experts](fig6_experts.png)", ""]
+    log = attribution_log(ad)
+    if len(log):
+        staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)
+        use = staged if len(staged.stages()) > 1 else log
+        fig_attribution(use, out / "fig4_attribution.png")
+        figs.append("fig4_attribution.png")
+        title = "memory-size stage" if use is staged else "adaptation round"
+        md += [f"## Fig. 4 / Table 6: judge attribution by {title}", "", use.to_markdown(), "",
+               "![attribution](fig4_attribution.png)", ""]
+    grp = [n for n in ev if n.startswith("moec_w_")]
+    if grp:
+        cols = ["base"] + grp + ["moec"]
+        md += ["## Table 2: expert groups enabled cumulatively (success %)", "",
+               "`base` is *w/o memory*: the same planner and judge with no experts.", "",
+               "| task | " + " | ".join(c.replace("moec_", "") for c in cols) + " |", "|---|" + "---:|" * len(cols)]
+        for t in ev["moec"]["tasks"]:
+            md.append(f"| {t} | " + " | ".join(_pct(ev[c]["tasks"][t]["success_rate"]) for c in cols) + " |")
+        md.append("")
+    pts = fig_memory_size(ev, out / "fig3_memory_size.png")
+    if pts:
+        figs.append("fig3_memory_size.png")
+        md += ["## Fig. 3: expert-memory size", "", "| experts kept % | mean success % |", "|---:|---:|"]
+        md += [f"| {p} | {100 * s:.1f} |" for p, s in pts] + ["", "![memory size](fig3_memory_size.png)", ""]
+    if "moec_llm_judge" in ev:
+        e = ev["moec_llm_judge"]
+        md += ["## Table 4: judge backend", ""]
+        if "skipped" in e:
+            md += [f"Not run: {e['skipped']}.", ""]
+        else:
+            md += [table1({"moec": ev["moec"], "moec_llm_judge": e}, ["moec", "moec_llm_judge"]), ""]
+    for name, s in (results.get("studies") or {}).items():
+        md += [f"## Study: {name}", "", s.get("markdown", ""), ""]
+    md += [f"Figures: {', '.join(figs)}. Raw numbers: `results.json`, `evals/*.json`.", ""]
+    return "\n".join(md)
+
+
+def random_report(res: dict, cfg) -> str:
+    from experiments.evaluate import markdown_table
+    md = markdown_table(res, f"random agent, {cfg.trials} trials per task (seed {cfg.seed})")
+    return md + f"\nWall time {res['meta']['wall_s']:.0f} s on {platform.platform()}, {res['meta']['date']}.\n"
