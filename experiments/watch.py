@@ -289,9 +289,10 @@ def write_video(frames: np.ndarray, lines, out: str | Path, fps: float = 8.0, sc
 
 def watch(path, task: str = "wooden_pickaxe", out: str | Path | None = None, *, biome: str | None = None,
           steps: int = 300, seed: int = 0, judge: str = "rule", greedy: bool = False, size: int = 96,
-          fps: float = 8.0, every: int = 1, mp4=None, initial_state=None, log=print) -> dict:
-    """The whole command; returns the summary (also what ``main`` prints)."""
-    spec, cp, memory, what = load_controller(path, greedy=greedy)
+          fps: float = 8.0, every: int = 1, mp4=None, initial_state=None, controller=None, log=print) -> dict:
+    """The whole command; returns the summary (also what ``main`` prints).  ``controller``: an already
+    loaded ``load_controller(path)`` result."""
+    spec, cp, memory, what = controller or load_controller(path, greedy=greedy)
     log(f"[watch] {what}; task {task}")
     rec = rollout(spec, cp, memory, task, biome=biome, seed=seed, steps=steps, judge=judge, size=size,
                   initial_state=initial_state, log=log)
@@ -324,12 +325,12 @@ def main(argv=None) -> int:
                 raise ValueError(f"--{name}={getattr(a, name)} must be in [{lo}, {hi}]")
         if not 0 < a.fps <= 50:
             raise ValueError(f"--fps={a.fps} must be in (0, 50]")
-        check_path(a.path)  # before any compile
+        controller = load_controller(a.path, greedy=a.greedy)  # before any compile
     except (KeyError, ValueError) as e:
         ap.error(str(e).strip('"'))
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     summary = watch(a.path, a.task, a.out, biome=a.biome, steps=a.steps, seed=a.seed, judge=a.judge,
-                    greedy=a.greedy, size=a.size, fps=a.fps, every=a.every, mp4=a.mp4, log=log)
+                    greedy=a.greedy, size=a.size, fps=a.fps, every=a.every, mp4=a.mp4, controller=controller, log=log)
     print(json.dumps(summary, indent=1, default=str))
     return 0
 
