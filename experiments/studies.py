@@ -728,11 +728,12 @@ def _plot_head_vs_full(res):
                             ha="center", va="bottom", fontsize=7)
     ax.set_xticks(x, [LABEL[s] for s in subs])
     ax.set_ylabel("success % after adaptation")
-    ax.set_ylim(0, 110)
+    ax.set_ylim(0, 118)
+    ax.set_xlabel("bar labels: adaptation wall s (compile excluded)", fontsize=7)
     tp = res["trainable_params"]
     ax.set_title(f"Head-only ({tp['head_only']:,} params) vs full ({tp['full']:,}) PPO; "
                  f"{res['config']['ppo_updates']} updates (cf. Fig. 5)", fontsize=8)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", ncol=3)
     fig.tight_layout()
     return fig
 
@@ -740,11 +741,15 @@ def _plot_head_vs_full(res):
 def _plot_spread(res):
     fig = _figure(5.0, 3.2)
     ax = fig.add_subplot(1, 1, 1)
-    c = np.asarray(res["counts"])
-    ax.scatter(np.arange(1, len(c) + 1), c, s=18, color="#1565c0", zorder=3)
+    c, died = np.asarray(res["counts"]), np.asarray(res.get("died", [False] * len(res["counts"])), bool)
+    x = np.arange(1, len(c) + 1)
+    ax.scatter(x[~died], c[~died], s=18, color="#1565c0", zorder=3, label="alive at the end")
+    if died.any():
+        ax.scatter(x[died], c[died], s=22, marker="x", color="#6d4c41", zorder=3, label="died (count frozen)")
     ax.axhline(res["mean"], color="#c62828", lw=1, label=f"mean {res['mean']:.2f} ± {res['std']:.2f}")
     ax.set_xlabel("trial")
     ax.set_ylabel("target items collected")
+    ax.yaxis.get_major_locator().set_params(integer=True)
     ax.set_title(f"Base controller, `{res['row_text']}`, {res['biome']}, {res['steps']} steps (cf. Fig. 1)", fontsize=8)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
