@@ -45,7 +45,7 @@ import numpy as np
 
 from envs import actions as A
 from envs import content, env as env_lib, observation, render as render_lib, tasks as task_lib
-from envs.types import BIOMES, EnvParams, EnvState, StaticEnvParams
+from envs.types import AGENT_FEATURES, BIOMES, EnvParams, EnvState, StaticEnvParams
 
 MOTOR_KEYS = {
     "w": A.FORWARD, "s": A.BACK, "a": A.TURN_LEFT, "d": A.TURN_RIGHT, "left": A.TURN_LEFT, "right": A.TURN_RIGHT,
@@ -54,7 +54,7 @@ MOTOR_KEYS = {
 }
 MENU_KEYS = {"c": "craft", "p": "place", "g": "equip"}
 MENU_TITLES = {"craft": "craft / smelt", "place": "place", "equip": "equip"}
-KEY_NAMES = ("up", "down", "left", "right", "enter", "esc", "space", "pgup", "pgdn", "tab", "quit")
+KEY_NAMES = ("up", "down", "left", "right", "enter", "esc", "space", "pgup", "pgdn", "quit")
 KEY_HELP = ("w/s move  a/d turn  up/down look  space jump  e mine/hit  q use/eat  . wait",
             "c craft/smelt  p place  g equip  (menu: up/down, enter, esc)  n new world  esc quit")
 YAW_ARROWS = (">", "v", "<", "^")  # yaw 0 +x (east, right), 1 +z (south, down), 2 -x, 3 -z
@@ -299,9 +299,9 @@ class PlaySession:
         miss = [f"{c - int(counts[content.tag_id(n)])} more {n}" for n, c in r.inputs
                 if counts[content.tag_id(n)] < c]
         agent = np.asarray(self.obs.agent)
-        if r.station == "crafting_table" and agent[-2] < 0.5:
+        if r.station == "crafting_table" and agent[AGENT_FEATURES.index("table_in_reach")] < 0.5:
             miss.append("a crafting table within reach")
-        if r.station == "furnace" and agent[-1] < 0.5:
+        if r.station == "furnace" and agent[AGENT_FEATURES.index("furnace_in_reach")] < 0.5:
             miss.append("a furnace within reach")
         if r.kind == "smelt" and not miss:
             miss.append("fuel (coal, charcoal, planks or logs besides the input)")

@@ -86,16 +86,23 @@ def load_controller(path: str | Path, greedy: bool = False):
         n = int(np.asarray(memory.valid).sum())
         return spec, cp, memory, f"MoEC run {run_dir} ({n} experts in memory)"
     from experiments.pretrain import load_pretrained
-    from moec_jax.config import MoECConfig
 
     policy, params = load_pretrained(p)
+    return base_controller(policy, params, greedy, f"base controller {p} (empty memory)")
+
+
+def base_controller(policy, params: dict, greedy: bool = False, what: str = "base controller (empty memory)"):
+    """(spec, params, empty memory, description) for a base policy ``{"backbone", "head"}``: every motor
+    subgoal goes to the base head (nothing to route to, so the cheap symbolic encoder is used)."""
+    from moec_jax.config import MoECConfig
+
     spec = C.ControllerSpec(sp=policy.sp, net=policy, encoder="symbolic", moec=MoECConfig(capacity=1),
                             max_routes=1, greedy=greedy)
     d = spec.enc_cfg.embed_dim
     cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"],
                             encoder=enc_lib.init_symbolic(jax.random.PRNGKey(0), d))
     memory = mem_lib.create_memory(spec.moec.capacity, params["head"], d)
-    return spec, cp, memory, f"base controller {p} (empty memory)"
+    return spec, cp, memory, what
 
 
 def make_chunk(spec: C.ControllerSpec, cp, memory, params, judge, chunk: int, size: int, map_scale: int):

@@ -1,32 +1,28 @@
-"""experiments.watch: a tiny base-controller checkpoint is rolled out and written as a non-empty GIF
-with one overlay per frame; bad paths fail before any compile with a clear message."""
+"""experiments.watch: a tiny base controller is rolled out and written as a non-empty GIF with one
+overlay per frame; the shipped checkpoint loads as the base controller; bad paths fail before any
+compile with a clear message."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 from PIL import Image
 
-from experiments import pretrain as pt
 from experiments import watch
 from moec_jax import controller as C
 from moec_jax.networks import NetworkConfig, Policy
 from tests.conftest import TINY
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
+def test_watch_writes_a_gif_of_a_tiny_run_with_overlays(jit_reset, params, tmp_path):
     policy = Policy(NetworkConfig(torso=32, head_hidden=32), TINY)
-    path = tmp_path_factory.mktemp("ckpt") / "backbone"
-    pt.save_pretrained(path, policy.init(jax.random.PRNGKey(0)), policy, {}, {"note": "random init, test only"})
-    return path
-
-
-def test_watch_writes_a_gif_of_a_tiny_run_with_overlays(tiny_checkpoint, jit_reset, params, tmp_path):
+    controller = watch.base_controller(policy, policy.init(jax.random.PRNGKey(0)))
     state = jit_reset(jax.random.PRNGKey(0), params)[0]
     out = tmp_path / "w.gif"
-    summary = watch.watch(tiny_checkpoint, "wooden_pickaxe", out, steps=5, size=32, judge="none",
-                          initial_state=state, log=lambda s: None)
+    summary = watch.watch(None, "wooden_pickaxe", out, steps=5, size=32, judge="none", initial_state=state,
+                          controller=controller, log=lambda s: None)
     im = Image.open(out)
     assert out.stat().st_size > 0 and im.n_frames == summary["frames"] == summary["steps_shown"] == 5
     assert summary["acting_steps"] == {"base head": 5} and summary["plan"][0] == "mine logs x3"
@@ -46,6 +42,14 @@ def test_watch_writes_a_gif_of_a_tiny_run_with_overlays(tiny_checkpoint, jit_res
     assert texts[2][2].startswith("acting: expert #2") and texts[1][1].startswith("subgoal 2/2: craft")
     assert [o["outcome"] for o in summ["outcomes"]] == ["done", "failed", "died"]
     assert "planning error" in texts[2][-2] and texts[2][-1] == "died @3"
+
+
+def test_watch_loads_the_shipped_checkpoint_as_the_base_controller():
+    spec, cp, memory, what = watch.load_controller(Path(__file__).parents[2] / "checkpoints" / "backbone")
+    assert "empty memory" in what and spec.encoder == "symbolic" and not np.asarray(memory.valid).any()
+    shapes = jax.eval_shape(spec.net.init, jax.random.PRNGKey(0))
+    assert jax.tree.structure(cp.base_head) == jax.tree.structure(shapes["head"])
+    assert jax.tree.structure(memory.heads) == jax.tree.structure(shapes["head"])
 
 
 def test_watch_cli_rejects_bad_paths_before_compiling(tmp_path, capsys):
