@@ -13,8 +13,10 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
      context key z_bar folds in the contexts it was routed in (Eq. 23);
   3. every world whose last failure was judged *control* (psi = 1) passes through the
      growth gates (Eq. 9-10) at its failure pair (g_i, z_i); up to ``max_new_experts``
-     new heads are trained with head-only PPO (Table 5, H = 128) starting from
-     ``ppo_envs`` vmapped copies of the saved failure state C_fail, and inserted as
+     new heads are trained with head-only PPO (Table 5, H = 128) on ``ppo_envs`` vmapped
+     copies of the saved failure state C_fail, every episode starting there and capped at
+     ``ppo_episode_steps`` (default H: "resumes from the failure point, and runs for a
+     capped horizon H", Sec. 3.3), and inserted as
      (g_i, z_i, pi_k, stats_k) (stats_k: the finished episodes of the last PPO update);
   4. consolidation (Eq. 14-15) at the first idle point after every T_c = 5000
      environment steps (all adaptation steps: controller and PPO), followed by the
@@ -48,7 +50,8 @@ from envs import content, tasks as task_lib
 from envs.types import EnvParams, StaticEnvParams
 from moec_jax import bc as bc_lib
 from moec_jax import checkpoint as ckpt
-from moec_jax import consolidation, controller as C, encoder as enc_lib, growth
+from moec_jax import consolidation, controller as C, growth
+from moec_jax import failure as failure_lib
 from moec_jax import judge as judge_lib, memory as mem_lib, planner, routing
 from moec_jax.attribution import AttributionLog
 from moec_jax.config import MoECConfig
@@ -162,6 +165,7 @@ class EpisodeResult:
 
     success: np.ndarray
     steps: np.ndarray
+    ret: np.ndarray
     failures: np.ndarray
     planning: np.ndarray
     control: np.ndarray
@@ -183,12 +187,20 @@ class PipelineConfig:
     chunk: int = 250
     ppo_envs: int = 16
     ppo_updates: int = 8
-    ppo_episode_steps: int = 1500
+    ppo_episode_steps: int = 128
     max_new_experts: int = 8
     bc_samples: int = 256
     consolidate: bool = True
     judge: str = "rule"
     max_routes: int = 8
+    failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
+
+
+def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.ControllerSpec:
+    """The controller a run uses: the backbone's world and network, the run's MoEC config,
+    encoder, routing budget and failure thresholds."""
+    return C.ControllerSpec(sp=policy.sp, net=policy, moec=cfg.moec, encoder=cfg.encoder, enc_cfg=enc_cfg,
+                            max_routes=cfg.max_routes, failure=cfg.failure)
 
 
 class Pipeline:
@@ -200,8 +212,7 @@ class Pipeline:
         self.policy, self.cfg, self.n, self.log = policy, cfg, n, log
         self.sp: StaticEnvParams = policy.sp
         m = cfg.moec
-        self.spec = C.ControllerSpec(sp=self.sp, net=policy, moec=m, encoder=cfg.encoder, enc_cfg=enc_cfg,
-                                     max_routes=cfg.max_routes)
+        self.spec = controller_spec(policy, enc_cfg, cfg)
         self.cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"],
                                      encoder=encoder_params)
         self.base_params = params
@@ -257,7 +268,7 @@ class Pipeline:
             if bool(np.asarray(carry.done).all()):
                 break
         steps = np.asarray(carry.steps)
-        return EpisodeResult(success=np.asarray(carry.success), steps=steps, failures=np.asarray(carry.failures),
+        return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
                              expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry)
 
@@ -419,6 +430,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
     st.history.append({
         "round": r, "env_steps": env_steps, "success_rate": float(res.success.mean()),
+        "mean_return": float(res.ret.mean()),
         "failures": int(res.failures.sum()), "planning": int(res.planning.sum()), "control": int(res.control.sum()),
         "control_failure_worlds": int(has.sum()), "growth_candidates": len(cand), "trained": trained,
         "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
@@ -527,8 +539,18 @@ def size_mask(memory, fraction: float, seed: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- checkpoints
+def _bc_path(path: Path) -> Path:
+    return path.parent / f"{path.name}.bc_store.npz"
+
+
 def save_state(path: Path, st: AdaptState) -> None:
-    """Orbax checkpoint of the memory (and monolithic params) + JSON run state + BC store (npz)."""
+    """Orbax checkpoint of the memory (and monolithic params) with the JSON run state; the BC
+    store goes to ``<path>.bc_store.npz`` first, so a checkpoint whose manifest exists is whole."""
+    flat = {f"{s}_{i}": np.asarray(x) for s, d in st.bc_store.items() for i, x in enumerate(jax.tree.leaves(d))}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f"{path.name}.bc_store.tmp.npz"
+    np.savez(tmp, **flat)
+    tmp.replace(_bc_path(path))
     trees = {"memory": st.memory}
     if st.mono is not None:
         trees["mono"] = st.mono
@@ -536,30 +558,20 @@ def save_state(path: Path, st: AdaptState) -> None:
                  "history": st.history, "count_curve": st.count_curve, "attribution": st.attribution,
                  "bc_slots": sorted(st.bc_store)}
     ckpt.save_checkpoint(path, trees, run_state=run_state)
-    if st.bc_store:
-        flat = {}
-        for s, d in st.bc_store.items():
-            leaves = jax.tree.leaves(d)
-            for i, x in enumerate(leaves):
-                flat[f"{s}_{i}"] = np.asarray(x)
-        tmp = path / "bc_store.tmp.npz"
-        np.savez(tmp, **flat)
-        tmp.replace(path / "bc_store.npz")
 
 
-def load_state(path: Path, template: AdaptState, sample_template: dict | None) -> AdaptState:
+def load_state(path: Path, template: AdaptState, sample_template: dict) -> AdaptState:
     """Restore what :func:`save_state` wrote (shapes checked against ``template``)."""
     trees = {"memory": template.memory}
     if template.mono is not None:
         trees["mono"] = template.mono
-    restored, rs = ckpt.restore_checkpoint(path, trees)
+    restored, manifest = ckpt.restore_checkpoint(path, trees)
+    rs = manifest["run_state"]
     st = AdaptState(memory=restored["memory"], mono=restored.get("mono"), round=rs["round"],
                     env_steps=rs["env_steps"], last_consolidation=rs["last_consolidation"], history=rs["history"],
                     count_curve=rs["count_curve"], attribution=rs["attribution"])
     if rs["bc_slots"]:
-        if sample_template is None:
-            raise ckpt.CheckpointError(f"{path}: has BC samples but no template to restore them into")
-        data = np.load(path / "bc_store.npz")
+        data = np.load(_bc_path(path))
         treedef = jax.tree.structure(sample_template)
         n = len(jax.tree.leaves(sample_template))
         for s in rs["bc_slots"]:
@@ -572,6 +584,35 @@ def sample_template(pipe: Pipeline) -> dict:
     obs = jax.device_get(pipe.policy.dummy_obs((pipe.cfg.bc_samples,)))
     return {"obs": obs, "cond": np.zeros((pipe.cfg.bc_samples, 3), np.int32),
             "action": np.zeros((pipe.cfg.bc_samples,), np.int32)}
+
+
+def latest_round(adapt_dir: Path) -> Path | None:
+    """The newest complete round checkpoint in ``adapt_dir`` (one whose manifest exists)."""
+    import re
+    done = sorted(p for p in Path(adapt_dir).glob("round_*")
+                  if re.fullmatch(r"round_\d+", p.name) and (p / ckpt.MANIFEST).exists())
+    return done[-1] if done else None
+
+
+def load_run_controller(run_dir: str | Path):
+    """(ControllerSpec, ControllerParams, ExpertMemory) of a MoEC run directory: its saved config,
+    the checkpoints it names and the memory of its latest adaptation round (e.g. for
+    ``python -m experiments.watch runs/<name>``)."""
+    from experiments import config as cfg_lib
+    from experiments.pretrain import load_pretrained
+    from moec_jax.encoder import load_encoder
+    cfg = cfg_lib.load_run_config(run_dir)
+    last = latest_round(Path(run_dir) / "adapt")
+    if last is None:
+        raise ckpt.CheckpointError(f"{str(run_dir)!r}: no finished adaptation round under adapt/")
+    policy, params = load_pretrained(cfg.backbone)
+    enc_params, enc_cfg, _ = load_encoder(cfg.encoder_ckpt)
+    pc = cfg.pipeline_config()
+    m = pc.moec
+    template = mem_lib.create_memory(m.capacity, params["head"], m.embed_dim, m.history_len)
+    memory = ckpt.restore_checkpoint(last, {"memory": template})[0]["memory"]
+    cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"], encoder=enc_params[cfg.encoder])
+    return controller_spec(policy, enc_cfg, pc), cp, memory
 
 
 def memory_summary(memory) -> dict:

@@ -2,7 +2,7 @@
 
 Presets (``python -m experiments.run --preset NAME``):
 
-* ``default`` -- one or more tasks of every group, 4 trials, 2 adaptation rounds, the
+* ``default`` -- one task of every group, 6 trials, 2 adaptation rounds, the
   symbolic context encoder and long tasks capped at 3000 steps: about 10 minutes on a
   2-core CPU (the caps are this preset's deviations from Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
@@ -40,20 +40,26 @@ class RunConfig:
     per task (adaptation rounds use the same tasks and count on their own seeds); seed.
     backbone / encoder_ckpt: shipped checkpoints; encoder: ``symbolic`` or ``clip``.
     adapt_rounds: adaptation episodes over all tasks; ppo_envs / ppo_updates: each new
-    expert's head-only PPO (H = 128, Table 5); max_new_experts per round.
+    expert's head-only PPO (H = 128, Table 5); ppo_episode_steps: each PPO episode starts at
+    the saved failure state C_fail and is capped at this many steps (our reading of Sec. 3.3,
+    "resumes from the failure point, and runs for a capped horizon H": H = 128, so every
+    update restarts every world from C_fail); max_new_experts per round.
     step_limit_short / step_limit_long: task step limits (Table 5: 1500 / 12000).
     baselines / ablations / studies: what else runs (see BASELINES, ABLATIONS, STUDIES).
     moec: MoECConfig overrides ``key=value`` (``--set moec.tau=0.2`` also works); the
     novelty / merge thresholds default to the calibration of the chosen encoder.
-    judge: ``rule`` or ``llm`` (endpoint from ``MOEC_LLM_*``); chunk: controller steps
-    per jitted call; world_size / world_height: the random agent's worlds only (MoEC
+    judge: ``rule`` or ``llm`` (endpoint from ``MOEC_LLM_*``); failure_budget / failure_window:
+    when > 0, one timeout and no-progress window for every verb (App. A.3; 0 keeps
+    ``moec_jax.failure``'s per-verb defaults); chunk: controller steps
+    per jitted call; log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.metrics``;
+    empty: ``runs/<name>/logs``); world_size / world_height: the random agent's worlds only (MoEC
     runs in the backbone's world).
     """
 
     name: str = "default"
     agent: str = "moec"
     tasks: tuple[str, ...] = DEFAULT_TASKS
-    trials: int = 4
+    trials: int = 6
     seed: int = 0
     chunk: int = 250
     backbone: str = "checkpoints/backbone"
@@ -62,6 +68,7 @@ class RunConfig:
     adapt_rounds: int = 2
     ppo_envs: int = 16
     ppo_updates: int = 8
+    ppo_episode_steps: int = 128
     max_new_experts: int = 8
     capacity: int = 256
     step_limit_short: int = 1500
@@ -71,6 +78,9 @@ class RunConfig:
     studies: tuple[str, ...] = ()
     moec: tuple[str, ...] = ()
     judge: str = "rule"
+    failure_budget: int = 0
+    failure_window: int = 0
+    log_dir: str = ""
     world_size: int = StaticEnvParams.size
     world_height: int = StaticEnvParams.height
     out_root: str = "runs"
@@ -84,8 +94,10 @@ class RunConfig:
                 if v not in allowed:
                     raise ValueError(f"{f}: {v!r} is not one of {allowed}")
         for f, lo in (("trials", 1), ("chunk", 1), ("world_size", 8), ("world_height", 16), ("adapt_rounds", 0),
-                      ("ppo_envs", 1), ("ppo_updates", 1), ("max_new_experts", 1), ("capacity", 2),
-                      ("step_limit_short", 1), ("step_limit_long", 1)):
+                      ("ppo_envs", 1), ("ppo_updates", 1), ("ppo_episode_steps", 1),
+                      ("max_new_experts", 1), ("capacity", 2),
+                      ("step_limit_short", 1), ("step_limit_long", 1),
+                      ("failure_budget", 0), ("failure_window", 0)):
             if getattr(self, f) < lo:
                 raise ValueError(f"{f}={getattr(self, f)} must be >= {lo}")
         if not self.name or "/" in self.name:
@@ -108,6 +120,20 @@ class RunConfig:
         base = MoECConfig(capacity=self.capacity, delta_novel=novel, delta_merge=merge)
         return MoECConfig.from_overrides(list(self.moec), base=base)
 
+    def failure_config(self):
+        from moec_jax.failure import FailureConfig
+        if self.failure_budget or self.failure_window:
+            return FailureConfig.uniform(self.failure_budget or 1500, self.failure_window or 200)
+        return FailureConfig()
+
+    def pipeline_config(self):
+        """The :class:`experiments.adapt.PipelineConfig` of this run."""
+        from experiments.adapt import PipelineConfig
+        return PipelineConfig(moec=self.moec_config(), encoder=self.encoder, chunk=self.chunk,
+                              ppo_envs=self.ppo_envs, ppo_updates=self.ppo_updates,
+                              ppo_episode_steps=self.ppo_episode_steps, max_new_experts=self.max_new_experts,
+                              judge=self.judge, failure=self.failure_config())
+
     def static_params(self) -> StaticEnvParams:
         sea = max(4, round(self.world_height * StaticEnvParams.sea_level / StaticEnvParams.height))
         return StaticEnvParams(size=self.world_size, height=self.world_height, sea_level=sea)
@@ -129,6 +155,22 @@ def preset(name: str) -> RunConfig:
     if name not in PRESETS:
         raise content.unknown_name_error("preset", name, PRESETS)
     return PRESETS[name]
+
+
+def load_run_config(run_dir) -> RunConfig:
+    """The RunConfig saved in ``run_dir/config.json`` (name and out_root from the path)."""
+    import json
+    from pathlib import Path
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise ValueError(f"{str(run_dir)!r} is not a run directory (no config.json)")
+    saved = json.loads(path.read_text())
+    saved = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
+    saved.update(out_root=str(Path(run_dir).parent), name=Path(run_dir).name)
+    try:
+        return RunConfig(**saved)
+    except TypeError as e:
+        raise ValueError(f"{str(path)!r} is not a valid RunConfig ({e})") from e
 
 
 def apply_overrides(cfg: RunConfig, pairs: list[str]) -> RunConfig:

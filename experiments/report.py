@@ -229,7 +229,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
         else:
             md += [table1({"moec": ev["moec"], "moec_llm_judge": e}, ["moec", "moec_llm_judge"]), ""]
     for name, s in (results.get("studies") or {}).items():
-        md += [f"## Study: {name}", "", s.get("markdown", ""), ""]
+        md += [f"## Study: {name}", "", s.get("markdown", ""), "", f"![{name}](studies/{name}.png)", ""]
     md += [f"Figures: {', '.join(figs)}. Raw numbers: `results.json`, `evals/*.json`.", ""]
     return "\n".join(md)
 

@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import platform
+import re
 import shutil
 import sys
 import time
@@ -44,17 +45,10 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
     if a.resume:
         if a.preset or a.tasks or a.trials or a.seed is not None or a.name or a.set:
             ap.error("--resume takes the run's saved configuration; do not combine it with other options")
-        path = Path(a.resume) / "config.json"
-        if not path.exists():
-            ap.error(f"--resume {a.resume!r}: no config.json there (not a run directory)")
         try:
-            saved = json.loads(path.read_text())
-            saved = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
-            saved["out_root"] = str(Path(a.resume).parent)
-            saved["name"] = Path(a.resume).name
-            return cfg_lib.RunConfig(**saved), True
-        except (TypeError, ValueError, KeyError) as e:
-            ap.error(f"--resume {a.resume!r}: config.json is not a valid RunConfig ({e})")
+            return cfg_lib.load_run_config(a.resume), True
+        except ValueError as e:
+            ap.error(f"--resume {a.resume!r}: {e}")
     try:
         cfg = cfg_lib.preset(a.preset or "default")
         over = {k: v for k, v in (("tasks", tuple(a.tasks) if a.tasks else None), ("trials", a.trials),
@@ -93,9 +87,7 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     between runs in one process (tests), keyed by everything they depend on."""
     from experiments.pretrain import load_pretrained
     from moec_jax.encoder import load_encoder
-    pc = adapt.PipelineConfig(moec=cfg.moec_config(), encoder=cfg.encoder, chunk=cfg.chunk, ppo_envs=cfg.ppo_envs,
-                              ppo_updates=cfg.ppo_updates, ppo_episode_steps=cfg.step_limit_short,
-                              max_new_experts=cfg.max_new_experts, judge=cfg.judge)
+    pc = cfg.pipeline_config()
     key = (cfg.backbone, cfg.encoder_ckpt, pc, n)
     if cache is not None and key in cache:
         pipe = cache[key]
@@ -109,17 +101,12 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     return pipe
 
 
-def _latest_round(d: Path) -> Path | None:
-    done = sorted(p for p in d.glob("round_*") if (p / "manifest.json").exists())
-    return done[-1] if done else None
-
-
 def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithic: bool, label: str,
-                   log=print) -> adapt.AdaptState:
+                   log=print, metrics=None) -> adapt.AdaptState:
     """Rounds ``0 .. adapt_rounds - 1``, resuming after the last checkpointed one in ``out``."""
     mono = dict(pipe.base_params) if monolithic else None
     st = adapt.AdaptState(memory=pipe.empty_memory(), mono=mono)
-    last = _latest_round(out)
+    last = adapt.latest_round(out)
     if last is not None:
         st = adapt.load_state(last, st, adapt.sample_template(pipe))
         log(f"[run] {label}: resumed after round {st.round} from {last}")
@@ -132,19 +119,36 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
     try:
         with Progress((cfg.adapt_rounds - st.round) * horizon, f"{label}") as bar:
             while st.round < cfg.adapt_rounds:
+                t0, steps0 = time.perf_counter(), st.env_steps
                 st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic,
                                        progress=lambda k: bar.update(k))
                 path = out / f"round_{st.round:03d}"
                 adapt.save_state(path, st)
-                for old in sorted(out.glob("round_*"))[:-2]:  # keep the last two
+                for old in sorted(p for p in out.glob("round_*") if re.fullmatch(r"round_\d+", p.name))[:-2]:  # keep the last two
                     shutil.rmtree(old, ignore_errors=True)
+                    old.with_name(old.name + ".bc_store.npz").unlink(missing_ok=True)
                 h = st.history[-1]
+                if metrics is not None:
+                    log_round(metrics, h, st, (st.env_steps - steps0) / (time.perf_counter() - t0), label)
                 log(f"\n[run] {label} round {h['round']}: success {h['success_rate']:.2f}, control failures "
                     f"{h['control']}, trained {len(h['trained'])}, inserted {len(h['inserted'])}, merges "
                     f"{len(h['merges'])}, experts {h['experts']}, env steps {h['env_steps']}")
     finally:
         pipe.cfg = pipe_cfg
     return st
+
+
+def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
+    """Scalars of one adaptation round (host-side, between jitted calls), at step = env steps."""
+    prefix = "adapt" if label == "adapt" else "adapt_no_merge"
+    metrics.scalars(st.env_steps, {"success": h["success_rate"], "return": h["mean_return"],
+                                   "expert_episode_success": h["expert_episode_success"] or 0.0,
+                                   "trained": len(h["trained"]), "inserted": len(h["inserted"]),
+                                   "merges": len(h["merges"])}, prefix=prefix)
+    metrics.scalars(st.env_steps, {"memory/experts": h["experts"], "judge/planning": h["planning"],
+                                   "judge/control": h["control"], "sps": sps}, prefix="" if label == "adapt" else prefix)
+    for t in h["trained"]:
+        metrics.scalars(st.env_steps, t["ppo"], prefix=f"{prefix}/ppo")
 
 
 def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
@@ -164,7 +168,7 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     return out
 
 
-def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print) -> dict:
+def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -> dict:
     import jax.numpy as jnp
     from moec_jax import controller as C, judge as judge_lib
     from moec_jax.llm_client import LLMConfig
@@ -207,14 +211,37 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print) -> dict:
             res["experts_live"] = int(jnp.sum(memory.valid))
             evals[name] = res
             write_json(path, res)
+            if metrics is not None:
+                metrics.scalars(st.env_steps, {"success": sum(t["success_rate"] for t in res["tasks"].values())
+                                               / len(res["tasks"]), "wall_s": res["wall_s"]}, prefix=f"eval/{name}")
     return evals
 
 
 def run_studies(cfg, out: Path, log=print) -> dict:
+    """The monolithic-control studies of :mod:`experiments.studies` (Table 3, Fig. 5, Fig. 1) on the
+    shipped base controller; each writes ``studies/<study>.json`` and a PNG, and is skipped on
+    resume when its JSON exists."""
     if not cfg.studies:
         return {}
     from experiments import studies
-    return studies.run_for(cfg, out / "studies", log=log)
+    from experiments.pretrain import load_pretrained
+    policy, params = load_pretrained(cfg.backbone)
+    scfg = studies.StudyConfig(seed=cfg.seed)
+    d = out / "studies"
+    fns = {"sequential": (studies.sequential_finetune, "sequential.json"),
+           "head_vs_full": (studies.head_vs_full, "head_vs_full.json"),
+           "spread": (studies.outcome_spread, "spread.json")}
+    done = {}
+    for name in cfg.studies:
+        fn, fname = fns[name]
+        path = d / fname
+        if not path.exists():
+            log(f"[run] study {name}")
+            res = fn(policy, params, policy.sp, scfg, adapt.stream_key(cfg.seed, 10 + len(done)), out_dir=d)
+            if not path.exists():
+                write_json(path, adapt.json_safe(res))
+        done[name] = json.loads(path.read_text())
+    return done
 
 
 def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
@@ -222,13 +249,15 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
     names = cfg.task_names()
     worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
     pipe = build_pipeline(cfg, worlds.n, cache, log=log)
-    st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=True, monolithic="full_ft" in cfg.baselines,
-                        label="adapt")
-    no_merge = None
-    if "no_merge" in cfg.ablations:
-        no_merge = run_adaptation(pipe, cfg, worlds, out / "adapt_no_merge", consolidate=False, monolithic=False,
-                                  label="adapt (no merging)")
-    evals = run_evaluations(pipe, cfg, worlds, st, out, log=log)
+    from moec_jax.metrics import MetricsLogger
+    with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
+        st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=True,
+                            monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics)
+        no_merge = None
+        if "no_merge" in cfg.ablations:
+            no_merge = run_adaptation(pipe, cfg, worlds, out / "adapt_no_merge", consolidate=False, monolithic=False,
+                                      label="adapt (no merging)", log=log, metrics=metrics)
+        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics)
     studies = run_studies(cfg, out, log=log)
     results = {
         "evaluations": evals,

@@ -1,0 +1,136 @@
+"""MoEC end to end on a tiny world: one adaptation cycle grows an expert with the memory's shapes
+intact, evaluation is frozen and separate from adaptation, and a killed + resumed run equals an
+uninterrupted one.  One pipeline (its compiled functions) is shared by every test here."""
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import adapt, config as cfg_lib, run
+from experiments.pretrain import save_pretrained
+from moec_jax import encoder as enc_lib
+from moec_jax.networks import Policy
+
+TASKS = ("dirt", "wheat_seeds")
+SETTINGS = ["trials=2", "adapt_rounds=2", "chunk=50", "ppo_envs=4", "ppo_updates=1", "max_new_experts=2",
+            "step_limit_short=150", "step_limit_long=150", "failure_budget=60", "failure_window=25",
+            "moec.delta_novel=0.05", "moec.consolidate_every=1"]
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory, sp):
+    """A freshly initialised tiny base controller and encoder, saved like the shipped ones."""
+    d = tmp_path_factory.mktemp("ckpt")
+    policy = Policy(sp=sp)
+    params = policy.init(jax.random.PRNGKey(0))
+    save_pretrained(d / "backbone", params, policy, {"note": "test"}, {"note": "random init"})
+    ecfg = enc_lib.EncoderConfig()
+    enc = {"clip": enc_lib.init_clip_model(jax.random.PRNGKey(1), ecfg),
+           "symbolic": enc_lib.init_symbolic(jax.random.PRNGKey(2), ecfg.embed_dim)}
+    enc_lib.save_encoder(d / "encoder", enc, ecfg)
+    return d
+
+
+@pytest.fixture(scope="module")
+def cache():
+    return {}
+
+
+def _argv(ckpts, out, name, extra=()):
+    return ["--name", name, "--tasks", *TASKS, "--set", *SETTINGS, f"backbone={ckpts / 'backbone'}",
+            f"encoder_ckpt={ckpts / 'encoder'}", f"out_root={out}", *extra]
+
+
+def test_presets_validate_and_bad_arguments_fail_before_work(capsys, tmp_path):
+    d = cfg_lib.preset("default")
+    assert d.agent == "moec" and d.encoder == "symbolic"
+    groups = {adapt.task_lib.get_task(n).group for n in d.task_names()}
+    assert groups == set(adapt.task_lib.GROUPS)  # at least one task per group
+    assert cfg_lib.preset("paper").task_names().__len__() == 77
+    assert d.moec_config().delta_novel == pytest.approx(0.917)  # the symbolic encoder's calibration
+    with pytest.raises(ValueError, match="tau"):
+        cfg_lib.apply_overrides(d, ["moec.tau=-1"])
+    with pytest.raises(ValueError, match="ablations"):
+        cfg_lib.apply_overrides(d, ["ablations=groups,nonsense"])
+    for argv, needle in ((["--set", "encoder=mineclip"], "encoder"), (["--set", "backbone=/nope"], "no checkpoint"),
+                         (["--resume", str(tmp_path)], "config.json"), (["--resume", str(tmp_path), "--seed", "1"],
+                                                                       "do not combine")):
+        with pytest.raises(SystemExit):
+            run.parse(argv)
+        assert needle in capsys.readouterr().err
+
+
+def test_segment_tracker_cuts_expert_episodes():
+    # world 0: expert 3 runs subgoal 0 and completes it (ptr 0 -> 1), then expert 5 fails on subgoal 1;
+    # world 1: base head (-1) then macro (-2): no expert episodes; world 2: expert 1 until the horizon.
+    expert = np.array([[3, -1, 1], [3, -1, 1], [5, -2, 1], [5, -2, 1]])
+    ptr = np.array([[0, 0, 0], [0, 0, 0], [1, 1, 0], [1, 1, 0]])
+    failed = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [1, 0, 0]], bool)
+    live = np.ones((4, 3), bool)
+    seg = adapt.SegmentTracker(3)
+    seg.feed({"expert": expert, "ptr": ptr, "failed": failed, "live": live}, np.zeros(3, bool))
+    assert sorted(seg.finish()) == [(1, False), (3, True), (5, False)]
+
+
+@pytest.fixture(scope="module")
+def pipeline_and_worlds(ckpts, cache, tmp_path_factory):
+    cfg, _ = run.parse(_argv(ckpts, tmp_path_factory.mktemp("runs"), "p"))
+    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
+    return cfg, run.build_pipeline(cfg, worlds.n, cache), worlds
+
+
+def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_and_worlds):
+    cfg, pipe, worlds = pipeline_and_worlds
+    mem0 = pipe.empty_memory()
+    st = adapt.AdaptState(memory=mem0, mono=dict(pipe.base_params))
+    st = adapt.adapt_round(pipe, st, worlds, seed=0, monolithic=True)
+    h = st.history[0]
+    assert h["control"] > 0 and len(h["inserted"]) >= 1, h
+    assert int(np.asarray(st.memory.valid).sum()) >= 1
+    same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
+    assert all(jax.tree.leaves(same))
+    slot = h["inserted"][0]
+    assert int(st.memory.stats.count[slot]) >= 0 and slot in st.bc_store
+    # The monolithic baseline trained its backbone on the same contexts; MoEC's backbone is untouched.
+    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), st.mono["backbone"], pipe.base_params["backbone"])
+    assert any(jax.tree.leaves(moved))
+    # Evaluation: frozen (memory bit-identical afterwards), one episode per evaluation world, and
+    # seeded apart from adaptation (different starting worlds).
+    before = jax.tree.map(np.asarray, st.memory)
+    res = adapt.evaluate(pipe, worlds, cfg.trials, st.memory, cfg.seed)
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, np.asarray(b)), before, st.memory)))
+    assert res["episodes"] == worlds.n and sum(t["trials"] for t in res["tasks"].values()) == worlds.n
+    k_eval = adapt.stream_key(0, adapt.EVAL_STREAM)
+    k_adapt = adapt.stream_key(0, adapt.ADAPT_STREAM, 0)
+    assert not np.array_equal(np.asarray(k_eval), np.asarray(k_adapt))
+
+
+def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, monkeypatch):
+    assert run.main(_argv(ckpts, tmp_path, "whole"), cache=cache) == 0
+    whole = json.loads((tmp_path / "whole" / "results.json").read_text())
+
+    real = adapt.save_state
+    calls = {"n": 0}
+
+    def save_then_die(path, st):
+        real(path, st)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt("simulated kill after round 1")
+
+    monkeypatch.setattr(adapt, "save_state", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        run.main(_argv(ckpts, tmp_path, "cut"), cache=cache)
+    assert not (tmp_path / "cut" / "results.json").exists()
+    assert run.main(["--resume", str(tmp_path / "cut")], cache=cache) == 0
+    cut = json.loads((tmp_path / "cut" / "results.json").read_text())
+    no_wall = lambda ev: {k: {f: x for f, x in v.items() if f != "wall_s"} for k, v in ev.items()}  # noqa: E731
+    assert no_wall(cut["evaluations"]) == no_wall(whole["evaluations"])
+    assert cut["adaptation"]["rounds"] == whole["adaptation"]["rounds"]
+    assert cut["adaptation"]["count_curve"] == whole["adaptation"]["count_curve"]
+    report = (tmp_path / "cut" / "report.md").read_text()
+    assert "Table 1" in report and (tmp_path / "cut" / "fig_groups.png").stat().st_size > 0
