@@ -1,0 +1,54 @@
+"""Start JAX's distributed runtime, then run a module: the multi-host entry point (issue #9).
+
+    python -m experiments.launch --coordinator HOST:PORT --num-processes P --process-id I \\
+        -m benchmarks.ppo_throughput --devices 2 ...
+
+Every process of the job runs the same command with its own ``--process-id`` (0 .. P - 1);
+process 0's host serves the coordinator at ``HOST:PORT``.  The three flags fall back to the
+environment variables ``MOEC_COORDINATOR``, ``MOEC_NUM_PROCESSES``, ``MOEC_PROCESS_ID`` (and
+``MOEC_LOCAL_DEVICE_IDS``); with none of them set the module just runs in one process.
+
+Why a launcher: ``jax.distributed.initialize`` must run before the XLA backend starts, and
+importing ``envs`` (so anything in ``moec_jax``) starts it.  This file therefore imports no
+project package before the runtime is up: it loads ``moec_jax/sharding.py`` by path (that module
+imports only jax and numpy) and calls :func:`moec_jax.sharding.initialize_distributed`.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import runpy
+import sys
+from pathlib import Path
+
+
+def _sharding_module():
+    path = Path(__file__).resolve().parent.parent / "moec_jax" / "sharding.py"
+    spec = importlib.util.spec_from_file_location("_moec_sharding_standalone", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "-m" not in argv:
+        raise SystemExit("usage: python -m experiments.launch [--coordinator H:P --num-processes P --process-id I] "
+                         "-m MODULE [module args ...]")
+    cut = argv.index("-m")
+    ap = argparse.ArgumentParser(prog="python -m experiments.launch", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--coordinator", default=None, help="host:port of process 0 (or MOEC_COORDINATOR)")
+    ap.add_argument("--num-processes", type=int, default=None, help="process count (or MOEC_NUM_PROCESSES)")
+    ap.add_argument("--process-id", type=int, default=None, help="this process, 0-based (or MOEC_PROCESS_ID)")
+    a = ap.parse_args(argv[:cut])
+    if cut + 1 >= len(argv):
+        ap.error("-m needs a module name")
+    module, rest = argv[cut + 1], argv[cut + 2:]
+    _sharding_module().initialize_distributed(a.coordinator, a.num_processes, a.process_id)
+    sys.argv = [module] + rest
+    runpy.run_module(module, run_name="__main__", alter_sys=True)
+
+
+if __name__ == "__main__":
+    main()
