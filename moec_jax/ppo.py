@@ -41,6 +41,7 @@ from flax import struct
 
 from moec_jax.config import MoECConfig, _convert
 from moec_jax.networks import NetworkConfig, Policy
+from moec_jax.sharding import constrain_worlds
 from moec_jax.subgoal_env import RESET_TO, SHAPING, SubgoalEnv
 
 PyTree = Any
@@ -297,6 +298,7 @@ class PPO:
     cfg: PPOConfig
     policy: Any
     env: Any
+    mesh: Any = None  # a jax.sharding.Mesh: minibatches are constrained to its world axis (moec_jax.sharding)
 
     def optimizer(self) -> optax.GradientTransformation:
         return optax.chain(optax.clip_by_global_norm(self.cfg.max_grad_norm),
@@ -373,6 +375,9 @@ class PPO:
         def minibatch(carry, idx):
             trainable, opt_state = carry
             mb, a, t = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), flat)
+            # With a mesh the minibatch rows are split over its world axis (a data-parallel loss whose
+            # gradient the compiler all-reduces); identity without one.
+            mb, a, t = constrain_worlds((mb, a, t), self.mesh)
             (_, info), grads = grad_fn(trainable, params, mb, a, t)
             updates, opt_state = opt.update(grads, opt_state, trainable)
             return (optax.apply_updates(trainable, updates), opt_state), (info, optax.tree.norm(grads))
@@ -418,15 +423,24 @@ def make_train(cfg: PPOConfig, sp, net: NetworkConfig | None = None, policy: Pol
 
 
 def train(ppo: PPO, runner: RunnerState, num_updates: Optional[int] = None, chunk_fn: Optional[Callable] = None,
-          log: Optional[Callable[[dict], None]] = None):
+          log: Optional[Callable[[dict], None]] = None, mesh=None):
     """Host driver: run ``num_updates`` (default ``cfg.total_updates``, rounded up to whole chunks).
 
     # WARN: host loop (jits ``ppo.update_chunk`` once unless ``chunk_fn`` is given).
     Between chunks: metrics to the host (one dict per update, with ``sps`` = env steps / wall second
     of its chunk; the first chunk's ``sps`` includes compilation, flagged ``compiled_in_chunk``) and
     the non-finite check.  Raises :class:`NonFiniteLossError` naming the update index.
+    ``mesh`` (a ``jax.sharding.Mesh`` from ``moec_jax.sharding.make_mesh``): the runner's worlds are
+    split over its ``"worlds"`` axis, params and optimiser state replicated, and the chunk is jitted
+    with those shardings (``sharding.jit_update_chunk``); same program, same results up to float
+    reduction order.  ``num_envs`` must be a multiple of the device count.
     Returns (runner, list of per-update dicts).
     """
+    if mesh is not None:
+        from moec_jax import sharding
+        ppo = dataclasses.replace(ppo, mesh=mesh)
+        runner = sharding.shard_runner(runner, mesh)
+        chunk_fn = chunk_fn or sharding.jit_update_chunk(ppo, runner, mesh)
     chunk_fn = chunk_fn or jax.jit(ppo.update_chunk)
     k = ppo.cfg.updates_per_chunk
     total = ppo.cfg.total_updates if num_updates is None else num_updates
