@@ -509,6 +509,7 @@ def evaluate(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: int, cp=
         }
     from experiments.evaluate import group_table
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n),
+            "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes)}
 

@@ -7,7 +7,10 @@ adaptation steps, with and without merging), and the adaptation log.
 """
 from __future__ import annotations
 
+import json
+import math
 import platform
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +63,27 @@ def per_task(evals: dict, names: list[str]) -> str:
     return "\n".join(lines)
 
 
+def sign_test(wins: int, losses: int) -> float:
+    """Two-sided exact sign test (binomial, p = 1/2) on paired discordant outcomes."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    k = min(wins, losses)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
+
+
+def paired(evals: dict, name: str, ref: str = "base") -> dict | None:
+    """Paired comparison of ``name`` against ``ref`` on the same evaluation worlds (same seeds):
+    worlds only ``name`` solved, only ``ref`` solved, and the sign-test p-value."""
+    a, b = evals.get(name, {}).get("world_success"), evals.get(ref, {}).get("world_success")
+    if a is None or b is None or len(a) != len(b):
+        return None
+    wins = sum(x and not y for x, y in zip(a, b))
+    losses = sum(y and not x for x, y in zip(a, b))
+    return {"wins": wins, "losses": losses, "both": sum(x and y for x, y in zip(a, b)), "worlds": len(a),
+            "p": sign_test(wins, losses)}
+
+
 def verdict(evals: dict) -> str:
     """Does MoEC reach at least the base controller in every group, and exceed it on average?"""
     if "moec" not in evals or "base" not in evals:
@@ -75,6 +99,14 @@ def verdict(evals: dict) -> str:
         lines.append("- MoEC is at least the base controller in every group it ran.")
     if avg["moec"] <= avg["base"]:
         lines.append("- **MoEC is not higher on average** in this run.")
+    for n in ("moec", "full_ft"):
+        pr = paired(evals, n)
+        if pr is not None:
+            lines.append(f"- Paired with the base controller on the same {pr['worlds']} worlds, {LABELS[n]} solved "
+                         f"{pr['wins']} that the base did not and missed {pr['losses']} that it solved "
+                         f"(both solved {pr['both']}); exact sign test p = {pr['p']:.2f}"
+                         + (" -- **not significant**: the difference is within trial noise." if pr["p"] >= 0.05
+                            else "."))
     return "\n".join(lines)
 
 
@@ -238,3 +270,27 @@ def random_report(res: dict, cfg) -> str:
     from experiments.evaluate import markdown_table
     md = markdown_table(res, f"random agent, {cfg.trials} trials per task (seed {cfg.seed})")
     return md + f"\nWall time {res['meta']['wall_s']:.0f} s on {platform.platform()}, {res['meta']['date']}.\n"
+
+
+def main(argv=None) -> int:
+    """``python -m experiments.report runs/NAME``: rewrite ``report.md`` and the figures of a finished
+    run from its ``results.json`` (nothing is re-run)."""
+    import argparse
+    from experiments.config import load_run_config
+    from experiments.io import write_atomic
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("run_dir")
+    a = ap.parse_args(argv)
+    out = Path(a.run_dir)
+    try:
+        cfg = load_run_config(out)
+        results = json.loads((out / "results.json").read_text())
+    except (ValueError, OSError) as e:
+        ap.error(f"{a.run_dir!r}: {e}")
+    write_atomic(out / "report.md", moec_report(results, cfg, out) if cfg.agent == "moec" else random_report(results, cfg))
+    print(out / "report.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

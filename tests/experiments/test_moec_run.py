@@ -134,3 +134,12 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert cut["adaptation"]["count_curve"] == whole["adaptation"]["count_curve"]
     report = (tmp_path / "cut" / "report.md").read_text()
     assert "Table 1" in report and (tmp_path / "cut" / "fig_groups.png").stat().st_size > 0
+
+
+def test_sign_test_and_paired_counts_by_hand():
+    from experiments import report
+    assert report.sign_test(3, 0) == pytest.approx(0.25)  # 2 * (1/2)^3
+    assert report.sign_test(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert report.sign_test(0, 0) == 1.0
+    ev = {"base": {"world_success": [True, False, False, True]}, "moec": {"world_success": [True, True, True, False]}}
+    assert report.paired(ev, "moec") == {"wins": 2, "losses": 1, "both": 1, "worlds": 4, "p": 1.0}
