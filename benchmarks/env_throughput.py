@@ -1,10 +1,13 @@
 """Environment throughput: random actions in one jitted ``lax.scan`` over vmapped worlds.
 
-    python -m benchmarks.env_throughput --num-envs 256 1024 --steps 200 [--compare craftax]
+    python -m benchmarks.env_throughput --num-envs 256 1024 --steps 200 [--compare craftax] [--devices N]
 
 Prints one JSON line per (env, num_envs) with ``sps`` (env steps per second, compile
 excluded, median of repeats), ``compile_s``, ``reset_ms_per_world`` (batched world
-generation), versions and machine.  With ``--compare craftax`` the same harness and
+generation), ``devices``, versions and machine.  The worlds (states and per-world params) are
+split over a ``--devices``-device mesh (``moec_jax.sharding``; default all devices, one on a
+plain CPU: a one-device mesh is the same code); for more CPU devices start the process with
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (``benchmarks.scaling`` does).  With ``--compare craftax`` the same harness and
 the same optimistic-reset policy run Craftax-Classic-Symbolic-v1 in the same process
 and each VoxelCraft row gets ``ratio_vs_craftax``.
 """
@@ -17,16 +20,19 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.common import emit, machine_info, timed
+from moec_jax import sharding
 
 
 def _voxelcraft(num_envs: int, task: str):
+    """State = (EnvState [N], EnvParams [N]): the per-world params travel with the state so that
+    they are sharded with it (a closed-over batch would be a replicated constant)."""
     from envs import VecEnv, batch_params, task_params
     from envs.actions import NUM_ACTIONS
 
     vec = VecEnv(num_envs)
     params = batch_params(task_params(task), num_envs)
-    reset = jax.jit(lambda k: vec.reset(k, params)[0])
-    step = lambda k, s, a: vec.step(k, s, a, params)[0]
+    reset = lambda k: (vec.reset(k, params)[0], params)
+    step = lambda k, s, a: (vec.step(k, s[0], a, s[1])[0], s[1])
     return reset, step, NUM_ACTIONS, vec.resets_per_step
 
 
@@ -53,10 +59,12 @@ def _craftax(num_envs: int, resets_per_step: int):
 
         return jax.lax.cond(done.any(), do_reset, lambda: s)
 
-    return jax.jit(reset), step, env.action_space(p).n
+    return reset, step, env.action_space(p).n
 
 
-def run_one(name, reset, step, num_actions, num_envs, steps, seed=0):
+def run_one(name, reset, step, num_actions, num_envs, steps, seed=0, mesh=None):
+    """Time ``reset`` (jitted; output worlds sharded over ``mesh``) and a ``steps``-step random-action
+    rollout scan (state sharded in and out, keys replicated)."""
     def rollout(state, key):
         def body(s, k):
             ka, ks = jax.random.split(k)
@@ -65,7 +73,12 @@ def run_one(name, reset, step, num_actions, num_envs, steps, seed=0):
         s, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
         return s
 
-    roll = jax.jit(rollout)
+    mesh = mesh or sharding.make_mesh(1)
+    sharding.check_divisible(num_envs, mesh)
+    ws, rs = sharding.world_sharding(mesh), sharding.replicated(mesh)
+    state_sh = jax.tree.map(lambda _: ws, jax.eval_shape(reset, jax.random.PRNGKey(0)))
+    reset = jax.jit(reset, in_shardings=rs, out_shardings=state_sh)
+    roll = jax.jit(rollout, in_shardings=(state_sh, rs), out_shardings=state_sh)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
     state = jax.block_until_ready(reset(key))
@@ -73,7 +86,7 @@ def run_one(name, reset, step, num_actions, num_envs, steps, seed=0):
     _, reset_s, _ = timed(reset, jax.random.PRNGKey(seed + 1), repeats=2)
     compile_s, run_s, _ = timed(roll, state, jax.random.PRNGKey(seed + 2), repeats=2)
     return {
-        "env": name, "num_envs": num_envs, "steps": steps,
+        "env": name, "num_envs": num_envs, "steps": steps, "devices": sharding.num_world_shards(mesh),
         "sps": num_envs * steps / run_s, "compile_s": compile_s - run_s,
         "reset_ms_per_world": 1000 * reset_s / num_envs, "reset_compile_s": reset_first - reset_s,
     }
@@ -86,9 +99,16 @@ def main(argv=None):
     ap.add_argument("--task", default="wooden_pickaxe")
     ap.add_argument("--compare", choices=["craftax"], default=None)
     ap.add_argument("--out", default=None, help="append JSON lines to this file")
+    sharding.add_cli_args(ap)
     a = ap.parse_args(argv)
     if any(n < 1 for n in a.num_envs) or a.steps < 1:
         ap.error(f"--num-envs {a.num_envs} and --steps {a.steps} must be positive")
+    try:
+        mesh = sharding.mesh_from_args(a)
+        for n in a.num_envs:
+            sharding.check_divisible(n, mesh)
+    except ValueError as e:
+        ap.error(str(e))
     if a.compare == "craftax":
         try:
             import craftax  # noqa: F401
@@ -99,11 +119,11 @@ def main(argv=None):
     info = machine_info()
     for n in a.num_envs:
         reset, step, na, R = _voxelcraft(n, a.task)
-        row = run_one("voxelcraft", reset, step, na, n, a.steps)
+        row = run_one("voxelcraft", reset, step, na, n, a.steps, mesh=mesh)
         row["resets_per_step"] = R
         if a.compare == "craftax":
             c_reset, c_step, c_na = _craftax(n, R)
-            crow = run_one("craftax-classic-symbolic", c_reset, c_step, c_na, n, a.steps)
+            crow = run_one("craftax-classic-symbolic", c_reset, c_step, c_na, n, a.steps, mesh=mesh)
             crow.update(resets_per_step=R, machine=info)
             emit(crow, a.out)
             row["ratio_vs_craftax"] = row["sps"] / crow["sps"]

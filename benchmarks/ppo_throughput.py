@@ -1,6 +1,6 @@
 """PPO training throughput: env steps per second of rollout + update, compile excluded.
 
-    python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax]
+    python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax] [--devices N]
 
 One jitted ``PPO.update_chunk`` (``--updates`` updates of ``num_envs x rollout_len`` steps) from
 ``moec_jax.ppo``, timed with ``benchmarks.common.timed`` (first call = compile, then the median of
@@ -11,6 +11,9 @@ is an MLP of the same widths on Craftax's flat symbolic observation (Dense(torso
 Dense(torso) -> relu), the subgoal embedding is a constant zero vector, all actions valid, and the
 same optimistic reset policy (N/64 fresh worlds per step) as ``benchmarks.env_throughput``.
 Prints one JSON line per (env, mode); VoxelCraft rows carry ``ratio_vs_craftax``.
+The runner's worlds are split over a ``--devices``-device mesh (default all devices; params and
+optimiser state replicated, ``moec_jax.sharding.jit_update_chunk``); one device is the same code
+on a one-device mesh.
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from benchmarks.common import emit, machine_info, timed
+from moec_jax import sharding
 from moec_jax.networks import Head, NetworkConfig, Policy, param_report
 from moec_jax.ppo import PPO, PPOConfig, make_train
 from moec_jax.subgoal_env import StepOut
@@ -131,8 +135,10 @@ def _craftax(cfg: PPOConfig, net: NetworkConfig, key, resets_per_step: int):
     return ppo, runner, params
 
 
-def run_one(name, ppo, runner, params, repeats):
-    chunk = jax.jit(ppo.update_chunk)
+def run_one(name, ppo, runner, params, repeats, mesh=None):
+    mesh = mesh or sharding.make_mesh(1)
+    runner = sharding.shard_runner(runner, mesh)
+    chunk = sharding.jit_update_chunk(ppo, runner, mesh)
     first, med, (_, m) = timed(chunk, runner, repeats=repeats)
     steps = ppo.cfg.updates_per_chunk * ppo.cfg.batch_size
     rep = param_report(params)
@@ -140,6 +146,7 @@ def run_one(name, ppo, runner, params, repeats):
             "updates_per_call": ppo.cfg.updates_per_chunk, "env_steps_per_call": steps, "sps": steps / med,
             "seconds_per_update": med / ppo.cfg.updates_per_chunk, "compile_s": first - med,
             "params": rep["total"]["params"], "head_params": rep["head"]["params"],
+            "devices": sharding.num_world_shards(mesh),
             "finite": bool(jnp.all(m.finite == 1.0))}
 
 
@@ -152,9 +159,15 @@ def main(argv=None):
     ap.add_argument("--modes", nargs="+", choices=["head_only", "full"], default=["head_only", "full"])
     ap.add_argument("--compare", choices=["craftax"], default=None)
     ap.add_argument("--out", default=str(RESULTS), help="JSON file with all rows ('' = do not write)")
+    sharding.add_cli_args(ap)
     a = ap.parse_args(argv)
     if min(a.num_envs, a.rollout_len, a.updates, a.repeats) < 1:
         ap.error("--num-envs, --rollout-len, --updates and --repeats must be >= 1")
+    try:
+        mesh = sharding.mesh_from_args(a)
+        sharding.check_divisible(a.num_envs, mesh)
+    except ValueError as e:
+        ap.error(str(e))
     if a.compare == "craftax":
         try:
             import craftax  # noqa: F401
@@ -165,10 +178,10 @@ def main(argv=None):
     rows = []
     for mode in a.modes:
         cfg = PPOConfig(num_envs=a.num_envs, rollout_len=a.rollout_len, updates_per_chunk=a.updates, mode=mode)
-        row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats)
+        row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh)
         if a.compare == "craftax":
             R = max(1, a.num_envs // 64)
-            crow = run_one("craftax-classic-symbolic", *_craftax(cfg, net, key, R), a.repeats)
+            crow = run_one("craftax-classic-symbolic", *_craftax(cfg, net, key, R), a.repeats, mesh)
             emit(crow)
             rows.append(crow)
             row["ratio_vs_craftax"] = row["sps"] / crow["sps"]
