@@ -5,6 +5,9 @@ The device count of a process is fixed when JAX starts, so the checks run in sub
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (``JAX_PLATFORMS=cpu``).  Each worker
 compiles the plain single-device program (``jax.jit``, no mesh) and the sharded one (2-device mesh)
 in two threads, runs both from the same inputs and prints a JSON summary the test asserts on.
+Default: the PPO update (about 100 s on the 2 shared CPU cores: one world-generation compile and
+two PPO compiles).  ``-m slow``: the controller scan and a fresh-reset ``VecEnv`` rollout (about
+230 s).
 """
 from __future__ import annotations
 
