@@ -51,7 +51,7 @@ from envs.types import EnvParams, StaticEnvParams
 from moec_jax import bc as bc_lib
 from moec_jax import checkpoint as ckpt
 from moec_jax import consolidation, controller as C, growth
-from moec_jax import failure as failure_lib
+from moec_jax import failure as failure_lib, sharding
 from moec_jax import judge as judge_lib, memory as mem_lib, planner, routing
 from moec_jax.attribution import AttributionLog
 from moec_jax.config import MoECConfig
@@ -208,8 +208,13 @@ class Pipeline:
     round, baseline and evaluation of a run)."""
 
     def __init__(self, policy: Policy, params: dict, encoder_params: PyTree, enc_cfg, cfg: PipelineConfig,
-                 n: int, log: Callable[[str], None] = print):
-        self.policy, self.cfg, self.n, self.log = policy, cfg, n, log
+                 n: int, log: Callable[[str], None] = print, mesh=None):
+        """``mesh``: a ``moec_jax.sharding`` mesh; the world batch of every episode and PPO run is split
+        over its devices, parameters and the memory replicated (issue #9).  ``None``: one device."""
+        self.policy, self.cfg, self.n, self.log, self.mesh = policy, cfg, n, log, mesh
+        if mesh is not None:
+            sharding.check_divisible(n, mesh)
+            sharding.check_divisible(cfg.ppo_envs, mesh, what="ppo_envs")
         self.sp: StaticEnvParams = policy.sp
         m = cfg.moec
         self.spec = controller_spec(policy, enc_cfg, cfg)
@@ -254,12 +259,17 @@ class Pipeline:
         cp = cp or self.cp
         k_reset, k_run = jax.random.split(key)
         carry = self._init(jax.random.split(k_reset, self.n), worlds.params, worlds.plans, worlds.plan_lens)
+        env_params = worlds.params
+        if self.mesh is not None:
+            env_params = sharding.shard_worlds(env_params, self.mesh)
+            memory, cp = sharding.replicate((memory, cp), self.mesh)
         horizon = int(np.max(np.asarray(worlds.params.max_steps)))
         seg = SegmentTracker(self.n)
         usage = np.zeros((self.n, memory.capacity + 2), np.int64)
         self.judge.stage = stage
         for i in range(-(-horizon // self.cfg.chunk)):
-            carry, trace = self._run(jax.random.fold_in(k_run, i), carry, worlds.params, cp, memory)
+            carry = self._place(carry)  # the same input shardings every call: one compile
+            carry, trace = self._run(jax.random.fold_in(k_run, i), carry, env_params, cp, memory)
             trace = jax.device_get(trace)
             seg.feed(trace, np.asarray(carry.success))
             usage += C.expert_usage(trace, memory.capacity)
@@ -271,6 +281,14 @@ class Pipeline:
         return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
                              expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry)
+
+    def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
+        """Worlds split over the mesh; the per-slot context sums (leading axis K) replicated."""
+        if self.mesh is None:
+            return carry
+        slot = sharding.replicate((carry.slot_z_sum, carry.slot_z_n), self.mesh)
+        carry = sharding.shard_worlds(carry.replace(slot_z_sum=None, slot_z_n=None), self.mesh)
+        return carry.replace(slot_z_sum=slot[0], slot_z_n=slot[1])
 
     # ---- stats (App. A.1) and context keys (Eq. 23) from an episode
     def push_outcomes(self, memory, outcomes: list[tuple[int, bool]]):
@@ -301,19 +319,25 @@ class Pipeline:
             pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
                                      updates_per_chunk=c.ppo_updates, total_updates=c.ppo_updates,
                                      episode_steps=c.ppo_episode_steps)
-            ppo = make_train(pc, self.sp, policy=self.policy)
-            self._trainers[mode] = (ppo, jax.jit(ppo.init), jax.jit(ppo.update_chunk), jax.jit(ppo.rollout))
+            ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
+            self._trainers[mode] = [ppo, jax.jit(ppo.init), None, jax.jit(ppo.rollout)]
         return self._trainers[mode]
 
     def train_head(self, key, mode: str, params: dict, state, env_params, row):
         """PPO (``mode``) from ``ppo_envs`` copies of one saved failure state ``state`` (EnvState, no
         batch axis) on subgoal ``row [3]``.  -> (params, metrics dict of the last update, BC sample)."""
-        ppo, init, chunk, rollout = self.trainer(mode)
+        trainer = self.trainer(mode)
+        ppo, init, chunk, rollout = trainer
         E = self.cfg.ppo_envs
         rep = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), t)  # noqa: E731
         k_init, k_roll = jax.random.split(key)
         runner = init(k_init, params, rep(env_params), jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
                       initial_states=rep(state))
+        if self.mesh is not None:
+            runner = sharding.shard_runner(runner, self.mesh)
+        if chunk is None:  # compiled once per mode, with the runner's shardings when sharded
+            chunk = trainer[2] = (sharding.jit_update_chunk(ppo, runner, self.mesh) if self.mesh is not None
+                                  else jax.jit(ppo.update_chunk))
         runner, m = chunk(runner)
         m = jax.device_get(m)
         last = {f: float(np.asarray(getattr(m, f))[-1]) for f in m.__dataclass_fields__}

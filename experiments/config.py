@@ -52,7 +52,8 @@ class RunConfig:
     when > 0, one timeout and no-progress window for every verb (App. A.3; 0 keeps
     ``moec_jax.failure``'s per-verb defaults); chunk: controller steps
     per jitted call; log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.metrics``;
-    empty: ``runs/<name>/logs``); world_size / world_height: the random agent's worlds only (MoEC
+    empty: ``runs/<name>/logs``); devices: split the world batch of episodes and PPO runs over this
+    many devices (``moec_jax.sharding``; 1 = a one-device mesh, the same code); world_size / world_height: the random agent's worlds only (MoEC
     runs in the backbone's world).
     """
 
@@ -81,6 +82,7 @@ class RunConfig:
     failure_budget: int = 0
     failure_window: int = 0
     log_dir: str = ""
+    devices: int = 1
     world_size: int = StaticEnvParams.size
     world_height: int = StaticEnvParams.height
     out_root: str = "runs"
@@ -97,7 +99,7 @@ class RunConfig:
                       ("ppo_envs", 1), ("ppo_updates", 1), ("ppo_episode_steps", 1),
                       ("max_new_experts", 1), ("capacity", 2),
                       ("step_limit_short", 1), ("step_limit_long", 1),
-                      ("failure_budget", 0), ("failure_window", 0)):
+                      ("failure_budget", 0), ("failure_window", 0), ("devices", 1)):
             if getattr(self, f) < lo:
                 raise ValueError(f"{f}={getattr(self, f)} must be >= {lo}")
         if not self.name or "/" in self.name:

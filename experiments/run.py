@@ -57,6 +57,13 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
         cfg = cfg_lib.apply_overrides(cfg, a.set)
     except (KeyError, ValueError) as e:
         ap.error(str(e).strip('"'))
+    if cfg.devices > jax.device_count():
+        ap.error(f"devices={cfg.devices} but JAX sees {jax.device_count()} device(s); on CPU set "
+                 f"XLA_FLAGS=--xla_force_host_platform_device_count={cfg.devices}")
+    n = len(cfg.task_names()) * cfg.trials
+    for what, k in (("tasks x trials", n), ("ppo_envs", cfg.ppo_envs)):
+        if k % cfg.devices:
+            ap.error(f"{what} = {k} cannot be split evenly over devices={cfg.devices}")
     if cfg.agent == "moec":
         for f in ("backbone", "encoder_ckpt"):
             p = Path(getattr(cfg, f))
@@ -88,14 +95,16 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     from experiments.pretrain import load_pretrained
     from moec_jax.encoder import load_encoder
     pc = cfg.pipeline_config()
-    key = (cfg.backbone, cfg.encoder_ckpt, pc, n)
+    key = (cfg.backbone, cfg.encoder_ckpt, pc, n, cfg.devices)
     if cache is not None and key in cache:
         pipe = cache[key]
         pipe.attribution.entries.clear()
         return pipe
     policy, params = load_pretrained(cfg.backbone)
     enc_params, enc_cfg, _ = load_encoder(cfg.encoder_ckpt)
-    pipe = adapt.Pipeline(policy, params, enc_params[cfg.encoder], enc_cfg, pc, n, log=log)
+    from moec_jax import sharding
+    pipe = adapt.Pipeline(policy, params, enc_params[cfg.encoder], enc_cfg, pc, n, log=log,
+                          mesh=sharding.make_mesh(cfg.devices))
     if cache is not None:
         cache[key] = pipe
     return pipe

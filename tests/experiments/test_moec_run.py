@@ -57,7 +57,7 @@ def test_presets_validate_and_bad_arguments_fail_before_work(capsys, tmp_path):
     with pytest.raises(ValueError, match="ablations"):
         cfg_lib.apply_overrides(d, ["ablations=groups,nonsense"])
     for argv, needle in ((["--set", "encoder=mineclip"], "encoder"), (["--set", "backbone=/nope"], "no checkpoint"),
-                         (["--resume", str(tmp_path)], "config.json"), (["--resume", str(tmp_path), "--seed", "1"],
+                         (["--resume", str(tmp_path)], "config.json"), (["--set", "devices=64"], "devices=64"), (["--resume", str(tmp_path), "--seed", "1"],
                                                                        "do not combine")):
         with pytest.raises(SystemExit):
             run.parse(argv)
@@ -104,6 +104,7 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     res = adapt.evaluate(pipe, worlds, cfg.trials, st.memory, cfg.seed)
     assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, np.asarray(b)), before, st.memory)))
     assert res["episodes"] == worlds.n and sum(t["trials"] for t in res["tasks"].values()) == worlds.n
+    assert pipe._run._cache_size() == 1  # one compile for every chunk of every episode (one-device mesh)
     k_eval = adapt.stream_key(0, adapt.EVAL_STREAM)
     k_adapt = adapt.stream_key(0, adapt.ADAPT_STREAM, 0)
     assert not np.array_equal(np.asarray(k_eval), np.asarray(k_adapt))
