@@ -293,6 +293,8 @@ def main(argv=None, cache: dict | None = None) -> int:
             print(f"[run] {out} holds a run with another configuration: use --resume {out}, another --name, "
                   "or delete it", file=sys.stderr)
             return 2
+        print(f"[run] {out} already holds this configuration: finished rounds and evaluations are reused",
+              file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", dataclasses.asdict(cfg))
     print(f"[run] {cfg.name}: agent={cfg.agent}, {len(cfg.task_names())} tasks x {cfg.trials} trials, "
