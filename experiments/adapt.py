@@ -10,8 +10,9 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
   1. one controller episode of every adaptation world with the current memory;
   2. every expert's stats get the outcomes of the subgoal episodes it was routed to
      (return = Eq. 13's sparse reward, success = the subgoal completed), and its mean
-     context key z_bar folds in the contexts it was routed in (Eq. 23);
-  3. every world whose last failure was judged *control* (psi = 1) passes through the
+     context key z_bar folds in the mean of the contexts it was routed in (Eq. 23);
+  3. every world whose last failure was judged *control* (psi = 1) on a motor subgoal
+     (the heads' job; craft / smelt / place / equip belong to the macro executor) passes through the
      growth gates (Eq. 9-10) at its failure pair (g_i, z_i); up to ``max_new_experts``
      new heads are trained with head-only PPO (Table 5, H = 128) on ``ppo_envs`` vmapped
      copies of the saved failure state C_fail, every episode starting there and capped at
@@ -127,21 +128,26 @@ class SegmentTracker:
         self.closed_key = [None] * n  # (slot, ptr) closed by a failure: not re-opened
         self.episodes: list[tuple[int, bool]] = []
 
-    def feed(self, trace: dict, success: np.ndarray) -> None:
+    def feed(self, trace: dict, success: np.ndarray, done: np.ndarray) -> None:
+        """One chunk's trace ``[T, N]``; ``success`` / ``done`` ``[N]``: the carry after the chunk."""
         e, p = np.asarray(trace["expert"]), np.asarray(trace["ptr"])
         f, live = np.asarray(trace["failed"]), np.asarray(trace["live"])
         for w in range(e.shape[1]):
             for t in np.nonzero(live[:, w])[0]:
                 self._step(w, int(e[t, w]), int(p[t, w]), bool(f[t, w]))
-            if not live[-1, w] and self.open[w] is not None:  # the world ended in this chunk
+            if done[w] and self.open[w] is not None:  # the world ended in this chunk (maybe on its last step)
                 self._close(w, bool(success[w]))
 
     def _step(self, w, code, ptr, failed):
         cur = self.open[w]
         if cur is not None and ptr != cur[1]:
-            self._close(w, ptr > cur[1])
+            self._close(w, ptr > cur[1])  # moved on (success) or replanned (ptr = -1: failure)
             cur = None
-        if cur is None and code >= 0 and (code, ptr) != self.closed_key[w]:
+        if cur is not None and code != cur[0] and code != C.MACRO:
+            # Same subgoal, new decision: the world had been waiting for routing (more than max_routes
+            # started on one step) and ran on its previous decision until now.
+            self.open[w] = cur = (code, ptr) if code >= 0 else None
+        if cur is None and code >= 0 and ptr >= 0 and (code, ptr) != self.closed_key[w]:
             self.open[w] = cur = (code, ptr)
         if cur is not None and failed:
             self.closed_key[w] = cur
@@ -271,7 +277,7 @@ class Pipeline:
             carry = self._place(carry)  # the same input shardings every call: one compile
             carry, trace = self._run(jax.random.fold_in(k_run, i), carry, env_params, cp, memory)
             trace = jax.device_get(trace)
-            seg.feed(trace, np.asarray(carry.success))
+            seg.feed(trace, np.asarray(carry.success), np.asarray(carry.done))
             usage += C.expert_usage(trace, memory.capacity)
             if progress is not None:
                 progress(self.cfg.chunk)
@@ -304,7 +310,10 @@ class Pipeline:
         return memory
 
     def update_stats(self, memory, result: EpisodeResult):
-        """Every expert's stats from its episodes, and its z_bar from the contexts it was routed in."""
+        """Every expert's stats from its episodes, and its z_bar from the contexts it was routed in.
+
+        Approximation: the contexts an expert was routed in during one episode are averaged and
+        folded into z_bar as one observation (``observe_context``), not one fold per routing."""
         memory = self.push_outcomes(memory, result.expert_episodes)
         n = np.asarray(result.carry.slot_z_n)
         z = np.asarray(result.carry.slot_z_sum) / np.maximum(n, 1)[:, None]
@@ -402,8 +411,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     has = np.asarray(carry.has_fail)
     g = carry.fail_row[:, 1]
     gate = jax.device_get(pipe._gate(memory, g, carry.fail_z))
-    cand = [w for w in range(worlds.n) if has[w] and gate.grow[w]]
-    chosen = _distinct_contexts(cand, np.asarray(carry.fail_row), np.asarray(carry.fail_z), m.delta_novel,
+    rows = np.asarray(carry.fail_row)
+    motor = np.isin(rows[:, 0], [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS])  # heads act on motor subgoals only
+    cand = [w for w in range(worlds.n) if has[w] and motor[w] and gate.grow[w]]
+    chosen = _distinct_contexts(cand, rows, np.asarray(carry.fail_z), m.delta_novel,
                                 cfg.max_new_experts)
     B = cfg.max_new_experts
     init_heads = pipe._init_heads(memory, g, carry.fail_z, pipe.base_params["head"])
@@ -552,7 +563,8 @@ def group_mask(memory, groups: tuple[str, ...]) -> np.ndarray:
 
 def size_mask(memory, fraction: float, seed: int) -> np.ndarray:
     """bool ``[K]`` for Fig. 3: all lowest-level (log) experts plus a fixed random ``fraction``
-    of the others ("keeping lower-level experts fixed and subsampling higher-level ones")."""
+    of the others ("keeping lower-level experts fixed and subsampling higher-level ones");
+    ``fraction = 0`` is the empty memory (the base controller), the figure's 0 % point."""
     valid = np.asarray(memory.valid)
     low = group_mask(memory, ("log",))
     rest = np.nonzero(valid & ~low)[0]

@@ -46,9 +46,11 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
         if a.preset or a.tasks or a.trials or a.seed is not None or a.name or a.set:
             ap.error("--resume takes the run's saved configuration; do not combine it with other options")
         try:
-            return cfg_lib.load_run_config(a.resume), True
+            cfg = cfg_lib.load_run_config(a.resume)
         except ValueError as e:
             ap.error(f"--resume {a.resume!r}: {e}")
+        validate(cfg, ap)
+        return cfg, True
     try:
         cfg = cfg_lib.preset(a.preset or "default")
         over = {k: v for k, v in (("tasks", tuple(a.tasks) if a.tasks else None), ("trials", a.trials),
@@ -57,6 +59,12 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
         cfg = cfg_lib.apply_overrides(cfg, a.set)
     except (KeyError, ValueError) as e:
         ap.error(str(e).strip('"'))
+    validate(cfg, ap)
+    return cfg, False
+
+
+def validate(cfg: cfg_lib.RunConfig, ap: argparse.ArgumentParser) -> None:
+    """Checks that need the machine or the file system (devices, divisibility, checkpoints)."""
     if cfg.devices > jax.device_count():
         ap.error(f"devices={cfg.devices} but JAX sees {jax.device_count()} device(s); on CPU set "
                  f"XLA_FLAGS=--xla_force_host_platform_device_count={cfg.devices}")
@@ -69,7 +77,6 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
             p = Path(getattr(cfg, f))
             if not (p / "card.json").exists() and not (p / "manifest.json").exists():
                 ap.error(f"{f}={str(p)!r}: no checkpoint there")
-    return cfg, False
 
 
 def meta(cfg, wall: float) -> dict:

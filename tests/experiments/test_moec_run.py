@@ -66,14 +66,24 @@ def test_presets_validate_and_bad_arguments_fail_before_work(capsys, tmp_path):
 
 def test_segment_tracker_cuts_expert_episodes():
     # world 0: expert 3 runs subgoal 0 and completes it (ptr 0 -> 1), then expert 5 fails on subgoal 1;
-    # world 1: base head (-1) then macro (-2): no expert episodes; world 2: expert 1 until the horizon.
-    expert = np.array([[3, -1, 1], [3, -1, 1], [5, -2, 1], [5, -2, 1]])
-    ptr = np.array([[0, 0, 0], [0, 0, 0], [1, 1, 0], [1, 1, 0]])
-    failed = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [1, 0, 0]], bool)
-    live = np.ones((4, 3), bool)
-    seg = adapt.SegmentTracker(3)
-    seg.feed({"expert": expert, "ptr": ptr, "failed": failed, "live": live}, np.zeros(3, bool))
-    assert sorted(seg.finish()) == [(1, False), (3, True), (5, False)]
+    # world 1: base head (-1) then macro (-2): no expert episodes; world 2: expert 1 until the horizon;
+    # world 3: waits on its previous decision (2) for one step, is routed to 4, and completes subgoal 0;
+    # world 4: expert 6 fails and is replanned (ptr -1 on that step): one failed episode, not two;
+    # world 5: expert 7 finishes the task on the chunk's last step (done, success).
+    expert = np.array([[3, -1, 1, 2, 6, 7], [3, -1, 1, 4, 6, 7], [5, -2, 1, 4, 6, 7], [5, -2, 1, 4, 6, 7]])
+    ptr = np.array([[0, 0, 0, 0, 0, 0], [0, 0, 0, 0, -1, 0], [1, 1, 0, 0, 0, 0], [1, 1, 0, 1, 0, 0]])
+    failed = np.zeros((4, 6), bool)
+    failed[3, 0] = failed[1, 4] = True
+    live = np.ones((4, 6), bool)
+    seg = adapt.SegmentTracker(6)
+    done = np.array([False, False, False, False, False, True])
+    success = np.array([False, False, False, False, False, True])
+    seg.feed({"expert": expert, "ptr": ptr, "failed": failed, "live": live}, success, done)
+    eps = seg.finish()
+    # world 3's expert 4 then starts subgoal 1 (still open at the end: a failure)
+    assert sorted(e for e in eps if e[0] != 6) == [(1, False), (3, True), (4, False), (4, True), (5, False),
+                                                   (7, True)]
+    assert eps.count((6, False)) == 2  # the replanned failure, then the re-routed subgoal left open at the end
 
 
 @pytest.fixture(scope="module")
