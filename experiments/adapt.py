@@ -417,13 +417,14 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     chosen = _distinct_contexts(cand, rows, np.asarray(carry.fail_z), m.delta_novel,
                                 cfg.max_new_experts)
     B = cfg.max_new_experts
-    init_heads = pipe._init_heads(memory, g, carry.fail_z, pipe.base_params["head"])
+    idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
+    init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
     heads, trained = [], []
     for j, w in enumerate(chosen):
         state_w = jax.tree.map(lambda x: x[w], carry.fail_state)
         params_w = jax.tree.map(lambda x: x[w], worlds.params)
         row = np.asarray(carry.fail_row[w])
-        start = {"backbone": pipe.base_params["backbone"], "head": jax.tree.map(lambda x: x[w], init_heads)}
+        start = {"backbone": pipe.base_params["backbone"], "head": jax.tree.map(lambda x: x[j], init_heads)}
         k = stream_key(seed, PPO_STREAM, r, j)
         p, metrics, sample = pipe.train_head(k, "head_only", start, state_w, params_w, row)
         env_steps += cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
@@ -438,7 +439,6 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     if chosen:
         pad = B - len(chosen)
         stack = jax.tree.map(lambda *xs: jnp.stack(xs), *(heads + [pipe.base_params["head"]] * pad))
-        idx = np.asarray(chosen + [0] * pad)
         want = np.arange(B) < len(chosen)
         memory, info, ok = pipe._grow(memory, g[idx], carry.fail_z[idx], stack, jnp.int32(env_steps),
                                       jnp.asarray(want))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import sys
 from pathlib import Path
@@ -110,15 +111,29 @@ def verdict(evals: dict) -> str:
     return "\n".join(lines)
 
 
+def _axes(w: float, h: float):
+    """A figure on an Agg canvas (no pyplot state) and its axes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(w, h))
+    FigureCanvasAgg(fig)
+    return fig, fig.add_subplot()
+
+
+def _save(fig, path: Path) -> None:
+    """PNG written to a temporary name, then renamed (a figure is never half-written)."""
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=120, format="png")
+    os.replace(tmp, path)
+
+
 def fig_groups(evals: dict, names: list[str], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     names = [n for n in names if n in evals and "groups" in evals[n]]
     groups = _groups_in(evals)
     x = np.arange(len(groups))
     w = 0.8 / max(1, len(names))
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups)), 3.6))
+    fig, ax = _axes(max(6, 1.1 * len(groups)), 3.6)
     for i, n in enumerate(names):
         m = [100 * evals[n]["groups"][g]["mean"] for g in groups]
         s = [100 * evals[n]["groups"][g]["std"] for g in groups]
@@ -128,16 +143,11 @@ def fig_groups(evals: dict, names: list[str], path: Path) -> None:
     ax.set_ylim(0, 105)
     ax.legend(fontsize=8)
     ax.set_title("Table 1 in VoxelCraft: success by task group")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fig_counts(adaptation: dict, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = _axes(5, 3.2)
     for key, label in (("count_curve", "with merging (MoEC)"), ("count_curve_no_merge", "without merging")):
         c = adaptation.get(key)
         if c:
@@ -147,9 +157,7 @@ def fig_counts(adaptation: dict, path: Path) -> None:
     ax.set_ylabel("live experts")
     ax.set_title("Fig. 6: expert count during adaptation")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def attribution_log(adaptation: dict) -> AttributionLog:
@@ -160,12 +168,9 @@ def attribution_log(adaptation: dict) -> AttributionLog:
 
 
 def fig_attribution(log: AttributionLog, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     sh = log.shares()
     stages = list(sh)
-    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    fig, ax = _axes(4.5, 3.2)
     plan = [100 * sh[s]["planning"] for s in stages]
     ctrl = [100 * sh[s]["control"] for s in stages]
     ax.bar(stages, ctrl, label="control")
@@ -173,19 +178,14 @@ def fig_attribution(log: AttributionLog, path: Path) -> None:
     ax.set_ylabel("% of judged failures")
     ax.set_title("Fig. 4: judge attribution by stage")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fig_memory_size(evals: dict, path: Path) -> list[tuple[int, float]]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     pts = sorted((int(n.rsplit("_", 1)[1]), e) for n, e in evals.items() if n.startswith("moec_mem_") and "tasks" in e)
     if not pts:
         return []
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = _axes(5, 3.2)
     tasks = list(pts[0][1]["tasks"])
     for t in tasks:
         ax.plot([p for p, _ in pts], [100 * e["tasks"][t]["success_rate"] for _, e in pts], marker="o", label=t)
@@ -193,9 +193,7 @@ def fig_memory_size(evals: dict, path: Path) -> list[tuple[int, float]]:
     ax.set_ylabel("success %")
     ax.set_title("Fig. 3: expert-memory size")
     ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
     return [(p, float(np.mean([t["success_rate"] for t in e["tasks"].values()]))) for p, e in pts]
 
 
