@@ -5,7 +5,7 @@
 Prints one JSON line per (env, num_envs) with ``sps`` (env steps per second, compile
 excluded, median of repeats), ``compile_s``, ``reset_ms_per_world`` (batched world
 generation), ``devices``, versions and machine.  The worlds (states and per-world params) are
-split over a ``--devices``-device mesh (``moec_jax.sharding``; default all devices, one on a
+split over a ``--devices``-device mesh (``moec_jax.infra.sharding``; default all devices, one on a
 plain CPU: a one-device mesh is the same code); for more CPU devices start the process with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (``benchmarks.scaling`` does).  With ``--compare craftax`` the same harness and
 the same optimistic-reset policy run Craftax-Classic-Symbolic-v1 in the same process
@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.common import emit, machine_info, timed
-from moec_jax import sharding
+from moec_jax.infra import sharding
 
 
 def _voxelcraft(num_envs: int, task: str):

@@ -3,7 +3,7 @@
     python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax] [--devices N]
 
 One jitted ``PPO.update_chunk`` (``--updates`` updates of ``num_envs x rollout_len`` steps) from
-``moec_jax.ppo``, timed with ``benchmarks.common.timed`` (first call = compile, then the median of
+``moec_jax.rl.ppo``, timed with ``benchmarks.common.timed`` (first call = compile, then the median of
 ``--repeats``).  VoxelCraft: ``networks.Policy`` (default NetworkConfig) on the subgoal ``log`` in
 plains/forest worlds of the default StaticEnvParams, fresh optimistic resets.  With ``--compare craftax``
 the *same* PPO code, config and head run Craftax-Classic-Symbolic-v1 in the same process: the backbone
@@ -12,7 +12,7 @@ Dense(torso) -> relu), the subgoal embedding is a constant zero vector, all acti
 same optimistic reset policy (N/64 fresh worlds per step) as ``benchmarks.env_throughput``.
 Prints one JSON line per (env, mode); VoxelCraft rows carry ``ratio_vs_craftax``.
 The runner's worlds are split over a ``--devices``-device mesh (default all devices; params and
-optimiser state replicated, ``moec_jax.sharding.jit_update_chunk``); one device is the same code
+optimiser state replicated, ``moec_jax.infra.sharding.jit_update_chunk``); one device is the same code
 on a one-device mesh.
 """
 from __future__ import annotations
@@ -28,10 +28,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from benchmarks.common import emit, machine_info, timed
-from moec_jax import sharding
-from moec_jax.networks import Head, NetworkConfig, Policy, param_report
-from moec_jax.ppo import PPO, PPOConfig, make_train
-from moec_jax.subgoal_env import StepOut
+from moec_jax.infra import sharding
+from moec_jax.nets.networks import Head, NetworkConfig, Policy, param_report
+from moec_jax.rl.ppo import PPO, PPOConfig, make_train
+from moec_jax.rl.subgoal_env import StepOut
 
 RESULTS = Path(__file__).parent / "results" / "ppo_throughput.json"
 

@@ -28,8 +28,9 @@ import numpy as np
 from benchmarks.common import emit, machine_info, timed
 from envs import env as env_lib, render, tasks
 from envs.types import StaticEnvParams
-from experiments.io import write_json
-from moec_jax import clips as clip_lib, context_data as cd, encoder as enc
+from moec_jax.infra.io import write_json
+from moec_jax.nets import clips as clip_lib, context_data as cd, encoder as enc
+from moec_jax.nets import pretrained
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
@@ -72,7 +73,7 @@ def main(argv=None) -> int:
                  "frames_per_s": round(n / med, 1)})
 
     if (Path(a.ckpt) / "card.json").exists():
-        eparams, ecfg, _ = enc.load_encoder(a.ckpt)
+        eparams, ecfg, _ = pretrained.load_encoder(a.ckpt)
         source = a.ckpt
     else:
         ecfg = enc.EncoderConfig(frame_height=a.size, frame_width=a.size)

@@ -396,3 +396,32 @@ def fuel_value(item: str) -> float:
     if item not in FUEL_ORDER:
         raise unknown_name_error("fuel", item, FUEL_ORDER)
     return _fuel_value(item)
+
+
+class DeviceTables:
+    """``TABLES`` as device arrays, made on first use: importing ``envs`` does no device work (so
+    ``jax.distributed`` can start first), and the arrays exist once per process however many
+    modules read them.  Reads inside a trace are concrete (``jax.ensure_compile_time_eval``)."""
+
+    def __init__(self, tables: dict):
+        self._np, self._dev = tables, None
+
+    def _load(self) -> dict:
+        if self._dev is None:
+            import jax
+            import jax.numpy as jnp
+            with jax.ensure_compile_time_eval():
+                self._dev = {k: jnp.asarray(v) for k, v in self._np.items()}
+        return self._dev
+
+    def __getitem__(self, key):
+        return self._load()[key]
+
+    def __contains__(self, key) -> bool:
+        return key in self._np
+
+    def keys(self):
+        return self._np.keys()
+
+
+DEVICE_TABLES = DeviceTables(TABLES)

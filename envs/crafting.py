@@ -11,7 +11,7 @@ import numpy as np
 
 from envs import content
 
-T = {k: jnp.asarray(v) for k, v in content.TABLES.items()}
+T = content.DEVICE_TABLES  # device arrays on first use
 SMELT_IDS = np.flatnonzero(content.TABLES["rec_furnace"])
 
 

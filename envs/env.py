@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs import actions as A
 from envs import content, crafting, mobs as mob_lib, observation, worldgen
@@ -24,14 +25,15 @@ from envs.types import EnvParams, EnvState, StaticEnvParams, TimeStep
 
 T = crafting.T
 B = content.BLOCK
-UP = jnp.array([0, 1, 0], jnp.int32)
-DIRS = jnp.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 0, -1]], jnp.int32)
+# Host (NumPy) constants: importing envs does no device work; indexed with jnp.asarray at use.
+UP = np.array([0, 1, 0], np.int32)
+DIRS = np.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 0, -1]], np.int32)
 # Cells an attack can hit / a block can be placed in, per pitch (up, level, down), as
 # (forward multiplier, dy) pairs relative to the feet cell, in priority order.
-ATTACK_CELLS = jnp.array([[[1, 2], [0, 2]], [[1, 1], [1, 0]], [[1, -1], [0, -1]]], jnp.int32)
-PLACE_CELLS = jnp.array([[[0, 2], [1, 2]], [[1, 0], [1, 1]], [[0, -1], [1, -1]]], jnp.int32)
-REPLACEABLE = jnp.zeros((content.NUM_BLOCKS,), bool).at[jnp.array(
-    [B["air"], B["water"], B["lava"], B["grass"], B["fern"], B["snow"]])].set(True)
+ATTACK_CELLS = np.array([[[1, 2], [0, 2]], [[1, 1], [1, 0]], [[1, -1], [0, -1]]], np.int32)
+PLACE_CELLS = np.array([[[0, 2], [1, 2]], [[1, 0], [1, 1]], [[0, -1], [1, -1]]], np.int32)
+REPLACEABLE = np.isin(np.arange(content.NUM_BLOCKS),
+                      [B["air"], B["water"], B["lava"], B["grass"], B["fern"], B["snow"]])
 LAVA_DAMAGE = 4.0
 REGEN_EVERY = 40
 SAFE_FALL = 3
@@ -46,8 +48,8 @@ def solid(blocks, p):
 
 
 def _cells(table, state):
-    d = DIRS[state.yaw]
-    rows = table[state.pitch]  # [2, 2]
+    d = jnp.asarray(DIRS)[state.yaw]
+    rows = jnp.asarray(table)[state.pitch]  # [2, 2]
     return state.pos[None] + rows[:, :1] * d[None] + rows[:, 1:] * UP[None]
 
 
@@ -62,7 +64,7 @@ def attack_target(state: EnvState):
 
 def mob_in_front(state: EnvState):
     """(slot i32, found bool): a mob in the cell in front of the feet (or below it when looking down)."""
-    d = DIRS[state.yaw]
+    d = jnp.asarray(DIRS)[state.yaw]
     front = state.pos + d
     cells = jnp.stack([front, jnp.where(state.pitch == 2, front - UP, front + UP)])
     m = state.mobs
@@ -81,7 +83,7 @@ def place_cell(state: EnvState):
     def free(c):
         occupied = ((mob_cells == c[None]).all(-1) & mob_alive).any()
         agent = (c == state.pos).all() | (c == state.pos + UP).all()
-        return REPLACEABLE[block_at(state.blocks, c)] & ~occupied & ~agent
+        return jnp.asarray(REPLACEABLE)[block_at(state.blocks, c)] & ~occupied & ~agent
 
     ok = jax.vmap(free)(cells)
     i = jnp.argmax(ok)
@@ -106,7 +108,7 @@ def _recompute_column(blocks, heightmap, x, z):
 
 def _move(state: EnvState, action) -> EnvState:
     blocks, pos = state.blocks, state.pos
-    d = DIRS[state.yaw]
+    d = jnp.asarray(DIRS)[state.yaw]
     on_ground = solid(blocks, pos - UP)
     in_water = block_at(blocks, pos) == B["water"]
 

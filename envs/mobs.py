@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs import content
 from envs.types import EnvState, Mobs, StaticEnvParams
 
-T = {k: jnp.asarray(v) for k, v in content.TABLES.items()}
-MOVES = jnp.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 0, -1]], jnp.int32)
+T = content.DEVICE_TABLES  # the one copy, device arrays on first use
+MOVES = np.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 0, -1]], np.int32)  # host constant
 CHASE_RANGE = 8
 ATTACK_COOLDOWN = 10
 WANDER_PROB = 0.2
@@ -94,7 +95,7 @@ def update(key, state: EnvState, is_day, params, sp: StaticEnvParams):
                      jax.random.uniform(km, chase.shape) < WANDER_PROB) & alive
     adjacent = (jnp.abs(rel[:, 0]) + jnp.abs(rel[:, 2]) <= 1) & (jnp.abs(rel[:, 1]) <= 1)
     move &= ~(chase & adjacent)
-    d = MOVES[jnp.where(chase, chase_dir, wander_dir)]
+    d = jnp.asarray(MOVES)[jnp.where(chase, chase_dir, wander_dir)]
     tgt = mobs.pos + d
     up = jnp.array([0, 1, 0], jnp.int32)
     blocked = solid_at(blocks, tgt)

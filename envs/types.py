@@ -21,12 +21,6 @@ BIOME = {b: i for i, b in enumerate(BIOMES)}
 NUM_BIOMES = len(BIOMES)
 
 
-def biome_id(name: str) -> int:
-    if name not in BIOME:
-        raise content.unknown_name_error("biome", name, BIOMES)
-    return BIOME[name]
-
-
 @dataclass(frozen=True)
 class StaticEnvParams:
     """Shape-determining parameters (hashable; changing one recompiles).

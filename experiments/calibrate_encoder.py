@@ -13,7 +13,7 @@ context) and merge gate ``delta_merge = 0.85`` (Eq. 23: cosine of the mean keys 
 two experts > 0.85) hold.  For the merge gate the clips of each context are split
 into two halves whose mean keys play two experts of the same context; mean keys
 of different contexts are the negatives.  Writes ``<out>.json`` and ``<out>.png``
-(histograms); ``moec_jax.config.MoECConfig`` defaults are not changed here -- the
+(histograms); ``moec_jax.core.config.MoECConfig`` defaults are not changed here -- the
 measured recommendation is in the JSON.
 """
 from __future__ import annotations
@@ -29,10 +29,11 @@ import numpy as np
 
 from envs import render
 from envs.types import StaticEnvParams
-from experiments.io import write_json
+from moec_jax.infra.io import write_json
 from experiments.pretrain_encoder import generate
-from moec_jax import context_data as cd, encoder as enc
-from moec_jax.config import MoECConfig
+from moec_jax.nets import context_data as cd, encoder as enc
+from moec_jax.nets import pretrained
+from moec_jax.core.config import MoECConfig
 
 FACTORS = ("biome", "depth", "light", "subgoal")
 
@@ -193,7 +194,7 @@ def parse(argv=None):
 def main(argv=None) -> int:
     a = parse(argv)
     t0 = time.time()
-    params, ecfg, card = enc.load_encoder(a.ckpt)
+    params, ecfg, card = pretrained.load_encoder(a.ckpt)
     sp = StaticEnvParams(**card.get("world", {}))
     r = card.get("render", {})
     rp = render.RenderParams(**r) if r else render.RenderParams(width=ecfg.frame_width, height=ecfg.frame_height)

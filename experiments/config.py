@@ -17,8 +17,9 @@ from dataclasses import dataclass
 
 from envs import content, tasks as task_lib
 from envs.types import StaticEnvParams
-from moec_jax.config import CALIBRATED_THRESHOLDS, MoECConfig
-from moec_jax.encoder import ENCODERS
+from moec_jax.adapt.pipeline import PipelineConfig
+from moec_jax.core.config import CALIBRATED_THRESHOLDS, MoECConfig
+from moec_jax.nets.encoder import ENCODERS
 
 AGENTS = ("moec", "random")
 BASELINES = ("full_ft",)  # the frozen base controller always runs
@@ -50,10 +51,10 @@ class RunConfig:
     novelty / merge thresholds default to the calibration of the chosen encoder.
     judge: ``rule`` or ``llm`` (endpoint from ``MOEC_LLM_*``); failure_budget / failure_window:
     when > 0, one timeout and no-progress window for every verb (App. A.3; 0 keeps
-    ``moec_jax.failure``'s per-verb defaults); chunk: controller steps
-    per jitted call; log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.metrics``;
+    ``moec_jax.control.failure``'s per-verb defaults); chunk: controller steps
+    per jitted call; log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.infra.metrics``;
     empty: ``runs/<name>/logs``); devices: split the world batch of episodes and PPO runs over this
-    many devices (``moec_jax.sharding``; 1 = a one-device mesh, the same code); world_size / world_height: the random agent's worlds only (MoEC
+    many devices (``moec_jax.infra.sharding``; 1 = a one-device mesh, the same code); world_size / world_height: the random agent's worlds only (MoEC
     runs in the backbone's world).
     """
 
@@ -123,14 +124,13 @@ class RunConfig:
         return MoECConfig.from_overrides(list(self.moec), base=base)
 
     def failure_config(self):
-        from moec_jax.failure import FailureConfig
+        from moec_jax.control.failure import FailureConfig
         if self.failure_budget or self.failure_window:
             return FailureConfig.uniform(self.failure_budget or 1500, self.failure_window or 200)
         return FailureConfig()
 
     def pipeline_config(self):
-        """The :class:`experiments.adapt.PipelineConfig` of this run."""
-        from experiments.adapt import PipelineConfig
+        """The :class:`moec_jax.adapt.PipelineConfig` of this run."""
         return PipelineConfig(moec=self.moec_config(), encoder=self.encoder, chunk=self.chunk,
                               ppo_envs=self.ppo_envs, ppo_updates=self.ppo_updates,
                               ppo_episode_steps=self.ppo_episode_steps, max_new_experts=self.max_new_experts,

@@ -8,26 +8,18 @@ process 0's host serves the coordinator at ``HOST:PORT``.  The three flags fall 
 environment variables ``MOEC_COORDINATOR``, ``MOEC_NUM_PROCESSES``, ``MOEC_PROCESS_ID`` (and
 ``MOEC_LOCAL_DEVICE_IDS``); with none of them set the module just runs in one process.
 
-Why a launcher: ``jax.distributed.initialize`` must run before the XLA backend starts, and
-importing ``envs`` (so anything in ``moec_jax``) starts it.  This file therefore imports no
-project package before the runtime is up: it loads ``moec_jax/sharding.py`` by path (that module
-imports only jax and numpy) and calls :func:`moec_jax.sharding.initialize_distributed`.
+Why a launcher: ``jax.distributed.initialize`` must run before the XLA backend starts.  Importing
+``envs`` or ``moec_jax`` does no device work (their tables become device arrays on first use;
+``tests/test_layers.py`` checks it), so this file imports :mod:`moec_jax.infra.sharding` normally
+and calls :func:`~moec_jax.infra.sharding.initialize_distributed` before the module runs.
 """
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import runpy
 import sys
-from pathlib import Path
 
-
-def _sharding_module():
-    path = Path(__file__).resolve().parent.parent / "moec_jax" / "sharding.py"
-    spec = importlib.util.spec_from_file_location("_moec_sharding_standalone", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from moec_jax.infra import sharding
 
 
 def main(argv=None):
@@ -45,7 +37,7 @@ def main(argv=None):
     if cut + 1 >= len(argv):
         ap.error("-m needs a module name")
     module, rest = argv[cut + 1], argv[cut + 2:]
-    _sharding_module().initialize_distributed(a.coordinator, a.num_processes, a.process_id)
+    sharding.initialize_distributed(a.coordinator, a.num_processes, a.process_id)
     sys.argv = [module] + rest
     runpy.run_module(module, run_name="__main__", alter_sys=True)
 

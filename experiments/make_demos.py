@@ -5,7 +5,7 @@
                                      [--subgoals NAME ...] [--biomes BIOME ...] [--keep-failed]
 
 Each episode is one motor subgoal (mine / collect / kill) executed by the scripted
-teacher (:mod:`moec_jax.teacher`) in a fresh world of one biome; ``W`` episodes run
+teacher (:mod:`moec_jax.scripted.teacher`) in a fresh world of one biome; ``W`` episodes run
 vmapped per batch of ``T`` steps.  Only steps of the teacher's motor behaviour are
 recorded (observation, action, subgoal row, episode start, biome) and, unless
 ``--keep-failed``, only episodes that reached their subgoal (filtered behaviour
@@ -33,8 +33,8 @@ import numpy as np
 from envs import content, tasks as task_lib
 from envs.types import BIOMES, StaticEnvParams
 from experiments.demos import save_demos
-from experiments.io import Progress
-from moec_jax import planner, teacher
+from moec_jax.infra.io import Progress
+from moec_jax.scripted import planner, teacher
 
 
 @dataclass(frozen=True)

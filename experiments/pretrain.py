@@ -4,9 +4,9 @@
         [--ppo-updates N] [--eval-worlds N] [--eval-steps N] [--seed S] [--log-dir DIR] [--set key=value ...]
 
 1. Goal-conditioned behaviour cloning of backbone + head on the teacher's demonstrations
-   (``experiments.demos`` format): cross-entropy of the masked logits (``moec_jax.bc.bc_loss``) on the
+   (``experiments.demos`` format): cross-entropy of the masked logits (``moec_jax.core.bc.bc_loss``) on the
    teacher's action given (observation, subgoal row); Adam, random minibatches, 5% held out.
-2. Optionally (``--ppo-updates N > 0``) multi-subgoal PPO with full fine-tuning (``moec_jax.ppo``,
+2. Optionally (``--ppo-updates N > 0``) multi-subgoal PPO with full fine-tuning (``moec_jax.rl.ppo``,
    mode ``full``) on the PPO mix: world i is conditioned on subgoal ``PPO_SUBGOALS[i % 4]`` in biome
    ``PPO_BIOMES[(i // 4) % 2]`` -- plains and forest only.  Desert, taiga, mountains and flower_forest
    get no RL on purpose (the paper's base controller is weak in some contexts, Fig. 1); their only
@@ -15,7 +15,7 @@
    ``--eval-worlds`` fresh worlds each, up to ``--eval-steps`` steps, actions sampled from the policy;
    success = ``tasks.subgoal_done`` held at some step.
 
-Writes an orbax checkpoint (``moec_jax.checkpoint``; tree ``params`` = {"backbone", "head"}; config holds
+Writes an orbax checkpoint (``moec_jax.infra.checkpoint``; tree ``params`` = {"backbone", "head"}; config holds
 the NetworkConfig and StaticEnvParams) and ``<out>/card.json`` (data, steps, wall time, per-subgoal success
 by biome).  :func:`load_pretrained` reads it back.  ``--set`` takes PretrainConfig fields, ``net.<field>``
 (NetworkConfig) and ``ppo.<field>`` (PPOConfig).
@@ -42,17 +42,19 @@ from envs import env as env_lib, tasks
 from envs.types import BIOMES, StaticEnvParams
 from envs.wrappers import VecEnv
 from experiments.demos import DemoSet, load_demos
-from moec_jax import checkpoint as ckpt
-from moec_jax.bc import bc_loss
-from moec_jax.config import _convert
-from moec_jax.metrics import NullLogger, log_ppo_row, open_logger
-from moec_jax.networks import NetworkConfig, Policy, param_report
-from moec_jax.ppo import PPOConfig, make_train, train
+from moec_jax.infra.io import write_json
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained, read_card, save_pretrained  # noqa: F401
+from moec_jax.core.bc import bc_loss
+from moec_jax.core.config import _convert
+from moec_jax.infra.metrics import NullLogger, log_ppo_row, open_logger
+from moec_jax.nets.networks import NetworkConfig, Policy, param_report
+from moec_jax.rl import rollout as rollout_lib
+from moec_jax.rl.ppo import PPOConfig, make_train, train
 
 SUBGOAL_TASK = {"seeds": "wheat_seeds", "dirt": "dirt", "flower": "flower", "log": "oak_log"}
 PPO_SUBGOALS = tuple(tasks.SUBGOALS)  # seeds, dirt, flower, log
 PPO_BIOMES = ("plains", "forest")  # the other four biomes are left thin on purpose
-DEFAULT_OUT = "checkpoints/backbone"
+DEFAULT_OUT = DEFAULT_BACKBONE
 
 
 @dataclass(frozen=True)
@@ -173,7 +175,7 @@ def _to_device(demos: DemoSet, idx: np.ndarray):
 
 def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: PretrainConfig, key, log=print,
                       metrics=None) -> tuple:
-    """BC of backbone + head.  Returns (params, info dict).  ``metrics``: a ``moec_jax.metrics`` logger
+    """BC of backbone + head.  Returns (params, info dict).  ``metrics``: a ``moec_jax.infra.metrics`` logger
     (``bc/loss``, ``bc/acc`` per chunk, ``bc/heldout_loss``, ``bc/heldout_acc`` at the end)."""
     metrics = metrics or NullLogger()
     n = len(demos)
@@ -216,7 +218,7 @@ def subgoal_batch(names: list[str], biomes: list[str]):
 def multi_subgoal_ppo(policy: Policy, params: dict, sp: StaticEnvParams, ppo_cfg: PPOConfig, updates: int, key,
                       log=print, metrics=None):
     """Full fine-tuning PPO on the PPO mix (module docstring).  Returns (params, info dict).
-    ``metrics``: a ``moec_jax.metrics`` logger (``ppo/<UpdateMetrics field>`` and ``ppo/sps`` per update)."""
+    ``metrics``: a ``moec_jax.infra.metrics`` logger (``ppo/<UpdateMetrics field>`` and ``ppo/sps`` per update)."""
     metrics = metrics or NullLogger()
     ppo_cfg = ppo_cfg.replace(mode="full")
     n = ppo_cfg.num_envs
@@ -239,51 +241,26 @@ def multi_subgoal_ppo(policy: Policy, params: dict, sp: StaticEnvParams, ppo_cfg
     return runner.params, info
 
 
-def make_eval(policy: Policy, sp: StaticEnvParams, steps: int):
-    """-> fn(params, key, env_params [N], rows [N, 3]) -> (state, solved [N] bool, first_step [N] i32) after
-    ``steps`` steps (jit it); ``run(...)`` continues from a carry."""
-    def init(key, env_params, rows):
-        vec = VecEnv(rows.shape[0], sp)
-        state, ts = vec.reset(key, env_params)
-        solved = jax.vmap(tasks.subgoal_done)(state, rows)
-        return (state, ts.observation, solved, jnp.where(solved, 0, -1).astype(jnp.int32))
-
-    def run(params, key, carry, env_params, rows):
-        vec = VecEnv(rows.shape[0], sp)
-
-        def body(c, k):
-            state, obs, solved, first = c
-            ka, ks = jax.random.split(k)
-            logits, _ = policy.apply(params, obs, rows)
-            a = jax.random.categorical(ka, logits).astype(jnp.int32)
-            state, ts = vec.step_no_reset(ks, state, a, env_params)
-            now = jax.vmap(tasks.subgoal_done)(state, rows)
-            first = jnp.where(now & ~solved, state.step, first)
-            return (state, ts.observation, solved | now, first), None
-
-        return jax.lax.scan(body, carry, jax.random.split(key, steps))[0]
-
-    return init, run
-
-
 def evaluate_subgoals(policy: Policy, params: dict, sp: StaticEnvParams, cfg: PretrainConfig, key, log=print) -> dict:
-    """Success per subgoal by biome: ``{"success": {subgoal: {biome: rate}}, "mean_steps": ..., ...}``."""
+    """Success per subgoal by biome (subgoal episodes of :mod:`moec_jax.rl.rollout`: a death is a
+    failure): ``{"success": {subgoal: {biome: rate}}, "mean_steps_to_success": ..., ...}``."""
     names = [s for s in tasks.SUBGOALS for b in BIOMES for _ in range(cfg.eval_worlds)]
     biomes = [b for s in tasks.SUBGOALS for b in BIOMES for _ in range(cfg.eval_worlds)]
     env_params, rows = subgoal_batch(names, biomes)
     chunk = min(cfg.eval_chunk, max(cfg.eval_steps, 1))
-    init, run = make_eval(policy, sp, chunk)
-    init, run = jax.jit(init), jax.jit(run)
+    act = rollout_lib.network_policy(policy)
     k0, key = jax.random.split(key)
+    init = jax.jit(lambda k, p, r: rollout_lib.reset_init(jax.random.split(k, r.shape[0]), p, sp, rows=r))
+    run = jax.jit(lambda prm, k, c, p, r: rollout_lib.rollout(act, prm, k, c, p, sp, chunk, rows=r)[0])
     carry = init(k0, env_params, rows)
     t0, done = time.perf_counter(), 0
     while done < cfg.eval_steps:
         key, k = jax.random.split(key)
         carry = run(params, k, carry, env_params, rows)
         done += chunk
-        log(f"eval step {done}/{cfg.eval_steps}: solved {int(carry[2].sum())}/{len(names)} "
+        log(f"eval step {done}/{cfg.eval_steps}: solved {int(carry.success.sum())}/{len(names)} "
             f"({time.perf_counter() - t0:.0f}s)")
-    solved, first = np.asarray(carry[2]), np.asarray(carry[3])
+    solved, first, died = np.asarray(carry.success), np.asarray(carry.first), np.asarray(carry.died_at) >= 0
     succ, steps = {}, {}
     for s in tasks.SUBGOALS:
         succ[s], steps[s] = {}, {}
@@ -292,29 +269,9 @@ def evaluate_subgoals(policy: Policy, params: dict, sp: StaticEnvParams, cfg: Pr
             succ[s][b] = float(solved[m].mean())
             steps[s][b] = float(first[m & solved].mean()) if (m & solved).any() else None
     return {"success": succ, "mean_steps_to_success": steps, "worlds_per_cell": cfg.eval_worlds,
-            "max_steps": done, "policy": "sampled from the masked logits", "wall_s": time.perf_counter() - t0}
-
-
-# --------------------------------------------------------------------------- checkpoint I/O
-def save_pretrained(out: str | Path, params: dict, policy: Policy, run_state: dict, card: dict) -> Path:
-    config = {"network": asdict(policy.cfg), "static_env_params": asdict(policy.sp)}
-    path = ckpt.save_checkpoint(out, {"params": params}, run_state=run_state, config=config)
-    tmp = path / "card.json.tmp"
-    tmp.write_text(json.dumps(card, indent=1, sort_keys=True, default=float))
-    os.replace(tmp, path / "card.json")
-    return path
-
-
-def load_pretrained(path: str | Path = DEFAULT_OUT) -> tuple[Policy, dict]:
-    """(Policy, params {"backbone", "head"}) from a checkpoint written by this command."""
-    cfg = ckpt.load_manifest(path)["config"]
-    try:
-        policy = Policy(NetworkConfig(**cfg["network"]), StaticEnvParams(**cfg["static_env_params"]))
-    except (KeyError, TypeError) as e:
-        raise ckpt.CheckpointError(f"checkpoint {str(path)!r}: config lacks a valid network / static_env_params "
-                                   f"({e})") from e
-    template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
-    return policy, ckpt.restore_checkpoint(path, {"params": template})[0]["params"]
+            "max_steps": done, "died": int(died.sum()), "policy": "sampled from the masked logits",
+            "loop": "moec_jax.rl.rollout (subgoal episodes; a death is a failure)",
+            "wall_s": time.perf_counter() - t0}
 
 
 def _git_commit() -> str | None:
@@ -326,7 +283,7 @@ def _git_commit() -> str | None:
 
 def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: NetworkConfig, ppo_cfg: PPOConfig,
              sp: StaticEnvParams | None = None, log=print, metrics=None) -> dict:
-    """The whole command; returns the card.  ``metrics``: a ``moec_jax.metrics`` logger or None
+    """The whole command; returns the card.  ``metrics``: a ``moec_jax.infra.metrics`` logger or None
     (tags ``bc/*``, ``ppo/*``, ``eval/success/<subgoal>/<biome>``, ``eval/success_mean``)."""
     metrics = metrics or NullLogger()
     t_start = time.perf_counter()
@@ -361,6 +318,19 @@ def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: Network
     return card
 
 
+def remeasure_card(path: str | Path, cfg: PretrainConfig, log=print) -> dict:
+    """Re-run the card's evaluation of the checkpoint at ``path`` (same worlds per cell, steps and
+    seed as ``cfg``) and write it into ``path/card.json`` (``eval``), atomically."""
+    policy, params = load_pretrained(path)
+    card = read_card(path)
+    k_eval = jax.random.split(jax.random.PRNGKey(cfg.seed), 4)[3]  # the key pretrain() evaluates with
+    card["eval"] = evaluate_subgoals(policy, params, policy.sp, cfg, k_eval, log)
+    card["eval"]["remeasured"] = {"command": " ".join(sys.argv), "git_commit": _git_commit(),
+                                  "date": time.strftime("%Y-%m-%d")}
+    write_json(Path(path) / "card.json", card)
+    return card
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", default=None, help="demo dataset (.npz, experiments.demos format)")
@@ -371,7 +341,10 @@ def main(argv=None):
     ap.add_argument("--eval-steps", type=int, default=None)
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--log-dir", default=None, help="write scalars (bc/*, ppo/*, eval/*) as JSONL + TensorBoard "
-                    "events here (moec_jax.metrics)")
+                    "events here (moec_jax.infra.metrics)")
+    ap.add_argument("--remeasure", default=None, metavar="CKPT",
+                    help="only re-measure the card's evaluation of the checkpoint CKPT with the current "
+                         "evaluation loop (rewrites CKPT/card.json's 'eval'; nothing is trained)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="PretrainConfig field, net.<NetworkConfig field> or ppo.<PPOConfig field>")
     a = ap.parse_args(argv)
@@ -380,13 +353,19 @@ def main(argv=None):
         flags = {"bc_steps": a.bc_steps, "ppo_updates": a.ppo_updates, "eval_worlds": a.eval_worlds,
                  "eval_steps": a.eval_steps, "seed": a.seed}
         cfg = dataclasses.replace(cfg, **{k: v for k, v in flags.items() if v is not None})
-        if a.demos is None and cfg.bc_steps:
+        if a.remeasure is not None and not (Path(a.remeasure) / "manifest.json").exists():
+            raise ValueError(f"--remeasure {a.remeasure!r}: no checkpoint there (no manifest.json)")
+        if a.demos is None and cfg.bc_steps and a.remeasure is None:
             raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)"
                              "; or pass --bc-steps 0")
         if a.demos is not None and not Path(a.demos).exists():
             raise ValueError(f"--demos {a.demos!r} does not exist")
     except ValueError as e:
         ap.error(str(e))
+    if a.remeasure is not None:
+        card = remeasure_card(a.remeasure, cfg)
+        print(json.dumps(card["eval"]["success"], sort_keys=True))
+        return
     with open_logger(a.log_dir) as metrics:
         metrics.text("command", " ".join(sys.argv))
         card = pretrain(a.demos, a.out, cfg, net, ppo_cfg, metrics=metrics)

@@ -4,13 +4,13 @@
 [--worlds N] [--batch N] [--lr LR] [--seed S] [--log-dir DIR]``
 
 Data: ``--clips`` 16-frame clips from fresh worlds put into random contexts
-(``moec_jax.context_data``: 6 biomes, surface / underground / deep, day / night,
+(``moec_jax.nets.context_data``: 6 biomes, surface / underground / deep, day / night,
 9 subgoals played by a scripted heuristic), ``--worlds`` at a time, captioned from
 the true state.  Training: optax Adam on the symmetric InfoNCE loss
 (``encoder.clip_loss``, soft targets: half identical captions, half same
 context), random horizontal flips.  ``--log-dir``: ``encoder/loss``, ``encoder/acc``,
 ``encoder/temperature`` every 25 steps and ``encoder/generate_s`` / ``encoder/train_s`` as JSONL +
-TensorBoard events (``moec_jax.metrics``).  Output: ``<out>/params``
+TensorBoard events (``moec_jax.infra.metrics``).  Output: ``<out>/params``
 (orbax) with both the video encoder ("clip") and the symbolic encoder (its
 centring mean fitted on the same data), and ``<out>/card.json`` (config, steps,
 wall time, loss curve summary, data mix).  The encoder is then frozen.
@@ -28,9 +28,10 @@ import optax
 
 from envs import render, tasks
 from envs.types import BIOMES, StaticEnvParams
-from experiments.io import Progress
-from moec_jax import context_data as cd, encoder as enc
-from moec_jax.metrics import open_logger
+from moec_jax.infra.io import Progress
+from moec_jax.nets import context_data as cd, encoder as enc
+from moec_jax.nets import pretrained
+from moec_jax.infra.metrics import open_logger
 
 
 def generate(n: int, seed: int, sp: StaticEnvParams, rp: render.RenderParams, worlds: int,
@@ -152,7 +153,7 @@ def _main(a, argv, metrics) -> int:
         "data_mix": data_mix(data),
         "machine": {"backend": jax.default_backend(), "date": time.strftime("%Y-%m-%d %H:%M:%S")},
     }
-    enc.save_encoder(a.out, {"clip": params, "symbolic": sym}, cfg, card)
+    pretrained.save_encoder(a.out, {"clip": params, "symbolic": sym}, cfg, card)
     print(f"[pretrain_encoder] loss {first['loss']:.3f} -> {last['loss']:.3f} (acc {last['acc']:.2f}), "
           f"generate {gen_s:.0f}s, train {train_s:.0f}s -> {a.out}", file=sys.stderr)
     return 0

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from envs import tasks as task_lib
-from moec_jax.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
+from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}
 
@@ -265,7 +265,6 @@ def moec_report(results: dict, cfg, out: Path) -> str:
 
 
 def random_report(res: dict, cfg) -> str:
-    from experiments.evaluate import markdown_table
     md = markdown_table(res, f"random agent, {cfg.trials} trials per task (seed {cfg.seed})")
     return md + f"\nWall time {res['meta']['wall_s']:.0f} s on {platform.platform()}, {res['meta']['date']}.\n"
 
@@ -275,7 +274,7 @@ def main(argv=None) -> int:
     run from its ``results.json`` (nothing is re-run)."""
     import argparse
     from experiments.config import load_run_config
-    from experiments.io import write_atomic
+    from moec_jax.infra.io import write_atomic
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("run_dir")
     a = ap.parse_args(argv)
@@ -292,3 +291,14 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def markdown_table(results: dict, title: str) -> str:
+    lines = [f"## {title}", "", "| group | tasks | success % (mean ± std across tasks) |", "|---|---:|---:|"]
+    for g, r in results["groups"].items():
+        lines.append(f"| {g} | {r['tasks']} | {100 * r['mean']:.2f} ± {100 * r['std']:.2f} |")
+    lines += ["", "| task | group | trials | success % | mean steps when solved |", "|---|---|---:|---:|---:|"]
+    for name, r in results["tasks"].items():
+        ms = f"{r['mean_steps_when_solved']:.0f}" if r["mean_steps_when_solved"] is not None else "-"
+        lines.append(f"| {name} | {r['group']} | {r['trials']} | {100 * r['success_rate']:.1f} | {ms} |")
+    return "\n".join(lines) + "\n"

@@ -3,7 +3,7 @@
 
 With the ``moec`` agent (every preset but ``random``) it loads the shipped base controller
 (``checkpoints/backbone``) and context encoder (``checkpoints/encoder``), runs the adaptation
-rounds of :mod:`experiments.adapt` (checkpointed after every round), then the frozen
+rounds of :mod:`moec_jax.adapt` (checkpointed after every round), then the frozen
 evaluation protocol for the base controller, MoEC and the configured baselines and
 ablations, and writes ``runs/<name>/``: ``config.json``, ``results.json``, ``report.md``,
 PNG figures, per-variant ``evals/*.json`` and the ``adapt/`` checkpoints.
@@ -18,16 +18,16 @@ import argparse
 import dataclasses
 import json
 import platform
-import re
-import shutil
 import sys
 import time
 from pathlib import Path
 
 import jax
 
-from experiments import adapt, config as cfg_lib, report
-from experiments.io import Progress, write_atomic, write_json
+from envs import tasks as task_lib
+from experiments import config as cfg_lib, report
+from moec_jax import adapt
+from moec_jax.infra.io import Progress, json_safe, write_atomic, write_json
 
 
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
@@ -86,10 +86,12 @@ def meta(cfg, wall: float) -> dict:
 
 
 def run_random(cfg, out: Path) -> dict:
-    from experiments.evaluate import evaluate
+    from moec_jax.rl.rollout import evaluate_tasks
     t0 = time.time()
-    res = evaluate(cfg.task_names(), cfg.trials, cfg.seed, cfg.static_params(), chunk=cfg.chunk,
-                   desc="random agent")
+    horizon = max(task_lib.get_task(n).max_steps for n in cfg.task_names())
+    with Progress(horizon, "random agent") as bar:
+        res = evaluate_tasks(cfg.task_names(), cfg.trials, cfg.seed, cfg.static_params(), chunk=cfg.chunk,
+                             progress=bar.update)
     res["meta"] = meta(cfg, time.time() - t0) | {"note": "random agent (uniform over valid actions)"}
     write_json(out / "results.json", res)
     write_atomic(out / "report.md", report.random_report(res, cfg))
@@ -99,17 +101,17 @@ def run_random(cfg, out: Path) -> dict:
 def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, log=print) -> adapt.Pipeline:
     """The compiled MoEC pieces for ``n`` worlds; ``cache`` (a dict the caller owns) shares them
     between runs in one process (tests), keyed by everything they depend on."""
-    from experiments.pretrain import load_pretrained
-    from moec_jax.encoder import load_encoder
+    from moec_jax.nets.pretrained import load_pretrained
+    from moec_jax.nets.pretrained import load_encoder
     pc = cfg.pipeline_config()
     key = (cfg.backbone, cfg.encoder_ckpt, pc, n, cfg.devices)
     if cache is not None and key in cache:
         pipe = cache[key]
-        pipe.attribution.entries.clear()
+        pipe.reset_attribution()
         return pipe
     policy, params = load_pretrained(cfg.backbone)
     enc_params, enc_cfg, _ = load_encoder(cfg.encoder_ckpt)
-    from moec_jax import sharding
+    from moec_jax.infra import sharding
     pipe = adapt.Pipeline(policy, params, enc_params[cfg.encoder], enc_cfg, pc, n, log=log,
                           mesh=sharding.make_mesh(cfg.devices))
     if cache is not None:
@@ -128,29 +130,19 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
         log(f"[run] {label}: resumed after round {st.round} from {last}")
     if st.round >= cfg.adapt_rounds:
         return st
-    pipe_cfg = pipe.cfg
-    if pipe_cfg.consolidate != consolidate:
-        pipe.cfg = dataclasses.replace(pipe_cfg, consolidate=consolidate)
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
-    try:
-        with Progress((cfg.adapt_rounds - st.round) * horizon, f"{label}") as bar:
-            while st.round < cfg.adapt_rounds:
-                t0, steps0 = time.perf_counter(), st.env_steps
-                st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic,
-                                       progress=lambda k: bar.update(k))
-                path = out / f"round_{st.round:03d}"
-                adapt.save_state(path, st)
-                for old in sorted(p for p in out.glob("round_*") if re.fullmatch(r"round_\d+", p.name))[:-2]:  # keep the last two
-                    shutil.rmtree(old, ignore_errors=True)
-                    old.with_name(old.name + ".bc_store.npz").unlink(missing_ok=True)
-                h = st.history[-1]
-                if metrics is not None:
-                    log_round(metrics, h, st, (st.env_steps - steps0) / (time.perf_counter() - t0), label)
-                log(f"\n[run] {label} round {h['round']}: success {h['success_rate']:.2f}, control failures "
-                    f"{h['control']}, trained {len(h['trained'])}, inserted {len(h['inserted'])}, merges "
-                    f"{len(h['merges'])}, experts {h['experts']}, env steps {h['env_steps']}")
-    finally:
-        pipe.cfg = pipe_cfg
+    with Progress((cfg.adapt_rounds - st.round) * horizon, f"{label}") as bar:
+        while st.round < cfg.adapt_rounds:
+            t0, steps0 = time.perf_counter(), st.env_steps
+            st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic, consolidate=consolidate,
+                                   progress=lambda k: bar.update(k))
+            adapt.save_round(out, st, keep=2)
+            h = st.history[-1]
+            if metrics is not None:
+                log_round(metrics, h, st, (st.env_steps - steps0) / (time.perf_counter() - t0), label)
+            log(f"\n[run] {label} round {h['round']}: success {h['success_rate']:.2f}, control failures "
+                f"{h['control']}, trained {len(h['trained'])}, inserted {len(h['inserted'])}, merges "
+                f"{len(h['merges'])}, experts {h['experts']}, env steps {h['env_steps']}")
     return st
 
 
@@ -186,8 +178,8 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
 
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -> dict:
     import jax.numpy as jnp
-    from moec_jax import controller as C, judge as judge_lib
-    from moec_jax.llm_client import LLMConfig
+    from moec_jax.control import controller as C, judge as judge_lib
+    from moec_jax.infra.llm_client import LLMConfig
     evals = {}
     todo = variants(cfg, st)
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
@@ -207,10 +199,10 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -
                 memory = adapt.restrict_memory(memory, adapt.size_mask(memory, how["fraction"], cfg.seed))
             if how.get("params") == "mono":
                 cp = C.ControllerParams(backbone=st.mono["backbone"], base_head=st.mono["head"], encoder=pipe.cp.encoder)
-            judge = pipe.judge.judge
+            judge = None
             if how.get("judge") == "llm":
                 try:
-                    pipe.judge.judge = judge_lib.make_judge("llm", config=LLMConfig.from_env())
+                    judge = judge_lib.make_judge("llm", config=LLMConfig.from_env())
                 except (ValueError, KeyError) as e:
                     log(f"[run] {name}: skipped, no LLM endpoint configured ({e})")
                     evals[name] = {"skipped": f"no LLM endpoint configured: {e}"}
@@ -218,11 +210,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -
                     bar.update(horizon)
                     continue
             t0 = time.time()
-            try:
-                res = adapt.evaluate(pipe, worlds, cfg.trials, memory, cfg.seed, cp=cp,
-                                     progress=lambda k: bar.update(k), desc=name)
-            finally:
-                pipe.judge.judge = judge
+            res = adapt.evaluate_frozen(pipe, worlds, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
+                                        progress=lambda k: bar.update(k), desc=name)
             res["wall_s"] = time.time() - t0
             res["experts_live"] = int(jnp.sum(memory.valid))
             evals[name] = res
@@ -240,7 +229,7 @@ def run_studies(cfg, out: Path, log=print) -> dict:
     if not cfg.studies:
         return {}
     from experiments import studies
-    from experiments.pretrain import load_pretrained
+    from moec_jax.nets.pretrained import load_pretrained
     policy, params = load_pretrained(cfg.backbone)
     scfg = studies.StudyConfig(seed=cfg.seed)
     d = out / "studies"
@@ -255,7 +244,7 @@ def run_studies(cfg, out: Path, log=print) -> dict:
             log(f"[run] study {name}")
             res = fn(policy, params, policy.sp, scfg, adapt.stream_key(cfg.seed, 10 + len(done)), out_dir=d)
             if not path.exists():
-                write_json(path, adapt.json_safe(res))
+                write_json(path, json_safe(res))
         done[name] = json.loads(path.read_text())
     return done
 
@@ -265,7 +254,7 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
     names = cfg.task_names()
     worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
     pipe = build_pipeline(cfg, worlds.n, cache, log=log)
-    from moec_jax.metrics import MetricsLogger
+    from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
         st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=True,
                             monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics)
@@ -277,7 +266,7 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
     studies = run_studies(cfg, out, log=log)
     results = {
         "evaluations": evals,
-        "adaptation": {"rounds": adapt.json_safe(st.history), "count_curve": st.count_curve,
+        "adaptation": {"rounds": json_safe(st.history), "count_curve": st.count_curve,
                        "count_curve_no_merge": no_merge.count_curve if no_merge else None,
                        "env_steps": st.env_steps, "attribution": st.attribution,
                        "memory": adapt.memory_summary(st.memory)},
@@ -286,7 +275,7 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
             "protocol": "adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
                         "runs with frozen memory and no learning"},
     }
-    write_json(out / "results.json", adapt.json_safe(results))
+    write_json(out / "results.json", json_safe(results))
     write_atomic(out / "report.md", report.moec_report(results, cfg, out))
     return results
 

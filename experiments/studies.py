@@ -9,7 +9,7 @@
 All three start from a base controller (``experiments.pretrain.load_pretrained``; the shipped
 ``checkpoints/backbone`` plays STEVE-1's role) and are host functions returning a JSON-able dict
 (with a ``markdown`` string holding the table(s)); with ``out_dir`` each writes ``<study>.json``
-(``experiments.io.write_json``) and ``<study>.png`` (matplotlib, Agg canvas).
+(``moec_jax.infra.io.write_json``) and ``<study>.png`` (matplotlib, Agg canvas).
 
 * :func:`sequential_finetune` (Table 3): one shared policy fine-tuned with full-parameter PPO
   (``PPOConfig(mode="full")``, Table 5 values from the PPOConfig defaults) on one more subgoal per
@@ -32,9 +32,8 @@ flower_forest by default: the biomes where all four subgoals exist; desert has n
 ``eval_steps`` steps, actions sampled from the masked logits.  The worlds and the action keys come
 from ``cfg.seed`` alone, so every policy of a study meets the same worlds; ``key`` drives training.
 Success = ``tasks.subgoal_done`` held at some step *while the agent was alive*; a world whose agent
-died counts as failed from then on.  (``experiments.pretrain.make_eval`` is not reused for this:
-``VecEnv.step_no_reset`` keeps stepping a dead agent, whose health regenerates, so it can "succeed"
-after dying.  ``subgoal_batch`` and the subgoal->task table are reused from there.)
+died counts as failed from then on (the one evaluation loop, :mod:`moec_jax.rl.rollout`, subgoal
+episodes; ``subgoal_batch`` and the subgoal->task table come from :mod:`experiments.pretrain`).
 
 Compiled functions are cached per (PPO object) and (policy, world shape, chunk): one PPO chunk per
 (mode, num_envs), compiled ahead of time (``jax.jit(...).lower(...).compile()``, timed) and reused by
@@ -63,10 +62,11 @@ from flax import struct
 from envs import content, tasks
 from envs.types import BIOMES, StaticEnvParams
 from envs.wrappers import VecEnv
-from experiments.io import Progress, write_json
+from moec_jax.infra.io import Progress, write_json
 from experiments.pretrain import DEFAULT_OUT, SUBGOAL_TASK, load_pretrained, subgoal_batch
-from moec_jax import ppo as ppo_lib
-from moec_jax.networks import Policy, param_report
+from moec_jax.rl import ppo as ppo_lib, rollout as rollout_lib
+from moec_jax.nets.networks import Policy, param_report
+from moec_jax.scripted.plans import row_text
 
 STUDIES = ("sequential", "head_vs_full", "spread")
 DEFAULT_ORDER = ("seeds", "dirt", "flower", "log")
@@ -194,7 +194,7 @@ def _chunking(steps: int, max_chunk: int) -> tuple[int, int]:
 
 # --------------------------------------------------------------------------- progress
 class _Tracker:
-    """``progress``: None/False (silent), True (own ``experiments.io.Progress`` bar on stderr), or an
+    """``progress``: None/False (silent), True (own ``moec_jax.infra.io.Progress`` bar on stderr), or an
     object with ``update(n)`` (e.g. a caller's ``Progress`` sized with :func:`planned_units`)."""
 
     def __init__(self, progress, total: int, desc: str):
@@ -231,61 +231,6 @@ def planned_units(study: str, cfg: StudyConfig, **kw) -> int:
 
 
 # --------------------------------------------------------------------------- evaluation
-@struct.dataclass
-class EvalCarry:
-    """Per world [N]: state, obs; alive (health > 0 at every step so far); solved (subgoal done at some
-    alive step); first (step of first success, -1); measure0 / measure (subgoal measure at reset /
-    at the last alive step); collected (sum of positive measure increments while alive);
-    died_at (step of death, -1)."""
-
-    state: Any
-    obs: Any
-    alive: jax.Array
-    solved: jax.Array
-    first: jax.Array
-    measure0: jax.Array
-    measure: jax.Array
-    collected: jax.Array
-    died_at: jax.Array
-
-
-def make_rollout_eval(policy: Policy, sp: StaticEnvParams, chunk: int):
-    """-> (init(state [N], obs [N], rows [N, 3]) -> EvalCarry, run(params, key, carry, env_params, rows) ->
-    EvalCarry after ``chunk`` more steps).  Pure; jit them (see :func:`_eval_fns`).  The worlds come
-    from :func:`reset_worlds` (one compiled world generator per batch size, shared with PPO)."""
-    measure = jax.vmap(tasks.subgoal_measure)
-
-    def init(state, obs, rows):
-        m = measure(state, rows)
-        solved = m >= rows[:, 2]
-        n = rows.shape[0]
-        return EvalCarry(state, obs, jnp.ones((n,), bool), solved,
-                         jnp.where(solved, 0, -1).astype(jnp.int32), m, m, jnp.zeros((n,), jnp.int32),
-                         jnp.full((n,), -1, jnp.int32))
-
-    def run(params, key, carry, env_params, rows):
-        vec = VecEnv(rows.shape[0], sp)
-
-        def body(c: EvalCarry, k):
-            ka, ks = jax.random.split(k)
-            logits, _ = policy.apply(params, c.obs, rows)
-            a = jax.random.categorical(ka, logits).astype(jnp.int32)
-            state, ts = vec.step_no_reset(ks, c.state, a, env_params)
-            alive = c.alive & (state.health > 0)
-            m = measure(state, rows)
-            now = alive & (m >= rows[:, 2])
-            return c.replace(
-                state=state, obs=ts.observation, alive=alive, solved=c.solved | now,
-                first=jnp.where(now & ~c.solved, state.step, c.first),
-                measure=jnp.where(alive, m, c.measure),
-                collected=c.collected + jnp.where(alive, jnp.maximum(m - c.measure, 0), 0),
-                died_at=jnp.where(c.alive & ~alive, state.step, c.died_at)), None
-
-        return jax.lax.scan(body, carry, jax.random.split(key, chunk))[0]
-
-    return init, run
-
-
 _CACHE: dict = {}
 
 
@@ -302,21 +247,24 @@ def reset_worlds(sp: StaticEnvParams, key, env_params):
 
 
 def _eval_fns(policy: Policy, sp: StaticEnvParams, chunk: int):
+    """Jitted (init(state, obs, rows), run(params, key, carry, env_params, rows)) of the one evaluation
+    loop (:mod:`moec_jax.rl.rollout`, subgoal episodes: a death is a failure), cached per shape."""
     key = ("eval", policy, sp, chunk)
     if key not in _CACHE:
-        init, run = make_rollout_eval(policy, sp, chunk)
-        _CACHE[key] = (jax.jit(init), jax.jit(run))
+        act = rollout_lib.network_policy(policy)
+        run = lambda prm, k, c, p, r: rollout_lib.rollout(act, prm, k, c, p, sp, chunk, rows=r)[0]  # noqa: E731
+        _CACHE[key] = (jax.jit(lambda s, o, r: rollout_lib.rollout_init(s, o, rows=r)), jax.jit(run))
     return _CACHE[key]
 
 
-def _rollout(policy, params, sp, key, env_params, rows, steps, max_chunk, tracker) -> EvalCarry:
+def _rollout(policy, params, sp, key, env_params, rows, steps, max_chunk, tracker) -> rollout_lib.RolloutCarry:
     chunk, n = _chunking(steps, max_chunk)
     init, run = _eval_fns(policy, sp, chunk)
     k0, key = jax.random.split(key)
     carry = init(*reset_worlds(sp, k0, env_params), rows)
     for i in range(n):
         carry = run(params, jax.random.fold_in(key, i), carry, env_params, rows)
-        jax.block_until_ready(carry.solved)
+        jax.block_until_ready(carry.success)
         tracker.update(1)
     return jax.device_get(carry)
 
@@ -344,11 +292,11 @@ def evaluate(policy: Policy, params: dict, sp: StaticEnvParams, cfg: StudyConfig
     out = {}
     for s in tasks.SUBGOALS:
         m = names == s
-        solved = c.solved[m]
+        solved = c.success[m]
         out[s] = {"success": float(solved.mean()),
                   "mean_steps": float(c.first[m][solved].mean()) if solved.any() else None,
                   "died": int((c.died_at[m] >= 0).sum()), "worlds": int(m.sum()),
-                  "success_by_biome": {b: float(c.solved[m & (biomes == b)].mean())
+                  "success_by_biome": {b: float(c.success[m & (biomes == b)].mean())
                                        for b in cfg.biomes if (m & (biomes == b)).any()}}
     return {"subgoals": out, "wall_s": time.perf_counter() - t0}
 
@@ -652,7 +600,7 @@ def outcome_spread(policy: Policy, params: dict, sp: StaticEnvParams, cfg: Study
         c = _rollout(policy, params, sp, key, env_params, rows, steps, cfg.eval_chunk, tr)
         roll_s = time.perf_counter() - t0
     res = {"study": "outcome_spread", "subgoal": subgoal, "row": [int(x) for x in row],
-           "row_text": f"{tasks.VERBS[int(row[0])]} {content.TAG_NAMES[int(row[1])]} x{count}", "biome": biome,
+           "row_text": row_text(row), "biome": biome,
            "trials": trials, "steps": steps, **spread_summary(c.measure0, c.measure, c.collected, c.died_at),
            "rollout_s": roll_s, **_meta(cfg, meta)}
     res["markdown"] = _spread_md(res)

@@ -3,8 +3,8 @@
     python -m experiments.teacher_eval [--tasks all|GROUP|NAME ...] [--trials N] [--seed S]
                                        [--out DIR] [--max-searches K] [--chunk C]
 
-For each task the graph planner (:mod:`moec_jax.planner`) makes a plan from the
-task's initial inventory; the teacher (:mod:`moec_jax.teacher`) executes it in
+For each task the graph planner (:mod:`moec_jax.scripted.planner`) makes a plan from the
+task's initial inventory; the teacher (:mod:`moec_jax.scripted.teacher`) executes it in
 ``N`` seeded worlds per task, all tasks of a horizon (short 1500 / long 12000 steps,
 Table 5) vmapped together.  Success is the task's target obtained (and equipped for
 Armor) within the step limit, as in the evaluation protocol.  Writes
@@ -25,9 +25,9 @@ import numpy as np
 
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
-from experiments.evaluate import group_table
-from experiments.io import Progress, write_atomic, write_json
-from moec_jax import planner, teacher
+from moec_jax.rl.rollout import group_table
+from moec_jax.infra.io import Progress, write_atomic, write_json
+from moec_jax.scripted import planner, teacher
 
 
 def resolve_tasks(selectors) -> list[task_lib.Task]:
@@ -68,8 +68,8 @@ def run_teacher(task_list, trials: int, seed: int, sp: StaticEnvParams, max_sear
 def summarise(task_list, trials, plans, carry) -> dict:
     succ = np.asarray(carry.success).reshape(len(task_list), trials)
     steps = np.asarray(carry.steps).reshape(len(task_list), trials)
-    ptr = np.asarray(carry.teacher.ptr).reshape(len(task_list), trials)
-    failed = np.asarray(carry.teacher.failed).reshape(len(task_list), trials)
+    ptr = np.asarray(carry.policy.ptr).reshape(len(task_list), trials)
+    failed = np.asarray(carry.policy.failed).reshape(len(task_list), trials)
     health = np.asarray(carry.state.health).reshape(len(task_list), trials)
     per_task = {}
     for t, s, st, p, f, h in zip(task_list, succ, steps, ptr, failed, health):

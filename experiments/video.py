@@ -87,7 +87,7 @@ def episode_frames(seed: int, biome: str, subgoal: str, steps: int, size: int, m
 
     from envs import actions as A, env as env_lib, render, tasks
     from envs.types import StaticEnvParams
-    from moec_jax import context_data as cd
+    from moec_jax.nets import context_data as cd
 
     sp, rp = StaticEnvParams(), render.RenderParams(width=size, height=size)
     params = tasks.task_params("wooden_pickaxe", biome=biome)
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     import argparse
 
     from envs.types import BIOMES
-    from moec_jax.context_data import SUBGOAL_TARGETS
+    from moec_jax.nets.context_data import SUBGOAL_TARGETS
 
     surface = [s for s, (band, _) in SUBGOAL_TARGETS.items() if band == "surface"]
     ap = argparse.ArgumentParser(description="GIF of a scripted episode: first-person view | top-down map.")

@@ -11,9 +11,9 @@
   subgoal by the macro executor (routing, and so the encoder, cannot change what it does; the cheap
   ``symbolic`` encoder is used); or
 * a MoEC run directory (``runs/<name>/``, holding ``results.json`` or ``moec_state``): the adapted
-  controller and its expert memory from ``experiments.adapt.load_run_controller(run_dir)``.
+  controller and its expert memory from ``experiments.rundir.load_run_controller(run_dir)``.
 
-The rollout is the controller's own step (``moec_jax.controller.step``: plan pointer, routing at
+The rollout is the controller's own step (``moec_jax.control.controller.step``: plan pointer, routing at
 subgoal start, routed head or macro, failure detection, and the judge with replanning when
 ``--judge rule``) in a jitted ``lax.scan`` that also renders the first-person view and the top-down
 map of each step; it runs in chunks until the episode ends or ``--steps``.  Each frame shows the
@@ -41,8 +41,11 @@ import numpy as np
 from envs import content, render as render_lib, tasks as task_lib
 from envs.types import BIOMES
 from experiments import video
-from moec_jax import controller as C
-from moec_jax import encoder as enc_lib, memory as mem_lib, planner, teacher as teacher_lib
+from moec_jax.control import controller as C
+from moec_jax.scripted.plans import row_text
+from moec_jax.nets import encoder as enc_lib
+from moec_jax.core import memory as mem_lib
+from moec_jax.scripted import planner, teacher as teacher_lib
 
 BAND = 44  # text rows under the pictures, in frame pixels (before upscaling)
 
@@ -76,16 +79,16 @@ def load_controller(path: str | Path, greedy: bool = False):
     if check_path(p) == "run":
         run_dir = p if "moec_state" not in p.parts else Path(*p.parts[:p.parts.index("moec_state")])
         try:
-            from experiments.adapt import load_run_controller
+            from experiments.rundir import load_run_controller
         except ImportError as e:
-            raise WatchError(f"{str(p)!r} is a MoEC run directory, but experiments.adapt.load_run_controller "
+            raise WatchError(f"{str(p)!r} is a MoEC run directory, but experiments.rundir.load_run_controller "
                              f"is not available ({e}); watch a checkpoint instead, e.g. checkpoints/backbone") from e
         spec, cp, memory = load_run_controller(run_dir)
         if greedy:
             spec = dataclasses.replace(spec, greedy=True)
         n = int(np.asarray(memory.valid).sum())
         return spec, cp, memory, f"MoEC run {run_dir} ({n} experts in memory)"
-    from experiments.pretrain import load_pretrained
+    from moec_jax.nets.pretrained import load_pretrained
 
     policy, params = load_pretrained(p)
     return base_controller(policy, params, greedy, f"base controller {p} (empty memory)")
@@ -94,7 +97,7 @@ def load_controller(path: str | Path, greedy: bool = False):
 def base_controller(policy, params: dict, greedy: bool = False, what: str = "base controller (empty memory)"):
     """(spec, params, empty memory, description) for a base policy ``{"backbone", "head"}``: every motor
     subgoal goes to the base head (nothing to route to, so the cheap symbolic encoder is used)."""
-    from moec_jax.config import MoECConfig
+    from moec_jax.core.config import MoECConfig
 
     spec = C.ControllerSpec(sp=policy.sp, net=policy, encoder="symbolic", moec=MoECConfig(capacity=1),
                             max_routes=1, greedy=greedy)
@@ -136,7 +139,7 @@ def rollout(spec, cp, memory, task: str, *, biome: str | None = None, seed: int 
     ``seed``).  Returns host arrays ``fp [T, size, size, 3]``, ``td [T, S, S, 3]`` and the per-step
     records of :func:`make_chunk`, cut to the frames shown.
     """
-    from moec_jax.judge import JudgeCallback, default_replanner, make_judge
+    from moec_jax.control.judge import JudgeCallback, default_replanner, make_judge
 
     t = task_lib.get_task(task)
     if biome is not None and biome not in BIOMES:
@@ -183,13 +186,6 @@ def rollout(spec, cp, memory, task: str, *, biome: str | None = None, seed: int 
     out = {k: v[:end] for k, v in out.items()}
     out.update(task=t.name, plan=[str(g) for g in plan], done_at=done_at, judge_calls=cb.calls if cb else 0)
     return out
-
-
-def row_text(row) -> str:
-    verb, tag, count = (int(v) for v in row)
-    if verb < 0:
-        return "(plan done)"
-    return f"{task_lib.VERBS[verb]} {content.TAG_NAMES[tag]} x{count}"
 
 
 def expert_text(code: int, memory) -> str:

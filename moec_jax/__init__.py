@@ -1,78 +1,149 @@
-"""MoEC in JAX: expert memory, two-stage routing, growth and consolidation.
+"""MoEC in JAX: a Memory-Routed Mixture-of-Experts Controller (the paper's Sec. 3, App. A-B).
 
-Every function here is pure and jittable (the caller jits); memory capacity,
-embedding size and history length are static shapes.
+Sub-packages, each layer importing only the ones listed before it (and ``envs``):
+
+* :mod:`moec_jax.infra`    checkpoints, sharding, metrics, atomic I/O, the LLM client;
+* :mod:`moec_jax.core`     the method: config, expert memory, routing (Eq. 3-7), uncertainty (Eq. 16-18),
+  growth (Eq. 9-10), consolidation (Eq. 14-15), BC refinement (App. A.4);
+* :mod:`moec_jax.nets`     the backbone and heads, the context encoder, clips, the shipped checkpoints;
+* :mod:`moec_jax.rl`       PPO (Table 5), the subgoal environment and the one evaluation loop;
+* :mod:`moec_jax.scripted` the graph planner, plan rows, macro executor, scripted teacher, plan errors;
+* :mod:`moec_jax.control`  the controller scan, failure detection (App. A.3), the judge, attribution;
+* :mod:`moec_jax.adapt`    MoEC end to end: adaptation rounds and the frozen evaluation.
+
+Every function is pure and jittable (the caller jits); capacities, embedding size and history
+length are static shapes.  Importing this package does no device work and loads no sub-module:
+the names below are resolved on first use.
 """
+from __future__ import annotations
 
-from moec_jax.bc import BCBatch, BCInfo, bc_loss, bc_refine, refine_merged
-from moec_jax.clips import CLIP_LEN, clip_init, clip_push, clip_push_reset
-from moec_jax.config import INIT_FROM, ROUTING_VARIANTS, MoECConfig
-from moec_jax.consolidation import (
-    MergeReport,
-    consolidate,
-    insert_or_consolidate,
-    merge_eligibility,
-    merge_lambda,
-    merge_pairs,
-    select_pairs,
-)
-from moec_jax.growth import GrowthDecision, grow_experts, growth_gate, initial_head_params, novelty
-from moec_jax.memory import (
-    NO_SUBGOAL,
-    ExpertMemory,
-    ExpertStats,
-    InsertInfo,
-    create_memory,
-    eviction_slot,
-    first_free_slot,
-    free,
-    get_head,
-    insert,
-    l2_normalize,
-    num_valid,
-    observe_context,
-    observe_contexts,
-    push_episode,
-    push_episodes,
-    record_usage,
-    set_head,
-    write_slot,
-)
-from moec_jax.routing import (
-    RouteCache,
-    RouteResult,
-    candidate_mask,
-    cosine_to_keys,
-    empty_route_cache,
-    expert_uncertainty,
-    gather_heads,
-    route,
-    route_decisions,
-    routed_head_params,
-    select_head_params,
-)
-from moec_jax.networks import NetworkConfig, Policy, param_report, stack_heads
-from moec_jax.ppo import NonFiniteLossError, PPO, PPOConfig, compute_gae, make_train, ppo_loss
-from moec_jax.checkpoint import CheckpointError, load_manifest, restore_checkpoint, save_checkpoint
-from moec_jax.uncertainty import history_mask, return_moments, rolling_success, uncertainty
-from moec_jax.failure import FailureConfig, FailureContext, FailureParams, FailureTracker, init_tracker, make_context
-from moec_jax.judge import (
-    PSI_CONTROL,
-    PSI_NONE,
-    PSI_PLANNING,
-    SUMMARY_CODES,
-    JudgeCallback,
-    JudgeOutput,
-    LLMJudge,
-    RuleJudge,
-    make_judge,
-)
-from moec_jax.llm_client import ChatClient, LLMConfig, LLMError
-from moec_jax.plan_errors import LLMPlanner, PlanErrorConfig, PlanErrorInjector, replan
-from moec_jax.attribution import AttributionLog
-from moec_jax.planner import PlanningError, Subgoal, plan_array, plan_target, plan_task
-from moec_jax.macro import MacroState, macro_step
-from moec_jax.teacher import TeacherState, init_teacher, teacher_step, teacher_step_batch
-from moec_jax.controller import ControllerCarry, ControllerParams, ControllerSpec
+import importlib
 
-__all__ = [name for name in dir() if not name.startswith("_")]
+_LAZY = {
+    "BCBatch": "moec_jax.core.bc",
+    "BCInfo": "moec_jax.core.bc",
+    "bc_loss": "moec_jax.core.bc",
+    "bc_refine": "moec_jax.core.bc",
+    "refine_merged": "moec_jax.core.bc",
+    "CLIP_LEN": "moec_jax.nets.clips",
+    "clip_init": "moec_jax.nets.clips",
+    "clip_push": "moec_jax.nets.clips",
+    "clip_push_reset": "moec_jax.nets.clips",
+    "INIT_FROM": "moec_jax.core.config",
+    "ROUTING_VARIANTS": "moec_jax.core.config",
+    "MoECConfig": "moec_jax.core.config",
+    "MergeReport": "moec_jax.core.consolidation",
+    "consolidate": "moec_jax.core.consolidation",
+    "merge_eligibility": "moec_jax.core.consolidation",
+    "merge_lambda": "moec_jax.core.consolidation",
+    "merge_pairs": "moec_jax.core.consolidation",
+    "select_pairs": "moec_jax.core.consolidation",
+    "GrowthDecision": "moec_jax.core.growth",
+    "grow_experts": "moec_jax.core.growth",
+    "growth_gate": "moec_jax.core.growth",
+    "initial_head_params": "moec_jax.core.growth",
+    "novelty": "moec_jax.core.growth",
+    "NO_SUBGOAL": "moec_jax.core.memory",
+    "ExpertMemory": "moec_jax.core.memory",
+    "ExpertStats": "moec_jax.core.memory",
+    "InsertInfo": "moec_jax.core.memory",
+    "create_memory": "moec_jax.core.memory",
+    "eviction_slot": "moec_jax.core.memory",
+    "first_free_slot": "moec_jax.core.memory",
+    "free": "moec_jax.core.memory",
+    "get_head": "moec_jax.core.memory",
+    "insert": "moec_jax.core.memory",
+    "l2_normalize": "moec_jax.core.memory",
+    "num_valid": "moec_jax.core.memory",
+    "observe_context": "moec_jax.core.memory",
+    "observe_contexts": "moec_jax.core.memory",
+    "push_episode": "moec_jax.core.memory",
+    "push_episodes": "moec_jax.core.memory",
+    "record_usage": "moec_jax.core.memory",
+    "set_head": "moec_jax.core.memory",
+    "write_slot": "moec_jax.core.memory",
+    "RouteCache": "moec_jax.core.routing",
+    "RouteResult": "moec_jax.core.routing",
+    "candidate_mask": "moec_jax.core.routing",
+    "cosine_to_keys": "moec_jax.core.routing",
+    "empty_route_cache": "moec_jax.core.routing",
+    "expert_uncertainty": "moec_jax.core.routing",
+    "gather_heads": "moec_jax.core.routing",
+    "route": "moec_jax.core.routing",
+    "route_decisions": "moec_jax.core.routing",
+    "routed_head_params": "moec_jax.core.routing",
+    "select_head_params": "moec_jax.core.routing",
+    "NetworkConfig": "moec_jax.nets.networks",
+    "Policy": "moec_jax.nets.networks",
+    "param_report": "moec_jax.nets.networks",
+    "stack_heads": "moec_jax.nets.networks",
+    "NonFiniteLossError": "moec_jax.rl.ppo",
+    "PPO": "moec_jax.rl.ppo",
+    "PPOConfig": "moec_jax.rl.ppo",
+    "compute_gae": "moec_jax.rl.ppo",
+    "make_train": "moec_jax.rl.ppo",
+    "ppo_loss": "moec_jax.rl.ppo",
+    "CheckpointError": "moec_jax.infra.checkpoint",
+    "load_manifest": "moec_jax.infra.checkpoint",
+    "restore_checkpoint": "moec_jax.infra.checkpoint",
+    "save_checkpoint": "moec_jax.infra.checkpoint",
+    "history_mask": "moec_jax.core.uncertainty",
+    "return_moments": "moec_jax.core.uncertainty",
+    "rolling_success": "moec_jax.core.uncertainty",
+    "uncertainty": "moec_jax.core.uncertainty",
+    "FailureConfig": "moec_jax.control.failure",
+    "FailureContext": "moec_jax.control.failure",
+    "FailureParams": "moec_jax.control.failure",
+    "FailureTracker": "moec_jax.control.failure",
+    "init_tracker": "moec_jax.control.failure",
+    "make_context": "moec_jax.control.failure",
+    "PSI_CONTROL": "moec_jax.control.judge",
+    "PSI_NONE": "moec_jax.control.judge",
+    "PSI_PLANNING": "moec_jax.control.judge",
+    "SUMMARY_CODES": "moec_jax.control.judge",
+    "JudgeCallback": "moec_jax.control.judge",
+    "JudgeOutput": "moec_jax.control.judge",
+    "LLMJudge": "moec_jax.control.judge",
+    "RuleJudge": "moec_jax.control.judge",
+    "make_judge": "moec_jax.control.judge",
+    "ChatClient": "moec_jax.infra.llm_client",
+    "LLMConfig": "moec_jax.infra.llm_client",
+    "LLMError": "moec_jax.infra.llm_client",
+    "LLMPlanner": "moec_jax.scripted.plan_errors",
+    "PlanErrorConfig": "moec_jax.scripted.plan_errors",
+    "PlanErrorInjector": "moec_jax.scripted.plan_errors",
+    "replan": "moec_jax.scripted.plan_errors",
+    "AttributionLog": "moec_jax.control.attribution",
+    "PlanningError": "moec_jax.scripted.planner",
+    "Subgoal": "moec_jax.scripted.planner",
+    "plan_array": "moec_jax.scripted.planner",
+    "plan_target": "moec_jax.scripted.planner",
+    "plan_task": "moec_jax.scripted.planner",
+    "MacroState": "moec_jax.scripted.macro",
+    "macro_step": "moec_jax.scripted.macro",
+    "TeacherState": "moec_jax.scripted.teacher",
+    "init_teacher": "moec_jax.scripted.teacher",
+    "teacher_step": "moec_jax.scripted.teacher",
+    "teacher_step_batch": "moec_jax.scripted.teacher",
+    "ControllerCarry": "moec_jax.control.controller",
+    "ControllerParams": "moec_jax.control.controller",
+    "ControllerSpec": "moec_jax.control.controller",
+}
+_SUBPACKAGES = ("adapt", "control", "core", "infra", "nets", "rl", "scripted")
+
+
+def __getattr__(name: str):
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"moec_jax.{name}")
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'moec_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY) + list(_SUBPACKAGES))
+
+
+__all__ = sorted(_LAZY)

@@ -10,10 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import adapt, config as cfg_lib, run
-from experiments.pretrain import save_pretrained
-from moec_jax import encoder as enc_lib
-from moec_jax.networks import Policy
+from experiments import config as cfg_lib, run
+from moec_jax import adapt
+from moec_jax.nets.pretrained import save_pretrained
+from moec_jax.nets import encoder as enc_lib
+from moec_jax.nets import pretrained
+from moec_jax.nets.networks import Policy
 
 TASKS = ("dirt", "wheat_seeds")
 SETTINGS = ["trials=2", "adapt_rounds=2", "chunk=50", "ppo_envs=4", "ppo_updates=1", "max_new_experts=2",
@@ -31,7 +33,7 @@ def ckpts(tmp_path_factory, sp):
     ecfg = enc_lib.EncoderConfig()
     enc = {"clip": enc_lib.init_clip_model(jax.random.PRNGKey(1), ecfg),
            "symbolic": enc_lib.init_symbolic(jax.random.PRNGKey(2), ecfg.embed_dim)}
-    enc_lib.save_encoder(d / "encoder", enc, ecfg)
+    pretrained.save_encoder(d / "encoder", enc, ecfg)
     return d
 
 
@@ -111,7 +113,7 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     # Evaluation: frozen (memory bit-identical afterwards), one episode per evaluation world, and
     # seeded apart from adaptation (different starting worlds).
     before = jax.tree.map(np.asarray, st.memory)
-    res = adapt.evaluate(pipe, worlds, cfg.trials, st.memory, cfg.seed)
+    res = adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed)
     assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, np.asarray(b)), before, st.memory)))
     assert res["episodes"] == worlds.n and sum(t["trials"] for t in res["tasks"].values()) == worlds.n
     assert pipe._run._cache_size() == 1  # one compile for every chunk of every episode (one-device mesh)

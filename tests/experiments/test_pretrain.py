@@ -11,9 +11,9 @@ from envs import tasks
 from envs.types import BIOMES
 from experiments import pretrain as pt
 from experiments.demos import save_demos
-from moec_jax import metrics
-from moec_jax.networks import NetworkConfig
-from moec_jax.ppo import PPOConfig
+from moec_jax.infra import metrics
+from moec_jax.nets.networks import NetworkConfig
+from moec_jax.rl.ppo import PPOConfig
 from tests.conftest import TINY
 
 T = 24

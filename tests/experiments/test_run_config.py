@@ -4,7 +4,8 @@ from __future__ import annotations
 import pytest
 
 from experiments import config as C, run
-from experiments.evaluate import evaluate, markdown_table
+from experiments.report import markdown_table
+from moec_jax.rl.rollout import evaluate_tasks
 
 
 def test_presets_validate_and_overrides_convert():
@@ -30,7 +31,7 @@ def test_cli_rejects_bad_arguments_before_work(capsys):
 
 
 def test_evaluate_runs_one_episode_per_world(sp):
-    res = evaluate(["dirt"], trials=2, seed=0, sp=sp, chunk=750, desc="test")
+    res = evaluate_tasks(["dirt"], trials=2, seed=0, sp=sp, chunk=750)
     r = res["tasks"]["dirt"]
     assert r["trials"] == 2 and 0 <= r["successes"] <= 2 and r["max_steps"] == 1500
     assert res["groups"]["Subgoal"]["tasks"] == 1

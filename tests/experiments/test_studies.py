@@ -10,7 +10,7 @@ import pytest
 
 from envs import tasks
 from experiments import studies as st
-from moec_jax.networks import NetworkConfig, Policy
+from moec_jax.nets.networks import NetworkConfig, Policy
 from tests.conftest import TINY
 
 NET = NetworkConfig(torso=32, head_hidden=32, mob_hidden=8, verb_embed=4, tag_embed=4, item_embed=4)

@@ -11,8 +11,8 @@ import pytest
 from PIL import Image
 
 from experiments import watch
-from moec_jax import controller as C
-from moec_jax.networks import NetworkConfig, Policy
+from moec_jax.control import controller as C
+from moec_jax.nets.networks import NetworkConfig, Policy
 from tests.conftest import TINY
 
 

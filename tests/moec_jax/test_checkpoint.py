@@ -8,8 +8,8 @@ import numpy as np
 import optax
 import pytest
 
-from moec_jax import checkpoint as ck
-from moec_jax.networks import NetworkConfig, Policy
+from moec_jax.infra import checkpoint as ck
+from moec_jax.nets.networks import NetworkConfig, Policy
 from tests.conftest import TINY
 
 NET = NetworkConfig(torso=32, head_hidden=32)

@@ -8,10 +8,13 @@ import numpy as np
 import pytest
 
 from envs import tasks
-from moec_jax import controller as C
-from moec_jax import encoder as enc_lib, failure, judge as judge_lib, memory as mem_lib, planner
-from moec_jax.config import MoECConfig
-from moec_jax.networks import Policy
+from moec_jax.control import controller as C
+from moec_jax.nets import encoder as enc_lib
+from moec_jax.control import failure, judge as judge_lib
+from moec_jax.core import memory as mem_lib
+from moec_jax.scripted import planner
+from moec_jax.core.config import MoECConfig
+from moec_jax.nets.networks import Policy
 
 N, STEPS, K, D = 4, 200, 4, 512
 

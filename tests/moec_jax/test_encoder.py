@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from envs import actions as A, render, tasks
-from moec_jax import clips as clip_lib, context_data as cd, encoder as enc
+from moec_jax.nets import clips as clip_lib, context_data as cd, encoder as enc
+from moec_jax.nets import pretrained
 
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints" / "encoder"
 CFG = enc.EncoderConfig()
@@ -70,7 +71,7 @@ def test_clip_buffer_symbolic_rows_and_errors():
 def enc_params():
     """The shipped checkpoint if present, else a fresh init (and whether it is trained)."""
     if (CKPT / "card.json").exists():
-        params, cfg, _ = enc.load_encoder(CKPT)
+        params, cfg, _ = pretrained.load_encoder(CKPT)
         return params, cfg, True
     return _init(jax.random.PRNGKey(0), CFG), CFG, False
 
@@ -97,8 +98,8 @@ def test_embeddings_unit_norm_and_deterministic(enc_params, jit_encode):
 
 def test_encoder_orbax_round_trip(tmp_path):
     params = _init(jax.random.PRNGKey(3), SMALL)
-    enc.save_encoder(tmp_path / "enc", params, SMALL, {"steps": 0})
-    loaded, cfg, card = enc.load_encoder(tmp_path / "enc")
+    pretrained.save_encoder(tmp_path / "enc", params, SMALL, {"steps": 0})
+    loaded, cfg, card = pretrained.load_encoder(tmp_path / "enc")
     assert cfg == SMALL and card["steps"] == 0
     same = jax.tree.map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), params, loaded)
     assert all(jax.tree.leaves(same))
@@ -106,7 +107,7 @@ def test_encoder_orbax_round_trip(tmp_path):
     f = jax.jit(lambda p, x: enc.encode("clip", p, x, SMALL))
     np.testing.assert_array_equal(np.asarray(f(params["clip"], clips)), np.asarray(f(loaded["clip"], clips)))
     with pytest.raises(FileNotFoundError, match="pretrain_encoder"):
-        enc.load_encoder(tmp_path / "missing")
+        pretrained.load_encoder(tmp_path / "missing")
 
 
 def test_clip_loss_finite_with_gradients():

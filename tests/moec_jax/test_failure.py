@@ -8,7 +8,8 @@ import pytest
 
 from envs import content, tasks
 from envs.types import EnvState, Mobs
-from moec_jax import failure, planner
+from moec_jax.control import failure
+from moec_jax.scripted import planner
 from tests.conftest import TINY, flat_state, give, set_block
 
 LOG3 = tasks.subgoal_row("mine", "logs", 3)

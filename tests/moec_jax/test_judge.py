@@ -16,10 +16,11 @@ import numpy as np
 import pytest
 
 from envs import content, tasks
-from moec_jax import attribution, failure, judge, plan_errors, planner
-from moec_jax.judge import CODE, PSI_CONTROL, PSI_NONE, PSI_PLANNING, HostContext
-from moec_jax.llm_client import ChatClient, LLMConfig, ResponseCache
-from moec_jax.planner import Subgoal
+from moec_jax.control import attribution, failure, judge
+from moec_jax.scripted import plan_errors, planner
+from moec_jax.control.judge import CODE, PSI_CONTROL, PSI_NONE, PSI_PLANNING, HostContext
+from moec_jax.infra.llm_client import ChatClient, LLMConfig, ResponseCache
+from moec_jax.scripted.planner import Subgoal
 from tests.conftest import TINY, give, set_block
 from tests.moec_jax.test_failure import hand_state
 
@@ -175,7 +176,7 @@ def test_a_broken_judge_does_not_abort_the_scan(caplog):
     def run(pattern):
         return jax.lax.scan(lambda c, f: (c, cb(f, ctx).psi), 0, pattern)[1]
 
-    with caplog.at_level(logging.ERROR, logger="moec_jax.judge"):
+    with caplog.at_level(logging.ERROR, logger="moec_jax.control.judge"):
         psi = np.asarray(run(jnp.array([[True, False], [False, False]])))
     assert psi.tolist() == [[PSI_PLANNING, PSI_NONE], [PSI_NONE, PSI_NONE]]  # the rule judge's label
     assert "boom" in caplog.text and cb.calls == 1
@@ -268,7 +269,7 @@ def test_llm_bad_replies_fall_back_to_the_rule_judge(server, mode, caplog):
     _reset(server, mode)
     j = judge.LLMJudge(_client(_url(server), timeout_s=0.2 if mode == "sleep" else 2.0))
     t0 = time.monotonic()
-    with caplog.at_level(logging.WARNING, logger="moec_jax.judge"):
+    with caplog.at_level(logging.WARNING, logger="moec_jax.control.judge"):
         v = j.judge(HC)
     if mode == "sleep":
         assert time.monotonic() - t0 < 0.9  # the client gives up after 0.2 s, not after the server's 1 s
@@ -283,7 +284,7 @@ def test_llm_refused_connection_falls_back(caplog):
     port = s.getsockname()[1]
     s.close()  # nothing listens there now
     j = judge.LLMJudge(_client(f"http://127.0.0.1:{port}/v1", retries=2, breaker_failures=2))
-    with caplog.at_level(logging.WARNING, logger="moec_jax.judge"):
+    with caplog.at_level(logging.WARNING, logger="moec_jax.control.judge"):
         v = j.judge(HC)
         assert (v.psi, v.source) == (PSI_PLANNING, "fallback")
         assert j.client.requests == 3  # first try + 2 retries
@@ -353,7 +354,7 @@ def test_llm_planner_valid_plan_and_fallback(server, caplog):
     plan, src = p.plan("oak_planks")
     assert src == "llm" and [str(g) for g in plan] == ["mine logs x1", "craft planks x4"]
     server.plan = [{"verb": "dig", "target": "logs", "count": 1}]  # unknown verb -> graph planner
-    with caplog.at_level(logging.WARNING, logger="moec_jax.plan_errors"):
+    with caplog.at_level(logging.WARNING, logger="moec_jax.scripted.plan_errors"):
         plan, src = p.plan("stick")
     assert src == "graph" and plan == planner.plan_target("stick") and "falling back" in caplog.text
 
@@ -472,6 +473,6 @@ def test_llm_hard_deadline_bounds_anything_that_blocks(caplog, monkeypatch):
     monkeypatch.setattr(client, "_post", lambda data, headers: time.sleep(3.0))  # e.g. a stuck DNS lookup
     j = judge.LLMJudge(client)
     t0 = time.monotonic()
-    with caplog.at_level(logging.WARNING, logger="moec_jax.judge"):
+    with caplog.at_level(logging.WARNING, logger="moec_jax.control.judge"):
         v = j.judge(HC)
     assert time.monotonic() - t0 < 2.0 and v.source == "fallback" and "hard deadline" in caplog.text

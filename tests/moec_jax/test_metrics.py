@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from moec_jax import metrics
+from moec_jax.infra import metrics
 
 
 def test_logger_writes_jsonl_and_tensorboard_that_read_back(tmp_path):

@@ -13,7 +13,7 @@ def test_paper_defaults():
     assert c.history_len == 20
     assert c.gamma_merge == 0.05
     # delta / delta_merge follow our encoder's calibration (README, issue #6); the paper's are kept.
-    from moec_jax.config import PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL
+    from moec_jax.core.config import PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL
     assert PAPER_DELTA_NOVEL == 0.25 and PAPER_DELTA_MERGE == 0.85
     assert c.delta_novel == 0.78 and c.delta_merge == 0.58
     assert c.consolidate_every == 5000 and c.bc_lr == 1e-4 and c.bc_epochs == 3
@@ -22,7 +22,12 @@ def test_paper_defaults():
     # Table 5
     assert (c.ppo_epochs, c.discount, c.gae_lambda, c.clip_eps) == (3, 0.99, 0.95, 0.2)
     assert (c.ppo_lr, c.vf_coef, c.ent_coef) == (3e-4, 0.5, 0.01)
-    assert (c.rollout_len, c.step_limit_short, c.step_limit_long) == (128, 1500, 12000)
+    assert (c.rollout_len, c.step_limit_short) == (128, 1500)
+    # Table 5's long limit lives with the task step limits of a run (the paper preset), not here:
+    # a MoECConfig key that nothing reads does not exist.
+    assert not hasattr(c, "step_limit_long")
+    from experiments.config import PRESETS
+    assert (PRESETS["paper"].step_limit_short, PRESETS["paper"].step_limit_long) == (1500, 12000)
     assert c.routing_variant == "softmax" and c.init_from == "base"
 
 

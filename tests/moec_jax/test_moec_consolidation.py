@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from moec_jax import (
-    NO_SUBGOAL, MoECConfig, consolidate, create_memory, insert, insert_or_consolidate,
+    NO_SUBGOAL, MoECConfig, consolidate, create_memory, insert,
     merge_eligibility, merge_lambda, rolling_success,
 )
 
@@ -170,27 +170,6 @@ def test_no_merge_when_reliability_differs(consolidate_jit):
     assert int(rep.count) == 0
     for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(mem)):
         np.testing.assert_array_equal(a, b)
-
-
-def test_insert_or_consolidate_full_memory():
-    f = jax.jit(insert_or_consolidate, static_argnums=5)
-    cfg = CFG.replace(capacity=4, embed_dim=2, history_len=4)
-    mem = create_memory(4, TEMPLATE, 2, 4)
-    keys = [[1.0, 0.0], [0.99, 0.1], [0.0, 1.0], [-1.0, 0.2]]
-    for k, zk in enumerate(keys):
-        mem, _ = INSERT(mem, 0, jnp.array(zk), TEMPLATE, k)
-    new = dict(TEMPLATE, b=jnp.full(2, 9.0))
-    out, info, rep = f(mem, 0, jnp.array([0.6, 0.8]), new, 10, cfg)
-    assert int(rep.count) == 1 and not bool(info.evicted) and int(info.slot) == 1
-    assert bool(out.valid.all()) and float(out.heads["b"][1, 0]) == 9.0
-    # nothing mergeable left: the next insert evicts the oldest among equally unproven
-    # experts, here the merged slot 0 (created_at = min of its parents = 0)
-    out2, info2, rep2 = f(out, 1, jnp.array([0.0, -1.0]), new, 11, cfg)
-    assert int(rep2.count) == 0 and bool(info2.evicted) and int(info2.slot) == 0
-    # not full: no consolidation at all
-    mem3 = create_memory(4, TEMPLATE, 2, 4)
-    _, info3, rep3 = f(mem3, 0, jnp.array([1.0, 0.0]), new, 0, cfg)
-    assert int(rep3.count) == 0 and int(info3.slot) == 0
 
 
 def test_consolidate_retrace_guard():

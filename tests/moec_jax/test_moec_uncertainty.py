@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from moec_jax import create_memory, insert, push_episode, rolling_success, uncertainty
+from moec_jax.core import uncertainty
+from moec_jax import create_memory, insert, push_episode, rolling_success
 
 N = 5
 EPS = 1e-6

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from envs import tasks
-from moec_jax.networks import MASKED_LOGIT, NetworkConfig, Policy, param_report, stack_heads
-from moec_jax.routing import gather_heads
+from moec_jax.nets.networks import MASKED_LOGIT, NetworkConfig, Policy, param_report, stack_heads
+from moec_jax.core.routing import gather_heads
 from tests.conftest import TINY
 
 B = 5

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from envs import content, crafting, tasks
-from moec_jax import planner
+from moec_jax.scripted import planner
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import pytest
 
 from envs import batch_params, env as env_lib, tasks
 from moec_jax import MoECConfig
-from moec_jax.networks import Policy
-from moec_jax.ppo import NonFiniteLossError, PPOConfig, compute_gae, make_train, ppo_loss, train
+from moec_jax.nets.networks import Policy
+from moec_jax.rl.ppo import NonFiniteLossError, PPOConfig, compute_gae, make_train, ppo_loss, train
 from tests.conftest import TINY, flat_state
 
 

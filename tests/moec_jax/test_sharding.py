@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from moec_jax import sharding
+from moec_jax.infra import sharding
 
 ROOT = Path(__file__).resolve().parents[2]
 N = 4  # worlds: two per device
@@ -121,7 +121,7 @@ def _free_port() -> int:
 
 DIST_PROBE = """
 import json, jax, numpy as np
-from moec_jax import sharding
+from moec_jax.infra import sharding
 mesh = sharding.make_mesh()
 x = sharding.shard_worlds(np.arange(8, dtype=np.float32), mesh)
 total = jax.jit(lambda v: (v * 2).sum(), out_shardings=sharding.replicated(mesh))(x)
@@ -211,7 +211,7 @@ def _ppo_case(mesh, worlds) -> dict:
     import jax
     import jax.numpy as jnp
     from envs import tasks
-    from moec_jax.ppo import PPOConfig, make_train, train
+    from moec_jax.rl.ppo import PPOConfig, make_train, train
     from tests.conftest import TINY
 
     # Head-only PPO on "mine dirt", episodes restarting from the saved worlds (no world generation
@@ -246,9 +246,12 @@ def _controller_case(mesh, worlds) -> dict:
     import jax
     import jax.numpy as jnp
     from envs import tasks
-    from moec_jax import controller as C, encoder as enc_lib, failure, judge as judge_lib, memory as mem_lib, planner
-    from moec_jax.config import MoECConfig
-    from moec_jax.networks import Policy
+    from moec_jax.control import controller as C, failure, judge as judge_lib
+    from moec_jax.nets import encoder as enc_lib
+    from moec_jax.core import memory as mem_lib
+    from moec_jax.scripted import planner
+    from moec_jax.core.config import MoECConfig
+    from moec_jax.nets.networks import Policy
     from tests.conftest import TINY
 
     K, D, steps = 4, 512, 12

@@ -10,7 +10,7 @@ from conftest import flat_state, give
 from envs import actions as A
 from envs import content, env as env_lib, observation, tasks
 from experiments import demos, make_demos
-from moec_jax import macro, planner, teacher
+from moec_jax.scripted import macro, planner, teacher
 
 N_WORLDS, STEPS = 8, 300
 
@@ -71,14 +71,14 @@ def test_macro_replay_from_raw_materials(sp, rollout_fn, jit_reset):
     state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
     carry = _carry(sp, jax.random.split(jax.random.PRNGKey(0), N_WORLDS), params, plans)
     obs = jax.vmap(lambda s, p: observation.observe(s, p, sp, env_lib.place_cell(s)[1]))(state, params)
-    carry = carry.replace(state=state, obs=obs, teacher=jax.vmap(teacher.init_teacher)(carry.teacher.plan,
-                                                                                     carry.teacher.plan_len, state))
+    carry = carry.replace(state=state, obs=obs, policy=jax.vmap(teacher.init_teacher)(carry.policy.plan,
+                                                                                     carry.policy.plan_len, state))
     out, (obs, act, rows, live) = rollout_fn(jax.random.PRNGKey(1), carry, params)
     assert np.asarray(out.success).all(), dict(zip(names, np.asarray(out.success)))
     moves = np.isin(np.asarray(act), [A.FORWARD, A.BACK, A.JUMP]) & np.asarray(live)
     assert not moves.any()
     np.testing.assert_array_equal(np.asarray(out.state.pos), np.asarray(state.pos))
-    assert not np.asarray(out.teacher.failed).any()
+    assert not np.asarray(out.policy.failed).any()
 
 
 def test_macro_reports_infeasible_and_places_stations(sp, params, jit_reset):

@@ -1,0 +1,91 @@
+"""The frozen evaluation protocol (Sec. 4.1) and the memory restrictions of the ablations
+(Table 2's expert groups, Fig. 3's memory sizes)."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from envs import content, tasks as task_lib
+from moec_jax.adapt.pipeline import Pipeline
+from moec_jax.adapt.worlds import EVAL_STREAM, Worlds, stream_key
+from moec_jax.core import memory as mem_lib
+from moec_jax.rl.rollout import group_table
+
+# Expert groups of Table 2, by the subgoal tag an expert serves (cumulative, in this order).
+EXPERT_GROUPS = {
+    "log": ("logs", "oak_log"),
+    "stone": ("cobblestone",),
+    "iron": ("iron_ore",),
+    "redstone": ("redstone",),
+    "gold": ("gold_ore",),
+    "diamond": ("diamond",),
+}
+
+
+def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: int, cp=None, judge=None,
+                    progress=None, desc: str = "") -> dict:
+    """The frozen protocol (Sec. 4.1): one episode of every evaluation world with ``memory`` read
+    only; per task success rate over its trials, per group mean +- std across tasks.
+
+    cp: controller params (None: the pipeline's base controller; the full fine-tuning baseline
+    passes its own); judge: a judge for this evaluation only (None: the pipeline's)."""
+    with pipe.judge.using(judge):
+        res = pipe.episode(stream_key(seed, EVAL_STREAM), worlds, memory, cp=cp, progress=progress, stage=desc)
+    per_task = {}
+    succ = res.success.reshape(-1, trials)
+    steps = res.steps.reshape(-1, trials)
+    usage = res.usage.reshape(-1, trials, res.usage.shape[-1]).sum(1)
+    for i in range(succ.shape[0]):
+        name = worlds.names[i * trials]
+        t = task_lib.get_task(name)
+        s = succ[i]
+        per_task[name] = {
+            "group": t.group, "trials": trials, "successes": int(s.sum()), "success_rate": float(s.mean()),
+            "mean_steps_when_solved": float(steps[i][s].mean()) if s.any() else None,
+            "max_steps": int(np.asarray(worlds.params.max_steps)[i * trials]),
+            "expert_steps": int(usage[i, :-2].sum()), "base_steps": int(usage[i, -2]),
+            "macro_steps": int(usage[i, -1]),
+        }
+    return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n),
+            "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
+            "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
+            "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes)}
+
+
+def restrict_memory(memory: mem_lib.ExpertMemory, keep) -> mem_lib.ExpertMemory:
+    """The memory with only the slots in ``keep`` (bool ``[K]``) live (Table 2, Fig. 3)."""
+    return memory.replace(valid=memory.valid & jnp.asarray(keep, bool))
+
+
+def group_mask(memory, groups: tuple[str, ...]) -> np.ndarray:
+    """bool ``[K]``: live experts whose subgoal tag belongs to one of ``groups`` (EXPERT_GROUPS)."""
+    tags = {content.tag_id(t) for gname in groups for t in EXPERT_GROUPS[gname]}
+    g = np.asarray(memory.g)
+    return np.asarray(memory.valid) & np.isin(g, list(tags))
+
+
+def size_mask(memory, fraction: float, seed: int) -> np.ndarray:
+    """bool ``[K]`` for Fig. 3: all lowest-level (log) experts plus a fixed random ``fraction``
+    of the others ("keeping lower-level experts fixed and subsampling higher-level ones");
+    ``fraction = 0`` is the empty memory (the base controller), the figure's 0 % point."""
+    valid = np.asarray(memory.valid)
+    low = group_mask(memory, ("log",))
+    rest = np.nonzero(valid & ~low)[0]
+    rng = np.random.default_rng(seed)
+    keep = rng.permutation(rest)[: int(round(fraction * len(rest)))]
+    out = low.copy()
+    out[keep] = True
+    return out if fraction > 0 else np.zeros_like(valid)
+
+
+def memory_summary(memory) -> dict:
+    """Live experts per subgoal with their rolling success rates and usage."""
+    valid = np.asarray(memory.valid)
+    g = np.asarray(memory.g)
+    sr = np.asarray(memory.stats.success_rate)
+    cnt = np.asarray(memory.stats.count)
+    out = {}
+    for k in np.nonzero(valid)[0]:
+        name = content.TAG_NAMES[int(g[k])]
+        out.setdefault(name, []).append({"slot": int(k), "success_rate": float(sr[k]), "episodes": int(cnt[k])})
+    return out

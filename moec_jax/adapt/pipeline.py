@@ -1,0 +1,224 @@
+"""The compiled pieces of MoEC for one world count (Sec. 3.1-3.4): the controller episode, the
+expert stats and context-key updates, the growth gates, PPO trainers and BC refinement.
+
+Every compiled function is built once per :class:`Pipeline` and reused with identical shapes
+(no retracing between rounds).  The judge runs as a host callback on failure steps only."""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.types import StaticEnvParams
+from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
+from moec_jax.adapt.worlds import Worlds
+from moec_jax.control import controller as C, failure as failure_lib, judge as judge_lib
+from moec_jax.control.attribution import AttributionLog
+from moec_jax.core import bc as bc_lib, growth, memory as mem_lib, routing
+from moec_jax.core import consolidation
+from moec_jax.core.config import MoECConfig
+from moec_jax.infra import sharding
+from moec_jax.nets.networks import Policy
+from moec_jax.rl.ppo import PPOConfig, make_train
+
+PyTree = Any
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """What the adaptation and evaluation loops need (a run configuration builds it).  ppo_envs / ppo_updates: worlds and updates of each expert's head-only PPO
+    run; max_new_experts: heads trained per round; chunk: controller steps per jitted call."""
+
+    moec: MoECConfig
+    encoder: str = "symbolic"
+    chunk: int = 250
+    ppo_envs: int = 16
+    ppo_updates: int = 8
+    ppo_episode_steps: int = 128
+    max_new_experts: int = 8
+    bc_samples: int = 256
+    consolidate: bool = True
+    judge: str = "rule"
+    max_routes: int = 8
+    failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
+
+
+def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.ControllerSpec:
+    """The controller a run uses: the backbone's world and network, the run's MoEC config,
+    encoder, routing budget and failure thresholds."""
+    return C.ControllerSpec(sp=policy.sp, net=policy, moec=cfg.moec, encoder=cfg.encoder, enc_cfg=enc_cfg,
+                            max_routes=cfg.max_routes, failure=cfg.failure)
+
+
+class Pipeline:
+    """Compiled pieces of MoEC for one world count ``n`` (built once, reused for every
+    round, baseline and evaluation of a run)."""
+
+    def __init__(self, policy: Policy, params: dict, encoder_params: PyTree, enc_cfg, cfg: PipelineConfig,
+                 n: int, log: Callable[[str], None] = print, mesh=None):
+        """``mesh``: a ``moec_jax.infra.sharding`` mesh; the world batch of every episode and PPO run is split
+        over its devices, parameters and the memory replicated (issue #9).  ``None``: one device."""
+        self.policy, self.cfg, self.n, self.log, self.mesh = policy, cfg, n, log, mesh
+        if mesh is not None:
+            sharding.check_divisible(n, mesh)
+            sharding.check_divisible(cfg.ppo_envs, mesh, what="ppo_envs")
+        self.sp: StaticEnvParams = policy.sp
+        m = cfg.moec
+        self.spec = controller_spec(policy, enc_cfg, cfg)
+        self.cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"],
+                                     encoder=encoder_params)
+        self.base_params = params
+        self.attribution = AttributionLog()
+        self.judge = judge_lib.JudgeCallback(judge_lib.make_judge(cfg.judge), self.sp, log=self.attribution,
+                                             replan=judge_lib.default_replanner)
+        spec, D = self.spec, m.embed_dim
+        self._init = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, D))
+        self._run = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, cfg.chunk, judge=self.judge))
+        self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
+        self._init_heads = jax.jit(
+            lambda mem, g, z, base: growth.initial_head_params(mem, routing.route(mem, g, z, m), base, m))
+        self._grow = jax.jit(lambda mem, g, z, h, step, want: growth.grow_experts(mem, g, z, h, step, want, m))
+        self._push = jax.jit(mem_lib.push_episodes)
+        self._usage = jax.jit(mem_lib.record_usage)
+        self._observe = jax.jit(functools.partial(mem_lib.observe_contexts, window=m.context_window))
+        self._consolidate = jax.jit(lambda mem: consolidation.consolidate(mem, m))
+        bb = params["backbone"]
+
+        def head_apply(hp, x):
+            obs, cond = x
+            return policy.apply({"backbone": bb, "head": hp}, obs, cond)[0]
+
+        self._bc = jax.jit(functools.partial(bc_lib.bc_refine, head_apply, epochs=m.bc_epochs, lr=m.bc_lr,
+                                             minibatch_size=m.bc_minibatch_size))
+        self._trainers: dict[str, tuple] = {}
+
+    def reset_attribution(self) -> None:
+        """Forget the judge verdicts logged so far (a cached pipeline reused for a new run)."""
+        self.attribution.entries.clear()
+
+    # ---- memory
+    def empty_memory(self) -> mem_lib.ExpertMemory:
+        m = self.cfg.moec
+        return mem_lib.create_memory(m.capacity, self.base_params["head"], m.embed_dim, m.history_len)
+
+    # ---- one controller episode
+    def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
+                stage: str | None = None) -> EpisodeResult:
+        """Run ``worlds`` from fresh resets (keys from ``key``) until all are done or the longest
+        step limit passes.  Nothing is learnt here; ``memory`` is only read."""
+        if worlds.n != self.n:
+            raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
+        cp = cp or self.cp
+        k_reset, k_run = jax.random.split(key)
+        carry = self._init(jax.random.split(k_reset, self.n), worlds.params, worlds.plans, worlds.plan_lens)
+        env_params = worlds.params
+        if self.mesh is not None:
+            env_params = sharding.shard_worlds(env_params, self.mesh)
+            memory, cp = sharding.replicate((memory, cp), self.mesh)
+        horizon = int(np.max(np.asarray(worlds.params.max_steps)))
+        seg = SegmentTracker(self.n)
+        usage = np.zeros((self.n, memory.capacity + 2), np.int64)
+        self.judge.stage = stage
+        for i in range(-(-horizon // self.cfg.chunk)):
+            carry = self._place(carry)  # the same input shardings every call: one compile
+            carry, trace = self._run(jax.random.fold_in(k_run, i), carry, env_params, cp, memory)
+            trace = jax.device_get(trace)
+            seg.feed(trace, np.asarray(carry.success), np.asarray(carry.done))
+            usage += C.expert_usage(trace, memory.capacity)
+            if progress is not None:
+                progress(self.cfg.chunk)
+            if bool(np.asarray(carry.done).all()):
+                break
+        steps = np.asarray(carry.steps)
+        return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
+                             planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
+                             expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry)
+
+    def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
+        """Worlds split over the mesh; the per-slot context sums (leading axis K) replicated."""
+        if self.mesh is None:
+            return carry
+        slot = sharding.replicate((carry.slot_z_sum, carry.slot_z_n), self.mesh)
+        carry = sharding.shard_worlds(carry.replace(slot_z_sum=None, slot_z_n=None), self.mesh)
+        return carry.replace(slot_z_sum=slot[0], slot_z_n=slot[1])
+
+    # ---- stats (App. A.1) and context keys (Eq. 23) from an episode
+    def push_outcomes(self, memory, outcomes: list[tuple[int, bool]]):
+        """Push expert-episode outcomes ``[(slot, success)]`` into the FIFOs (App. A.1), return =
+        Eq. 13's sparse reward (1 on success); in fixed batches of 64 (one compiled shape)."""
+        B = 64
+        for i in range(0, len(outcomes), B):
+            part = outcomes[i:i + B]
+            slots, succ, mask = np.zeros(B, np.int32), np.zeros(B, np.float32), np.arange(B) < len(part)
+            slots[:len(part)] = [s for s, _ in part]
+            succ[:len(part)] = [float(ok) for _, ok in part]
+            memory = self._push(memory, jnp.asarray(slots), jnp.asarray(succ), jnp.asarray(succ), jnp.asarray(mask))
+        return memory
+
+    def update_stats(self, memory, result: EpisodeResult):
+        """Every expert's stats from its episodes, its z_bar from the contexts it was routed in, and
+        its usage (eviction's tie-break) from the routing decisions counted inside the scan.
+
+        Approximation: the contexts an expert was routed in during one episode are averaged and
+        folded into z_bar as one observation (``observe_context``), not one fold per routing."""
+        memory = self.push_outcomes(memory, result.expert_episodes)
+        n = np.asarray(result.carry.slot_z_n)
+        z = np.asarray(result.carry.slot_z_sum) / np.maximum(n, 1)[:, None]
+        memory = self._observe(memory, jnp.arange(memory.capacity, dtype=jnp.int32), jnp.asarray(z),
+                               mask=jnp.asarray(n > 0))
+        return self._usage(memory, jnp.arange(memory.capacity, dtype=jnp.int32), result.carry.slot_z_n)
+
+    # ---- PPO trainers (head-only for experts, full for the monolithic baseline)
+    def trainer(self, mode: str):
+        if mode not in self._trainers:
+            c = self.cfg
+            pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
+                                     updates_per_chunk=c.ppo_updates, total_updates=c.ppo_updates,
+                                     episode_steps=c.ppo_episode_steps)
+            ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
+            self._trainers[mode] = [ppo, jax.jit(ppo.init), None, jax.jit(ppo.rollout)]
+        return self._trainers[mode]
+
+    def train_head(self, key, mode: str, params: dict, state, env_params, row):
+        """PPO (``mode``) from ``ppo_envs`` copies of one saved failure state ``state`` (EnvState, no
+        batch axis) on subgoal ``row [3]``.  -> (params, metrics dict of the last update, BC sample)."""
+        trainer = self.trainer(mode)
+        ppo, init, chunk, rollout = trainer
+        E = self.cfg.ppo_envs
+        rep = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), t)  # noqa: E731
+        k_init, k_roll = jax.random.split(key)
+        runner = init(k_init, params, rep(env_params), jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
+                      initial_states=rep(state))
+        if self.mesh is not None:
+            runner = sharding.shard_runner(runner, self.mesh)
+        if chunk is None:  # compiled once per mode, with the runner's shardings when sharded
+            chunk = trainer[2] = (sharding.jit_update_chunk(ppo, runner, self.mesh) if self.mesh is not None
+                                  else jax.jit(ppo.update_chunk))
+        runner, m = chunk(runner)
+        m = jax.device_get(m)
+        last = {f: float(np.asarray(getattr(m, f))[-1]) for f in m.__dataclass_fields__}
+        last["episodes_total"] = float(np.asarray(m.episodes).sum())
+        last["success_total"] = float((np.asarray(m.success_rate) * np.asarray(m.episodes)).sum())
+        if int(runner.nonfinite_at) >= 0:
+            self.log(f"[adapt] PPO produced a non-finite loss at update {int(runner.nonfinite_at)}; "
+                     "the parameters from before it are kept")
+        sample = None
+        if mode == "head_only":  # the expert's own trajectories, for BC refinement after a merge
+            _, traj, _ = rollout(runner, k_roll)
+            sample = _bc_sample(traj, self.cfg.bc_samples, k_roll)
+        return runner.params, last, sample
+
+
+def _bc_sample(traj, size: int, key) -> dict:
+    """``size`` transitions (obs, cond, action, action mask) drawn from a rollout ``[T, E]``."""
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (traj.obs, traj.cond, traj.action))
+    total = flat[2].shape[0]
+    idx = jax.random.choice(key, total, (size,), replace=total < size)
+    obs, cond, act = jax.device_get(jax.tree.map(lambda x: x[idx], flat))
+    return {"obs": obs, "cond": np.asarray(cond), "action": np.asarray(act)}

@@ -1,0 +1,199 @@
+"""One adaptation round (Sec. 3.3-3.4, App. A.3-A.4); the protocol around it (Sec. 4.1):
+
+Host orchestration over jitted pure pieces; every compiled function is built once per
+:class:`Pipeline` and reused with identical shapes (no retracing between rounds):
+
+* ``episode``: the controller scan (:func:`moec_jax.control.controller.run`, ``chunk`` steps per
+  call) over ``N`` worlds until every world is done or the horizon is reached.  The judge
+  runs as a host callback on failure steps only; psi = 0 replans, psi = 1 keeps C_fail.
+* **Adaptation round** (rollouts on their own seed stream, never evaluated):
+  1. one controller episode of every adaptation world with the current memory;
+  2. every expert's stats get the outcomes of the subgoal episodes it was routed to
+     (return = Eq. 13's sparse reward, success = the subgoal completed), and its mean
+     context key z_bar folds in the mean of the contexts it was routed in (Eq. 23);
+  3. every world whose last failure was judged *control* (psi = 1) on a motor subgoal
+     (the heads' job; craft / smelt / place / equip belong to the macro executor) passes through the
+     growth gates (Eq. 9-10) at its failure pair (g_i, z_i); up to ``max_new_experts``
+     new heads are trained with head-only PPO (Table 5, H = 128) on ``ppo_envs`` vmapped
+     copies of the saved failure state C_fail, every episode starting there and capped at
+     ``ppo_episode_steps`` (default H: "resumes from the failure point, and runs for a
+     capped horizon H", Sec. 3.3), and inserted as
+     (g_i, z_i, pi_k, stats_k) (stats_k: the finished episodes of the last PPO update);
+  4. consolidation (Eq. 14-15) at the first idle point after every T_c = 5000
+     environment steps (all adaptation steps: controller and PPO), followed by the
+     behaviour-cloning refinement of each merged head on both parents' trajectories
+     (App. A.4: E = 3 epochs, lr 1e-4).
+* **Monolithic baseline** (``full_ft``): one shared policy, full-parameter PPO on exactly
+  the failure contexts MoEC trained experts on, with the same updates each (the same
+  adaptation budget), continuing its weights from context to context.
+* **Evaluation**: frozen memory, no learning, fresh fixed seeds (its own stream), T trials
+  per task as parallel worlds; success = the task's target obtained (and equipped for
+  Armor) within the step limit.
+
+z_i of a failure is the context embedding of the routing decision for that subgoal (its
+start, Sec. 3.2), so the new expert is found by the same query next time; PPO starts from
+the failure state itself (Sec. 3.3: "resumes from the failure point").
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import tasks as task_lib
+from moec_jax.adapt.pipeline import Pipeline
+from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, PPO_STREAM, Worlds, stream_key
+from moec_jax.core import bc as bc_lib, memory as mem_lib
+from moec_jax.scripted.plans import row_text
+
+
+@dataclass
+class AdaptState:
+    """Everything adaptation carries between rounds (checkpointed after each round).
+
+    memory: ExpertMemory; mono: the monolithic baseline's params (None if not run);
+    round: rounds done; env_steps: adaptation environment steps so far; last_consolidation:
+    env_steps at the last consolidation; history: per-round summaries; count_curve:
+    [(env_steps, live experts)] (Fig. 6); bc_store: slot -> BC sample of its trajectories;
+    attribution: judge verdicts [(psi, code, memory size, stage)] (Fig. 4).
+    """
+
+    memory: mem_lib.ExpertMemory
+    mono: dict | None
+    round: int = 0
+    env_steps: int = 0
+    last_consolidation: int = 0
+    history: list = dataclasses.field(default_factory=list)
+    count_curve: list = dataclasses.field(default_factory=list)
+    bc_store: dict = dataclasses.field(default_factory=dict)
+    attribution: list = dataclasses.field(default_factory=list)
+
+
+def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, monolithic: bool,
+                consolidate: bool | None = None, progress=None) -> AdaptState:
+    """One adaptation round (module docstring, steps 1-4).  Pure in its inputs: the keys come
+    from ``(seed, round)``, so a resumed run repeats exactly what an uninterrupted one does.
+
+    monolithic: also train ``st.mono`` (the full fine-tuning baseline) on the same contexts;
+    consolidate: merge experts (Sec. 3.4); ``None`` takes ``pipe.cfg.consolidate`` (False is
+    Fig. 6's no-merge arm); progress: a callable taking env steps done (or None)."""
+    r, m, cfg = st.round, pipe.cfg.moec, pipe.cfg
+    consolidate = cfg.consolidate if consolidate is None else consolidate
+    n_before = len(pipe.attribution)
+    res = pipe.episode(stream_key(seed, ADAPT_STREAM, r), worlds, st.memory, progress=progress,
+                       stage=f"round {r}")
+    for e in pipe.attribution.entries[n_before:]:
+        st.attribution.append([e.psi, e.code, e.memory_size, r])
+    memory = pipe.update_stats(st.memory, res)
+    env_steps = st.env_steps + res.env_steps
+    # Growth gates (Eq. 9-10) at each control failure (psi = 1) pair (g_i, z_i).
+    carry = res.carry
+    has = np.asarray(carry.has_fail)
+    g = carry.fail_row[:, 1]
+    gate = jax.device_get(pipe._gate(memory, g, carry.fail_z))
+    rows = np.asarray(carry.fail_row)
+    motor = np.isin(rows[:, 0], [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS])  # heads act on motor subgoals only
+    cand = [w for w in range(worlds.n) if has[w] and motor[w] and gate.grow[w]]
+    chosen = _distinct_contexts(cand, rows, np.asarray(carry.fail_z), m.delta_novel,
+                                cfg.max_new_experts)
+    B = cfg.max_new_experts
+    idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
+    init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
+    heads, trained = [], []
+    for j, w in enumerate(chosen):
+        state_w = jax.tree.map(lambda x: x[w], carry.fail_state)
+        params_w = jax.tree.map(lambda x: x[w], worlds.params)
+        row = np.asarray(carry.fail_row[w])
+        start = {"backbone": pipe.base_params["backbone"], "head": jax.tree.map(lambda x: x[j], init_heads)}
+        k = stream_key(seed, PPO_STREAM, r, j)
+        p, metrics, sample = pipe.train_head(k, "head_only", start, state_w, params_w, row)
+        env_steps += cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
+        heads.append(p["head"])
+        trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
+                        "sample": sample})
+        if monolithic and st.mono is not None:  # the same context and budget for the shared policy
+            st.mono, _, _ = pipe.train_head(k, "full", st.mono, state_w, params_w, row)
+        if progress is not None:
+            progress(0)
+    inserted_slots = []
+    if chosen:
+        pad = B - len(chosen)
+        stack = jax.tree.map(lambda *xs: jnp.stack(xs), *(heads + [pipe.base_params["head"]] * pad))
+        want = np.arange(B) < len(chosen)
+        memory, info, ok = pipe._grow(memory, g[idx], carry.fail_z[idx], stack, jnp.int32(env_steps),
+                                      jnp.asarray(want))
+        slots, ok = np.asarray(info.slot), np.asarray(ok)
+        for j, t in enumerate(trained):
+            t["inserted"] = bool(ok[j])
+            if ok[j]:
+                s = int(slots[j])
+                inserted_slots.append(s)
+                st.bc_store[s] = t.pop("sample")
+                # stats_k (Sec. 3.3): the finished episodes of the expert's last PPO update.
+                n_ep = int(min(t["ppo"]["episodes"], m.history_len))
+                wins = int(round(t["ppo"]["success_rate"] * n_ep))
+                if n_ep:
+                    outcomes = [(s, i < wins) for i in range(n_ep)]
+                    memory = pipe.push_outcomes(memory, outcomes)
+            else:
+                t.pop("sample")
+    st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
+    merges = []
+    if consolidate and env_steps - st.last_consolidation >= m.consolidate_every:
+        memory, merges = _consolidate(pipe, memory, st, stream_key(seed, BC_STREAM, r))
+        st.last_consolidation = env_steps
+        st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
+    st.history.append({
+        "round": r, "env_steps": env_steps, "success_rate": float(res.success.mean()),
+        "mean_return": float(res.ret.mean()),
+        "failures": int(res.failures.sum()), "planning": int(res.planning.sum()), "control": int(res.control.sum()),
+        "control_failure_worlds": int(has.sum()), "growth_candidates": len(cand), "trained": trained,
+        "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
+        "expert_episodes": len(res.expert_episodes),
+        "expert_episode_success": float(np.mean([ok for _, ok in res.expert_episodes])) if res.expert_episodes else None,
+    })
+    st.memory, st.env_steps, st.round = memory, env_steps, r + 1
+    return st
+
+
+def _distinct_contexts(cand, rows, z, delta, limit):
+    """Growth candidates with distinct (g, z) pairs (two worlds failing in the same context
+    would train the same expert twice; ``grow_experts`` would drop the second anyway)."""
+    out = []
+    for w in cand:
+        zw = z[w] / max(np.linalg.norm(z[w]), 1e-12)
+        dup = any(rows[o][1] == rows[w][1] and 1 - float(zw @ (z[o] / max(np.linalg.norm(z[o]), 1e-12))) <= delta
+                  for o in out)
+        if not dup:
+            out.append(w)
+        if len(out) == limit:
+            break
+    return out
+
+
+def _consolidate(pipe: Pipeline, memory, st: AdaptState, key):
+    """Sec. 3.4: merge eligible same-subgoal pairs, then BC-refine each merged head on both
+    parents' stored trajectories (App. A.4)."""
+    memory, report = pipe._consolidate(memory)
+    report = jax.device_get(report)
+    merges = []
+    for r in range(int(report.count)):
+        i, j = (int(x) for x in report.pairs[r])
+        a, b = st.bc_store.get(i), st.bc_store.get(j)
+        info = None
+        if a is not None and b is not None:
+            data = jax.tree.map(lambda x, y: np.concatenate([x, y]), a, b)
+            batch = bc_lib.BCBatch(obs=(data["obs"], data["cond"]), actions=jnp.asarray(data["action"]),
+                                   action_mask=jnp.asarray(data["obs"].action_mask))
+            params, info = pipe._bc(mem_lib.get_head(memory, i), batch, jax.random.fold_in(key, r))
+            memory = mem_lib.set_head(memory, i, params)
+            n = pipe.cfg.bc_samples  # keep the store size fixed: half of each parent
+            sel = np.concatenate([np.arange(0, n, 2), n + np.arange(0, n, 2)])
+            st.bc_store[i] = jax.tree.map(lambda x: x[sel], data)
+            info = {"initial_loss": float(info.initial_loss), "final_loss": float(info.final_loss)}
+        st.bc_store.pop(j, None)
+        merges.append({"kept": i, "freed": j, "lam": float(report.lam[r]), "cos": float(report.cos[r]), "bc": info})
+    return memory, merges

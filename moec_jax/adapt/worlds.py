@@ -1,0 +1,58 @@
+"""Task worlds and seed streams of a MoEC run: ``trials`` worlds per task with the graph
+planner's plan and Table 5's step limits, and keys derived from ``(seed, stream, *index)`` so a
+resumed run repeats exactly what an uninterrupted one does."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import tasks as task_lib
+from envs.types import EnvParams
+from moec_jax.scripted import planner
+
+ADAPT_STREAM, EVAL_STREAM, PPO_STREAM, BC_STREAM = 1, 2, 3, 4
+
+
+@dataclass
+class Worlds:
+    """``N`` evaluation or adaptation worlds: task name per world, EnvParams ``[N]``,
+    plans ``[N, P, 3]`` i32 and their lengths ``[N]``."""
+
+    names: list
+    params: EnvParams
+    plans: jax.Array
+    plan_lens: jax.Array
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+
+def make_worlds(task_names, trials: int, step_limit_short: int, step_limit_long: int) -> Worlds:
+    """``trials`` worlds per task (task-major), each with the graph planner's plan and the
+    task's step limit capped at ``step_limit_short`` / ``step_limit_long`` (Table 5)."""
+    names, params, plans, lens = [], [], [], []
+    for name in task_names:
+        t = task_lib.get_task(name)
+        limit = step_limit_short if t.horizon == "short" else step_limit_long
+        rows, n = planner.plan_array(planner.plan_task(t))
+        p = task_lib.task_params(t).replace(max_steps=jnp.int32(min(t.max_steps, limit)))
+        for _ in range(trials):
+            names.append(t.name)
+            params.append(p)
+            plans.append(rows)
+            lens.append(n)
+    return Worlds(names, task_lib.stack_params(params), jnp.asarray(np.stack(plans)),
+                  jnp.asarray(lens, jnp.int32))
+
+
+def stream_key(seed: int, stream: int, *index: int) -> jax.Array:
+    """A key for ``(seed, stream, *index)``: adaptation and evaluation never share seeds,
+    and a resumed run derives exactly the keys of an uninterrupted one."""
+    k = jax.random.fold_in(jax.random.PRNGKey(seed), stream)
+    for i in index:
+        k = jax.random.fold_in(k, i)
+    return k

@@ -1,0 +1,298 @@
+"""The controller scan: plans executed across vmapped worlds with memory-routed heads (Sec. 3.1-3.3).
+
+One jitted ``lax.scan`` (the caller jits :func:`run`) advances ``N`` worlds, each
+with its own task, plan and subgoal pointer.  Per step and world:
+
+1. the plan pointer moves past subgoals that hold (``tasks.subgoal_done``);
+2. the context clip (last 16 frames or symbolic feature rows, App. A.2) is pushed;
+3. worlds that start a motor subgoal are routed (Sec. 3.2: "when subgoal g_i
+   begins"), at most ``max_routes`` per step: z = f_enc(clip), two-stage routing
+   (Eq. 3-7) over the frozen memory, fallback to the base head;
+4. an action is sampled from the routed head on the frozen backbone (Eq. 11), or
+   taken by the macro executor for craft / smelt / place / equip subgoals;
+5. the world steps; failure detection (App. A.3) runs, and only on steps where some
+   world failed the judge is called on the host (Sec. 3.3, Eq. 8), which labels psi
+   and, for planning errors (psi = 0), replans from the current inventory.
+
+The same function serves evaluation (memory frozen, nothing learnt) and adaptation
+data collection (the last control-failure state of every world is kept in the
+carry).  With ``ControllerSpec.policy="teacher"`` the scripted teacher replaces the
+learned heads (a reference and a test of the plumbing).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs import env as env_lib, render as render_lib, tasks as task_lib
+from envs.types import EnvParams, EnvState, Observation, StaticEnvParams
+from moec_jax.nets import clips as clip_lib
+from moec_jax.nets import encoder as enc_lib, features
+from moec_jax.control import failure
+from moec_jax.scripted import macro as macro_lib, teacher as teacher_lib
+from moec_jax.core import routing
+from moec_jax.core.config import MoECConfig
+from moec_jax.scripted import plans
+from moec_jax.core.memory import ExpertMemory
+from moec_jax.nets.networks import Policy
+from moec_jax.rl.rollout import track_outcome
+
+PyTree = Any
+BASE, MACRO = -1, -2  # expert codes in the trace besides memory slots
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Static description of a controller run (hashable: a static jit argument).
+
+    encoder: ``"symbolic"`` (cheap, from observations) or ``"clip"`` (rendered frames,
+    :mod:`moec_jax.nets.encoder`); policy: ``"heads"`` (routed heads) or ``"teacher"``;
+    max_routes: routing decisions per step (static M of ``routing.route_decisions``);
+    greedy: take the arg-max action instead of sampling.
+    """
+
+    sp: StaticEnvParams = StaticEnvParams()
+    net: Policy = Policy()
+    moec: MoECConfig = MoECConfig()
+    encoder: str = "clip"
+    enc_cfg: enc_lib.EncoderConfig = enc_lib.EncoderConfig()
+    render: render_lib.RenderParams = render_lib.RenderParams()
+    failure: failure.FailureConfig = field(default_factory=failure.FailureConfig)
+    policy: str = "heads"
+    max_routes: int = 16
+    greedy: bool = False
+
+    def __post_init__(self):
+        if self.encoder not in enc_lib.ENCODERS:
+            raise ValueError(f"encoder={self.encoder!r} must be one of {enc_lib.ENCODERS}")
+        if self.policy not in ("heads", "teacher"):
+            raise ValueError(f"policy={self.policy!r} must be 'heads' or 'teacher'")
+        if self.max_routes < 1:
+            raise ValueError(f"max_routes={self.max_routes} must be >= 1")
+
+
+@struct.dataclass
+class ControllerParams:
+    """Frozen parameters: backbone phi, base head pi_base, encoder params (of ``spec.encoder``)."""
+
+    backbone: PyTree
+    base_head: PyTree
+    encoder: PyTree
+
+
+@struct.dataclass
+class ControllerCarry:
+    """Scan carry for ``N`` worlds (leading axis ``[N]`` on every field).
+
+    plan ``[N, P, 3]`` i32, plan_len, ptr i32; macro MacroState; route RouteCache
+    (k* and fallback of the current subgoal); pending bool worlds whose subgoal started
+    but that were not routed yet (more than ``max_routes`` started on one step); clip ``[N, 16, ...]`` frames (uint8) or
+    symbolic rows (f32); z ``[N, D]`` the context embedding at the current subgoal's
+    start; tracker FailureTracker; done / success bool, steps i32 (frozen at the first
+    done), ret f32 episode return; failures / planning / control i32 counts;
+    fail_state EnvState the last control-failure snapshot (C_fail), with fail_row ``[N, 3]``
+    its subgoal g_i and fail_z ``[N, D]`` its context embedding z_i (for growth, Sec. 3.3),
+    has_fail bool; slot_z_sum ``[K, D]`` f32 / slot_z_n ``[K]`` i32 the sum and count of the
+    contexts each memory slot was routed in (folded into z_bar after the episode, Eq. 23);
+    teacher TeacherState when ``spec.policy == "teacher"`` (else None).
+    """
+
+    state: EnvState
+    obs: Observation
+    plan: jax.Array
+    plan_len: jax.Array
+    ptr: jax.Array
+    macro: macro_lib.MacroState
+    route: routing.RouteCache
+    pending: jax.Array
+    clip: jax.Array
+    z: jax.Array
+    tracker: failure.FailureTracker
+    done: jax.Array
+    success: jax.Array
+    steps: jax.Array
+    ret: jax.Array
+    failures: jax.Array
+    planning: jax.Array
+    control: jax.Array
+    fail_state: EnvState
+    fail_row: jax.Array
+    fail_z: jax.Array
+    has_fail: jax.Array
+    slot_z_sum: jax.Array
+    slot_z_n: jax.Array
+    teacher: Any = None
+
+
+def _frame(state: EnvState, obs: Observation, params: EnvParams, spec: ControllerSpec) -> jax.Array:
+    if spec.encoder == "clip":
+        return render_lib.render(state, params, spec.sp, spec.render)
+    return features.symbolic_features(obs)
+
+
+def _frame_ndim(spec: ControllerSpec) -> int:
+    return 3 if spec.encoder == "clip" else 1
+
+
+_row = plans.plan_row
+
+
+def init_carry(keys: jax.Array, params: EnvParams, plans: jax.Array, plan_lens: jax.Array,
+               spec: ControllerSpec, embed_dim: int) -> ControllerCarry:
+    """Reset ``N`` worlds (``keys [N, 2]``, per-world ``params``) with plans ``[N, P, 3]``."""
+    sp = spec.sp
+    state, ts = jax.vmap(lambda k, p: env_lib.reset(k, p, sp))(keys, params)
+    return carry_from_states(state, ts.observation, params, plans, plan_lens, spec, embed_dim)
+
+
+def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plans, plan_lens,
+                      spec: ControllerSpec, embed_dim: int) -> ControllerCarry:
+    """A carry starting from given world states (e.g. saved failure contexts).
+    The memory capacity K of ``spec.moec`` sizes the per-slot context sums."""
+    n = plan_lens.shape[0]
+    frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
+    clip = clip_lib.clip_init(frames, _frame_ndim(spec))
+    fp = spec.failure.params()
+    rows = jax.vmap(_row)(plans, jnp.zeros((n,), jnp.int32), plan_lens)
+    meas = jax.vmap(task_lib.subgoal_measure)(state, rows)
+    tracker = jax.vmap(lambda r, m, s: failure.init_tracker(r, m, s, fp))(rows, meas, state.step)
+    zeros_i = jnp.zeros((n,), jnp.int32)
+    ts = jax.vmap(teacher_lib.init_teacher)(plans, plan_lens, state) if spec.policy == "teacher" else None
+    return ControllerCarry(
+        state=state, obs=obs, plan=jnp.asarray(plans, jnp.int32), plan_len=jnp.asarray(plan_lens, jnp.int32),
+        ptr=jnp.full((n,), -1, jnp.int32),  # -1: the first step "starts" subgoal 0 and routes it
+        macro=jax.vmap(lambda _: macro_lib.MacroState.init())(zeros_i), route=routing.empty_route_cache(n),
+        pending=jnp.zeros((n,), bool), clip=clip, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
+        done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool), steps=zeros_i,
+        ret=jnp.zeros((n,), jnp.float32), failures=zeros_i, planning=zeros_i, control=zeros_i,
+        fail_state=state, fail_row=jnp.zeros((n, 3), jnp.int32), fail_z=jnp.zeros((n, embed_dim), jnp.float32),
+        has_fail=jnp.zeros((n,), bool), slot_z_sum=jnp.zeros((spec.moec.capacity, embed_dim), jnp.float32),
+        slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts)
+
+
+def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, need, rows, spec: ControllerSpec):
+    """``routing.route_decisions`` for the worlds that need a decision, encoding only the
+    clips of the (at most ``max_routes``) worlds it will route this step."""
+    n = need.shape[0]
+    m = min(spec.max_routes, n)
+    sel = jnp.nonzero(need, size=m, fill_value=n)[0]  # the rows route_decisions picks
+    z_sel = enc_lib.encode(spec.encoder, cp.encoder, carry.clip[jnp.minimum(sel, n - 1)], spec.enc_cfg)
+    z = carry.z.at[sel].set(z_sel, mode="drop")
+    cache, pending, _ = routing.route_decisions(memory, carry.route, need, rows[:, 1], z, spec.moec, m)
+    # Contexts in which each memory expert was chosen: summed per slot for z_bar (Eq. 23).
+    chosen = need & ~pending & ~cache.used_base
+    slot = jnp.where(chosen, jnp.clip(cache.index, 0, memory.capacity - 1), memory.capacity)
+    z_sum = carry.slot_z_sum.at[slot].add(z, mode="drop")
+    z_n = carry.slot_z_n.at[slot].add(1, mode="drop")
+    return cache, z, pending, z_sum, z_n
+
+
+def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, memory: ExpertMemory,
+         spec: ControllerSpec, judge=None):
+    """One step of all worlds: (carry, trace). ``judge``: a ``moec_jax.control.judge.JudgeCallback`` or None.
+
+    trace: expert ``[N]`` i32 (memory slot, ``BASE`` or ``MACRO``), ptr ``[N]``, reward
+    ``[N]`` f32, failed ``[N]`` bool, psi ``[N]`` i32 (-1 where not judged), live ``[N]`` bool.
+    """
+    sp, n = spec.sp, carry.ptr.shape[0]
+    k_act, k_env, k_teach = jax.random.split(key, 3)
+    state, obs = carry.state, carry.obs
+    ptr = _advance_batch(carry, state)
+    rows = jax.vmap(_row)(carry.plan, ptr, carry.plan_len)
+    motor = jax.vmap(macro_lib.is_motor)(rows)
+    started = (ptr != carry.ptr) & motor
+    # Context clip (App. A.2) and routing at subgoal start (Sec. 3.2).
+    frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
+    clip = clip_lib.clip_push(carry.clip, frames, _frame_ndim(spec))
+    carry = carry.replace(clip=clip)
+    # A world still waiting from an earlier step is routed now (unless its subgoal ended).
+    cache, z, pending, z_sum, z_n = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec)
+    # Action from the routed head (Eq. 11) on the frozen backbone.
+    expert = jnp.clip(cache.index, 0, memory.capacity - 1)
+    heads = routing.select_head_params(routing.gather_heads(memory.heads, expert), cp.base_head, cache.used_base)
+    logits, _ = spec.net.apply_heads_per_world(cp.backbone, heads, obs, rows)
+    sampled = jnp.argmax(logits, -1) if spec.greedy else jax.random.categorical(k_act, logits)
+    teacher_state = carry.teacher
+    if spec.policy == "teacher":
+        synced = carry.teacher.replace(ptr=ptr, plan=carry.plan, plan_len=carry.plan_len)  # after replanning
+        t_act, teacher_state = teacher_lib.teacher_step_batch(k_teach, synced, state, sp)
+        sampled = t_act
+    # Macro executor for craft / smelt / place / equip (and station pick-up).
+    m_act, m_state, m_status = jax.vmap(lambda s, r, ms: macro_lib.macro_step(s, r, ms, sp))(state, rows, carry.macro)
+    use_macro = ~motor | jax.vmap(macro_lib.busy)(carry.macro)
+    action = jnp.where(use_macro, m_act, sampled).astype(jnp.int32)
+    macro_state = jax.tree.map(lambda a, b: jnp.where(_bcast(use_macro, a), a, b), m_state, carry.macro)
+    new_state, ts = jax.vmap(lambda k, s, a, p: env_lib.step(k, s, a, p, sp))(
+        jax.random.split(k_env, n), state, action, params)
+    # Episode outcome: the one definition of success / done shared with every evaluation loop.
+    done, success, steps, live = track_outcome(carry.done, carry.success, carry.steps, ts)
+    # Failure detection (App. A.3) and the judge (Sec. 3.3), only on failure steps.
+    fp = spec.failure.params()
+    infeasible = use_macro & (m_status == macro_lib.INFEASIBLE)
+    tr, failed, reason, _ = jax.vmap(lambda t, s, r, a, i: failure.observe(t, s, r, fp, a, i))(
+        carry.tracker, new_state, rows, live & (ptr < carry.plan_len), infeasible)
+    psi = jnp.full((n,), -1, jnp.int32)
+    plan, plan_len = carry.plan, carry.plan_len
+    if judge is not None:
+        ctx = jax.vmap(lambda s, t, r, rs, p: failure.make_context(s, t, r, rs, sp, p))(
+            new_state, carry.tracker, rows, reason, ptr)
+        out = judge(failed, ctx, states=new_state, plan=plan, plan_len=plan_len,
+                    goal=(params.target_tag, params.target_count, params.require_equip),
+                    memory_size=memory.valid.sum())
+        psi = out.psi
+        if out.plan is not None:
+            plan, plan_len = out.plan, out.plan_len
+            ptr = jnp.where(out.replanned, -1, ptr)  # re-start at the new plan's first subgoal
+    control = failed & (psi != 0)
+    snap = (new_state, rows, z)
+    fail_state, fail_row, fail_z = jax.lax.cond(
+        control.any(), lambda: jax.tree.map(lambda a, b: jnp.where(_bcast(control, a), a, b), snap,
+                                            (carry.fail_state, carry.fail_row, carry.fail_z)),
+        lambda: (carry.fail_state, carry.fail_row, carry.fail_z))
+    code = jnp.where(use_macro, MACRO, jnp.where(cache.used_base, BASE, cache.index))
+    new = carry.replace(
+        state=new_state, obs=ts.observation, plan=plan, plan_len=plan_len, ptr=ptr, macro=macro_state,
+        route=cache, pending=pending, z=z, tracker=tr, done=done, success=success, steps=steps,
+        ret=carry.ret + jnp.where(live, ts.reward, 0.0), failures=carry.failures + (failed & live),
+        planning=carry.planning + (failed & live & (psi == 0)), control=carry.control + (control & live),
+        fail_state=fail_state, fail_row=fail_row, fail_z=fail_z, has_fail=carry.has_fail | control,
+        slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state)
+    trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live}
+    return new, trace
+
+
+def _advance_batch(carry: ControllerCarry, state: EnvState) -> jax.Array:
+    """Plan pointers after skipping subgoals that hold.  A pointer of -1 (a fresh or
+    replanned world) becomes its first undone subgoal, which counts as a subgoal start."""
+    return jax.vmap(plans.advance_pointer)(carry.plan, jnp.maximum(carry.ptr, 0), carry.plan_len, state)
+
+
+def _bcast(mask, x):
+    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+
+
+def run(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, memory: ExpertMemory,
+        spec: ControllerSpec, steps: int, judge=None):
+    """``steps`` (static) controller steps in one ``lax.scan``: (carry, trace ``[steps, N]``)."""
+
+    def body(c, k):
+        return step(k, c, params, cp, memory, spec, judge)
+
+    return jax.lax.scan(body, carry, jax.random.split(key, steps))
+
+
+def expert_usage(trace: dict, capacity: int) -> np.ndarray:
+    """``[N, capacity + 2]`` i32 steps each world spent on each expert slot, then base, then macro."""
+    e = np.asarray(trace["expert"])
+    live = np.asarray(trace["live"])
+    out = np.zeros((e.shape[1], capacity + 2), np.int64)
+    for w in range(e.shape[1]):
+        v = e[live[:, w], w]
+        v = np.where(v == BASE, capacity, np.where(v == MACRO, capacity + 1, v))
+        out[w] = np.bincount(v, minlength=capacity + 2)
+    return out

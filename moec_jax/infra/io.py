@@ -1,0 +1,65 @@
+"""Host-side I/O: atomic writes (a result is never half-written), JSON-safe conversion and a
+progress bar."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (never half-written)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp makes it 0600; results are meant to be shared
+    os.replace(tmp, path)
+
+
+def write_json(path: str | Path, obj) -> None:
+    write_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def json_safe(obj):
+    """``obj`` as plain JSON types (NumPy / JAX scalars via ``.item()``, anything else as ``str``)."""
+    return json.loads(json.dumps(obj, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+
+
+class Progress:
+    """A progress bar on stderr with rate and ETA (``tqdm``; in a non-terminal it prints a line at
+    most every few seconds instead of redrawing): ``with Progress(total, "eval") as p: p.update(n)``.
+    ``disable=True`` keeps it silent."""
+
+    def __init__(self, total: int, desc: str = "", stream=None, disable: bool = False):
+        self.total, self.desc = max(1, int(total)), desc
+        self.stream = stream if stream is not None else sys.stderr
+        self.disable = disable
+        self._bar = None
+
+    @property
+    def n(self) -> int:
+        return self._bar.n if self._bar is not None else 0
+
+    def update(self, n: int = 1) -> None:
+        if self._bar is None:
+            self.__enter__()
+        n = max(0, min(int(n), self.total - self._bar.n))  # never past the total
+        self._bar.update(n)
+
+    def __enter__(self):
+        if self._bar is None:
+            tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+            self._bar = tqdm(total=self.total, desc=self.desc, file=self.stream, disable=self.disable,
+                             dynamic_ncols=tty, mininterval=0.2 if tty else 5.0, leave=True, unit="step",
+                             unit_scale=True)
+        return self
+
+    def __exit__(self, *exc):
+        if self._bar is not None:
+            self._bar.close()
