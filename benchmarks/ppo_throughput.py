@@ -29,7 +29,7 @@ from flax import struct
 
 from benchmarks.common import emit, machine_info, timed
 from moec_jax.infra import sharding
-from moec_jax.nets.networks import Head, NetworkConfig, Policy, param_report
+from moec_jax.nets.networks import Head, NetworkConfig, param_report
 from moec_jax.rl.ppo import PPO, PPOConfig, make_train
 from moec_jax.rl.subgoal_env import StepOut
 

@@ -15,7 +15,6 @@ One JSON line per measurement (``benchmarks.common.emit``), all rows also writte
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -23,7 +22,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from benchmarks.common import emit, machine_info, timed
 from envs import env as env_lib, render, tasks

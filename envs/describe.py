@@ -6,7 +6,6 @@ from collections import Counter
 import numpy as np
 
 from envs import content
-from envs.observation import FORWARD
 from envs.types import BIOMES, EnvParams, EnvState, StaticEnvParams
 
 YAW_NAMES = ("east (+x)", "south (+z)", "west (-x)", "north (-z)")

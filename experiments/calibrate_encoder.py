@@ -31,7 +31,7 @@ from envs import render
 from envs.types import StaticEnvParams
 from moec_jax.infra.io import write_json
 from experiments.pretrain_encoder import generate
-from moec_jax.nets import context_data as cd, encoder as enc
+from moec_jax.nets import encoder as enc
 from moec_jax.nets import pretrained
 from moec_jax.core.config import MoECConfig
 

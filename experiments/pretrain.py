@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 import time
@@ -38,14 +37,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from envs import env as env_lib, tasks
+from envs import tasks
 from envs.types import BIOMES, StaticEnvParams
-from envs.wrappers import VecEnv
 from experiments.demos import DemoSet, load_demos
 from moec_jax.infra.io import write_json
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained, read_card, save_pretrained  # noqa: F401
 from moec_jax.core.bc import bc_loss
-from moec_jax.core.config import _convert
+from moec_jax.infra import config as config_lib
 from moec_jax.infra.metrics import NullLogger, log_ppo_row, open_logger
 from moec_jax.nets.networks import NetworkConfig, Policy, param_report
 from moec_jax.rl import rollout as rollout_lib
@@ -61,7 +59,8 @@ DEFAULT_OUT = DEFAULT_BACKBONE
 class PretrainConfig:
     """bc_*: behaviour cloning (steps, minibatch, Adam lr, held-out fraction); ppo_updates: multi-subgoal
     PPO updates after BC (0 = none); eval_worlds / eval_steps: evaluation per (subgoal, biome); seed;
-    log_every: BC steps per jitted chunk (one log line each)."""
+    log_every: BC steps per jitted chunk (one log line each); net: the network; ppo: the optional
+    multi-subgoal PPO after BC."""
 
     bc_steps: int = 3000
     bc_batch: int = 256
@@ -73,6 +72,8 @@ class PretrainConfig:
     eval_chunk: int = 250
     seed: int = 0
     log_every: int = 250
+    net: NetworkConfig = NetworkConfig()
+    ppo: PPOConfig = PPOConfig()
 
     def __post_init__(self):
         for f in ("bc_steps", "ppo_updates", "eval_steps"):
@@ -87,22 +88,9 @@ class PretrainConfig:
             raise ValueError(f"PretrainConfig.bc_lr={self.bc_lr} must be > 0")
 
 
-def apply_overrides(items: list[str], cfg: PretrainConfig, net: NetworkConfig, ppo: PPOConfig):
-    """``key=value`` onto (PretrainConfig, NetworkConfig with ``net.``, PPOConfig with ``ppo.``)."""
-    groups = {"": [cfg, {}], "net.": [net, {}], "ppo.": [ppo, {}]}
-    for text in items:
-        if "=" not in text:
-            raise ValueError(f"--set {text!r} is not of the form key=value")
-        key, value = (s.strip() for s in text.split("=", 1))
-        prefix = "net." if key.startswith("net.") else "ppo." if key.startswith("ppo.") else ""
-        obj, changes = groups[prefix]
-        name = key[len(prefix):]
-        names = [f.name for f in dataclasses.fields(obj)]
-        if name not in names:
-            raise ValueError(f"unknown {type(obj).__name__} key {name!r} in --set {text!r}; valid: "
-                             f"{', '.join(prefix + n for n in names)}")
-        changes[name] = _convert(name, value, typing.get_type_hints(type(obj))[name])
-    return tuple(dataclasses.replace(obj, **ch) for obj, ch in groups.values())
+def apply_overrides(cfg: PretrainConfig, items: list[str]) -> PretrainConfig:
+    """Dotted ``key=value`` strings (``bc_lr=0.01``, ``net.torso=64``, ``ppo.num_envs=8``) onto ``cfg``."""
+    return config_lib.apply_overrides(cfg, items, where="pretrain config")
 
 
 def static_params_for(demos: DemoSet) -> StaticEnvParams:
@@ -241,7 +229,7 @@ def multi_subgoal_ppo(policy: Policy, params: dict, sp: StaticEnvParams, ppo_cfg
     return runner.params, info
 
 
-def evaluate_subgoals(policy: Policy, params: dict, sp: StaticEnvParams, cfg: PretrainConfig, key, log=print) -> dict:
+def evaluate_card(policy: Policy, params: dict, sp: StaticEnvParams, cfg: PretrainConfig, key, log=print) -> dict:
     """Success per subgoal by biome (subgoal episodes of :mod:`moec_jax.rl.rollout`: a death is a
     failure): ``{"success": {subgoal: {biome: rate}}, "mean_steps_to_success": ..., ...}``."""
     names = [s for s in tasks.SUBGOALS for b in BIOMES for _ in range(cfg.eval_worlds)]
@@ -281,8 +269,8 @@ def _git_commit() -> str | None:
         return None
 
 
-def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: NetworkConfig, ppo_cfg: PPOConfig,
-             sp: StaticEnvParams | None = None, log=print, metrics=None) -> dict:
+def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, sp: StaticEnvParams | None = None, log=print,
+             metrics=None) -> dict:
     """The whole command; returns the card.  ``metrics``: a ``moec_jax.infra.metrics`` logger or None
     (tags ``bc/*``, ``ppo/*``, ``eval/success/<subgoal>/<biome>``, ``eval/success_mean``)."""
     metrics = metrics or NullLogger()
@@ -292,10 +280,11 @@ def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: Network
     if demos is None and cfg.bc_steps:
         raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)")
     sp = sp or (static_params_for(demos) if demos is not None else StaticEnvParams())
+    net, ppo_cfg = cfg.net, cfg.ppo
     policy = Policy(net, sp)
     k_init, k_bc, k_ppo, k_eval = jax.random.split(key, 4)
     params = jax.jit(policy.init)(k_init)
-    card = {"command": " ".join(sys.argv), "git_commit": _git_commit(), "config": asdict(cfg),
+    card = {"command": " ".join(sys.argv), "git_commit": _git_commit(), "config": config_lib.to_dict(cfg),
             "network": asdict(net), "params": param_report(params), "static_env_params": asdict(sp)}
     if demos is not None:
         card["demos"] = {"path": str(demos_path), "transitions": len(demos),
@@ -306,7 +295,7 @@ def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, net: Network
     if cfg.ppo_updates:
         params, card["ppo"] = multi_subgoal_ppo(policy, params, sp, ppo_cfg, cfg.ppo_updates, k_ppo, log, metrics)
     if cfg.eval_steps:
-        card["eval"] = evaluate_subgoals(policy, params, sp, cfg, k_eval, log)
+        card["eval"] = evaluate_card(policy, params, sp, cfg, k_eval, log)
         succ = card["eval"]["success"]
         cells = {f"success/{s}/{b}": r for s, row in succ.items() for b, r in row.items()}
         metrics.scalars(card.get("bc", {}).get("steps", 0), {**cells, "success_mean": float(np.mean(list(cells.values())))},
@@ -324,7 +313,7 @@ def remeasure_card(path: str | Path, cfg: PretrainConfig, log=print) -> dict:
     policy, params = load_pretrained(path)
     card = read_card(path)
     k_eval = jax.random.split(jax.random.PRNGKey(cfg.seed), 4)[3]  # the key pretrain() evaluates with
-    card["eval"] = evaluate_subgoals(policy, params, policy.sp, cfg, k_eval, log)
+    card["eval"] = evaluate_card(policy, params, policy.sp, cfg, k_eval, log)
     card["eval"]["remeasured"] = {"command": " ".join(sys.argv), "git_commit": _git_commit(),
                                   "date": time.strftime("%Y-%m-%d")}
     write_json(Path(path) / "card.json", card)
@@ -345,11 +334,11 @@ def main(argv=None):
     ap.add_argument("--remeasure", default=None, metavar="CKPT",
                     help="only re-measure the card's evaluation of the checkpoint CKPT with the current "
                          "evaluation loop (rewrites CKPT/card.json's 'eval'; nothing is trained)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+    ap.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                     help="PretrainConfig field, net.<NetworkConfig field> or ppo.<PPOConfig field>")
     a = ap.parse_args(argv)
     try:
-        cfg, net, ppo_cfg = apply_overrides(a.set, PretrainConfig(), NetworkConfig(), PPOConfig())
+        cfg = apply_overrides(PretrainConfig(), a.set)
         flags = {"bc_steps": a.bc_steps, "ppo_updates": a.ppo_updates, "eval_worlds": a.eval_worlds,
                  "eval_steps": a.eval_steps, "seed": a.seed}
         cfg = dataclasses.replace(cfg, **{k: v for k, v in flags.items() if v is not None})
@@ -368,7 +357,7 @@ def main(argv=None):
         return
     with open_logger(a.log_dir) as metrics:
         metrics.text("command", " ".join(sys.argv))
-        card = pretrain(a.demos, a.out, cfg, net, ppo_cfg, metrics=metrics)
+        card = pretrain(a.demos, a.out, cfg, metrics=metrics)
     if "eval" in card:
         print(json.dumps(card["eval"]["success"], sort_keys=True))
 

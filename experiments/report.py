@@ -258,6 +258,20 @@ def moec_report(results: dict, cfg, out: Path) -> str:
             md += [f"Not run: {e['skipped']}.", ""]
         else:
             md += [table1({"moec": ev["moec"], "moec_llm_judge": e}, ["moec", "moec_llm_judge"]), ""]
+    if "moec_plan_errors" in ev:
+        pe = {n: ev[n] for n in ("base", "base_plan_errors", "moec", "moec_plan_errors") if n in ev}
+        kinds = {}
+        for errs in ev["moec_plan_errors"].get("injected", []):
+            for k in errs:
+                kinds[k] = kinds.get(k, 0) + 1
+        md += ["## Planning errors on purpose", "",
+               "The same worlds with their graph plans corrupted by the injector (`plan_errors` config; "
+               f"errors injected: {', '.join(f'{k} {v}' for k, v in sorted(kinds.items())) or 'none'}); the judge "
+               "must call these failures planning (psi = 0) and replan from the current inventory.", "",
+               table1(pe, list(pe)), "",
+               "| variant | failures | planning (psi = 0) | control (psi = 1) |", "|---|---:|---:|---:|"]
+        md += [f"| {n} | {e.get('failures', '-')} | {e.get('planning', '-')} | {e.get('control', '-')} |" for n, e in pe.items()]
+        md.append("")
     for name, s in (results.get("studies") or {}).items():
         md += [f"## Study: {name}", "", s.get("markdown", ""), "", f"![{name}](studies/{name}.png)", ""]
     md += [f"Figures: {', '.join(figs)}. Raw numbers: `results.json`, `evals/*.json`.", ""]

@@ -38,8 +38,9 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
     ap.add_argument("--trials", type=int)
     ap.add_argument("--seed", type=int)
     ap.add_argument("--name", help="run directory name under runs/")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="override any RunConfig field (moec.KEY=VALUE for MoECConfig)")
+    ap.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="override any config key, dotted for nested ones (trials=3, adapt.moec.tau=0.2, "
+                         "adapt.failure.budget=mine:800); repeat --set for several; a key given twice is an error")
     ap.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR with its saved config")
     a = ap.parse_args(argv)
     if a.resume:
@@ -69,9 +70,15 @@ def validate(cfg: cfg_lib.RunConfig, ap: argparse.ArgumentParser) -> None:
         ap.error(f"devices={cfg.devices} but JAX sees {jax.device_count()} device(s); on CPU set "
                  f"XLA_FLAGS=--xla_force_host_platform_device_count={cfg.devices}")
     n = len(cfg.task_names()) * cfg.trials
-    for what, k in (("tasks x trials", n), ("ppo_envs", cfg.ppo_envs)):
+    for what, k in (("tasks x trials", n), ("adapt.ppo_envs", cfg.adapt.ppo_envs)):
         if k % cfg.devices:
             ap.error(f"{what} = {k} cannot be split evenly over devices={cfg.devices}")
+    if "llm" in (cfg.planner, cfg.adapt.judge):
+        from moec_jax.infra.llm_client import LLMConfig
+        try:
+            LLMConfig.from_env()
+        except (KeyError, ValueError) as e:
+            ap.error(f"planner / adapt.judge = 'llm' needs an endpoint (MOEC_LLM_BASE_URL ...): {e}")
     if cfg.agent == "moec":
         for f in ("backbone", "encoder_ckpt"):
             p = Path(getattr(cfg, f))
@@ -80,7 +87,7 @@ def validate(cfg: cfg_lib.RunConfig, ap: argparse.ArgumentParser) -> None:
 
 
 def meta(cfg, wall: float) -> dict:
-    return {"config": dataclasses.asdict(cfg), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
             "machine": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpus": __import__("os").cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__}
 
@@ -90,7 +97,7 @@ def run_random(cfg, out: Path) -> dict:
     t0 = time.time()
     horizon = max(task_lib.get_task(n).max_steps for n in cfg.task_names())
     with Progress(horizon, "random agent") as bar:
-        res = evaluate_tasks(cfg.task_names(), cfg.trials, cfg.seed, cfg.static_params(), chunk=cfg.chunk,
+        res = evaluate_tasks(cfg.task_names(), cfg.trials, cfg.seed, cfg.static_params(), chunk=cfg.adapt.chunk,
                              progress=bar.update)
     res["meta"] = meta(cfg, time.time() - t0) | {"note": "random agent (uniform over valid actions)"}
     write_json(out / "results.json", res)
@@ -98,13 +105,15 @@ def run_random(cfg, out: Path) -> dict:
     return res
 
 
-def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, log=print) -> adapt.Pipeline:
+def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, log=print,
+                   planner=None) -> adapt.Pipeline:
     """The compiled MoEC pieces for ``n`` worlds; ``cache`` (a dict the caller owns) shares them
-    between runs in one process (tests), keyed by everything they depend on."""
+    between runs in one process (tests), keyed by everything they depend on.  ``planner``: an
+    ``LLMPlanner`` for the judge's replanning (None: the graph planner)."""
     from moec_jax.nets.pretrained import load_pretrained
     from moec_jax.nets.pretrained import load_encoder
     pc = cfg.pipeline_config()
-    key = (cfg.backbone, cfg.encoder_ckpt, pc, n, cfg.devices)
+    key = (cfg.backbone, cfg.encoder_ckpt, pc, n, cfg.devices, cfg.planner)
     if cache is not None and key in cache:
         pipe = cache[key]
         pipe.reset_attribution()
@@ -112,8 +121,10 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     policy, params = load_pretrained(cfg.backbone)
     enc_params, enc_cfg, _ = load_encoder(cfg.encoder_ckpt)
     from moec_jax.infra import sharding
+    from moec_jax.control import judge as judge_lib
     pipe = adapt.Pipeline(policy, params, enc_params[cfg.encoder], enc_cfg, pc, n, log=log,
-                          mesh=sharding.make_mesh(cfg.devices))
+                          mesh=sharding.make_mesh(cfg.devices),
+                          replan=judge_lib.llm_replanner(planner) if planner is not None else None)
     if cache is not None:
         cache[key] = pipe
     return pipe
@@ -173,6 +184,9 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
             out.append((f"moec_mem_{int(round(100 * f))}", {"memory": "fraction", "fraction": f}))
     if "llm_judge" in cfg.ablations:
         out.append(("moec_llm_judge", {"memory": "all", "judge": "llm"}))
+    if "plan_errors" in cfg.ablations:
+        out.append(("base_plan_errors", {"memory": "empty", "plans": "errors"}))
+        out.append(("moec_plan_errors", {"memory": "all", "plans": "errors"}))
     return out
 
 
@@ -210,8 +224,15 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -
                     bar.update(horizon)
                     continue
             t0 = time.time()
-            res = adapt.evaluate_frozen(pipe, worlds, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
+            w = worlds
+            if how.get("plans") == "errors":  # the same tasks and seeds, plans corrupted on purpose
+                plan_fn = adapt.injected_plans(cfg.plan_errors)
+                w = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
+                                      plan_fn=plan_fn)
+            res = adapt.evaluate_frozen(pipe, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
                                         progress=lambda k: bar.update(k), desc=name)
+            if how.get("plans") == "errors":
+                res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["wall_s"] = time.time() - t0
             res["experts_live"] = int(jnp.sum(memory.valid))
             evals[name] = res
@@ -231,7 +252,7 @@ def run_studies(cfg, out: Path, log=print) -> dict:
     from experiments import studies
     from moec_jax.nets.pretrained import load_pretrained
     policy, params = load_pretrained(cfg.backbone)
-    scfg = studies.StudyConfig(seed=cfg.seed)
+    scfg = dataclasses.replace(cfg.study, seed=cfg.seed)
     d = out / "studies"
     fns = {"sequential": (studies.sequential_finetune, "sequential.json"),
            "head_vs_full": (studies.head_vs_full, "head_vs_full.json"),
@@ -252,8 +273,14 @@ def run_studies(cfg, out: Path, log=print) -> dict:
 def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
     t0 = time.time()
     names = cfg.task_names()
-    worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
-    pipe = build_pipeline(cfg, worlds.n, cache, log=log)
+    llm = None
+    if cfg.planner == "llm":
+        from moec_jax.infra.llm_client import ChatClient, LLMConfig
+        from moec_jax.scripted.plan_errors import LLMPlanner
+        llm = LLMPlanner(ChatClient(LLMConfig.from_env()))
+    worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
+                               plan_fn=adapt.llm_plans(llm) if llm is not None else None)
+    pipe = build_pipeline(cfg, worlds.n, cache, log=log, planner=llm)
     from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
         st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=True,
@@ -285,14 +312,14 @@ def main(argv=None, cache: dict | None = None) -> int:
     out = Path(cfg.out_root) / cfg.name
     if not resuming and (out / "config.json").exists():
         saved = json.loads((out / "config.json").read_text())
-        if saved != json.loads(json.dumps(dataclasses.asdict(cfg))):
+        if saved != json.loads(json.dumps(cfg.to_dict())):
             print(f"[run] {out} holds a run with another configuration: use --resume {out}, another --name, "
                   "or delete it", file=sys.stderr)
             return 2
         print(f"[run] {out} already holds this configuration: finished rounds and evaluations are reused",
               file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", dataclasses.asdict(cfg))
+    write_json(out / "config.json", cfg.to_dict())
     print(f"[run] {cfg.name}: agent={cfg.agent}, {len(cfg.task_names())} tasks x {cfg.trials} trials, "
           f"seed {cfg.seed} -> {out}", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731

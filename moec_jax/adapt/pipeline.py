@@ -5,7 +5,6 @@ Every compiled function is built once per :class:`Pipeline` and reused with iden
 (no retracing between rounds).  The judge runs as a host callback on failure steps only."""
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ class PipelineConfig:
     """What the adaptation and evaluation loops need (a run configuration builds it).  ppo_envs / ppo_updates: worlds and updates of each expert's head-only PPO
     run; max_new_experts: heads trained per round; chunk: controller steps per jitted call."""
 
-    moec: MoECConfig
+    moec: MoECConfig = MoECConfig()
     encoder: str = "symbolic"
     chunk: int = 250
     ppo_envs: int = 16
@@ -61,9 +60,11 @@ class Pipeline:
     round, baseline and evaluation of a run)."""
 
     def __init__(self, policy: Policy, params: dict, encoder_params: PyTree, enc_cfg, cfg: PipelineConfig,
-                 n: int, log: Callable[[str], None] = print, mesh=None):
+                 n: int, log: Callable[[str], None] = print, mesh=None, replan=None):
         """``mesh``: a ``moec_jax.infra.sharding`` mesh; the world batch of every episode and PPO run is split
-        over its devices, parameters and the memory replicated (issue #9).  ``None``: one device."""
+        over its devices, parameters and the memory replicated (issue #9).  ``None``: one device.
+        ``replan``: the judge's replanner for psi = 0 (``(inventory, equipped, goal, judgement) ->
+        plan``; default: the graph planner from the current inventory, ``judge.default_replanner``)."""
         self.policy, self.cfg, self.n, self.log, self.mesh = policy, cfg, n, log, mesh
         if mesh is not None:
             sharding.check_divisible(n, mesh)
@@ -76,7 +77,7 @@ class Pipeline:
         self.base_params = params
         self.attribution = AttributionLog()
         self.judge = judge_lib.JudgeCallback(judge_lib.make_judge(cfg.judge), self.sp, log=self.attribution,
-                                             replan=judge_lib.default_replanner)
+                                             replan=replan or judge_lib.default_replanner)
         spec, D = self.spec, m.embed_dim
         self._init = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, D))
         self._run = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, cfg.chunk, judge=self.judge))

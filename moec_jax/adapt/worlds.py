@@ -31,22 +31,55 @@ class Worlds:
         return len(self.names)
 
 
-def make_worlds(task_names, trials: int, step_limit_short: int, step_limit_long: int) -> Worlds:
-    """``trials`` worlds per task (task-major), each with the graph planner's plan and the
-    task's step limit capped at ``step_limit_short`` / ``step_limit_long`` (Table 5)."""
+def make_worlds(task_names, trials: int, step_limit_short: int, step_limit_long: int, plan_fn=None) -> Worlds:
+    """``trials`` worlds per task (task-major), each with a plan and the task's step limit capped at
+    ``step_limit_short`` / ``step_limit_long`` (Table 5).
+
+    ``plan_fn(task, trial) -> list[Subgoal]`` makes each world's plan (default: the graph planner's
+    plan of the task, the same for every trial); e.g. :func:`injected_plans` (planning errors on
+    purpose) or :func:`llm_plans` (the LLM planner)."""
     names, params, plans, lens = [], [], [], []
     for name in task_names:
         t = task_lib.get_task(name)
         limit = step_limit_short if t.horizon == "short" else step_limit_long
-        rows, n = planner.plan_array(planner.plan_task(t))
+        graph = planner.plan_array(planner.plan_task(t)) if plan_fn is None else None
         p = task_lib.task_params(t).replace(max_steps=jnp.int32(min(t.max_steps, limit)))
-        for _ in range(trials):
+        for trial in range(trials):
+            rows, n = graph if plan_fn is None else planner.plan_array(plan_fn(t, trial))
             names.append(t.name)
             params.append(p)
             plans.append(rows)
             lens.append(n)
     return Worlds(names, task_lib.stack_params(params), jnp.asarray(np.stack(plans)),
                   jnp.asarray(lens, jnp.int32))
+
+
+def injected_plans(config):
+    """A ``plan_fn`` whose plans are the graph planner's with planning errors injected
+    (:class:`moec_jax.scripted.plan_errors.PlanErrorInjector`, one seeded RNG over all worlds, so the
+    same config gives the same corrupted plans); ``plan_fn.injector.history`` says what was done."""
+    from moec_jax.scripted.plan_errors import PlanErrorInjector
+    inj = PlanErrorInjector(config)
+
+    def plan_fn(task, trial):
+        return inj(planner.plan_task(task), inventory=dict(task.init_inventory))
+
+    plan_fn.injector = inj
+    return plan_fn
+
+
+def llm_plans(llm_planner):
+    """A ``plan_fn`` asking :class:`moec_jax.scripted.plan_errors.LLMPlanner` once per task (its
+    replies are cached; a failed reply falls back to the graph planner, logged and counted in
+    ``llm_planner.fallbacks``)."""
+    cache = {}
+
+    def plan_fn(task, trial):
+        if task.name not in cache:
+            cache[task.name] = llm_planner.plan(task, inventory=dict(task.init_inventory))[0]
+        return cache[task.name]
+
+    return plan_fn
 
 
 def stream_key(seed: int, stream: int, *index: int) -> jax.Array:

@@ -23,7 +23,7 @@ import dataclasses
 import math
 import numbers
 import typing
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -44,8 +44,8 @@ CALIBRATED_THRESHOLDS = {"clip": (0.783, 0.581), "symbolic": (0.917, 0.877)}
 class MoECConfig:
     """All MoEC hyperparameters. Frozen and hashable, so it can be a static jit arg.
 
-    Construct with keyword overrides, ``cfg.replace(**kw)`` or
-    ``MoECConfig.from_overrides({"tau": "0.2"})``; every construction is
+    Construct with keyword overrides, ``cfg.replace(**kw)`` or from ``key=value`` strings with
+    :func:`moec_jax.infra.config.apply_overrides`; every construction is
     validated and a bad value raises ``ValueError`` naming field, value and
     allowed range.
     """
@@ -94,7 +94,6 @@ class MoECConfig:
     vf_coef: float = 0.5
     ent_coef: float = 0.01
     rollout_len: int = 128  # H
-    step_limit_short: int = 1500  # Table 5's short limit: the default PPO episode length
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
@@ -112,38 +111,6 @@ class MoECConfig:
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
-
-    @classmethod
-    def from_overrides(
-        cls,
-        overrides: Mapping[str, Any] | Iterable[str],
-        base: "MoECConfig | None" = None,
-    ) -> "MoECConfig":
-        """Apply CLI-style overrides onto ``base`` (default: paper defaults).
-
-        ``overrides`` is a mapping ``{"tau": "0.2"}`` or an iterable of
-        ``"key=value"`` strings. String values are converted to the field's
-        type (bool accepts true/false/1/0/yes/no). Unknown keys raise
-        ``ValueError`` listing the valid ones.
-        """
-        if isinstance(overrides, Mapping):
-            items = list(overrides.items())
-        else:
-            items = []
-            for text in overrides:
-                if "=" not in text:
-                    raise ValueError(f"override {text!r} is not of the form key=value")
-                key, value = text.split("=", 1)
-                items.append((key.strip(), value.strip()))
-        hints = typing.get_type_hints(cls)
-        names = cls.field_names()
-        changes = {}
-        for key, value in items:
-            if key not in names:
-                raise ValueError(
-                    f"unknown MoECConfig key {key!r}; valid keys: {', '.join(names)}")
-            changes[key] = _convert(key, value, hints[key])
-        return dataclasses.replace(base if base is not None else cls(), **changes)
 
 
 # name -> (low, low_open, high, high_open); None means unbounded.
@@ -173,7 +140,6 @@ _RANGES: dict[str, tuple[Any, bool, Any, bool]] = {
     "vf_coef": (0.0, False, None, False),
     "ent_coef": (0.0, False, None, False),
     "rollout_len": (1, False, None, False),
-    "step_limit_short": (1, False, None, False),
 }
 
 
@@ -215,24 +181,3 @@ def _check_range(name, value, lo, lo_open, hi, hi_open) -> None:
 def _check_choice(name, value, allowed) -> None:
     if value not in allowed:
         raise ValueError(f"MoECConfig.{name}={value!r}; allowed one of {allowed}")
-
-
-def _convert(key: str, value: Any, kind: type) -> Any:
-    if not isinstance(value, str):
-        return value
-    text = value.strip()
-    try:
-        if kind is bool:
-            low = text.lower()
-            if low in ("true", "1", "yes", "on"):
-                return True
-            if low in ("false", "0", "no", "off"):
-                return False
-            raise ValueError(text)
-        if kind is int:
-            return int(text)
-        if kind is float:
-            return float(text)
-    except ValueError:
-        raise ValueError(f"MoECConfig.{key}={value!r}: cannot convert to {kind.__name__}") from None
-    return text

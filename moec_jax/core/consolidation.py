@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from moec_jax.core.config import MoECConfig
-from moec_jax.core.memory import NO_SUBGOAL, ExpertMemory, InsertInfo, insert, l2_normalize
+from moec_jax.core.memory import NO_SUBGOAL, ExpertMemory, l2_normalize
 from moec_jax.core.uncertainty import rolling_success
 
 PyTree = Any

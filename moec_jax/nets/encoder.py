@@ -21,9 +21,7 @@ Both return ``[..., EMBED_DIM]`` f32 unit vectors.  Pure functions; the caller j
 """
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
 
 import flax.linen as nn
 import jax

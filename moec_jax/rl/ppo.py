@@ -35,11 +35,10 @@ from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
-from moec_jax.core.config import MoECConfig, _convert
+from moec_jax.core.config import MoECConfig
 from moec_jax.nets.networks import NetworkConfig, Policy
 from moec_jax.infra.sharding import constrain_worlds
 from moec_jax.rl.subgoal_env import RESET_TO, SHAPING, SubgoalEnv
@@ -120,26 +119,13 @@ class PPOConfig:
 
     @classmethod
     def from_moec(cls, cfg: MoECConfig, **kw) -> "PPOConfig":
-        """Table 5 values from ``MoECConfig`` (epochs, discount, lambda, clip, lr, c_vf, c_ent, H, step limit)."""
+        """Table 5 values from ``MoECConfig`` (epochs, discount, lambda, clip, lr, c_vf, c_ent, H); the episode
+        length stays ``episode_steps`` (Table 5's short limit, 1500) unless given."""
         base = dict(epochs=cfg.ppo_epochs, discount=cfg.discount, gae_lambda=cfg.gae_lambda,
                     clip_eps=cfg.clip_eps, lr=cfg.ppo_lr, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
-                    rollout_len=cfg.rollout_len, episode_steps=cfg.step_limit_short)
+                    rollout_len=cfg.rollout_len)
         base.update(kw)
         return cls(**base)
-
-    @classmethod
-    def from_overrides(cls, overrides, base: "PPOConfig | None" = None) -> "PPOConfig":
-        """``{"lr": "1e-3"}`` or ``["lr=1e-3"]`` onto ``base``; unknown keys name the valid ones."""
-        items = overrides.items() if hasattr(overrides, "items") else [t.split("=", 1) for t in overrides]
-        hints = typing.get_type_hints(cls)
-        names = [f.name for f in dataclasses.fields(cls)]
-        changes = {}
-        for k, v in items:
-            k = k.strip()
-            if k not in names:
-                raise ValueError(f"unknown PPOConfig key {k!r}; valid keys: {', '.join(names)}")
-            changes[k] = _convert(k, v.strip() if isinstance(v, str) else v, hints[k])
-        return dataclasses.replace(base or cls(), **changes)
 
 
 # --------------------------------------------------------------------------- pure pieces

@@ -32,7 +32,7 @@ import numpy as np
 
 from envs import content, tasks as task_lib
 from moec_jax.scripted import planner
-from moec_jax.infra.llm_client import ChatClient, LLMError, ResponseCache, extract_json, prompt_hash
+from moec_jax.infra.llm_client import ChatClient, ResponseCache, extract_json, prompt_hash
 from moec_jax.scripted.planner import Subgoal
 
 log = logging.getLogger(__name__)

@@ -30,10 +30,9 @@ from flax import struct
 
 from envs import actions as A
 from envs import content, crafting, env as env_lib, tasks as task_lib
-from envs.types import EnvState, Observation, StaticEnvParams
+from envs.types import EnvState, StaticEnvParams
 from moec_jax.rl import rollout as rollout_lib
 from moec_jax.scripted import macro as macro_lib
-from moec_jax.scripted.planner import MAX_PLAN, NOOP_ROW
 from moec_jax.scripted.plans import ADVANCE_PER_STEP, advance_pointer, plan_row  # noqa: F401 (re-exported)
 
 B = content.BLOCK

@@ -11,16 +11,19 @@ import numpy as np
 import pytest
 
 from experiments import config as cfg_lib, run
+from envs import tasks as task_lib
 from moec_jax import adapt
+from moec_jax.adapt import state as adapt_state
 from moec_jax.nets.pretrained import save_pretrained
 from moec_jax.nets import encoder as enc_lib
 from moec_jax.nets import pretrained
 from moec_jax.nets.networks import Policy
 
 TASKS = ("dirt", "wheat_seeds")
-SETTINGS = ["trials=2", "adapt_rounds=2", "chunk=50", "ppo_envs=4", "ppo_updates=1", "max_new_experts=2",
-            "step_limit_short=150", "step_limit_long=150", "failure_budget=60", "failure_window=25",
-            "moec.delta_novel=0.05", "moec.consolidate_every=1"]
+SETTINGS = ["trials=2", "adapt_rounds=2", "adapt.chunk=50", "adapt.ppo_envs=4", "adapt.ppo_updates=1",
+            "adapt.max_new_experts=2", "step_limit_short=150", "step_limit_long=150", "adapt.failure.budget=60",
+            "adapt.failure.window=25", "adapt.failure.per_unit=0", "thresholds=manual", "adapt.moec.delta_novel=0.05",
+            "adapt.moec.delta_merge=0.877", "adapt.moec.consolidate_every=1"]
 
 
 @pytest.fixture(scope="module")
@@ -50,15 +53,18 @@ def _argv(ckpts, out, name, extra=()):
 def test_presets_validate_and_bad_arguments_fail_before_work(capsys, tmp_path):
     d = cfg_lib.preset("default")
     assert d.agent == "moec" and d.encoder == "symbolic"
-    groups = {adapt.task_lib.get_task(n).group for n in d.task_names()}
-    assert groups == set(adapt.task_lib.GROUPS)  # at least one task per group
+    groups = {task_lib.get_task(n).group for n in d.task_names()}
+    assert groups == set(task_lib.GROUPS)  # at least one task per group
     assert cfg_lib.preset("paper").task_names().__len__() == 77
     assert d.moec_config().delta_novel == pytest.approx(0.917)  # the symbolic encoder's calibration
     with pytest.raises(ValueError, match="tau"):
-        cfg_lib.apply_overrides(d, ["moec.tau=-1"])
+        cfg_lib.apply_overrides(d, ["adapt.moec.tau=-1"])
+    with pytest.raises(ValueError, match="thresholds=manual"):
+        cfg_lib.apply_overrides(d, ["adapt.moec.delta_novel=0.3"])
+    assert cfg_lib.apply_overrides(d, ["thresholds=paper"]).moec_config().delta_novel == 0.25
     with pytest.raises(ValueError, match="ablations"):
         cfg_lib.apply_overrides(d, ["ablations=groups,nonsense"])
-    for argv, needle in ((["--set", "encoder=mineclip"], "encoder"), (["--set", "backbone=/nope"], "no checkpoint"),
+    for argv, needle in ((["--set", "adapt.encoder=mineclip"], "encoder"), (["--set", "trials=2", "--set", "trials=3"], "twice"), (["--set", "backbone=/nope"], "no checkpoint"),
                          (["--resume", str(tmp_path)], "config.json"), (["--set", "devices=64"], "devices=64"), (["--resume", str(tmp_path), "--seed", "1"],
                                                                        "do not combine")):
         with pytest.raises(SystemExit):
@@ -126,7 +132,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert run.main(_argv(ckpts, tmp_path, "whole"), cache=cache) == 0
     whole = json.loads((tmp_path / "whole" / "results.json").read_text())
 
-    real = adapt.save_state
+    real = adapt_state.save_state
     calls = {"n": 0}
 
     def save_then_die(path, st):
@@ -135,7 +141,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
         if calls["n"] == 1:
             raise KeyboardInterrupt("simulated kill after round 1")
 
-    monkeypatch.setattr(adapt, "save_state", save_then_die)
+    monkeypatch.setattr(adapt_state, "save_state", save_then_die)
     with pytest.raises(KeyboardInterrupt):
         run.main(_argv(ckpts, tmp_path, "cut"), cache=cache)
     assert not (tmp_path / "cut" / "results.json").exists()

@@ -48,11 +48,11 @@ NET = NetworkConfig(torso=32, head_hidden=32)
 
 
 def test_pretrain_bc_writes_checkpoint_and_card_and_loads_back(demo_path, tmp_path):
-    cfg = pt.PretrainConfig(bc_steps=40, bc_batch=8, log_every=20, eval_steps=0, bc_lr=3e-3)
+    cfg = pt.PretrainConfig(bc_steps=40, bc_batch=8, log_every=20, eval_steps=0, bc_lr=3e-3, net=NET)
     out = tmp_path / "backbone"
     lines = []
     with metrics.MetricsLogger(tmp_path / "logs") as ml:
-        card = pt.pretrain(str(demo_path), str(out), cfg, NET, PPOConfig(), log=lines.append, metrics=ml)
+        card = pt.pretrain(str(demo_path), str(out), cfg, log=lines.append, metrics=ml)
     hist = card["bc"]["history"]
     assert card["bc"]["steps"] == 40 and len(hist) == 2 and hist[-1]["loss"] < hist[0]["loss"]
     assert card["demos"]["transitions"] == T and card["demos"]["mix"]["dirt"]["plains"] == T // 2
@@ -72,9 +72,8 @@ def test_pretrain_bc_writes_checkpoint_and_card_and_loads_back(demo_path, tmp_pa
 @pytest.mark.slow
 def test_pretrain_with_ppo_and_eval_reports_success_by_subgoal_and_biome(demo_path, tmp_path):
     cfg = pt.PretrainConfig(bc_steps=10, bc_batch=8, log_every=10, ppo_updates=1, eval_worlds=1, eval_steps=6,
-                            eval_chunk=6)
-    ppo = PPOConfig(num_envs=8, rollout_len=8, num_minibatches=2)
-    card = pt.pretrain(str(demo_path), str(tmp_path / "b"), cfg, NET, ppo, log=lambda s: None)
+                            eval_chunk=6, net=NET, ppo=PPOConfig(num_envs=8, rollout_len=8, num_minibatches=2))
+    card = pt.pretrain(str(demo_path), str(tmp_path / "b"), cfg, log=lambda s: None)
     assert card["ppo"]["updates"] == 1 and card["ppo"]["config"]["mode"] == "full"
     succ = card["eval"]["success"]
     assert set(succ) == set(tasks.SUBGOALS) and all(set(v) == set(BIOMES) for v in succ.values())
@@ -86,15 +85,16 @@ def test_cli_rejects_bad_overrides_and_missing_demos(tmp_path):
         pt.main(["--bc-steps", "1", "--out", str(tmp_path / "x")])  # no --demos
     with pytest.raises(SystemExit):
         pt.main(["--set", "net.torsoo=3", "--bc-steps", "0"])
-    cfg, net, ppo = pt.apply_overrides(["bc_lr=0.01", "net.torso=64", "ppo.num_envs=8"], pt.PretrainConfig(),
-                                       NetworkConfig(), PPOConfig())
-    assert (cfg.bc_lr, net.torso, ppo.num_envs) == (0.01, 64, 8)
+    cfg = pt.apply_overrides(pt.PretrainConfig(), ["bc_lr=0.01", "net.torso=64", "ppo.num_envs=8"])
+    assert (cfg.bc_lr, cfg.net.torso, cfg.ppo.num_envs) == (0.01, 64, 8)
+    with pytest.raises(ValueError, match="given twice"):
+        pt.apply_overrides(pt.PretrainConfig(), ["bc_lr=0.01", "bc_lr=0.02"])
 
 
 def test_cli_log_dir_opens_a_metrics_logger(tmp_path, monkeypatch):
     seen = {}
 
-    def fake_pretrain(demos, out, cfg, net, ppo, metrics=None):
+    def fake_pretrain(demos, out, cfg, metrics=None):
         seen["logger"] = metrics
         metrics.scalars(1, {"loss": 0.5}, prefix="bc")
         return {}

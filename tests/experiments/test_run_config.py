@@ -14,8 +14,11 @@ def test_presets_validate_and_overrides_convert():
     cfg = C.apply_overrides(C.preset("default"), ["trials=3", "tasks=Wooden,stick", "seed=7"])
     assert cfg.trials == 3 and cfg.seed == 7 and cfg.tasks == ("Wooden", "stick")
     assert len(cfg.task_names()) == 13  # stick is in Wooden: no duplicates
-    with pytest.raises(KeyError, match="trials"):
+    with pytest.raises(ValueError, match="did you mean trials"):
         C.apply_overrides(cfg, ["trails=3"])
+    nested = C.apply_overrides(cfg, ["adapt.moec.tau=0.2", "adapt.failure.budget=mine:800", "study.ppo_updates=2"])
+    assert nested.adapt.moec.tau == 0.2 and nested.adapt.failure.budget["mine"] == 800 and nested.study.ppo_updates == 2
+    assert C.load_run_config.__doc__ and C.RunConfig().to_dict()["adapt"]["moec"]["tau"] == 0.1
     with pytest.raises(ValueError, match="trials"):
         C.apply_overrides(cfg, ["trials=0"])
     with pytest.raises(ValueError, match="int"):

@@ -10,6 +10,7 @@ import pytest
 
 from envs import tasks
 from experiments import studies as st
+from moec_jax.infra.config import apply_overrides
 from moec_jax.nets.networks import NetworkConfig, Policy
 from tests.conftest import TINY
 
@@ -46,12 +47,12 @@ def test_config_validation_and_overrides():
                      ({"biomes": ()}, "non-empty"), ({"seed": -1}, "seed=-1 must be >= 0")):
         with pytest.raises(ValueError, match=msg):
             st.StudyConfig(**bad)
-    c = st.StudyConfig.from_overrides(["ppo_updates=3", "biomes=plains,taiga"])
+    c = apply_overrides(st.StudyConfig(), ["ppo_updates=3", "biomes=plains,taiga"])
     assert c.ppo_updates == 3 and c.biomes == ("plains", "taiga")
-    with pytest.raises(ValueError, match="closest: ppo_updates"):
-        st.StudyConfig.from_overrides(["ppo_update=3"])
-    with pytest.raises(ValueError, match="expected an int"):
-        st.StudyConfig.from_overrides(["seed=x"])
+    with pytest.raises(ValueError, match="did you mean ppo_updates"):
+        apply_overrides(st.StudyConfig(), ["ppo_update=3"])
+    with pytest.raises(ValueError, match="cannot convert to int"):
+        apply_overrides(st.StudyConfig(), ["seed=x"])
     assert st._chunking(1500, 250) == (250, 6) and st._chunking(7, 4) == (1, 7) and st._chunking(3, 250) == (3, 1)
     p = CFG.ppo_config("full")
     assert (p.mode, p.num_envs, p.rollout_len, p.total_updates, p.epochs, p.lr, p.clip_eps) == (
@@ -138,7 +139,7 @@ def test_planned_units_and_tracker():
 
 
 def test_cli_errors_before_any_work(capsys):
-    for argv, msg in ((["sequentail"], "invalid choice"), (["spread", "--set", "eval_trial=3"], "closest: eval_trials"),
+    for argv, msg in ((["sequentail"], "invalid choice"), (["spread", "--set", "eval_trial=3"], "did you mean eval_trials"),
                       (["head_vs_full", "--subgoals", "seeds,drit"], "closest: dirt"),
                       (["sequential", "--order", "dirt,dirt"], "appears twice"),
                       (["spread", "--set", "eval_steps=0"], "eval_steps=0 must be >= 1"),

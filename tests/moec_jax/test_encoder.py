@@ -11,6 +11,7 @@ import pytest
 
 from envs import actions as A, render, tasks
 from moec_jax.nets import clips as clip_lib, context_data as cd, encoder as enc
+from moec_jax.infra.checkpoint import CheckpointError
 from moec_jax.nets import pretrained
 
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints" / "encoder"
@@ -106,8 +107,11 @@ def test_encoder_orbax_round_trip(tmp_path):
     clips = jnp.zeros((1, 16, SMALL.frame_height, SMALL.frame_width, 3), jnp.uint8) + 90
     f = jax.jit(lambda p, x: enc.encode("clip", p, x, SMALL))
     np.testing.assert_array_equal(np.asarray(f(params["clip"], clips)), np.asarray(f(loaded["clip"], clips)))
-    with pytest.raises(FileNotFoundError, match="pretrain_encoder"):
+    with pytest.raises(CheckpointError, match="pretrain_encoder"):
         pretrained.load_encoder(tmp_path / "missing")
+    # One checkpoint format: the encoder's manifest says what it holds, so a backbone is refused.
+    with pytest.raises(CheckpointError, match="not a context encoder"):
+        pretrained.load_encoder(CKPT.parent / "backbone")
 
 
 def test_clip_loss_finite_with_gradients():

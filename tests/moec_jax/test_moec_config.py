@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from moec_jax import MoECConfig
+from moec_jax.infra.config import apply_overrides
 
 
 def test_paper_defaults():
@@ -22,10 +23,10 @@ def test_paper_defaults():
     # Table 5
     assert (c.ppo_epochs, c.discount, c.gae_lambda, c.clip_eps) == (3, 0.99, 0.95, 0.2)
     assert (c.ppo_lr, c.vf_coef, c.ent_coef) == (3e-4, 0.5, 0.01)
-    assert (c.rollout_len, c.step_limit_short) == (128, 1500)
-    # Table 5's long limit lives with the task step limits of a run (the paper preset), not here:
-    # a MoECConfig key that nothing reads does not exist.
-    assert not hasattr(c, "step_limit_long")
+    assert c.rollout_len == 128
+    # Table 5's step limits live with the task step limits of a run (the paper preset) and with
+    # PPOConfig.episode_steps, not here: a MoECConfig key that nothing reads does not exist.
+    assert not hasattr(c, "step_limit_long") and not hasattr(c, "step_limit_short")
     from experiments.config import PRESETS
     assert (PRESETS["paper"].step_limit_short, PRESETS["paper"].step_limit_long) == (1500, 12000)
     assert c.routing_variant == "softmax" and c.init_from == "base"
@@ -69,24 +70,26 @@ def test_int_accepted_for_float_field():
     assert MoECConfig(tau=1).tau == 1.0 and isinstance(MoECConfig(tau=1).tau, float)
 
 
-def test_from_overrides_strings_and_mapping():
-    c = MoECConfig.from_overrides(["tau=0.2", "capacity=64", "grow_on_fallback=false",
-                                   "routing_variant=uncertainty"])
+def test_overrides_strings_and_mapping():
+    c = apply_overrides(MoECConfig(), ["tau=0.2", "capacity=64", "grow_on_fallback=false",
+                                       "routing_variant=uncertainty"])
     assert (c.tau, c.capacity, c.grow_on_fallback, c.routing_variant) == (0.2, 64, False, "uncertainty")
-    c2 = MoECConfig.from_overrides({"beta": "0", "init_from": "best"}, base=c)
+    c2 = apply_overrides(c, {"beta": "0", "init_from": "best"})
     assert c2.beta == 0.0 and c2.init_from == "best" and c2.capacity == 64
-    assert MoECConfig.from_overrides({"tau": 0.3}).tau == 0.3
+    assert apply_overrides(MoECConfig(), {"tau": 0.3}).tau == 0.3
 
 
-def test_from_overrides_rejects_unknown_and_bad():
+def test_overrides_reject_unknown_and_bad():
     with pytest.raises(ValueError, match="valid keys: capacity"):
-        MoECConfig.from_overrides(["temperature=0.1"])
+        apply_overrides(MoECConfig(), ["temperature=0.1"])
     with pytest.raises(ValueError, match="cannot convert to int"):
-        MoECConfig.from_overrides(["capacity=lots"])
+        apply_overrides(MoECConfig(), ["capacity=lots"])
     with pytest.raises(ValueError, match="key=value"):
-        MoECConfig.from_overrides(["tau"])
+        apply_overrides(MoECConfig(), ["tau"])
     with pytest.raises(ValueError, match="tau"):
-        MoECConfig.from_overrides(["tau=-3"])
+        apply_overrides(MoECConfig(), ["tau=-3"])
+    with pytest.raises(ValueError, match="twice"):
+        apply_overrides(MoECConfig(), ["tau=0.2", "tau=0.3"])
 
 
 def test_numpy_scalars_coerced_to_python():

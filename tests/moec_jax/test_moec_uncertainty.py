@@ -10,8 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from moec_jax.core import uncertainty
-from moec_jax import create_memory, insert, push_episode, rolling_success
+from moec_jax import create_memory, insert, push_episode, rolling_success, uncertainty
 
 N = 5
 EPS = 1e-6

@@ -10,6 +10,7 @@ import pytest
 
 from envs import batch_params, env as env_lib, tasks
 from moec_jax import MoECConfig
+from moec_jax.infra.config import apply_overrides
 from moec_jax.nets.networks import Policy
 from moec_jax.rl.ppo import NonFiniteLossError, PPOConfig, compute_gae, make_train, ppo_loss, train
 from tests.conftest import TINY, flat_state
@@ -20,8 +21,8 @@ def test_defaults_are_table5():
     c, m = PPOConfig(), MoECConfig()
     assert (c.epochs, c.discount, c.gae_lambda, c.clip_eps, c.lr, c.vf_coef, c.ent_coef, c.rollout_len) == (
         3, 0.99, 0.95, 0.2, 3e-4, 0.5, 0.01, 128)
-    assert PPOConfig.from_moec(m) == c.replace(episode_steps=m.step_limit_short)
-    assert PPOConfig.from_overrides(["lr=1e-3", "mode=full"]).lr == 1e-3
+    assert PPOConfig.from_moec(m) == c and c.episode_steps == 1500  # Table 5's short limit
+    assert apply_overrides(PPOConfig(), ["lr=1e-3", "mode=full"]).lr == 1e-3
 
 
 @pytest.mark.parametrize("kw, match", [({"mode": "both"}, "mode"), ({"num_minibatches": 3}, "divisible"),
@@ -30,7 +31,7 @@ def test_bad_config_names_field(kw, match):
     with pytest.raises(ValueError, match=match):
         PPOConfig(**kw)
     with pytest.raises(ValueError, match="valid keys"):
-        PPOConfig.from_overrides({"learning_rate": "1"})
+        apply_overrides(PPOConfig(), {"learning_rate": "1"})
 
 
 # --------------------------------------------------------------------------- GAE

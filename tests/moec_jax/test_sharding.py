@@ -78,7 +78,7 @@ def test_initialize_distributed_reads_flags_and_env_and_names_what_is_missing():
 
 
 def test_shard_worlds_rejects_a_world_count_the_devices_do_not_divide():
-    code = ("import numpy as np; from moec_jax import sharding as s; m = s.make_mesh(2)\n"
+    code = ("import numpy as np; from moec_jax.infra import sharding as s; m = s.make_mesh(2)\n"
             "try:\n    s.shard_worlds(np.zeros((3, 2)), m)\nexcept ValueError as e:\n    print('ERR', e)")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert "ERR 3 worlds cannot be split evenly over 2 devices" in p.stdout, p.stdout + p.stderr
