@@ -120,6 +120,9 @@ class Block:
     drop: str = "none"  # item dropped when broken with a sufficient tool
     drop_count: int = 1
     drop_prob: float = 1.0
+    drop_max: int = 0  # > drop_count: the count is uniform in [drop_count, drop_max] (redstone ore 4-5)
+    alt_drop: str = "none"  # dropped instead of ``drop`` with probability ``alt_prob`` (gravel -> flint)
+    alt_prob: float = 0.0
     colour: tuple[int, int, int] = (255, 0, 255)
 
 
@@ -133,7 +136,7 @@ BLOCKS: tuple[Block, ...] = (
     _B("grass_block", hits=2, tool="shovel", drop="dirt", colour=(95, 159, 53)),
     _B("sand", hits=2, tool="shovel", drop="sand", colour=(219, 211, 160)),
     _B("sandstone", hits=4, tool="pickaxe", min_tier=1, drop="sandstone", colour=(216, 203, 155)),
-    _B("gravel", hits=2, tool="shovel", drop="gravel", colour=(136, 126, 126)),
+    _B("gravel", hits=2, tool="shovel", drop="gravel", alt_drop="flint", alt_prob=0.1, colour=(136, 126, 126)),
     _B("water", solid=False, breakable=False, colour=(50, 90, 220)),
     _B("lava", solid=False, breakable=False, colour=(230, 100, 20)),
     _B("oak_log", hits=3, tool="axe", drop="oak_log", colour=(109, 85, 50)),
@@ -160,7 +163,8 @@ BLOCKS: tuple[Block, ...] = (
     _B("coal_ore", hits=10, tool="pickaxe", min_tier=1, drop="coal", colour=(40, 40, 40)),
     _B("iron_ore", hits=10, tool="pickaxe", min_tier=2, drop="iron_ore", colour=(200, 160, 130)),
     _B("gold_ore", hits=10, tool="pickaxe", min_tier=3, drop="gold_ore", colour=(250, 220, 60)),
-    _B("redstone_ore", hits=10, tool="pickaxe", min_tier=3, drop="redstone", drop_count=4, colour=(180, 10, 10)),
+    _B("redstone_ore", hits=10, tool="pickaxe", min_tier=3, drop="redstone", drop_count=4, drop_max=5,
+       colour=(180, 10, 10)),
     _B("diamond_ore", hits=10, tool="pickaxe", min_tier=3, drop="diamond", colour=(90, 230, 230)),
     _B("cobblestone", hits=8, tool="pickaxe", min_tier=1, drop="cobblestone", colour=(110, 110, 110)),
     _B("oak_planks", hits=3, tool="axe", drop="oak_planks", colour=(170, 135, 80)),
@@ -343,6 +347,9 @@ def _compile() -> dict[str, np.ndarray]:
     t["blk_drop"] = np.array([ITEM[b.drop] for b in BLOCKS], np.int32)
     t["blk_drop_cnt"] = np.array([b.drop_count for b in BLOCKS], np.int32)
     t["blk_drop_prob"] = np.array([b.drop_prob for b in BLOCKS], np.float32)
+    t["blk_drop_max"] = np.array([max(b.drop_count, b.drop_max) for b in BLOCKS], np.int32)
+    t["blk_alt_drop"] = np.array([ITEM[b.alt_drop] for b in BLOCKS], np.int32)
+    t["blk_alt_prob"] = np.array([b.alt_prob for b in BLOCKS], np.float32)
     t["blk_colour"] = np.array([b.colour for b in BLOCKS], np.uint8)
     # Tools: per tool class (pickaxe, axe, shovel) the [I] tier and speed of each item.
     tier = np.zeros((3, NUM_ITEMS), np.int32)

@@ -148,9 +148,14 @@ def _attack(key, state: EnvState, action) -> EnvState:
     hits = jnp.where(same, state.mine_hits + 1, 1)
     broken = mine & (hits >= needed)
     drops = (tier >= T["blk_min_tier"][b]) & (jax.random.uniform(k_drop) < T["blk_drop_prob"][b])
-    drop_item = T["blk_drop"][b]
+    # Loot table extras (own keys, so the drop / no-drop draw is the same as without them): a count
+    # range (redstone ore 4-5) and an alternative drop (gravel: flint with 10 %).
+    alt = jax.random.uniform(jax.random.fold_in(k_drop, 2)) < T["blk_alt_prob"][b]
+    drop_item = jnp.where(alt, T["blk_alt_drop"][b], T["blk_drop"][b])
+    lo, hi = T["blk_drop_cnt"][b], T["blk_drop_max"][b]
+    count = jnp.where(alt, 1, lo + jax.random.randint(jax.random.fold_in(k_drop, 1), (), 0, hi - lo + 1))
     give = broken & drops & (drop_item > 0)
-    inv = inv.at[drop_item].add(jnp.where(give, T["blk_drop_cnt"][b], 0))
+    inv = inv.at[drop_item].add(jnp.where(give, count, 0))
     blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(broken, B["air"], b).astype(jnp.uint8))
     heightmap = jnp.where(broken, _recompute_column(blocks, state.heightmap, cell[0], cell[2]), state.heightmap)
     return state.replace(

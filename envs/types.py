@@ -27,7 +27,7 @@ class StaticEnvParams:
 
     Defaults were chosen by ``python -m benchmarks.env_throughput`` (see README): a
     32 x 32 world, 40 blocks high, with sea level at 20 (Minecraft's 63 scaled by
-    20/64, so ore bands scale by the same factor).
+    20/63, so ore bands scale by the same factor).
     """
 
     size: int = 32  # horizontal extent (x and z)

@@ -56,7 +56,7 @@ ORES = (
     ("gold_ore", 9, 2, (0, 32), 3, 6),
     ("redstone_ore", 8, 8, (0, 16), 3, 12),
     ("diamond_ore", 8, 1, (0, 16), 3, 4),
-    ("gravel", 33, 2, (0, 256), 2, 4),
+    ("gravel", 33, 8, (0, 256), 2, 16),
 )
 _LAVA_MC_Y = 10  # Minecraft 1.16: cave air at y <= 10 is lava
 

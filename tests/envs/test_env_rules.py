@@ -203,3 +203,38 @@ def test_fuel_helper_and_tag_counts():
     assert int(crafting.tag_counts(inv)[content.tag_id("logs")]) == 3
     item, val, ok = crafting.fuel_choice(inv)
     assert int(item) == content.ITEM["oak_log"] and float(val) == 1.5 and bool(ok)
+
+
+# --------------------------------------------------------------------------- held-out check against the data
+def test_ore_generation_matches_the_data_file():
+    """Vein size, attempts per chunk and y range of every generated ore are the 1.16 data's."""
+    from envs import worldgen
+    data = content.DATA["ore_generation_1_16"]
+    for name, size, attempts, (y0, y1), floor, cap in worldgen.ORES:
+        d_size, d_attempts, d_lo, d_hi = data[name]
+        assert (size, attempts, y0, y1) == (d_size, d_attempts, d_lo, d_hi), name
+        assert 1 <= floor <= cap, name
+
+
+def _break_many(jit_step, params, base, block, tool, n):
+    """Break ``block`` in front of the agent in ``n`` copies of the world (one key each)."""
+    st = give(base, **({tool: 1} if tool else {}))
+    st = set_block(st, front(st, dy=1), block)
+    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), st)
+    step = jax.jit(jax.vmap(lambda k, s: jit_step(k, s, jnp.int32(A.action_id("attack")), params)[0]))
+    for i in range(3):
+        batch = step(jax.random.split(jax.random.PRNGKey(100 + i), n), batch)
+    return np.asarray(batch.inventory)
+
+
+def test_redstone_ore_drops_four_or_five(jit_step, params, base):
+    lo, hi = content.DATA["items"]["redstone"]["output_range"]
+    got = _break_many(jit_step, params, base, "redstone_ore", "iron_pickaxe", 64)[:, content.ITEM["redstone"]]
+    assert set(got.tolist()) == set(range(lo, hi + 1)), np.bincount(got)
+
+
+def test_gravel_drops_flint_one_time_in_ten(jit_step, params, base):
+    inv = _break_many(jit_step, params, base, "gravel", None, 400)
+    flint, gravel = inv[:, content.ITEM["flint"]], inv[:, content.ITEM["gravel"]]
+    assert ((flint + gravel) == 1).all()  # one drop per block, never both
+    assert 0.05 <= flint.mean() <= 0.16, flint.mean()  # 10 % (binomial, n = 400: +-3.6 % at 2.4 sigma)
