@@ -115,7 +115,13 @@ def main(argv=None):
         except ImportError:
             ap.error("--compare craftax needs the craftax package: pip install -e '.[bench]'")
     from envs import get_task
-    get_task(a.task)  # fail fast on a bad name
+    from moec_jax.infra import checks
+    try:
+        get_task(a.task)  # fail fast on a bad name
+        if a.out:
+            checks.writable_file(a.out, "--out")
+    except (KeyError, ValueError) as e:
+        ap.error(str(e).strip('"'))
     info = machine_info()
     for n in a.num_envs:
         reset, step, na, R = _voxelcraft(n, a.task)

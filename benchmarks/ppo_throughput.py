@@ -158,7 +158,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--modes", nargs="+", choices=["head_only", "full"], default=["head_only", "full"])
     ap.add_argument("--compare", choices=["craftax"], default=None)
-    ap.add_argument("--out", default=str(RESULTS), help="JSON file with all rows ('' = do not write)")
+    ap.add_argument("--out", default=None, help=f"write all rows as JSON here (e.g. {RESULTS}); default: print only")
     sharding.add_cli_args(ap)
     a = ap.parse_args(argv)
     if min(a.num_envs, a.rollout_len, a.updates, a.repeats) < 1:
@@ -173,11 +173,19 @@ def main(argv=None):
             import craftax  # noqa: F401
         except ImportError:
             ap.error("--compare craftax needs the craftax package: pip install -e '.[bench]'")
+    from moec_jax.infra import checks
+    try:
+        cfgs = {mode: PPOConfig(num_envs=a.num_envs, rollout_len=a.rollout_len, updates_per_chunk=a.updates, mode=mode)
+                for mode in a.modes}  # e.g. minibatch divisibility, before any compile
+        if a.out:
+            checks.writable_file(a.out, "--out")
+    except ValueError as e:
+        ap.error(str(e))
     net = NetworkConfig()
     key = jax.random.PRNGKey(0)
     rows = []
     for mode in a.modes:
-        cfg = PPOConfig(num_envs=a.num_envs, rollout_len=a.rollout_len, updates_per_chunk=a.updates, mode=mode)
+        cfg = cfgs[mode]
         row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh)
         if a.compare == "craftax":
             R = max(1, a.num_envs // 64)

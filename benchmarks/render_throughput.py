@@ -1,6 +1,6 @@
 """Renderer and context-encoder throughput (issue #6).
 
-Run: ``python -m benchmarks.render_throughput [--worlds 64] [--size 32] [--repeats 5] [--ckpt checkpoints/encoder]``
+Run: ``python -m benchmarks.render_throughput [--worlds 64] [--size 32] [--repeats 5] [--ckpt moec_jax/checkpoints/encoder]``
 
 * ``render``: ``envs.render.render`` vmapped over ``--worlds`` worlds, jitted
   (compile excluded, median of repeats): frames per second.
@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from benchmarks.common import emit, machine_info, timed
 from envs import env as env_lib, render, tasks
 from envs.types import StaticEnvParams
+from moec_jax.nets.pretrained import DEFAULT_ENCODER
 from moec_jax.infra.io import write_json
 from moec_jax.nets import clips as clip_lib, context_data as cd, encoder as enc
 from moec_jax.nets import pretrained
@@ -38,13 +39,23 @@ def parse(argv=None):
     ap.add_argument("--worlds", type=int, default=64)
     ap.add_argument("--size", type=int, default=32, choices=(16, 24, 32, 40, 48, 64, 96, 128))
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--ckpt", default="checkpoints/encoder")
-    ap.add_argument("--out", default=os.path.join(RESULTS, "render_throughput.json"))
+    ap.add_argument("--ckpt", default=DEFAULT_ENCODER)
+    ap.add_argument("--out", default=None,
+                    help=f"write the JSON here (e.g. {os.path.join(RESULTS, 'render_throughput.json')}); default: print only")
     a = ap.parse_args(argv)
     if not 1 <= a.worlds <= 4096:
         ap.error(f"--worlds={a.worlds} must be in [1, 4096]")
     if not 1 <= a.repeats <= 100:
         ap.error(f"--repeats={a.repeats} must be in [1, 100]")
+    from moec_jax.infra import checks, checkpoint as ckpt
+    try:
+        if a.out:
+            checks.writable_file(a.out, "--out")
+        kind = ckpt.load_manifest(a.ckpt).get("config", {}).get("kind", "backbone")
+    except ValueError as e:
+        ap.error(str(e))
+    if kind != "encoder":
+        ap.error(f"--ckpt {a.ckpt!r} holds a {kind} checkpoint, not a context encoder")
     return a
 
 
@@ -90,8 +101,9 @@ def main(argv=None) -> int:
                  "batch_ms": round(1e3 * med, 3), "clips_per_s": round(n / med, 1)})
     for r in rows:
         emit(r)
-    write_json(a.out, {"machine": machine_info(), "command": "python -m benchmarks.render_throughput " + " ".join(
-        argv if argv is not None else sys.argv[1:]), "rows": rows})
+    if a.out:
+        write_json(a.out, {"machine": machine_info(), "command": "python -m benchmarks.render_throughput " + " ".join(
+            argv if argv is not None else sys.argv[1:]), "rows": rows})
     return 0
 
 

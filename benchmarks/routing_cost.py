@@ -172,9 +172,26 @@ def main(argv=None):
     ap.add_argument("--capacities", default="1,16,64,256,1024")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--max-decisions", type=int, default=16)
-    ap.add_argument("--no-write", action="store_true", help="print only, do not write results/")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="write routing_cost.json and routing_cost.md into DIR (e.g. benchmarks/results); "
+                         "default: print the JSON lines only")
     args = ap.parse_args(argv)
-    caps = [int(c) for c in args.capacities.split(",")]
+    try:
+        caps = [int(c) for c in args.capacities.split(",")]
+    except ValueError:
+        ap.error(f"--capacities {args.capacities!r} must be comma-separated integers >= 1, e.g. 1,16,64")
+    if not caps or min(caps) < 1:
+        ap.error(f"--capacities {args.capacities!r} must be comma-separated integers >= 1, e.g. 1,16,64")
+    if args.repeats < 1:
+        ap.error(f"--repeats={args.repeats} must be >= 1")
+    if not 1 <= args.max_decisions <= B:
+        ap.error(f"--max-decisions={args.max_decisions} must be in [1, {B}] (the batch)")
+    if args.out:
+        from moec_jax.infra import checks
+        try:
+            checks.writable_dir(args.out, "--out")
+        except ValueError as e:
+            ap.error(str(e))
     M = args.max_decisions
     cfg = MoECConfig(embed_dim=D)
     fns = make_fns(cfg, M)
@@ -247,14 +264,14 @@ def main(argv=None):
         machine=machine_info(),
     )
     print(json.dumps(summary), flush=True)
-    if not args.no_write:
-        write_results(rows, summary)
+    if args.out:
+        write_results(rows, summary, args.out)
     return rows, summary
 
 
-def write_results(rows, summary):
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "routing_cost.json"), "w") as f:
+def write_results(rows, summary, out_dir=RESULTS):
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "routing_cost.json"), "w") as f:
         json.dump(dict(rows=rows, summary=summary), f, indent=2)
     m, c, bar = summary["machine"], summary["config"], summary["bar"]
     ratios = summary["ratio_max_over_min"]
@@ -307,7 +324,7 @@ def write_results(rows, summary):
         f"({ok(bar['step_decisions_flat_within_1p5x'])})",
         "",
     ]
-    with open(os.path.join(RESULTS, "routing_cost.md"), "w") as f:
+    with open(os.path.join(out_dir, "routing_cost.md"), "w") as f:
         f.write("\n".join(lines))
 
 

@@ -64,13 +64,24 @@ def main(argv=None):
     ap.add_argument("--no-force-host-devices", action="store_true",
                     help="do not set --xla_force_host_platform_device_count (use the real accelerators)")
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per subprocess")
-    ap.add_argument("--out", default=str(RESULTS), help="JSON file ('' = do not write)")
+    ap.add_argument("--out", default=None, help=f"write the JSON here (e.g. {RESULTS}); default: print only")
     ap.add_argument("--markdown", action="store_true", help="also print the README table")
     a = ap.parse_args(argv)
+    if min(a.devices) < 1:
+        ap.error(f"--devices {a.devices}: every device count must be >= 1")
+    for name in ("env_worlds", "env_steps", "ppo_worlds", "ppo_updates", "repeats", "timeout"):
+        if getattr(a, name) < 1:
+            ap.error(f"--{name.replace('_', '-')}={getattr(a, name)} must be >= 1")
     for d in a.devices:
         for what, n in (("--env-worlds", a.env_worlds), ("--ppo-worlds", a.ppo_worlds)):
-            if d < 1 or n % d:
+            if n % d:
                 ap.error(f"{what} {n} must be a multiple of every device count (got --devices {a.devices})")
+    if a.out:
+        from moec_jax.infra import checks
+        try:
+            checks.writable_file(a.out, "--out")
+        except ValueError as e:
+            ap.error(str(e))
     force = not a.no_force_host_devices
     rows, load = [], {"start": os.getloadavg()}
     with tempfile.TemporaryDirectory() as tmp:

@@ -85,6 +85,9 @@ assert len(TASKS) == 77 and len(BENCHMARK_TASKS) == 73
 
 
 def get_task(name: str) -> Task:
+    if not isinstance(name, str):
+        raise TypeError(f"task name must be a str (one of {len(TASK)} tasks, e.g. 'wooden_pickaxe'), "
+                        f"got {name!r}")
     if name not in TASK:
         raise content.unknown_name_error("task", name, TASK)
     return TASK[name]
@@ -125,6 +128,8 @@ def biome_vector(biomes: dict) -> np.ndarray:
 
 def task_params(task: str | Task, base: EnvParams | None = None, *, biome: str | None = None) -> EnvParams:
     """EnvParams for ``task`` (a name or Task); ``biome`` overrides the task's preference."""
+    if not isinstance(task, (str, Task)):
+        raise TypeError(f"task_params: task must be a task name or a Task, got {task!r}")
     t = get_task(task) if isinstance(task, str) else task
     base = EnvParams.default() if base is None else base
     mobs = np.zeros((content.NUM_MOB_TYPES,), np.int32)

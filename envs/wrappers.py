@@ -17,6 +17,7 @@ Nothing is jitted here: ``jax.jit(vec.step)`` at the call site.
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import jax
@@ -41,8 +42,10 @@ class VecEnv:
     num_resets: int = 0  # 0 = max(1, num_envs // 64)
 
     def __post_init__(self):
-        if self.num_envs < 1:
-            raise ValueError(f"VecEnv.num_envs={self.num_envs} must be >= 1")
+        if isinstance(self.num_envs, bool) or not isinstance(self.num_envs, numbers.Integral) or self.num_envs < 1:
+            raise ValueError(f"VecEnv.num_envs={self.num_envs!r} must be an int >= 1")
+        if not isinstance(self.static_params, StaticEnvParams):
+            raise ValueError(f"VecEnv.static_params={self.static_params!r} must be a StaticEnvParams")
         if self.reset_mode not in ("optimistic", "full"):
             raise ValueError(f"VecEnv.reset_mode={self.reset_mode!r} must be 'optimistic' or 'full'")
         if self.num_resets < 0 or self.num_resets > self.num_envs:

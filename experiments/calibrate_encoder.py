@@ -1,6 +1,6 @@
 """Calibrate the context encoders against MoEC's thresholds (Eq. 22-23, App. A.3 / A.4).
 
-``python -m experiments.calibrate_encoder [--ckpt checkpoints/encoder] [--clips N] [--seed S]
+``python -m experiments.calibrate_encoder [--ckpt moec_jax/checkpoints/encoder] [--clips N] [--seed S]
 [--out benchmarks/results/encoder_calibration]``
 
 On a fresh generated set (a seed the encoder never saw), for both encoders
@@ -29,6 +29,9 @@ import numpy as np
 
 from envs import render
 from envs.types import StaticEnvParams
+from moec_jax.infra import checks
+from moec_jax.infra import checkpoint as ckpt
+from moec_jax.nets.pretrained import DEFAULT_ENCODER
 from moec_jax.infra.io import write_json
 from experiments.pretrain_encoder import generate
 from moec_jax.nets import encoder as enc
@@ -176,7 +179,7 @@ def plot(path: Path, results: dict, raw: dict, cfg: MoECConfig) -> None:
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--ckpt", default="checkpoints/encoder")
+    ap.add_argument("--ckpt", default=DEFAULT_ENCODER)
     ap.add_argument("--clips", type=int, default=768)
     ap.add_argument("--worlds", type=int, default=64)
     ap.add_argument("--seed", type=int, default=12345, help="data seed (the encoder was trained on seed 0)")
@@ -186,8 +189,15 @@ def parse(argv=None):
         ap.error(f"--clips={a.clips} must be >= 16")
     if a.worlds < 1:
         ap.error(f"--worlds={a.worlds} must be >= 1")
-    if not (Path(a.ckpt) / "card.json").exists():
-        ap.error(f"--ckpt {a.ckpt}: no encoder checkpoint (card.json); run python -m experiments.pretrain_encoder")
+    try:
+        checks.seed(a.seed)
+        checks.writable_file(a.out + ".json", "--out")
+        kind = ckpt.load_manifest(a.ckpt).get("config", {}).get("kind", "backbone")
+    except ValueError as e:  # CheckpointError is a ValueError: names the path
+        ap.error(str(e))
+    if kind != "encoder":
+        ap.error(f"--ckpt {a.ckpt!r} holds a {kind} checkpoint, not a context encoder "
+                 "(train one with python -m experiments.pretrain_encoder)")
     return a
 
 

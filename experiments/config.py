@@ -30,8 +30,9 @@ from envs.types import StaticEnvParams
 from experiments.studies import StudyConfig
 from moec_jax.adapt.pipeline import PipelineConfig
 from moec_jax.core.config import CALIBRATED_THRESHOLDS, PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL, MoECConfig
-from moec_jax.infra import config as config_lib
+from moec_jax.infra import checks, config as config_lib
 from moec_jax.nets.encoder import ENCODERS
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER
 from moec_jax.scripted.plan_errors import PlanErrorConfig
 
 AGENTS = ("moec", "random")
@@ -56,7 +57,8 @@ class RunConfig:
     agent: ``moec`` (base controller + adaptation + evaluation) or ``random``.
     tasks: task selectors (``all``, a group name, or task names); trials: evaluation worlds
     per task (adaptation rounds use the same tasks and count on their own seeds); seed.
-    backbone / encoder_ckpt: shipped checkpoints.
+    backbone / encoder_ckpt: checkpoints (default: the shipped ones, package data of ``moec_jax``; a run
+    stores them as absolute paths, so its directory works from any folder).
     thresholds: where delta_novel / delta_merge come from: ``calibrated`` (the calibration of
     ``adapt.encoder``, ``CALIBRATED_THRESHOLDS``), ``paper`` (0.25 / 0.85, App. B.1) or ``manual``
     (``adapt.moec.delta_novel`` / ``delta_merge`` as given; setting them under another mode is an error,
@@ -87,8 +89,8 @@ class RunConfig:
     tasks: tuple[str, ...] = DEFAULT_TASKS
     trials: int = 6
     seed: int = 0
-    backbone: str = "checkpoints/backbone"
-    encoder_ckpt: str = "checkpoints/encoder"
+    backbone: str = DEFAULT_BACKBONE
+    encoder_ckpt: str = DEFAULT_ENCODER
     thresholds: str = "calibrated"
     adapt_rounds: int = 2
     step_limit_short: int = 1500
@@ -132,8 +134,10 @@ class RunConfig:
             raise ValueError("ablation plan_errors needs a non-zero plan_errors.drop_rate, count_rate or swap_rate")
         if self.study.seed != StudyConfig().seed:
             raise ValueError(f"study.seed={self.study.seed}: the studies use the run's seed; set seed instead")
-        if not self.name or "/" in self.name:
-            raise ValueError(f"name={self.name!r} must be a non-empty directory name")
+        checks.name(self.name, "name")
+        checks.seed(self.seed, "seed")
+        if not self.tasks:
+            raise ValueError("tasks is empty: give 'all', group names or task names")
         for sel in self.tasks:
             task_lib.tasks_in(sel)  # raises with the closest valid names
         if self.thresholds != "manual":

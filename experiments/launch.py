@@ -16,6 +16,7 @@ and calls :func:`~moec_jax.infra.sharding.initialize_distributed` before the mod
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import runpy
 import sys
 
@@ -25,19 +26,34 @@ from moec_jax.infra import sharding
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if "-m" not in argv:
-        raise SystemExit("usage: python -m experiments.launch [--coordinator H:P --num-processes P --process-id I] "
-                         "-m MODULE [module args ...]")
+        print("usage: python -m experiments.launch [--coordinator H:P --num-processes P --process-id I] "
+              "-m MODULE [module args ...]\npython -m experiments.launch: error: -m MODULE is required",
+              file=sys.stderr)
+        raise SystemExit(2)
     cut = argv.index("-m")
     ap = argparse.ArgumentParser(prog="python -m experiments.launch", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--coordinator", default=None, help="host:port of process 0 (or MOEC_COORDINATOR)")
     ap.add_argument("--num-processes", type=int, default=None, help="process count (or MOEC_NUM_PROCESSES)")
     ap.add_argument("--process-id", type=int, default=None, help="this process, 0-based (or MOEC_PROCESS_ID)")
+    ap.add_argument("--timeout", type=int, default=300, help="seconds to wait for the coordinator (default 300)")
     a = ap.parse_args(argv[:cut])
     if cut + 1 >= len(argv):
         ap.error("-m needs a module name")
     module, rest = argv[cut + 1], argv[cut + 2:]
-    sharding.initialize_distributed(a.coordinator, a.num_processes, a.process_id)
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        ap.error(f"-m {module!r}: no such module (e.g. experiments.run or benchmarks.ppo_throughput)")
+    if a.timeout < 1:
+        ap.error(f"--timeout={a.timeout} must be >= 1")
+    try:
+        sharding.initialize_distributed(a.coordinator, a.num_processes, a.process_id, timeout_s=a.timeout,
+                                        log=lambda s: print(s, file=sys.stderr, flush=True))
+    except ValueError as e:
+        ap.error(str(e))
     sys.argv = [module] + rest
     runpy.run_module(module, run_name="__main__", alter_sys=True)
 

@@ -33,6 +33,7 @@ import numpy as np
 from envs import content, tasks as task_lib
 from envs.types import BIOMES, StaticEnvParams
 from experiments.demos import save_demos
+from moec_jax.infra import checks
 from moec_jax.infra.io import Progress
 from moec_jax.scripted import planner, teacher
 
@@ -193,8 +194,11 @@ def main(argv=None) -> int:
                         ("--max-searches", a.max_searches, 1)):
         if v < lo:
             ap.error(f"{name}={v} must be >= {lo}")
-    if not a.out.endswith(".npz"):
-        ap.error(f"--out={a.out!r} must end in .npz")
+    try:
+        checks.writable_file(a.out, "--out", suffix=".npz")
+        checks.seed(a.seed)
+    except ValueError as e:
+        ap.error(str(e))
     sp = StaticEnvParams()
     rng = np.random.default_rng(a.seed)
     try:

@@ -55,6 +55,8 @@ MOTOR_KEYS = {
 MENU_KEYS = {"c": "craft", "p": "place", "g": "equip"}
 MENU_TITLES = {"craft": "craft / smelt", "place": "place", "equip": "equip"}
 KEY_NAMES = ("up", "down", "left", "right", "enter", "esc", "space", "pgup", "pgdn", "quit")
+VALID_KEYS = frozenset(MOTOR_KEYS) | frozenset(MENU_KEYS) | frozenset(KEY_NAMES) | {"n"}
+MAX_KEYS = 100_000  # scripted presses in one --keys (each is a jitted step)
 KEY_HELP = ("w/s move  a/d turn  up/down look  space jump  e mine/hit  q use/eat  . wait",
             "c craft/smelt  p place  g equip  (menu: up/down, enter, esc)  n new world  esc quit")
 YAW_ARROWS = (">", "v", "<", "^")  # yaw 0 +x (east, right), 1 +z (south, down), 2 -x, 3 -z
@@ -500,6 +502,11 @@ def parse_keys(text: str) -> list[str]:
                 raise ValueError(f"bad repeat {tok}*{n!r}: use KEY*N")
             rep = int(n)
         ks = [tok] if tok in KEY_NAMES or len(tok) == 1 else list(tok)
+        bad = [k for k in ks if k not in VALID_KEYS]
+        if bad:
+            raise ValueError(f"unknown key {bad[0]!r} in {tok!r}; keys: {' '.join(sorted(VALID_KEYS))}")
+        if len(keys) + rep * len(ks) > MAX_KEYS:
+            raise ValueError(f"--keys asks for more than {MAX_KEYS} key presses ({tok}*{rep})")
         keys += ks * rep
     return keys
 
@@ -683,6 +690,12 @@ def main(argv=None) -> int:
             raise ValueError(f"--view={a.view} must be in [16, 512]")
         if not 1 <= a.scale <= 8:
             raise ValueError(f"--scale={a.scale} must be in [1, 8]")
+        if a.headless and a.screenshot:
+            raise ValueError("--screenshot needs the window (drop --headless; set SDL_VIDEODRIVER=dummy "
+                             "to stay headless)")
+        if a.screenshot:
+            from moec_jax.infra import checks
+            checks.writable_file(a.screenshot, "--screenshot", suffix=".png")
     except (KeyError, ValueError) as e:
         ap.error(str(e).strip('"'))
     if not a.headless:

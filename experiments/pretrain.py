@@ -1,6 +1,6 @@
 """Pretrain the base controller: backbone phi + base head pi_base (Sec. 3.1; STEVE-1's role in the paper).
 
-    python -m experiments.pretrain [--demos PATH] [--out checkpoints/backbone] [--bc-steps N]
+    python -m experiments.pretrain [--demos PATH] [--out moec_jax/checkpoints/backbone] [--bc-steps N]
         [--ppo-updates N] [--eval-worlds N] [--eval-steps N] [--seed S] [--log-dir DIR] [--set key=value ...]
 
 1. Goal-conditioned behaviour cloning of backbone + head on the teacher's demonstrations
@@ -28,7 +28,6 @@ import json
 import subprocess
 import sys
 import time
-import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -43,7 +42,7 @@ from experiments.demos import DemoSet, load_demos
 from moec_jax.infra.io import write_json
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained, read_card, save_pretrained  # noqa: F401
 from moec_jax.core.bc import bc_loss
-from moec_jax.infra import config as config_lib
+from moec_jax.infra import checks, config as config_lib
 from moec_jax.infra.metrics import NullLogger, log_ppo_row, open_logger
 from moec_jax.nets.networks import NetworkConfig, Policy, param_report
 from moec_jax.rl import rollout as rollout_lib
@@ -347,9 +346,15 @@ def main(argv=None):
         if a.demos is None and cfg.bc_steps and a.remeasure is None:
             raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)"
                              "; or pass --bc-steps 0")
-        if a.demos is not None and not Path(a.demos).exists():
-            raise ValueError(f"--demos {a.demos!r} does not exist")
-    except ValueError as e:
+        if a.demos is not None and not Path(a.demos).is_file():
+            raise ValueError(f"--demos {a.demos!r} is not a file (a .npz written by experiments.make_demos)"
+                             if Path(a.demos).exists() else f"--demos {a.demos!r} does not exist")
+        checks.seed(cfg.seed, "seed")
+        if a.remeasure is None:
+            checks.writable_dir(a.out, "--out")
+        if a.log_dir:
+            checks.writable_dir(a.log_dir, "--log-dir")
+    except (ValueError, OverflowError) as e:
         ap.error(str(e))
     if a.remeasure is not None:
         card = remeasure_card(a.remeasure, cfg)

@@ -1,6 +1,6 @@
 """Pretrain the context encoder (our MineCLIP, App. A.2) with CLIP's contrastive loss.
 
-``python -m experiments.pretrain_encoder [--out checkpoints/encoder] [--steps N] [--clips N]
+``python -m experiments.pretrain_encoder [--out moec_jax/checkpoints/encoder] [--steps N] [--clips N]
 [--worlds N] [--batch N] [--lr LR] [--seed S] [--log-dir DIR]``
 
 Data: ``--clips`` 16-frame clips from fresh worlds put into random contexts
@@ -28,6 +28,8 @@ import optax
 
 from envs import render, tasks
 from envs.types import BIOMES, StaticEnvParams
+from moec_jax.nets.pretrained import DEFAULT_ENCODER
+from moec_jax.infra import checks
 from moec_jax.infra.io import Progress
 from moec_jax.nets import context_data as cd, encoder as enc
 from moec_jax.nets import pretrained
@@ -66,7 +68,7 @@ def data_mix(data: dict) -> dict:
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="checkpoints/encoder")
+    ap.add_argument("--out", default=DEFAULT_ENCODER)
     ap.add_argument("--steps", type=int, default=1200)
     ap.add_argument("--clips", type=int, default=4096, help="training clips generated up front")
     ap.add_argument("--worlds", type=int, default=64, help="worlds generated per jitted call")
@@ -78,9 +80,17 @@ def parse(argv=None):
     ap.add_argument("--log-dir", default=None, help="write scalars as JSONL + TensorBoard events here")
     ap.add_argument("--size", type=int, default=32, choices=(16, 24, 32, 40, 48, 64), help="frame height = width")
     a = ap.parse_args(argv)
-    for name, lo in (("steps", 1), ("clips", 2), ("worlds", 1), ("batch", 2)):
+    # steps >= 2: the warmup-cosine schedule needs a decay after at least one warmup step.
+    for name, lo in (("steps", 2), ("clips", 2), ("worlds", 1), ("batch", 2)):
         if getattr(a, name) < lo:
             ap.error(f"--{name}={getattr(a, name)} must be >= {lo}")
+    try:
+        checks.seed(a.seed)
+        checks.writable_dir(a.out, "--out")
+        if a.log_dir:
+            checks.writable_dir(a.log_dir, "--log-dir")
+    except ValueError as e:
+        ap.error(str(e))
     if a.batch > a.clips:
         ap.error(f"--batch={a.batch} must be <= --clips={a.clips}")
     if not 0 <= a.context_weight <= 1:

@@ -160,10 +160,43 @@ def fig_counts(adaptation: dict, path: Path) -> None:
     _save(fig, path)
 
 
+def judge_note(name: str, e: dict) -> str:
+    """Where an evaluation's verdicts came from; says so loudly when an LLM judge fell back."""
+    j = e.get("judge") or {}
+    counts = j.get("counts", {})
+    total = sum(counts.values())
+    if not total:
+        return f"`{name}`: no verdicts (no failure was judged)."
+    parts = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+    fb = counts.get("fallback", 0)
+    if j.get("backend") == "llm" and fb:
+        why = ", ".join(f"{k} x{v}" for k, v in sorted(j.get("fallback_reasons", {}).items()))
+        head = ("**All verdicts fell back to the rule judge**" if fb == total
+                else f"**{fb} of {total} verdicts fell back to the rule judge**")
+        return f"`{name}` (LLM judge): {head} ({why}); so this column is not an LLM-judge result. Sources: {parts}."
+    return f"`{name}` ({j.get('backend', 'rule')} judge): {total} verdicts ({parts})."
+
+
+def adaptation_judge_note(ad: dict) -> str:
+    counts, reasons = {}, {}
+    for h in ad.get("rounds", []):
+        for k, v in (h.get("judge") or {}).get("counts", {}).items():
+            counts[k] = counts.get(k, 0) + v
+        for k, v in (h.get("judge") or {}).get("fallback_reasons", {}).items():
+            reasons[k] = reasons.get(k, 0) + v
+    if not counts:
+        return "Judge verdicts in adaptation: none recorded."
+    line = "Judge verdicts in adaptation: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + "."
+    if counts.get("fallback"):
+        line += (f" **{counts['fallback']} fell back to the rule judge** ("
+                 + ", ".join(f"{k} x{v}" for k, v in sorted(reasons.items())) + ").")
+    return line
+
+
 def attribution_log(adaptation: dict) -> AttributionLog:
     log = AttributionLog()
-    for psi, code, size, rnd in adaptation.get("attribution", []):
-        log.add(psi, code, memory_size=size, stage=rnd)
+    for e in adaptation.get("attribution", []):  # [psi, code, memory size, round(, source)]
+        log.add(e[0], e[1], memory_size=e[2], stage=e[3], source=e[4] if len(e) > 4 else "rule")
     return log
 
 
@@ -223,8 +256,10 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           "Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds; "
           "adaptation rollouts are never evaluated.", "",
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
-          "![groups](fig_groups.png)", "", "## Per task (success %)", "", per_task(ev, main), "",
-          "## Adaptation", "", adaptation_table(ad), "",
+          "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
+          + " ".join(judge_note(n, ev[n]) for n in main if "judge" in ev[n]), "",
+          "## Per task (success %)", "", per_task(ev, main), "",
+          "## Adaptation", "", adaptation_table(ad), "", adaptation_judge_note(ad), "",
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
           "![experts](fig6_experts.png)", ""]
@@ -258,6 +293,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
             md += [f"Not run: {e['skipped']}.", ""]
         else:
             md += [table1({"moec": ev["moec"], "moec_llm_judge": e}, ["moec", "moec_llm_judge"]), ""]
+            md += [judge_note("moec_llm_judge", e), ""]
     if "moec_plan_errors" in ev:
         pe = {n: ev[n] for n in ("base", "base_plan_errors", "moec", "moec_plan_errors") if n in ev}
         kinds = {}

@@ -2,7 +2,7 @@
 [--name NAME] [--set key=value ...] [--resume runs/NAME]``.
 
 With the ``moec`` agent (every preset but ``random``) it loads the shipped base controller
-(``checkpoints/backbone``) and context encoder (``checkpoints/encoder``), runs the adaptation
+(``moec_jax/checkpoints/backbone``) and context encoder (``moec_jax/checkpoints/encoder``), runs the adaptation
 rounds of :mod:`moec_jax.adapt` (checkpointed after every round), then the frozen
 evaluation protocol for the base controller, MoEC and the configured baselines and
 ablations, and writes ``runs/<name>/``: ``config.json``, ``results.json``, ``report.md``,
@@ -23,10 +23,13 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from envs import tasks as task_lib
+from envs.types import StaticEnvParams
 from experiments import config as cfg_lib, report
 from moec_jax import adapt
+from moec_jax.infra import checks
 from moec_jax.infra.io import Progress, json_safe, write_atomic, write_json
 
 
@@ -51,6 +54,19 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
         except ValueError as e:
             ap.error(f"--resume {a.resume!r}: {e}")
         validate(cfg, ap)
+        from moec_jax.infra import checkpoint as ckpt
+        for sub in ("adapt", "adapt_no_merge"):  # the rounds it will load, checked before any compile
+            last = adapt.latest_round(Path(a.resume) / sub)
+            if last is None:
+                continue
+            try:
+                rs = ckpt.load_manifest(last).get("run_state", {})
+            except ckpt.CheckpointError as e:
+                ap.error(f"--resume {a.resume!r}: {e}")
+            bc = last.parent / f"{last.name}.bc_store.npz"
+            if rs.get("bc_slots") and not bc.exists():
+                ap.error(f"--resume {a.resume!r}: round checkpoint {str(last)!r} lists BC samples but {str(bc)!r} "
+                         "is missing; delete that round to resume from the one before")
         return cfg, True
     try:
         cfg = cfg_lib.preset(a.preset or "default")
@@ -58,7 +74,10 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
                                   ("seed", a.seed), ("name", a.name)) if v is not None}
         cfg = dataclasses.replace(cfg, **over)
         cfg = cfg_lib.apply_overrides(cfg, a.set)
-    except (KeyError, ValueError) as e:
+        # A run stores absolute checkpoint paths, so its directory works from any folder.
+        cfg = dataclasses.replace(cfg, backbone=str(Path(cfg.backbone).absolute()),
+                                  encoder_ckpt=str(Path(cfg.encoder_ckpt).absolute()))
+    except (KeyError, ValueError, OverflowError) as e:
         ap.error(str(e).strip('"'))
     validate(cfg, ap)
     return cfg, False
@@ -79,11 +98,34 @@ def validate(cfg: cfg_lib.RunConfig, ap: argparse.ArgumentParser) -> None:
             LLMConfig.from_env()
         except (KeyError, ValueError) as e:
             ap.error(f"planner / adapt.judge = 'llm' needs an endpoint (MOEC_LLM_BASE_URL ...): {e}")
+    sp = cfg.static_params()
     if cfg.agent == "moec":
-        for f in ("backbone", "encoder_ckpt"):
+        from moec_jax.infra import checkpoint as ckpt
+        for f, kind in (("backbone", "backbone"), ("encoder_ckpt", "encoder")):
             p = Path(getattr(cfg, f))
-            if not (p / "card.json").exists() and not (p / "manifest.json").exists():
-                ap.error(f"{f}={str(p)!r}: no checkpoint there")
+            if not (p / ckpt.MANIFEST).exists():
+                ap.error(f"{f}={str(p)!r}: no checkpoint there (no {ckpt.MANIFEST})")
+            try:
+                manifest = ckpt.load_manifest(p)
+            except ckpt.CheckpointError as e:
+                ap.error(f"{f}={str(p)!r}: {e}")
+            got = manifest.get("config", {}).get("kind", "backbone")
+            if got != kind:
+                what = {"backbone": "base-controller (backbone)", "encoder": "context-encoder"}
+                ap.error(f"{f}={str(p)!r} holds a {what.get(got, got)} checkpoint; {f} needs a {what[kind]} one")
+            if kind == "backbone":
+                sp = StaticEnvParams(**manifest["config"]["static_env_params"])
+    try:
+        checks.world_batch(n, bytes_per_world(sp))
+        checks.writable_dir(Path(cfg.out_root) / cfg.name, "out_root / name")
+    except ValueError as e:
+        ap.error(str(e))
+
+
+def bytes_per_world(sp: StaticEnvParams) -> int:
+    """A rough upper estimate of one world's memory in a run: the uint8 voxel grid dominates, and a
+    controller episode holds about eight copies of it (state, C_fail, scan buffers, the reset)."""
+    return 8 * int(np.prod(sp.shape))
 
 
 def meta(cfg, wall: float) -> dict:
@@ -92,14 +134,15 @@ def meta(cfg, wall: float) -> dict:
             "cpus": __import__("os").cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__}
 
 
-def run_random(cfg, out: Path) -> dict:
+def run_random(cfg, out: Path, clock: RunClock | None = None) -> dict:
     from moec_jax.rl.rollout import evaluate_tasks
     t0 = time.time()
     horizon = max(task_lib.get_task(n).max_steps for n in cfg.task_names())
     with Progress(horizon, "random agent") as bar:
         res = evaluate_tasks(cfg.task_names(), cfg.trials, cfg.seed, cfg.static_params(), chunk=cfg.adapt.chunk,
                              progress=bar.update)
-    res["meta"] = meta(cfg, time.time() - t0) | {"note": "random agent (uniform over valid actions)"}
+    res["meta"] = meta(cfg, time.time() - t0) | (clock.meta() if clock else {}) | {
+        "note": "random agent (uniform over valid actions)"}
     write_json(out / "results.json", res)
     write_atomic(out / "report.md", report.random_report(res, cfg))
     return res
@@ -131,10 +174,12 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
 
 
 def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithic: bool, label: str,
-                   log=print, metrics=None) -> adapt.AdaptState:
+                   log=print, metrics=None, clock=None) -> adapt.AdaptState:
     """Rounds ``0 .. adapt_rounds - 1``, resuming after the last checkpointed one in ``out``."""
     mono = dict(pipe.base_params) if monolithic else None
     st = adapt.AdaptState(memory=pipe.empty_memory(), mono=mono)
+    for junk in adapt.clean_partial_rounds(out):  # a kill during a checkpoint write leaves these
+        log(f"[run] {label}: removed the unfinished checkpoint {junk}")
     last = adapt.latest_round(out)
     if last is not None:
         st = adapt.load_state(last, st, adapt.sample_template(pipe))
@@ -148,6 +193,8 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
             st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic, consolidate=consolidate,
                                    progress=lambda k: bar.update(k))
             adapt.save_round(out, st, keep=2)
+            if clock is not None:
+                clock.tick()
             h = st.history[-1]
             if metrics is not None:
                 log_round(metrics, h, st, (st.env_steps - steps0) / (time.perf_counter() - t0), label)
@@ -190,7 +237,7 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     return out
 
 
-def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -> dict:
+def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None) -> dict:
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -237,6 +284,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None) -
             res["experts_live"] = int(jnp.sum(memory.valid))
             evals[name] = res
             write_json(path, res)
+            if clock is not None:
+                clock.tick()
             if metrics is not None:
                 metrics.scalars(st.env_steps, {"success": sum(t["success_rate"] for t in res["tasks"].values())
                                                / len(res["tasks"]), "wall_s": res["wall_s"]}, prefix=f"eval/{name}")
@@ -270,7 +319,7 @@ def run_studies(cfg, out: Path, log=print) -> dict:
     return done
 
 
-def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
+def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = None) -> dict:
     t0 = time.time()
     names = cfg.task_names()
     llm = None
@@ -284,12 +333,12 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
     from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
         st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=True,
-                            monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics)
+                            monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics, clock=clock)
         no_merge = None
         if "no_merge" in cfg.ablations:
             no_merge = run_adaptation(pipe, cfg, worlds, out / "adapt_no_merge", consolidate=False, monolithic=False,
-                                      label="adapt (no merging)", log=log, metrics=metrics)
-        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics)
+                                      label="adapt (no merging)", log=log, metrics=metrics, clock=clock)
+        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock)
     studies = run_studies(cfg, out, log=log)
     results = {
         "evaluations": evals,
@@ -298,7 +347,7 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
                        "env_steps": st.env_steps, "attribution": st.attribution,
                        "memory": adapt.memory_summary(st.memory)},
         "studies": studies,
-        "meta": meta(cfg, time.time() - t0) | {
+        "meta": meta(cfg, time.time() - t0) | (clock.meta() if clock else {}) | {
             "protocol": "adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
                         "runs with frozen memory and no learning"},
     }
@@ -307,23 +356,67 @@ def run_moec(cfg, out: Path, cache=None, log=print) -> dict:
     return results
 
 
+class RunClock:
+    """Wall time of a run over all its processes: ``out/wall.json`` holds one entry per process (a
+    killed one keeps the time up to its last finished round or evaluation); ``total()`` sums them."""
+
+    def __init__(self, out: Path):
+        self.path, self.t0 = out / "wall.json", time.time()
+        try:
+            self.before = [float(x) for x in json.loads(self.path.read_text())["processes"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            self.before = []
+        self.tick()
+
+    def own(self) -> float:
+        return time.time() - self.t0
+
+    def tick(self) -> None:
+        write_json(self.path, {"processes": self.before + [self.own()]})
+
+    def total(self) -> float:
+        return sum(self.processes())
+
+    def processes(self) -> list[float]:
+        return self.before + [self.own()]
+
+    def meta(self) -> dict:
+        """``wall_s`` (all processes) and ``wall_s_processes`` from one reading of the clock."""
+        procs = self.processes()
+        return {"wall_s": sum(procs), "wall_s_processes": procs}
+
+
+def has_finished_work(out: Path) -> bool:
+    """Whether a run directory holds anything a rerun would lose: results, an evaluation, a round."""
+    return ((out / "results.json").exists() or any((out / "evals").glob("*.json"))
+            or adapt.latest_round(out / "adapt") is not None or adapt.latest_round(out / "adapt_no_merge") is not None)
+
+
 def main(argv=None, cache: dict | None = None) -> int:
     cfg, resuming = parse(argv)
     out = Path(cfg.out_root) / cfg.name
     if not resuming and (out / "config.json").exists():
-        saved = json.loads((out / "config.json").read_text())
+        try:
+            saved = json.loads((out / "config.json").read_text())
+        except json.JSONDecodeError:
+            saved = None
         if saved != json.loads(json.dumps(cfg.to_dict())):
-            print(f"[run] {out} holds a run with another configuration: use --resume {out}, another --name, "
-                  "or delete it", file=sys.stderr)
-            return 2
-        print(f"[run] {out} already holds this configuration: finished rounds and evaluations are reused",
-              file=sys.stderr)
+            if has_finished_work(out):
+                print(f"run.py: error: {out} holds a run with another configuration: use --resume {out}, "
+                      "another --name, or delete it", file=sys.stderr)
+                return 2
+            print(f"[run] {out} holds no finished work (a run that stopped before its first round); "
+                  "starting it again with this configuration", file=sys.stderr)
+        else:
+            print(f"[run] {out} already holds this configuration: finished rounds and evaluations are reused",
+                  file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", cfg.to_dict())
     print(f"[run] {cfg.name}: agent={cfg.agent}, {len(cfg.task_names())} tasks x {cfg.trials} trials, "
           f"seed {cfg.seed} -> {out}", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    res = run_random(cfg, out) if cfg.agent == "random" else run_moec(cfg, out, cache, log=log)
+    clock = RunClock(out)
+    res = run_random(cfg, out, clock) if cfg.agent == "random" else run_moec(cfg, out, cache, log=log, clock=clock)
     print((out / "report.md").read_text())
     return 0 if res else 1
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
+from moec_jax.infra import checks
 from moec_jax.rl.rollout import group_table
 from moec_jax.infra.io import Progress, write_atomic, write_json
 from moec_jax.scripted import planner, teacher
@@ -125,6 +126,11 @@ def main(argv=None) -> int:
     for name, v, lo in (("--trials", a.trials, 1), ("--max-searches", a.max_searches, 1), ("--chunk", a.chunk, 1)):
         if v < lo:
             ap.error(f"{name}={v} must be >= {lo}")
+    try:
+        checks.seed(a.seed)
+        checks.writable_dir(a.out, "--out")
+    except ValueError as e:
+        ap.error(str(e))
     sp = StaticEnvParams()
     t0 = time.time()
     per_task = {}

@@ -125,6 +125,12 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if not 1 <= a.steps <= 2000:
         ap.error(f"--steps={a.steps} must be in [1, 2000]")
+    from moec_jax.infra import checks
+    try:
+        checks.writable_file(a.out, "--out", suffix=".gif")
+        checks.seed(a.seed)
+    except ValueError as e:
+        ap.error(str(e))
     fp, td, acts = episode_frames(a.seed, a.biome, a.subgoal, a.steps, a.size, 2)
     frames = side_by_side(upscale(fp, 2), td)
     save_gif(frames, a.out, fps=6, scale=2, overlay=text_overlay(acts))

@@ -5,7 +5,7 @@
 
 ``RUN_OR_CHECKPOINT`` is either
 
-* a base-controller checkpoint (a directory with ``manifest.json``, e.g. ``checkpoints/backbone``,
+* a base-controller checkpoint (a directory with ``manifest.json``, e.g. ``moec_jax/checkpoints/backbone``,
   written by ``experiments.pretrain``): the base controller is watched with an **empty** expert
   memory, so every motor subgoal is served by the base head and every craft / smelt / place / equip
   subgoal by the macro executor (routing, and so the encoder, cannot change what it does; the cheap
@@ -41,6 +41,7 @@ import numpy as np
 from envs import content, render as render_lib, tasks as task_lib
 from envs.types import BIOMES
 from experiments import video
+from moec_jax.infra import checks
 from moec_jax.control import controller as C
 from moec_jax.scripted.plans import row_text
 from moec_jax.nets import encoder as enc_lib
@@ -63,7 +64,7 @@ def check_path(path: str | Path) -> str:
     """``"run"`` or ``"checkpoint"``; raises :class:`WatchError` for anything else."""
     p = Path(path)
     if not p.exists():
-        raise WatchError(f"{str(p)!r} does not exist (give a checkpoint such as checkpoints/backbone or a "
+        raise WatchError(f"{str(p)!r} does not exist (give a checkpoint such as moec_jax/checkpoints/backbone or a "
                          "MoEC run directory runs/<name>/)")
     if is_run_dir(p):
         return "run"
@@ -82,7 +83,7 @@ def load_controller(path: str | Path, greedy: bool = False):
             from experiments.rundir import load_run_controller
         except ImportError as e:
             raise WatchError(f"{str(p)!r} is a MoEC run directory, but experiments.rundir.load_run_controller "
-                             f"is not available ({e}); watch a checkpoint instead, e.g. checkpoints/backbone") from e
+                             f"is not available ({e}); watch a checkpoint instead, e.g. moec_jax/checkpoints/backbone") from e
         spec, cp, memory = load_run_controller(run_dir)
         if greedy:
             spec = dataclasses.replace(spec, greedy=True)
@@ -328,6 +329,10 @@ def main(argv=None) -> int:
                 raise ValueError(f"--{name}={getattr(a, name)} must be in [{lo}, {hi}]")
         if not 0 < a.fps <= 50:
             raise ValueError(f"--fps={a.fps} must be in (0, 50]")
+        checks.seed(a.seed)
+        checks.writable_file(a.out or f"runs/watch/{a.task}.gif", "--out", suffix=".gif")
+        if a.mp4:
+            checks.writable_file(a.mp4, "--mp4", suffix=".mp4")
         controller = load_controller(a.path, greedy=a.greedy)  # before any compile
     except (KeyError, ValueError) as e:
         ap.error(str(e).strip('"'))

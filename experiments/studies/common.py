@@ -7,7 +7,7 @@
                                                [--count N] [--biome forest]
 
 All three start from a base controller (``experiments.pretrain.load_pretrained``; the shipped
-``checkpoints/backbone`` plays STEVE-1's role) and are host functions returning a JSON-able dict
+``moec_jax/checkpoints/backbone`` plays STEVE-1's role) and are host functions returning a JSON-able dict
 (with a ``markdown`` string holding the table(s)); with ``out_dir`` each writes ``<study>.json``
 (``moec_jax.infra.io.write_json``) and ``<study>.png`` (matplotlib, Agg canvas).
 
@@ -47,7 +47,6 @@ import math
 import os
 import platform
 import time
-import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional

@@ -29,8 +29,10 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
 
     cp: controller params (None: the pipeline's base controller; the full fine-tuning baseline
     passes its own); judge: a judge for this evaluation only (None: the pipeline's)."""
+    n_before = len(pipe.attribution)
     with pipe.judge.using(judge):
         res = pipe.episode(stream_key(seed, EVAL_STREAM), worlds, memory, cp=cp, progress=progress, stage=desc)
+    verdicts = pipe.attribution.sources(n_before)
     per_task = {}
     succ = res.success.reshape(-1, trials)
     steps = res.steps.reshape(-1, trials)
@@ -49,7 +51,8 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n),
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
-            "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes)}
+            "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
+            "judge": {"backend": getattr(judge or pipe.judge.judge, "name", "rule"), **verdicts}}
 
 
 def restrict_memory(memory: mem_lib.ExpertMemory, keep) -> mem_lib.ExpertMemory:

@@ -86,7 +86,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     res = pipe.episode(stream_key(seed, ADAPT_STREAM, r), worlds, st.memory, progress=progress,
                        stage=f"round {r}")
     for e in pipe.attribution.entries[n_before:]:
-        st.attribution.append([e.psi, e.code, e.memory_size, r])
+        st.attribution.append([e.psi, e.code, e.memory_size, r, e.source])
     memory = pipe.update_stats(st.memory, res)
     env_steps = st.env_steps + res.env_steps
     # Growth gates (Eq. 9-10) at each control failure (psi = 1) pair (g_i, z_i).
@@ -153,6 +153,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "control_failure_worlds": int(has.sum()), "growth_candidates": len(cand), "trained": trained,
         "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
         "expert_episodes": len(res.expert_episodes),
+        "judge": pipe.attribution.sources(n_before),
         "expert_episode_success": float(np.mean([ok for _, ok in res.expert_episodes])) if res.expert_episodes else None,
     })
     st.memory, st.env_steps, st.round = memory, env_steps, r + 1

@@ -37,7 +37,8 @@ def save_state(path: Path, st: AdaptState) -> None:
 
 
 def load_state(path: Path, template: AdaptState, sample_template: dict) -> AdaptState:
-    """Restore what :func:`save_state` wrote (shapes checked against ``template``)."""
+    """Restore what :func:`save_state` wrote (shapes checked against ``template``); a missing or
+    unreadable BC store raises :class:`~moec_jax.infra.checkpoint.CheckpointError` naming it."""
     trees = {"memory": template.memory}
     if template.mono is not None:
         trees["mono"] = template.mono
@@ -47,11 +48,20 @@ def load_state(path: Path, template: AdaptState, sample_template: dict) -> Adapt
                     env_steps=rs["env_steps"], last_consolidation=rs["last_consolidation"], history=rs["history"],
                     count_curve=rs["count_curve"], attribution=rs["attribution"])
     if rs["bc_slots"]:
-        data = np.load(_bc_path(path))
+        bc = _bc_path(path)
+        try:
+            data = np.load(bc)
+        except (OSError, ValueError) as e:
+            raise ckpt.CheckpointError(f"round checkpoint {str(path)!r}: its BC store {str(bc)!r} is missing or "
+                                       f"unreadable ({type(e).__name__}: {e})") from e
         treedef = jax.tree.structure(sample_template)
         n = len(jax.tree.leaves(sample_template))
         for s in rs["bc_slots"]:
-            st.bc_store[int(s)] = jax.tree.unflatten(treedef, [data[f"{s}_{i}"] for i in range(n)])
+            try:
+                st.bc_store[int(s)] = jax.tree.unflatten(treedef, [data[f"{s}_{i}"] for i in range(n)])
+            except KeyError as e:
+                raise ckpt.CheckpointError(f"round checkpoint {str(path)!r}: its BC store {str(bc)!r} lacks "
+                                           f"slot {s} ({e})") from e
     return st
 
 
@@ -75,6 +85,16 @@ def latest_round(adapt_dir: str | Path) -> Path | None:
     """The newest complete round checkpoint in ``adapt_dir`` (one whose manifest exists)."""
     done = [p for p in _rounds(Path(adapt_dir)) if (p / ckpt.MANIFEST).exists()]
     return done[-1] if done else None
+
+
+def clean_partial_rounds(adapt_dir: str | Path) -> list[Path]:
+    """Remove what a kill during a checkpoint write leaves behind (``round_NNN.tmp-*`` directories and
+    ``*.bc_store.tmp.npz`` files); returns what was removed."""
+    d = Path(adapt_dir)
+    junk = sorted(list(d.glob("round_*.tmp-*")) + list(d.glob("round_*.bc_store.tmp.npz"))) if d.exists() else []
+    for p in junk:
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    return junk
 
 
 def save_round(adapt_dir: str | Path, st: AdaptState, keep: int = 2) -> Path:

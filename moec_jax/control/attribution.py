@@ -36,6 +36,8 @@ class Entry:
     stage: Any = None
     memory_size: int | None = None
     world: int | None = None
+    source: str = "rule"  # where the verdict came from: rule | llm | llm-cache | fallback
+    reason: str = ""  # a fallback's cause
 
 
 class AttributionLog:
@@ -47,7 +49,8 @@ class AttributionLog:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def add(self, psi: int, code: str | int, *, step=None, stage=None, memory_size=None, world=None) -> None:
+    def add(self, psi: int, code: str | int, *, step=None, stage=None, memory_size=None, world=None,
+            source: str = "rule", reason: str = "") -> None:
         """Record one verdict (``code`` a name or an index into ``SUMMARY_CODES``)."""
         psi = int(psi)
         if psi not in (PSI_PLANNING, PSI_CONTROL):
@@ -58,7 +61,7 @@ class AttributionLog:
             raise ValueError(f"unknown summary code {code!r}; valid: {SUMMARY_CODES}")
         self.entries.append(Entry(psi, code, None if step is None else int(step), stage,
                                   None if memory_size is None else int(memory_size),
-                                  None if world is None else int(world)))
+                                  None if world is None else int(world), str(source), str(reason)))
 
     def add_batch(self, psi, code, *, step=None, stage=None, memory_size=None) -> None:
         """Record the judged worlds of a ``JudgeOutput`` (``psi`` ``[N]``, -1 = not judged)."""
@@ -96,6 +99,17 @@ class AttributionLog:
             keep = sorted(rng.choice(idx, size=min(per_stage, len(idx)), replace=False)) if idx else []
             out.entries += [self.entries[i] for i in keep]
         return out
+
+    def sources(self, start: int = 0) -> dict:
+        """Where the verdicts from entry ``start`` on came from: ``{"counts": {source: n}, "fallback_reasons":
+        {reason: n}}`` (an LLM judge that fell back is visible here, not only in the logs)."""
+        counts, reasons = {}, {}
+        for e in self.entries[start:]:
+            counts[e.source] = counts.get(e.source, 0) + 1
+            if e.source == "fallback":
+                r = e.reason.split(":", 1)[0] if e.reason else "unknown"
+                reasons[r] = reasons.get(r, 0) + 1
+        return {"counts": counts, "fallback_reasons": reasons}
 
     def stages(self) -> list:
         """Stage labels in first-seen order."""

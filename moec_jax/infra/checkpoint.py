@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import json
 import os
+import atexit
 import shutil
+import sys
 import uuid
 from pathlib import Path
 from typing import Any, Mapping
@@ -34,6 +36,7 @@ import orbax.checkpoint as ocp
 
 PyTree = Any
 FORMAT = "moec-jax-checkpoint/1"
+_QUIET = []
 MANIFEST = "manifest.json"
 
 
@@ -153,6 +156,27 @@ def load_manifest(path: str | os.PathLike) -> dict:
     return manifest
 
 
+def _quiet_finalisation() -> None:
+    """After a failed orbax read, tensorstore still holds callbacks for orbax's closed event loop; when the
+    interpreter shuts down they print "RuntimeError: Event loop is closed" tracebacks (from C++, past
+    every Python hook), which would be the last lines a user sees under our error.  So, on this failure
+    path only, stderr is closed at exit, after everything Python had to say was flushed."""
+    if _QUIET:
+        return
+    _QUIET.append(True)
+
+    def quiet():
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 2)
+        except OSError:
+            pass
+
+    atexit.register(quiet)
+
+
 def restore_checkpoint(path: str | os.PathLike, templates: Mapping[str, PyTree]) -> tuple[dict, dict]:
     """Restore the named trees of ``templates`` (arrays or ``jax.ShapeDtypeStruct`` leaves) from ``path``.
 
@@ -183,6 +207,7 @@ def restore_checkpoint(path: str | os.PathLike, templates: Mapping[str, PyTree])
             try:
                 got = ckptr.restore(path / name, abstract)
             except Exception as e:  # noqa: BLE001 - orbax raises many types for unreadable data
+                _quiet_finalisation()
                 raise CheckpointError(f"checkpoint {str(path)!r}, tree {name!r} could not be read "
                                       f"(corrupt or incomplete): {type(e).__name__}: {e}") from e
             restored = []

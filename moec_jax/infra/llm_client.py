@@ -62,15 +62,17 @@ class LLMConfig:
     base_url: str
     model: str
     api_key: str | None = dataclasses.field(default=None, repr=False)
-    timeout_s: float = 20.0
-    retries: int = 2
+    # Defaults sized so that a dead or hung endpoint costs a run seconds, not minutes: at most
+    # 2 x 5 s (+ 0.5 s backoff) per verdict, and the breaker opens after two such verdicts.
+    timeout_s: float = 5.0
+    retries: int = 1
     backoff_s: float = 0.5
     max_backoff_s: float = 8.0
     temperature: float = 0.0
     json_mode: bool = False
     max_tokens: int = 256
     cache_path: str | None = None
-    breaker_failures: int = 3
+    breaker_failures: int = 2
     breaker_cooldown_s: float = 60.0
 
     def __post_init__(self):
@@ -146,6 +148,12 @@ class ResponseCache:
 
     def get(self, key: str, default=None):
         return self._data.get(key, default)
+
+    def delete(self, key: str) -> None:
+        """Forget ``key`` (e.g. a poisoned entry that does not parse as a verdict)."""
+        with self._lock:
+            if self._data.pop(key, None) is not None and self.path:
+                self._write()
 
     def put(self, key: str, value: Any) -> None:
         with self._lock:

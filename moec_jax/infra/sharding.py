@@ -57,7 +57,7 @@ ENV_DEVICES = "MOEC_DEVICES"
 # --------------------------------------------------------------------------- distributed start
 def initialize_distributed(coordinator_address: Optional[str] = None, num_processes: Optional[int] = None,
                            process_id: Optional[int] = None, local_device_ids: Optional[Sequence[int]] = None,
-                           env: Optional[Mapping[str, str]] = None) -> bool:
+                           env: Optional[Mapping[str, str]] = None, timeout_s: int = 300, log=None) -> bool:
     """Start multi-process JAX (``jax.distributed.initialize``) from arguments or the environment.
 
     Each argument left ``None`` is read from ``MOEC_COORDINATOR`` (``host:port`` of process 0's
@@ -66,13 +66,19 @@ def initialize_distributed(coordinator_address: Optional[str] = None, num_proces
     uses).  With none of the three set, or ``num_processes == 1``, nothing is started and the
     function returns False (a single process); otherwise all three are required.  Must run
     before any other JAX computation in the process.  Returns True when it initialised JAX.
+    ``timeout_s``: how long to wait for the coordinator and the other processes; ``log``: a callable
+    told what is being waited for (e.g. ``print`` to stderr).
     """
     env = os.environ if env is None else env
     coord = coordinator_address if coordinator_address is not None else env.get(ENV_COORDINATOR) or None
     nproc = num_processes if num_processes is not None else _env_int(env, ENV_NUM_PROCESSES)
     pid = process_id if process_id is not None else _env_int(env, ENV_PROCESS_ID)
     if local_device_ids is None and env.get(ENV_LOCAL_DEVICE_IDS):
-        local_device_ids = [int(v) for v in env[ENV_LOCAL_DEVICE_IDS].split(",")]
+        try:
+            local_device_ids = [int(v) for v in env[ENV_LOCAL_DEVICE_IDS].split(",")]
+        except ValueError:
+            raise ValueError(f"environment variable {ENV_LOCAL_DEVICE_IDS}={env[ENV_LOCAL_DEVICE_IDS]!r} must be "
+                             "comma-separated integers") from None
     if coord is None and nproc is None and pid is None:
         return False
     if nproc == 1 and coord is None:
@@ -85,9 +91,14 @@ def initialize_distributed(coordinator_address: Optional[str] = None, num_proces
                          f"missing: {', '.join(missing)}")
     if nproc < 1 or not 0 <= pid < nproc:
         raise ValueError(f"process_id={pid} must be in [0, num_processes={nproc})")
+    if ":" not in coord:
+        raise ValueError(f"coordinator={coord!r} must be host:port")
+    if log is not None:
+        log(f"[launch] process {pid} of {nproc}: waiting up to {timeout_s} s for the coordinator at {coord} "
+            "and the other processes")
     try:
         jax.distributed.initialize(coordinator_address=coord, num_processes=nproc, process_id=pid,
-                                   local_device_ids=local_device_ids)
+                                   local_device_ids=local_device_ids, initialization_timeout=timeout_s)
     except RuntimeError as e:
         if "before any JAX calls" not in str(e):
             raise

@@ -22,8 +22,11 @@ from moec_jax.infra import checkpoint as ckpt
 from moec_jax.nets.encoder import EncoderConfig, init_clip_model, init_symbolic
 from moec_jax.nets.networks import NetworkConfig, Policy
 
-DEFAULT_BACKBONE = "checkpoints/backbone"
-DEFAULT_ENCODER = "checkpoints/encoder"
+# The shipped checkpoints are package data: found from the installed package, whatever the working
+# directory, in an editable install and after ``pip install .`` alike.
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
+DEFAULT_BACKBONE = str(SHIPPED / "backbone")
+DEFAULT_ENCODER = str(SHIPPED / "encoder")
 CARD = "card.json"
 
 

@@ -145,8 +145,18 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     with pytest.raises(KeyboardInterrupt):
         run.main(_argv(ckpts, tmp_path, "cut"), cache=cache)
     assert not (tmp_path / "cut" / "results.json").exists()
+    first = json.loads((tmp_path / "cut" / "wall.json").read_text())["processes"]
+    assert len(first) == 1 and first[0] > 0  # the killed process's time, up to its last finished round
+    # A kill during a checkpoint write leaves a temporary round behind: resume removes it.
+    junk = tmp_path / "cut" / "adapt" / "round_002.tmp-deadbeef"
+    junk.mkdir()
+    (junk / "half_written").write_text("x")
     assert run.main(["--resume", str(tmp_path / "cut")], cache=cache) == 0
+    assert not junk.exists()
     cut = json.loads((tmp_path / "cut" / "results.json").read_text())
+    procs = cut["meta"]["wall_s_processes"]
+    assert len(procs) == 2 and procs[0] == pytest.approx(first[0])
+    assert cut["meta"]["wall_s"] == pytest.approx(sum(procs))  # summed across the kill and the resume
     no_wall = lambda ev: {k: {f: x for f, x in v.items() if f != "wall_s"} for k, v in ev.items()}  # noqa: E731
     assert no_wall(cut["evaluations"]) == no_wall(whole["evaluations"])
     assert cut["adaptation"]["rounds"] == whole["adaptation"]["rounds"]

@@ -39,3 +39,21 @@ def test_evaluate_runs_one_episode_per_world(sp):
     assert r["trials"] == 2 and 0 <= r["successes"] <= 2 and r["max_steps"] == 1500
     assert res["groups"]["Subgoal"]["tasks"] == 1
     assert "| dirt | Subgoal | 2 |" in markdown_table(res, "t")
+
+
+def test_repeated_set_accumulates_and_a_key_twice_is_an_error(capsys):
+    cfg, _ = run.parse(["--set", "trials=5", "--set", "seed=3", "adapt_rounds=1"])
+    assert (cfg.trials, cfg.seed, cfg.adapt_rounds) == (5, 3, 1)
+    with pytest.raises(SystemExit):
+        run.parse(["--set", "trials=5", "--set", "trials=6"])
+    assert "given twice" in capsys.readouterr().err
+
+
+def test_a_run_directory_without_finished_work_is_reused(tmp_path):
+    d = tmp_path / "half"
+    d.mkdir()
+    (d / "config.json").write_text('{"name": "something else"}')
+    assert not run.has_finished_work(d)
+    (d / "evals").mkdir()
+    (d / "evals" / "base.json").write_text("{}")
+    assert run.has_finished_work(d)

@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from experiments import watch
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE
 from moec_jax.control import controller as C
 from moec_jax.nets.networks import NetworkConfig, Policy
 from tests.conftest import TINY
@@ -45,7 +46,7 @@ def test_watch_writes_a_gif_of_a_tiny_run_with_overlays(jit_reset, params, tmp_p
 
 
 def test_watch_loads_the_shipped_checkpoint_as_the_base_controller():
-    spec, cp, memory, what = watch.load_controller(Path(__file__).parents[2] / "checkpoints" / "backbone")
+    spec, cp, memory, what = watch.load_controller(DEFAULT_BACKBONE)
     assert "empty memory" in what and spec.encoder == "symbolic" and not np.asarray(memory.valid).any()
     shapes = jax.eval_shape(spec.net.init, jax.random.PRNGKey(0))
     assert jax.tree.structure(cp.base_head) == jax.tree.structure(shapes["head"])

@@ -14,7 +14,7 @@ from moec_jax.nets import clips as clip_lib, context_data as cd, encoder as enc
 from moec_jax.infra.checkpoint import CheckpointError
 from moec_jax.nets import pretrained
 
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints" / "encoder"
+CKPT = Path(pretrained.DEFAULT_ENCODER)
 CFG = enc.EncoderConfig()
 RP = render.RenderParams(width=CFG.frame_width, height=CFG.frame_height)
 SMALL = enc.EncoderConfig(embed_dim=64, frame_height=16, frame_width=16, width=32, heads=2, text_width=32)

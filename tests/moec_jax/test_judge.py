@@ -476,3 +476,40 @@ def test_llm_hard_deadline_bounds_anything_that_blocks(caplog, monkeypatch):
     with caplog.at_level(logging.WARNING, logger="moec_jax.control.judge"):
         v = j.judge(HC)
     assert time.monotonic() - t0 < 2.0 and v.source == "fallback" and "hard deadline" in caplog.text
+
+
+# --------------------------------------------------------------------------- verdict sources (issue: no silent fallbacks)
+def test_fallbacks_are_recorded_with_their_reason_and_reported():
+    from experiments.report import judge_note
+    dead = judge.LLMJudge(_client("http://127.0.0.1:9/v1", timeout_s=0.2))  # nothing listens on port 9
+    log = attribution.AttributionLog()
+    cb = judge.JudgeCallback(dead, log=log)
+    v = cb._judge_one(HC)
+    assert v.source == "fallback" and v.reason.startswith("LLMError") and (v.psi, v.code) == (PSI_PLANNING, "tool_tier")
+    log.add(v.psi, v.code, source=v.source, reason=v.reason)
+    log.add(PSI_CONTROL, "control", source="llm")
+    s = log.sources()
+    assert s["counts"] == {"fallback": 1, "llm": 1} and s["fallback_reasons"] == {"LLMError": 1}
+    note = judge_note("moec_llm_judge", {"judge": {"backend": "llm", **s}})
+    assert "1 of 2 verdicts fell back" in note and "LLMError" in note and "not an LLM-judge result" in note
+    all_fb = judge_note("x", {"judge": {"backend": "llm", "counts": {"fallback": 3}, "fallback_reasons": {"LLMError": 3}}})
+    assert "All verdicts fell back" in all_fb
+
+
+def test_llm_judge_never_raises_on_poisoned_cache_or_deep_json(server, tmp_path, monkeypatch):
+    _reset(server, "good", psi=1)
+    j = judge.LLMJudge(_client(_url(server)))
+    key = judge.llm.prompt_hash(j.client.config.model, judge.judge_messages(HC))
+    j.cache.put(key, {"psi": "both", "code": 7})  # a poisoned entry
+    v = j.judge(HC)
+    assert v.source == "llm" and key in j.cache and j.cache.get(key)["psi"] == 1  # evicted and refetched
+    monkeypatch.setattr(j.client, "complete", lambda msgs: "[" * 100000 + "]" * 100000)
+    j.cache.delete(key)
+    v = j.judge(HC)
+    assert v.source == "fallback" and v.reason  # a reply nested too deep to parse is a logged fallback
+
+
+def test_default_llm_settings_cost_seconds_not_minutes():
+    c = LLMConfig(base_url="http://h:1/v1", model="m")
+    per_verdict = c.timeout_s * (c.retries + 1) + c.backoff_s * c.retries
+    assert per_verdict * c.breaker_failures <= 30.0, (per_verdict, c.breaker_failures)

@@ -186,7 +186,8 @@ class JudgeCallback:
                     rec.new_plan = [str(g) for g in plan_list]
             self.records.append(rec)
             if self.log is not None:
-                self.log.add(j.psi, j.code, step=hc.step, stage=self.stage, memory_size=mem, world=hc.world)
+                self.log.add(j.psi, j.code, step=hc.step, stage=self.stage, memory_size=mem, world=hc.world,
+                             source=j.source, reason=j.reason)
         self.judged += len(hcs)
         out = JudgeOutput(psi=psi, code=code)
         if replanning:
@@ -207,14 +208,15 @@ class JudgeCallback:
     def _judge_one(self, hc: HostContext) -> Judgement:
         try:
             return self.judge.judge(hc)
-        except Exception:
+        except Exception as e:
             log.exception("judge %s raised for world %d (%s); using the rule judge",
                           getattr(self.judge, "name", type(self.judge).__name__), hc.world, hc.subgoal_text())
+            reason = f"{type(e).__name__}: {str(e)[:160]}"
             try:
-                return dataclasses.replace(RuleJudge().judge(hc), source="fallback")
+                return dataclasses.replace(RuleJudge().judge(hc), source="fallback", reason=reason)
             except Exception:
                 log.exception("rule judge raised too; labelling world %d a control failure", hc.world)
-                return Judgement(PSI_CONTROL, "control", "judge error", source="fallback")
+                return Judgement(PSI_CONTROL, "control", "judge error", source="fallback", reason=reason)
 
     def _replan_one(self, hc: HostContext, goal, j: Judgement):
         from moec_jax.scripted.plan_errors import Goal

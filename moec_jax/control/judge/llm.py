@@ -12,6 +12,7 @@ from moec_jax.control.failure import REASONS
 from moec_jax.control.judge.rule import RuleJudge
 from moec_jax.control.judge.verdicts import (
     PLANNING_CODES,
+    PSI_PLANNING,
     PSI_CONTROL,
     SUMMARY_CODES,
     HostContext,
@@ -107,17 +108,44 @@ class LLMJudge:
         self.fallbacks = 0
 
     def judge(self, hc: HostContext) -> Judgement:
-        msgs = judge_messages(hc)
-        key = prompt_hash(self.client.config.model, msgs)
+        """One verdict; never raises: any failure (endpoint down or hung, breaker open, a reply that is
+        not a verdict, a nesting too deep to parse, a poisoned cache entry) falls back to the rule
+        judge with ``source="fallback"`` and the ``reason``."""
+        try:
+            msgs = judge_messages(hc)
+            key = prompt_hash(self.client.config.model, msgs)
+        except Exception as e:  # noqa: BLE001 - a broken context must not stop the run
+            return self._fallback(hc, e)
         hit = self.cache.get(key)
         if hit is not None:
-            return Judgement(hit["psi"], hit["code"], hit["summary"], source="llm-cache")
+            try:
+                return Judgement(_checked(hit, "psi"), _checked(hit, "code"), _checked(hit, "summary"),
+                                 source="llm-cache")
+            except (KeyError, TypeError, ValueError) as e:
+                log.warning("LLM judge cache entry %s is not a verdict (%s); evicting it", key[:12], e)
+                self.cache.delete(key)
         try:
             parsed = parse_judge_reply(self.client.complete(msgs))
-        except (LLMError, ValueError) as e:
-            self.fallbacks += 1
-            log.warning("LLM judge failed for world %d (%s): %s; falling back to the rule judge",
-                        hc.world, hc.subgoal_text(), e)
-            return dataclasses.replace(self.fallback.judge(hc), source="fallback")
+        except (LLMError, ValueError, RecursionError, TypeError, KeyError) as e:
+            return self._fallback(hc, e)
         self.cache.put(key, parsed)
         return Judgement(parsed["psi"], parsed["code"], parsed["summary"], source="llm")
+
+    def _fallback(self, hc: HostContext, e: BaseException) -> Judgement:
+        self.fallbacks += 1
+        reason = f"{type(e).__name__}: {str(e)[:160]}"
+        log.warning("LLM judge failed for world %d (%s): %s; falling back to the rule judge",
+                    hc.world, hc.subgoal_text(), reason)
+        return dataclasses.replace(self.fallback.judge(hc), source="fallback", reason=reason)
+
+
+def _checked(hit, field: str):
+    """A field of a cached verdict, type-checked (a poisoned cache must not become a verdict)."""
+    v = hit[field]
+    if field == "psi" and (isinstance(v, bool) or v not in (PSI_PLANNING, PSI_CONTROL)):
+        raise ValueError(f"psi={v!r}")
+    if field == "code" and v not in SUMMARY_CODES:
+        raise ValueError(f"code={v!r}")
+    if field == "summary" and not isinstance(v, str):
+        raise TypeError(f"summary={v!r}")
+    return v

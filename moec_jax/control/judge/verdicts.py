@@ -39,6 +39,7 @@ class Judgement:
     summary: str
     missing: dict = dataclasses.field(default_factory=dict)
     source: str = "rule"  # rule | llm | llm-cache | fallback
+    reason: str = ""  # why a fallback happened (the endpoint's or the parser's error), else empty
 
     def __post_init__(self):
         if self.psi not in (PSI_PLANNING, PSI_CONTROL):

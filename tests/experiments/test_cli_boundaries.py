@@ -1,0 +1,126 @@
+"""Every command line fails fast on bad input: exit code 2, one clear line naming the bad value and
+what is allowed, no traceback, before any compile (seconds), and nothing written.
+
+Each case runs the CLI in a fresh subprocess from an empty temporary folder (the package is installed,
+so the modules are found from anywhere), then checks the folder is still empty."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE
+
+BACKBONE = DEFAULT_BACKBONE
+LIMIT_S = 20.0  # importing jax dominates (2-4 s here); any compile or real work would take far longer
+
+
+def _cases(tmp: Path):
+    a_file = tmp / "a_file"
+    a_dir = tmp / "a_dir"
+    return [
+        # experiments.run
+        ("experiments.run", ["--set", "trials=2", "--set", "trials=3"], "trials"),
+        ("experiments.run", ["--set", "tasks="], "tasks is empty"),
+        ("experiments.run", ["--set", f"encoder_ckpt={BACKBONE}"], "needs a context-encoder"),
+        ("experiments.run", ["--set", "backbone=/nonexistent/ckpt"], "no checkpoint there"),
+        ("experiments.run", ["--seed", "99999999999999999999"], "seed=99999999999999999999"),
+        ("experiments.run", ["--trials", "100000000"], "GiB"),
+        ("experiments.run", ["--set", f"out_root={a_file}"], "is a file"),
+        ("experiments.run", ["--name", ".."], "name='..'"),
+        ("experiments.run", ["--name", "."], "name='.'"),
+        ("experiments.run", ["--set", "trails=3"], "did you mean trials"),
+        ("experiments.run", ["--set", "adapt.encoder=mineclip"], "adapt.encoder='mineclip'"),
+        ("experiments.run", ["--preset", "papr"], "papr"),
+        ("experiments.run", ["--resume", str(a_dir)], "config.json"),
+        # pretraining, encoder, demos, solvability
+        ("experiments.pretrain", ["--demos", str(a_dir)], "is not a file"),
+        ("experiments.pretrain", ["--set", "bc_lr=abc", "--bc-steps", "0"], "bc_lr='abc'"),
+        ("experiments.pretrain", ["--bc-steps", "0", "--out", str(a_file)], "is a file"),
+        ("experiments.pretrain_encoder", ["--steps", "1", "--out", str(tmp / "enc")], "--steps=1"),
+        ("experiments.pretrain_encoder", ["--out", str(a_file)], "is a file"),
+        ("experiments.calibrate_encoder", ["--ckpt", BACKBONE, "--out", str(tmp / "cal")], "not a context encoder"),
+        ("experiments.make_demos", ["--out", str(a_dir / "x.txt")], "must end in .npz"),
+        ("experiments.make_demos", ["--out", str(a_file / "d.npz")], "is a file"),
+        ("experiments.teacher_eval", ["--out", str(a_file)], "is a file"),
+        ("experiments.teacher_eval", ["--tasks", "iron_pikaxe"], "iron_pickaxe"),
+        # viewers
+        ("experiments.watch", [BACKBONE, "--out", str(a_file / "w.gif")], "is a file"),
+        ("experiments.watch", [BACKBONE, "--task", "nope"], "nope"),
+        ("experiments.video", ["--out", str(a_file / "v.gif")], "is a file"),
+        ("experiments.play", ["--headless", "--screenshot", str(tmp / "p.png")], "--screenshot needs the window"),
+        ("experiments.play", ["--headless", "--keys", "w*99999999"], "more than"),
+        ("experiments.play", ["--headless", "--keys", "zz"], "unknown key 'z'"),
+        ("experiments.studies", ["spread", "--set", "eval_trial=3"], "did you mean eval_trials"),
+        # launch
+        ("experiments.launch", ["-m", "no.such.module"], "no such module"),
+        ("experiments.launch", ["--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "5",
+                                "-m", "experiments.run"], "process_id=5"),
+        ("experiments.launch", ["-m", "experiments.run"], "MOEC_NUM_PROCESSES='two'"),
+        # benchmarks
+        ("benchmarks.routing_cost", ["--capacities", "abc"], "--capacities 'abc'"),
+        ("benchmarks.routing_cost", ["--capacities", "0"], "--capacities '0'"),
+        ("benchmarks.routing_cost", ["--capacities", "-5"], "--capacities '-5'"),
+        ("benchmarks.routing_cost", ["--max-decisions", "0"], "--max-decisions=0"),
+        ("benchmarks.routing_cost", ["--repeats", "0"], "--repeats=0"),
+        ("benchmarks.env_throughput", ["--task", "wooden_pikaxe"], "wooden_pickaxe"),
+        ("benchmarks.env_throughput", ["--out", str(a_dir)], "is a directory"),
+        ("benchmarks.ppo_throughput", ["--num-envs", "3", "--rollout-len", "3"], "not divisible"),
+        ("benchmarks.scaling", ["--devices", "0"], "--devices [0]"),
+        ("benchmarks.render_throughput", ["--ckpt", BACKBONE], "not a context encoder"),
+    ]
+
+
+def _run(tmp: Path, module: str, args: list[str]):
+    env = dict(os.environ)
+    if module == "experiments.launch" and args[-1] == "experiments.run" and "--coordinator" not in args:
+        env["MOEC_NUM_PROCESSES"] = "two"
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", module, *args], cwd=tmp, env=env, capture_output=True, text=True,
+                       timeout=120)
+    return p, time.perf_counter() - t0
+
+
+def test_every_cli_fails_fast_on_bad_input(tmp_path):
+    """All the cases in one test (the subprocesses share nothing; one setup of the folder)."""
+    (tmp_path / "a_file").write_text("in the way\n")
+    (tmp_path / "a_dir").mkdir()
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    bad = []
+    for module, args, needle in _cases(tmp_path):
+        p, secs = _run(tmp_path, module, args)
+        err = p.stderr.strip().splitlines()
+        last = err[-1] if err else ""
+        problems = []
+        if p.returncode != 2:
+            problems.append(f"exit {p.returncode}")
+        if "Traceback" in p.stderr:
+            problems.append("traceback")
+        if needle not in last:
+            problems.append(f"last line {last!r} lacks {needle!r}")
+        if secs > LIMIT_S:
+            problems.append(f"took {secs:.1f} s")
+        if problems:
+            bad.append(f"{module} {' '.join(args)}: {'; '.join(problems)}\n{p.stderr[-600:]}")
+    after = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert not bad, "\n\n".join(bad)
+    assert after == before, f"something was written: {sorted(set(after) - set(before))}"
+
+
+def test_resume_with_a_missing_bc_store_is_refused_before_work(tmp_path, capsys):
+    from experiments import config as cfg_lib, run
+    from moec_jax.infra import checkpoint as ckpt
+    d = tmp_path / "r"
+    cfg = cfg_lib.RunConfig(name="r", out_root=str(tmp_path))
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps(cfg.to_dict()))
+    ckpt.save_checkpoint(d / "adapt" / "round_001", {"x": {"a": __import__("numpy").zeros(2)}},
+                         run_state={"round": 1, "bc_slots": [3]})
+    with pytest.raises(SystemExit) as e:
+        run.parse(["--resume", str(d)])
+    assert e.value.code == 2 and "round_001.bc_store.npz" in capsys.readouterr().err
