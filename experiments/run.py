@@ -156,7 +156,8 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     from moec_jax.nets.pretrained import load_pretrained
     from moec_jax.nets.pretrained import load_encoder
     pc = cfg.pipeline_config()
-    key = (cfg.backbone, cfg.encoder_ckpt, pc, n, cfg.devices, cfg.planner)
+    send_states = "llm_judge" in cfg.ablations or cfg.adapt.judge == "llm"  # the LLM judge reads the state text
+    key = (cfg.backbone, cfg.encoder_ckpt, pc, n, cfg.devices, cfg.planner, send_states)
     if cache is not None and key in cache:
         pipe = cache[key]
         pipe.reset_attribution()
@@ -167,7 +168,8 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     from moec_jax.control import judge as judge_lib
     pipe = adapt.Pipeline(policy, params, enc_params[cfg.encoder], enc_cfg, pc, n, log=log,
                           mesh=sharding.make_mesh(cfg.devices),
-                          replan=judge_lib.llm_replanner(planner) if planner is not None else None)
+                          replan=judge_lib.llm_replanner(planner) if planner is not None else None,
+                          send_states=send_states)
     if cache is not None:
         cache[key] = pipe
     return pipe
@@ -332,7 +334,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
     pipe = build_pipeline(cfg, worlds.n, cache, log=log, planner=llm)
     from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
-        st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=True,
+        st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=cfg.adapt.consolidate,
                             monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics, clock=clock)
         no_merge = None
         if "no_merge" in cfg.ablations:
@@ -407,6 +409,7 @@ def main(argv=None, cache: dict | None = None) -> int:
                 return 2
             print(f"[run] {out} holds no finished work (a run that stopped before its first round); "
                   "starting it again with this configuration", file=sys.stderr)
+            (out / "wall.json").unlink(missing_ok=True)  # the abandoned attempt's time is not this run's
         else:
             print(f"[run] {out} already holds this configuration: finished rounds and evaluations are reused",
                   file=sys.stderr)

@@ -20,6 +20,7 @@ from moec_jax.adapt.pipeline import Pipeline, PipelineConfig, controller_spec
 from moec_jax.adapt.rounds import AdaptState, adapt_round
 from moec_jax.adapt.state import (clean_partial_rounds, latest_round, load_round_memory, load_state, round_path, sample_template,
                                   save_round, save_state)
-from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, EVAL_STREAM, PPO_STREAM, Worlds, make_worlds, stream_key
+from moec_jax.adapt.worlds import (ADAPT_STREAM, BC_STREAM, EVAL_STREAM, PPO_STREAM, Worlds, injected_plans,
+                                  llm_plans, make_worlds, stream_key)
 
 __all__ = [n for n in dir() if not n.startswith("_")]

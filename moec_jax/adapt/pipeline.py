@@ -25,6 +25,7 @@ from moec_jax.core.config import MoECConfig
 from moec_jax.infra import sharding
 from moec_jax.nets.networks import Policy
 from moec_jax.rl.ppo import PPOConfig, make_train
+from moec_jax.rl.rollout import run_episodes
 
 PyTree = Any
 
@@ -60,11 +61,13 @@ class Pipeline:
     round, baseline and evaluation of a run)."""
 
     def __init__(self, policy: Policy, params: dict, encoder_params: PyTree, enc_cfg, cfg: PipelineConfig,
-                 n: int, log: Callable[[str], None] = print, mesh=None, replan=None):
+                 n: int, log: Callable[[str], None] = print, mesh=None, replan=None, send_states: bool = False):
         """``mesh``: a ``moec_jax.infra.sharding`` mesh; the world batch of every episode and PPO run is split
         over its devices, parameters and the memory replicated (issue #9).  ``None``: one device.
         ``replan``: the judge's replanner for psi = 0 (``(inventory, equipped, goal, judgement) ->
-        plan``; default: the graph planner from the current inventory, ``judge.default_replanner``)."""
+        plan``; default: the graph planner from the current inventory, ``judge.default_replanner``).
+        ``send_states``: pass failure states to the host judge even while the rule judge runs (needed when
+        an LLM judge is swapped in for an evaluation, which reads their text description)."""
         self.policy, self.cfg, self.n, self.log, self.mesh = policy, cfg, n, log, mesh
         if mesh is not None:
             sharding.check_divisible(n, mesh)
@@ -77,7 +80,7 @@ class Pipeline:
         self.base_params = params
         self.attribution = AttributionLog()
         self.judge = judge_lib.JudgeCallback(judge_lib.make_judge(cfg.judge), self.sp, log=self.attribution,
-                                             replan=replan or judge_lib.default_replanner)
+                                             replan=replan or judge_lib.default_replanner, send_states=send_states)
         spec, D = self.spec, m.embed_dim
         self._init = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, D))
         self._run = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, cfg.chunk, judge=self.judge))
@@ -126,16 +129,18 @@ class Pipeline:
         seg = SegmentTracker(self.n)
         usage = np.zeros((self.n, memory.capacity + 2), np.int64)
         self.judge.stage = stage
-        for i in range(-(-horizon // self.cfg.chunk)):
-            carry = self._place(carry)  # the same input shardings every call: one compile
-            carry, trace = self._run(jax.random.fold_in(k_run, i), carry, env_params, cp, memory)
+
+        def step_chunk(k, c):  # the same input shardings every call: one compile
+            return self._run(k, self._place(c), env_params, cp, memory)
+
+        def on_chunk(c, trace):
+            nonlocal usage
             trace = jax.device_get(trace)
-            seg.feed(trace, np.asarray(carry.success), np.asarray(carry.done))
+            seg.feed(trace, np.asarray(c.success), np.asarray(c.done))
             usage += C.expert_usage(trace, memory.capacity)
-            if progress is not None:
-                progress(self.cfg.chunk)
-            if bool(np.asarray(carry.done).all()):
-                break
+
+        # The one evaluation loop's host driver (moec_jax.rl.rollout), with the controller scan as the chunk.
+        carry = run_episodes(step_chunk, carry, k_run, horizon, self.cfg.chunk, progress=progress, on_chunk=on_chunk)
         steps = np.asarray(carry.steps)
         return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,

@@ -83,7 +83,8 @@ class FailureConfig:
     window: Mapping[str, int] = dataclasses.field(default_factory=lambda: dict(DEFAULT_WINDOW))
 
     def __post_init__(self):
-        self.params()  # validate eagerly
+        for name, lo in (("budget", 1), ("per_unit", 0), ("window", 1)):  # validate eagerly (NumPy only:
+            _verb_table(name, getattr(self, name), lo)                      # constructing one does no device work)
 
     def __hash__(self):  # hashable despite the mappings, so that it can sit in a static jit argument
         return hash(tuple(tuple(sorted(dict(getattr(self, f)).items())) for f in ("budget", "per_unit", "window")))

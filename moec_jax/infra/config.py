@@ -123,35 +123,44 @@ def convert(value: Any, hint, key: str, current: Any = None) -> Any:
     return text
 
 
-def _set(cfg, path: list[str], value: str, full: str, where: str):
+def _apply(cfg, items: list[tuple[list[str], Any, str]], prefix: str, root, where: str):
+    """``cfg`` with ``items`` ``(path below cfg, value, full key)`` applied: nested sections first, then one
+    :func:`dataclasses.replace` of ``cfg`` with every change, so its ``__post_init__`` validates the
+    combination once (cross-field checks never see a half-applied config, whatever the key order)."""
     hints = _hints(type(cfg))
     names = [f.name for f in dataclasses.fields(cfg) if f.init]
-    head = path[0]
-    if head not in names:
-        prefix = full[: len(full) - len(".".join(path))]
-        raise _unknown(full, [prefix + k for k in keys(cfg)], where)
-    hint, cur = hints[head], getattr(cfg, head)
-    if dataclasses.is_dataclass(hint):
-        if len(path) == 1:
-            raise ConfigError(f"{full!r} is a section; set one of its keys: "
-                              f"{', '.join(full + '.' + k for k in keys(hint))}")
-        new = _set(cur, path[1:], value, full, where)
-    else:
-        if len(path) > 1:
-            raise _unknown(full, keys(cfg), where)
-        new = convert(value, hint, full, cur)
+    groups: dict[str, list] = {}
+    changes = {}
+    for path, value, full in items:
+        head = path[0]
+        if head not in names:
+            raise _unknown(full, keys(root), where)
+        hint = hints[head]
+        if dataclasses.is_dataclass(hint):
+            if len(path) == 1:
+                raise ConfigError(f"{full!r} is a section; set one of its keys: "
+                                  f"{', '.join(full + '.' + k for k in keys(hint))}")
+            groups.setdefault(head, []).append((path[1:], value, full))
+        else:
+            if len(path) > 1:
+                raise _unknown(full, keys(root), where)
+            changes[head] = convert(value, hint, full, getattr(cfg, head))
+    for head, sub in groups.items():
+        changes[head] = _apply(getattr(cfg, head), sub, f"{prefix}{head}.", root, where)
+    if not changes:
+        return cfg
     try:
-        return dataclasses.replace(cfg, **{head: new})
+        return dataclasses.replace(cfg, **changes)
     except (ValueError, TypeError) as e:
-        raise ConfigError(f"{full}={value!r}: {e}") from None
+        given = ", ".join(f"{full}={value!r}" for _, value, full in items)
+        raise ConfigError(f"{given}: {e}") from None
 
 
 def apply_overrides(cfg, pairs: Iterable[str] | Mapping[str, Any], where: str | None = None):
     """``cfg`` with every dotted ``key=value`` of ``pairs`` applied (validated; see the module doc)."""
     where = where or type(cfg).__name__
-    for k, v in parse_pairs(pairs):
-        cfg = _set(cfg, k.split("."), v, k, where)
-    return cfg
+    items = [(k.split("."), v, k) for k, v in parse_pairs(pairs)]
+    return _apply(cfg, items, "", cfg, where)
 
 
 def to_dict(cfg) -> dict:

@@ -9,8 +9,8 @@ and the teacher's evaluation and demonstrations.  So "success" means one thing e
   episode ended; the episode ends at the task's step limit, at success, or when the agent dies
   (``TimeStep.done``), and its outcome is frozen at the first ``done``;
 * **subgoal episodes** (``rows [N, 3]``): the subgoal's count reached while the agent is alive; the
-  episode runs its full ``steps`` (Fig. 1 counts what is collected in a fixed budget) unless the
-  agent dies or the world ends, after which nothing more counts.
+  episode runs its full ``steps`` (Fig. 1 counts what is collected in a fixed budget, past the task's
+  own step limit) unless the agent dies, after which nothing more counts.
 
 A death is a failure in both: nothing obtained after (or on) the dying step counts.
 
@@ -125,7 +125,7 @@ def rollout(act: Act, params, key: jax.Array, carry: RolloutCarry, env_params, s
         m = _measure(state, rows)
         now = alive & (m >= rows[:, 2])
         new = c.replace(
-            state=state, obs=ts.observation, policy=ps, done=c.done | ~alive | ts.truncated,
+            state=state, obs=ts.observation, policy=ps, done=c.done | ~alive,
             success=c.success | now, steps=c.steps + live.astype(jnp.int32),
             first=jnp.where(now & ~c.success, state.step, c.first),
             died_at=jnp.where(live & (state.health <= 0), state.step, c.died_at),
@@ -156,15 +156,24 @@ def random_policy(params, key, ps, state, obs, cond):
 
 
 # --------------------------------------------------------------------------- host-side driver
-def run_episodes(step_chunk: Callable, carry: RolloutCarry, key: jax.Array, horizon: int, chunk: int,
-                 progress=None, key_of=None) -> RolloutCarry:
-    """Call a jitted ``step_chunk(key, carry) -> carry`` (``chunk`` steps each) until every world
-    is done or ``horizon`` steps have run.  ``key_of(key, i)`` derives chunk ``i``'s key
-    (default ``fold_in(key, i)``); ``progress``: a callable taking steps done."""
+def run_episodes(step_chunk: Callable, carry, key: jax.Array, horizon: int, chunk: int,
+                 progress=None, key_of=None, on_chunk: Callable | None = None):
+    """The host side of every evaluation: call a jitted ``step_chunk(key, carry)`` (``chunk`` steps
+    each) until every world is done (``carry.done`` all true) or ``horizon`` steps have run.
+
+    ``key_of(key, i)`` derives chunk ``i``'s key (default ``fold_in(key, i)``); ``progress``: a
+    callable taking steps done.  With ``on_chunk``, ``step_chunk`` returns ``(carry, aux)`` (e.g. the
+    controller scan's trace) and ``on_chunk(carry, aux)`` sees every chunk's (the MoEC evaluation's
+    expert-episode bookkeeping)."""
     key_of = key_of or jax.random.fold_in
     done = 0
     for i in range(-(-horizon // chunk)):
-        carry = step_chunk(key_of(key, i), carry)
+        out = step_chunk(key_of(key, i), carry)
+        if on_chunk is not None:
+            carry, aux = out
+            on_chunk(carry, aux)
+        else:
+            carry = out
         done += chunk
         if progress is not None:
             progress(chunk)

@@ -57,3 +57,11 @@ def test_a_run_directory_without_finished_work_is_reused(tmp_path):
     (d / "evals").mkdir()
     (d / "evals" / "base.json").write_text("{}")
     assert run.has_finished_work(d)
+
+
+def test_overrides_are_validated_together_whatever_their_order():
+    d = C.preset("default")
+    for pairs in (["adapt.moec.delta_novel=0.3", "thresholds=manual"], ["thresholds=manual", "adapt.moec.delta_novel=0.3"]):
+        cfg = C.apply_overrides(d, pairs)
+        assert cfg.moec_config().delta_novel == 0.3
+    assert C.apply_overrides(d, ["adapt.consolidate=false"]).adapt.consolidate is False

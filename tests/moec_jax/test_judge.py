@@ -513,3 +513,12 @@ def test_default_llm_settings_cost_seconds_not_minutes():
     c = LLMConfig(base_url="http://h:1/v1", model="m")
     per_verdict = c.timeout_s * (c.retries + 1) + c.backoff_s * c.retries
     assert per_verdict * c.breaker_failures <= 30.0, (per_verdict, c.breaker_failures)
+
+
+def test_a_callback_that_may_swap_in_the_llm_judge_sends_states_from_the_start():
+    rule_only = judge.JudgeCallback(judge.RuleJudge(), sp=TINY)
+    may_swap = judge.JudgeCallback(judge.RuleJudge(), sp=TINY, send_states=True)
+    states = object()
+    assert not rule_only.wants_states(states) and may_swap.wants_states(states) and not may_swap.wants_states(None)
+    with rule_only.using(judge.LLMJudge(_client("http://127.0.0.1:9/v1"))):
+        assert rule_only.wants_states(states)  # what a fresh trace would do; a compiled one would not

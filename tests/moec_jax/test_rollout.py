@@ -90,7 +90,8 @@ def test_track_outcome_freezes_at_done():
 def test_plan_functions_of_make_worlds():
     names = ["stone_pickaxe", "wooden_pickaxe"]
     graph = worlds_lib.make_worlds(names, 3, 1500, 3000)
-    fn = worlds_lib.injected_plans(PlanErrorConfig(drop_rate=1.0, seed=3))
+    from moec_jax import adapt
+    fn = adapt.injected_plans(PlanErrorConfig(drop_rate=1.0, seed=3))  # the public API the run uses
     bad = worlds_lib.make_worlds(names, 3, 1500, 3000, plan_fn=fn)
     assert bad.n == graph.n == 6 and len(fn.injector.history) == 6
     assert all(any(e.kind == "drop" for e in errs) for _, errs in fn.injector.history)
@@ -103,7 +104,17 @@ def test_plan_functions_of_make_worlds():
             FakeLLM.calls += 1
             return planner.plan_task(task), "llm"
 
-    llm = worlds_lib.make_worlds(names, 3, 1500, 3000, plan_fn=worlds_lib.llm_plans(FakeLLM()))
+    llm = worlds_lib.make_worlds(names, 3, 1500, 3000, plan_fn=adapt.llm_plans(FakeLLM()))
     assert FakeLLM.calls == 2  # once per task, cached across trials
     np.testing.assert_array_equal(np.asarray(llm.plans), np.asarray(graph.plans))
     assert content.TAG_NAMES  # the rows name real tags
+
+
+def test_subgoal_episodes_run_past_the_tasks_step_limit(dying, run_fns):
+    """Fig. 1 counts what is collected in a fixed budget: a world's own max_steps does not end it."""
+    states, obs, env_params = dying
+    _, sub_run = run_fns
+    rows = jnp.asarray(np.stack([tasks.subgoal_row("mine", "logs", 1)] * 2))
+    short = env_params.replace(max_steps=jnp.full((2,), 2, jnp.int32))
+    c = sub_run(jax.random.PRNGKey(1), R.rollout_init(states, obs, rows=rows), short, rows)
+    assert not bool(c.done[1]) and int(c.steps[1]) == 3

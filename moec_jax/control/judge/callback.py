@@ -79,8 +79,11 @@ class JudgeCallback:
     """
 
     def __init__(self, judge=None, sp: StaticEnvParams = StaticEnvParams(), log=None,
-                 replan: Callable | None = None, capacity: int = planner.MAX_PLAN):
+                 replan: Callable | None = None, capacity: int = planner.MAX_PLAN, send_states: bool = False):
         self.judge = judge if judge is not None else RuleJudge()
+        # Whether failure states go to the host is fixed when the scan is traced: a callback whose judge
+        # may later be swapped for one that reads the state text (``using``, the LLM judge) must say so.
+        self.send_states = send_states
         self.sp = sp
         self.log = log
         self.replan = replan
@@ -90,10 +93,15 @@ class JudgeCallback:
         self.stage: Any = None
         self.records: list[JudgeRecord] = []
 
+    def wants_states(self, states) -> bool:
+        """Whether the traced program sends the failure states to the host (decided at trace time)."""
+        return states is not None and (self.send_states or getattr(self.judge, "needs_state_text", False))
+
     @contextlib.contextmanager
     def using(self, judge):
         """Within the block, verdicts come from ``judge`` (e.g. the LLM judge for one evaluation
-        variant); the compiled program that holds this callback is not retraced.  ``None``: no change."""
+        variant); the compiled program that holds this callback is not retraced, so a judge that reads the
+        state text needs ``send_states=True`` at construction.  ``None``: no change."""
         old = self.judge
         self.judge = judge if judge is not None else old
         try:
@@ -122,7 +130,7 @@ class JudgeCallback:
           ``lax.cond`` and make no host call.
         """
         n = failed.shape[0]
-        want_states = states is not None and getattr(self.judge, "needs_state_text", False)
+        want_states = self.wants_states(states)
         replanning = self.replan is not None and goal is not None and plan is not None and plan_len is not None
         if replanning and plan.shape[1] != self.capacity:
             raise ValueError(f"plan capacity {plan.shape[1]} != JudgeCallback.capacity {self.capacity}")
