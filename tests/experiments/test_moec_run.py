@@ -172,3 +172,20 @@ def test_sign_test_and_paired_counts_by_hand():
     assert report.sign_test(0, 0) == 1.0
     ev = {"base": {"world_success": [True, False, False, True]}, "moec": {"world_success": [True, True, True, False]}}
     assert report.paired(ev, "moec") == {"wins": 2, "losses": 1, "both": 1, "worlds": 4, "p": 1.0}
+
+
+def test_plan_errors_ablation_runs_end_to_end_and_is_reported(ckpts, cache, tmp_path):
+    """Injected planning errors reach the judge through the run: both variants are evaluated on the same
+    worlds with corrupted plans, what was injected is recorded, and the report has the section."""
+    argv = _argv(ckpts, tmp_path, "pe", extra=["adapt_rounds=1", "ablations=plan_errors", "plan_errors.swap_rate=0",
+                                               "plan_errors.count_rate=0", "plan_errors.drop_rate=1.0"])
+    argv = [a for a in argv if a != "adapt_rounds=2"]
+    argv[argv.index("wheat_seeds")] = "stick"  # a plan with prerequisites to drop (same world count: one compile)
+    assert run.main(argv, cache=cache) == 0
+    res = json.loads((tmp_path / "pe" / "results.json").read_text())
+    ev = res["evaluations"]
+    assert {"base_plan_errors", "moec_plan_errors"} <= set(ev)
+    injected = ev["moec_plan_errors"]["injected"]
+    assert len(injected) == len(TASKS) * 2 and any("drop" in e for e in injected)
+    assert ev["moec_plan_errors"]["world_success"] != [] and "judge" in ev["moec_plan_errors"]
+    assert "Planning errors on purpose" in (tmp_path / "pe" / "report.md").read_text()
