@@ -97,3 +97,22 @@ def test_failed_write_leaves_no_checkpoint(tmp_path, state, monkeypatch):
         ck.save_checkpoint(tmp_path / "new", {"params": params})
     assert sorted(os.listdir(tmp_path)) == ["ck"]  # the old one intact, no partial new one
     assert ck.load_manifest(good)["run_state"] == {"v": 1}
+
+
+def test_a_corrupt_read_ends_with_our_message_not_orbax_noise(tmp_path):
+    """After a failed orbax read, tensorstore's callbacks for the closed event loop used to print
+    "Event loop is closed" tracebacks at exit, after our error.  The noise was intermittent, so three
+    fresh interpreters each read a checkpoint whose OCDBT manifest is garbage."""
+    import shutil
+    import subprocess
+    import sys
+    from moec_jax.nets.pretrained import DEFAULT_BACKBONE
+    bad = tmp_path / "bad"
+    shutil.copytree(DEFAULT_BACKBONE, bad)
+    (bad / "params" / "manifest.ocdbt").write_bytes(os.urandom(50))
+    code = ("import sys\nfrom moec_jax.nets.pretrained import load_pretrained\ntry:\n    load_pretrained(sys.argv[1])\n"
+            "except Exception as e:\n    print('ERROR', type(e).__name__, file=sys.stderr, flush=True)\n    sys.exit(2)\n")
+    for _ in range(3):
+        p = subprocess.run([sys.executable, "-c", code, str(bad)], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and p.stderr.strip().splitlines()[-1] == "ERROR CheckpointError", p.stderr[-800:]
+        assert "Event loop is closed" not in p.stderr
