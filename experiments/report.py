@@ -41,7 +41,8 @@ def table1(evals: dict, names: list[str]) -> str:
         cells = []
         for n in names:
             r = evals[n]["groups"].get(g)
-            cells.append("-" if r is None else f"{100 * r['mean']:.1f} ± {100 * r['std']:.1f}")
+            spread = f" ± {100 * r['std']:.1f}" if r is not None and r["tasks"] >= 2 else ""  # no spread of one task
+            cells.append("-" if r is None else f"{100 * r['mean']:.1f}{spread}")
         k = evals[names[0]]["groups"][g]["tasks"]
         lines.append(f"| {g} | {k} | " + " | ".join(cells) + " |")
     avg = [np.mean([t["success_rate"] for t in evals[n]["tasks"].values()]) for n in names]
@@ -65,7 +66,7 @@ def per_task(evals: dict, names: list[str]) -> str:
 
 
 def sign_test(wins: int, losses: int) -> float:
-    """Two-sided exact sign test (binomial, p = 1/2) on paired discordant outcomes."""
+    """Two-sided exact McNemar test: the binomial sign test (p = 1/2) on the discordant pairs."""
     n = wins + losses
     if n == 0:
         return 1.0
@@ -73,39 +74,79 @@ def sign_test(wins: int, losses: int) -> float:
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
 
 
+def bootstrap_diff_ci(a, b, n_boot: int = 10000, seed: int = 0, level: float = 0.95) -> list[float]:
+    """Percentile bootstrap interval of the paired difference mean(a) - mean(b) (success rates, worlds
+    resampled with replacement, the same resample for both: the pairing is kept); seeded."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.size == 0:
+        return [0.0, 0.0]
+    d = a - b
+    idx = np.random.default_rng(seed).integers(0, d.size, (n_boot, d.size))
+    means = d[idx].mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return [float(lo), float(hi)]
+
+
 def paired(evals: dict, name: str, ref: str = "base") -> dict | None:
-    """Paired comparison of ``name`` against ``ref`` on the same evaluation worlds (same seeds):
-    worlds only ``name`` solved, only ``ref`` solved, and the sign-test p-value."""
+    """Paired comparison of ``name`` against ``ref`` on the same evaluation worlds (same seeds): worlds
+    only ``name`` solved (wins), only ``ref`` solved (losses), the exact McNemar p-value and a bootstrap
+    95 % interval of the difference in success rate."""
     a, b = evals.get(name, {}).get("world_success"), evals.get(ref, {}).get("world_success")
     if a is None or b is None or len(a) != len(b):
         return None
     wins = sum(x and not y for x, y in zip(a, b))
     losses = sum(y and not x for x, y in zip(a, b))
+    p = sign_test(wins, losses)
     return {"wins": wins, "losses": losses, "both": sum(x and y for x, y in zip(a, b)), "worlds": len(a),
-            "p": sign_test(wins, losses)}
+            "p": p, "p_value": p, "diff": float(np.mean(a) - np.mean(b)) if a else 0.0,
+            "diff_ci95": bootstrap_diff_ci(a, b)}
+
+
+def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
+    """The headline numbers of a run (``results.json["summary"]``): mean success over tasks per
+    variant, the paired comparisons MoEC vs base and vs full fine-tuning, merges, the protocol."""
+    out = {n: float(np.mean([t["success_rate"] for t in evals[n]["tasks"].values()]))
+           for n in ("base", "full_ft", "moec") if n in evals and "tasks" in evals[n]}
+    pairs = {}
+    for name, ref in (("moec", "base"), ("moec", "full_ft")):
+        pr = paired(evals, name, ref)
+        if pr is not None:
+            pairs[f"{name}_vs_{ref}"] = {k: pr[k] for k in ("wins", "losses", "p_value", "diff", "diff_ci95")}
+    out["paired"] = pairs
+    out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
+    out["protocol"] = protocol
+    return out
 
 
 def verdict(evals: dict) -> str:
     """Does MoEC reach at least the base controller in every group, and exceed it on average?"""
     if "moec" not in evals or "base" not in evals:
         return ""
-    worse = [g for g in _groups_in(evals)
-             if evals["moec"]["groups"][g]["mean"] < evals["base"]["groups"][g]["mean"] - 1e-9]
+    groups = _groups_in(evals)
+    m, b = ({g: evals[n]["groups"][g]["mean"] for g in groups} for n in ("moec", "base"))
+    worse = [g for g in groups if m[g] < b[g] - 1e-9]
+    better = [g for g in groups if m[g] > b[g] + 1e-9]
+    zero = [g for g in groups if abs(m[g]) < 1e-9 and abs(b[g]) < 1e-9]
+    tied = [g for g in groups if abs(m[g] - b[g]) <= 1e-9 and g not in zero]
     avg = {n: np.mean([t["success_rate"] for t in evals[n]["tasks"].values()]) for n in ("base", "moec")}
     lines = [f"- Mean success over tasks: base {100 * avg['base']:.1f}%, MoEC {100 * avg['moec']:.1f}%."]
     if worse:
         lines.append(f"- **MoEC is below the base controller in {', '.join(worse)}**: the paper's claim "
                      "(MoEC >= base in every group) does not hold in this run.")
-    else:
-        lines.append("- MoEC is at least the base controller in every group it ran.")
+    lines.append(f"- By group: MoEC above the base in {len(better)} ({', '.join(better) or '-'}), tied in {len(tied)}"
+                 f"{' (' + ', '.join(tied) + ')' if tied else ''}, below in {len(worse)}; in {len(zero)} groups "
+                 f"both solve nothing ({', '.join(zero) or '-'}), which is no evidence either way.")
     if avg["moec"] <= avg["base"]:
         lines.append("- **MoEC is not higher on average** in this run.")
-    for n in ("moec", "full_ft"):
-        pr = paired(evals, n)
+    for n, ref in (("moec", "base"), ("full_ft", "base"), ("moec", "full_ft")):
+        pr = paired(evals, n, ref)
         if pr is not None:
-            lines.append(f"- Paired with the base controller on the same {pr['worlds']} worlds, {LABELS[n]} solved "
-                         f"{pr['wins']} that the base did not and missed {pr['losses']} that it solved "
-                         f"(both solved {pr['both']}); exact sign test p = {pr['p']:.2f}"
+            other = "the base controller" if ref == "base" else LABELS[ref]
+            lines.append(f"- Paired with {other} on the same {pr['worlds']} worlds, {LABELS[n]} solved "
+                         f"{pr['wins']} that it did not and missed {pr['losses']} that it solved "
+                         f"(both solved {pr['both']}); exact McNemar p = {pr['p']:.2f}, difference "
+                         f"{100 * pr['diff']:+.1f} points, bootstrap 95 % interval [{100 * pr['diff_ci95'][0]:+.1f}, "
+                         f"{100 * pr['diff_ci95'][1]:+.1f}]"
                          + (" -- **not significant**: the difference is within trial noise." if pr["p"] >= 0.05
                             else "."))
     return "\n".join(lines)
@@ -339,9 +380,6 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 def markdown_table(results: dict, title: str) -> str:
     lines = [f"## {title}", "", "| group | tasks | success % (mean ± std across tasks) |", "|---|---:|---:|"]
@@ -352,3 +390,7 @@ def markdown_table(results: dict, title: str) -> str:
         ms = f"{r['mean_steps_when_solved']:.0f}" if r["mean_steps_when_solved"] is not None else "-"
         lines.append(f"| {name} | {r['group']} | {r['trials']} | {100 * r['success_rate']:.1f} | {ms} |")
     return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -343,6 +343,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
         evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock)
     studies = run_studies(cfg, out, log=log)
     results = {
+        "summary": report.summary(evals, {"rounds": json_safe(st.history)}),
         "evaluations": evals,
         "adaptation": {"rounds": json_safe(st.history), "count_curve": st.count_curve,
                        "count_curve_no_merge": no_merge.count_curve if no_merge else None,

@@ -112,7 +112,13 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
     assert all(jax.tree.leaves(same))
     slot = h["inserted"][0]
-    assert int(st.memory.stats.count[slot]) >= 0 and slot in st.bc_store
+    # stats_k (Sec. 3.3): the inserted expert's FIFO holds exactly the finished episodes of its last PPO
+    # update (capped at the history length), with their successes; it has its own BC store.
+    t0 = next(t for t in h["trained"] if t.get("inserted"))
+    n_ep = int(min(t0["ppo"]["episodes"], pipe.cfg.moec.history_len))
+    assert int(st.memory.stats.count[slot]) == n_ep and slot in st.bc_store
+    wins = int(round(t0["ppo"]["success_rate"] * n_ep))
+    assert float(np.asarray(st.memory.stats.successes[slot]).sum()) == wins
     # The monolithic baseline trained its backbone on the same contexts; MoEC's backbone is untouched.
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), st.mono["backbone"], pipe.base_params["backbone"])
     assert any(jax.tree.leaves(moved))
@@ -171,7 +177,25 @@ def test_sign_test_and_paired_counts_by_hand():
     assert report.sign_test(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
     assert report.sign_test(0, 0) == 1.0
     ev = {"base": {"world_success": [True, False, False, True]}, "moec": {"world_success": [True, True, True, False]}}
-    assert report.paired(ev, "moec") == {"wins": 2, "losses": 1, "both": 1, "worlds": 4, "p": 1.0}
+    pr = report.paired(ev, "moec")
+    assert {k: pr[k] for k in ("wins", "losses", "both", "worlds", "p", "p_value")} == {
+        "wins": 2, "losses": 1, "both": 1, "worlds": 4, "p": 1.0, "p_value": 1.0}
+    assert pr["diff"] == pytest.approx(0.25)  # 3/4 - 2/4
+    # Bootstrap of the paired difference: degenerate cases by hand, and one seeded case against a NumPy
+    # reference written out here.
+    assert report.bootstrap_diff_ci([1, 0, 1], [1, 0, 1]) == [0.0, 0.0]
+    assert report.bootstrap_diff_ci([1, 1, 1], [0, 0, 0]) == [1.0, 1.0]
+    a, b = np.array([1, 1, 0, 1, 0, 1, 1, 0]), np.array([0, 1, 0, 0, 0, 1, 0, 0])
+    idx = np.random.default_rng(0).integers(0, 8, (10000, 8))
+    ref = np.quantile((a - b)[idx].mean(1), [0.025, 0.975])
+    assert report.bootstrap_diff_ci(a, b) == pytest.approx(list(ref))
+    lo, hi = report.bootstrap_diff_ci(a, b)
+    assert lo <= (a - b).mean() <= hi and lo > 0  # 3 wins, 0 losses: the interval excludes 0
+    s = report.summary({"base": {"tasks": {"t": {"success_rate": 0.5}}, "world_success": [True, False, False, True]},
+                        "moec": {"tasks": {"t": {"success_rate": 0.75}}, "world_success": [True, True, True, False]}},
+                       {"rounds": [{"merges": [{"kept": 1}]}, {"merges": []}]})
+    assert s["base"] == 0.5 and s["moec"] == 0.75 and s["merges"] == 1 and s["protocol"] == "held_out"
+    assert s["paired"]["moec_vs_base"]["wins"] == 2 and "moec_vs_full_ft" not in s["paired"]
 
 
 def test_plan_errors_ablation_runs_end_to_end_and_is_reported(ckpts, cache, tmp_path):
