@@ -215,8 +215,9 @@ def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
                                    "merges": len(h["merges"])}, prefix=prefix)
     metrics.scalars(st.env_steps, {"memory/experts": h["experts"], "judge/planning": h["planning"],
                                    "judge/control": h["control"], "sps": sps}, prefix="" if label == "adapt" else prefix)
-    for t in h["trained"]:
-        metrics.scalars(st.env_steps, t["ppo"], prefix=f"{prefix}/ppo")
+    for j, t in enumerate(h["trained"]):  # one tag per expert: they are logged at the same step
+        tag = f"r{h['round']}_{j}_" + t["subgoal"].replace(" ", "_")
+        metrics.scalars(st.env_steps, t["ppo"], prefix=f"{prefix}/ppo/{tag}")
 
 
 def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
