@@ -20,15 +20,8 @@ def machine_info() -> dict:
         except md.PackageNotFoundError:
             return None
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from moec_jax.infra.io import cpu_model
+    cpu = cpu_model()
     return {
         "platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
         "jax_backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],

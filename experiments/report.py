@@ -293,7 +293,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           f"{len(cfg.task_names())} tasks x {cfg.trials} trials, seed {cfg.seed}, encoder `{cfg.encoder}`, "
           f"{cfg.adapt_rounds} adaptation rounds, step limits {cfg.step_limit_short} (short) / "
           f"{cfg.step_limit_long} (long). Wall time {meta['wall_s']:.0f} s on {meta['machine']} "
-          f"({meta['cpus']} CPUs, {meta['backend']}, jax {meta['jax']}), {meta['date']}.", "",
+          f"({meta.get('processor', '?')}, {meta['cpus']} CPUs, {meta['backend']}, jax {meta['jax']}), {meta['date']}.", "",
           "Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds; "
           "adaptation rollouts are never evaluated.", "",
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",

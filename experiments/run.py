@@ -30,7 +30,7 @@ from envs.types import StaticEnvParams
 from experiments import config as cfg_lib, report
 from moec_jax import adapt
 from moec_jax.infra import checks
-from moec_jax.infra.io import Progress, json_safe, write_atomic, write_json
+from moec_jax.infra.io import Progress, cpu_model, json_safe, write_atomic, write_json
 
 
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
@@ -130,7 +130,7 @@ def bytes_per_world(sp: StaticEnvParams) -> int:
 
 def meta(cfg, wall: float) -> dict:
     return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "machine": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "machine": platform.platform(), "processor": cpu_model(),
             "cpus": __import__("os").cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__}
 
 

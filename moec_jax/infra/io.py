@@ -63,3 +63,17 @@ class Progress:
     def __exit__(self, *exc):
         if self._bar is not None:
             self._bar.close()
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else ``platform.processor()`` or the machine type: runs and
+    benchmarks record it, since XLA's CPU floats differ across processors."""
+    import platform
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
