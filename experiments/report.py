@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from envs import tasks as task_lib
+from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}
@@ -313,13 +314,14 @@ def moec_report(results: dict, cfg, out: Path) -> str:
         title = "memory-size stage" if use is staged else "adaptation round"
         md += [f"## Fig. 4 / Table 6: judge attribution by {title}", "", use.to_markdown(), "",
                "![attribution](fig4_attribution.png)", ""]
-    grp = [n for n in ev if n.startswith("moec_w_")]
+    # Table 2's columns in their cumulative order (results.json sorts its keys), rows in the run's task order.
+    grp = [f"moec_w_{g}" for g in EXPERT_GROUPS if f"moec_w_{g}" in ev]
     if grp:
         cols = ["base"] + grp + ["moec"]
         md += ["## Table 2: expert groups enabled cumulatively (success %)", "",
                "`base` is *w/o memory*: the same planner and judge with no experts.", "",
                "| task | " + " | ".join(c.replace("moec_", "") for c in cols) + " |", "|---|" + "---:|" * len(cols)]
-        for t in ev["moec"]["tasks"]:
+        for t in [n for n in cfg.task_names() if n in ev["moec"]["tasks"]]:
             md.append(f"| {t} | " + " | ".join(_pct(ev[c]["tasks"][t]["success_rate"]) for c in cols) + " |")
         md.append("")
     pts = fig_memory_size(ev, out / "fig3_memory_size.png")
