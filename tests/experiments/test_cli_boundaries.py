@@ -38,6 +38,9 @@ def _cases(tmp: Path):
         ("experiments.run", ["--set", "adapt.encoder=mineclip"], "adapt.encoder='mineclip'"),
         ("experiments.run", ["--preset", "papr"], "papr"),
         ("experiments.run", ["--resume", str(a_dir)], "config.json"),
+        ("experiments.run", ["--set", "planner=llm"], "needs an endpoint"),
+        ("experiments.run", ["--set", "ablations=plan_errors", "plan_errors.drop_rate=0", "plan_errors.count_rate=0",
+                             "plan_errors.swap_rate=0"], "non-zero plan_errors"),
         # pretraining, encoder, demos, solvability
         ("experiments.pretrain", ["--demos", str(a_dir)], "is not a file"),
         ("experiments.pretrain", ["--set", "bc_lr=abc", "--bc-steps", "0"], "bc_lr='abc'"),
@@ -77,7 +80,7 @@ def _cases(tmp: Path):
 
 
 def _run(tmp: Path, module: str, args: list[str]):
-    env = dict(os.environ)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MOEC_LLM_")}  # no endpoint configured
     if module == "experiments.launch" and args[-1] == "experiments.run" and "--coordinator" not in args:
         env["MOEC_NUM_PROCESSES"] = "two"
     t0 = time.perf_counter()

@@ -213,3 +213,45 @@ def test_plan_errors_ablation_runs_end_to_end_and_is_reported(ckpts, cache, tmp_
     assert len(injected) == len(TASKS) * 2 and any("drop" in e for e in injected)
     assert ev["moec_plan_errors"]["world_success"] != [] and "judge" in ev["moec_plan_errors"]
     assert "Planning errors on purpose" in (tmp_path / "pe" / "report.md").read_text()
+
+
+def test_llm_planner_run_end_to_end_against_a_local_endpoint(ckpts, cache, tmp_path, monkeypatch):
+    """planner=llm: the first plans (and the judge's replans) come from an OpenAI-compatible endpoint,
+    here a local server that answers with the right one-subgoal plan for the task it is asked about."""
+    import http.server
+    import threading
+
+    asked = []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *a):
+            pass
+
+        def do_POST(self):
+            body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+            user = body["messages"][-1]["content"]
+            asked.append(user)
+            step = {"verb": "collect", "target": "wheat_seeds", "count": 1} if "wheat_seeds" in user else \
+                {"verb": "mine", "target": "dirt", "count": 1}
+            reply = {"choices": [{"message": {"role": "assistant", "content": json.dumps({"plan": [step]})}}]}
+            data = json.dumps(reply).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        monkeypatch.setenv("MOEC_LLM_BASE_URL", f"http://127.0.0.1:{srv.server_address[1]}/v1")
+        monkeypatch.setenv("MOEC_LLM_MODEL", "local-test")
+        argv = [a for a in _argv(ckpts, tmp_path, "llm", extra=["adapt_rounds=1", "planner=llm", "baselines="])
+                if a != "adapt_rounds=2"]
+        assert run.main(argv, cache=cache) == 0
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    res = json.loads((tmp_path / "llm" / "results.json").read_text())
+    assert res["meta"]["config"]["planner"] == "llm" and {"base", "moec"} <= set(res["evaluations"])
+    assert any("wheat_seeds" in u for u in asked) and any("dirt" in u for u in asked)  # once per task, cached
