@@ -27,6 +27,10 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
+def _p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}" if p < 0.01 else f"{p:.2f}"
+
+
 def _groups_in(evals: dict) -> list[str]:
     seen = set()
     for e in evals.values():
@@ -145,7 +149,7 @@ def verdict(evals: dict) -> str:
             other = "the base controller" if ref == "base" else LABELS[ref]
             lines.append(f"- Paired with {other} on the same {pr['worlds']} worlds, {LABELS[n]} solved "
                          f"{pr['wins']} that it did not and missed {pr['losses']} that it solved "
-                         f"(both solved {pr['both']}); exact McNemar p = {pr['p']:.2f}, difference "
+                         f"(both solved {pr['both']}); exact McNemar p = {_p(pr['p'])}, difference "
                          f"{100 * pr['diff']:+.1f} points, bootstrap 95 % interval [{100 * pr['diff_ci95'][0]:+.1f}, "
                          f"{100 * pr['diff_ci95'][1]:+.1f}]"
                          + (" -- **not significant**: the difference is within trial noise." if pr["p"] >= 0.05
