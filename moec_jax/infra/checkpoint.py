@@ -156,14 +156,28 @@ def load_manifest(path: str | os.PathLike) -> dict:
     return manifest
 
 
+def _is_closed_loop_noise(unraisable) -> bool:
+    exc = unraisable.exc_value
+    return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
+
+
 def _quiet_finalisation() -> None:
-    """After a failed orbax read, tensorstore still holds callbacks for orbax's closed event loop; when the
-    interpreter shuts down they print "RuntimeError: Event loop is closed" tracebacks (from C++, past
-    every Python hook), which would be the last lines a user sees under our error.  So, on this failure
-    path only, stderr is closed at exit, after everything Python had to say was flushed."""
+    """After a failed orbax read, tensorstore still holds callbacks for orbax's closed event loop.  When they
+    fire (in a background thread, or while the interpreter shuts down) each raises "RuntimeError: Event loop
+    is closed" as an *unraisable* exception, whose traceback would be the last lines a user sees under our
+    error.  So, on this failure path only: an unraisable hook drops exactly that exception (anything else
+    goes to the previous hook), and at exit, once everything Python had to say is flushed, stderr is closed
+    (during finalisation the hook may already be gone)."""
     if _QUIET:
         return
     _QUIET.append(True)
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if not _is_closed_loop_noise(unraisable):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
 
     def quiet():
         try:
