@@ -215,6 +215,7 @@ def test_plan_errors_ablation_runs_end_to_end_and_is_reported(ckpts, cache, tmp_
     assert "Planning errors on purpose" in (tmp_path / "pe" / "report.md").read_text()
 
 
+@pytest.mark.slow  # one more pipeline compile (about 50 s); the plan functions and the validation are tested by default
 def test_llm_planner_run_end_to_end_against_a_local_endpoint(ckpts, cache, tmp_path, monkeypatch):
     """planner=llm: the first plans (and the judge's replans) come from an OpenAI-compatible endpoint,
     here a local server that answers with the right one-subgoal plan for the task it is asked about."""
