@@ -424,11 +424,5 @@ class DeviceTables:
     def __getitem__(self, key):
         return self._load()[key]
 
-    def __contains__(self, key) -> bool:
-        return key in self._np
-
-    def keys(self):
-        return self._np.keys()
-
 
 DEVICE_TABLES = DeviceTables(TABLES)

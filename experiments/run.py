@@ -378,9 +378,6 @@ class RunClock:
     def tick(self) -> None:
         write_json(self.path, {"processes": self.before + [self.own()]})
 
-    def total(self) -> float:
-        return sum(self.processes())
-
     def processes(self) -> list[float]:
         return self.before + [self.own()]
 

@@ -26,7 +26,7 @@ import numpy as np
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
 from moec_jax.infra import checks
-from moec_jax.rl.rollout import group_table
+from moec_jax.rl.rollout import group_table, task_table
 from moec_jax.infra.io import Progress, write_atomic, write_json
 from moec_jax.scripted import planner, teacher
 
@@ -68,18 +68,17 @@ def run_teacher(task_list, trials: int, seed: int, sp: StaticEnvParams, max_sear
 
 def summarise(task_list, trials, plans, carry) -> dict:
     succ = np.asarray(carry.success).reshape(len(task_list), trials)
-    steps = np.asarray(carry.steps).reshape(len(task_list), trials)
+    base = task_table([t.name for t in task_list], trials, carry.success, carry.steps,
+                      np.repeat([t.max_steps for t in task_list], trials))
     ptr = np.asarray(carry.policy.ptr).reshape(len(task_list), trials)
     failed = np.asarray(carry.policy.failed).reshape(len(task_list), trials)
     health = np.asarray(carry.state.health).reshape(len(task_list), trials)
     per_task = {}
-    for t, s, st, p, f, h in zip(task_list, succ, steps, ptr, failed, health):
+    for t, s, p, f, h in zip(task_list, succ, ptr, failed, health):
         plan = plans[t.name]
         stalled = [str(plan[min(int(x), len(plan) - 1)]) for x, ok in zip(p, s) if not ok]
         per_task[t.name] = {
-            "group": t.group, "trials": trials, "successes": int(s.sum()), "success_rate": float(s.mean()),
-            "mean_steps_when_solved": float(st[s].mean()) if s.any() else None, "max_steps": t.max_steps,
-            "plan": planner.format_plan(plan), "plan_length": len(plan),
+            **base[t.name], "plan": planner.format_plan(plan), "plan_length": len(plan),
             "failures": {"died": int(((h <= 0) & ~s).sum()), "macro_infeasible": int((f & ~s).sum()),
                          "timed_out": int(((h > 0) & ~f & ~s).sum())},
             "stalled_at": sorted(set(stalled)),

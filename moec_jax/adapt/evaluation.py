@@ -5,11 +5,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from envs import content, tasks as task_lib
+from envs import content
 from moec_jax.adapt.pipeline import Pipeline
 from moec_jax.adapt.worlds import EVAL_STREAM, Worlds, stream_key
 from moec_jax.core import memory as mem_lib
-from moec_jax.rl.rollout import group_table
+from moec_jax.rl.rollout import group_table, task_table
 
 # Expert groups of Table 2, by the subgoal tag an expert serves (cumulative, in this order).
 EXPERT_GROUPS = {
@@ -33,21 +33,12 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
     with pipe.judge.using(judge):
         res = pipe.episode(stream_key(seed, EVAL_STREAM), worlds, memory, cp=cp, progress=progress, stage=desc)
     verdicts = pipe.attribution.sources(n_before)
-    per_task = {}
-    succ = res.success.reshape(-1, trials)
-    steps = res.steps.reshape(-1, trials)
+    names = worlds.names[::trials]  # task-major: one name per task
+    per_task = task_table(names, trials, res.success, res.steps, np.asarray(worlds.params.max_steps))
     usage = res.usage.reshape(-1, trials, res.usage.shape[-1]).sum(1)
-    for i in range(succ.shape[0]):
-        name = worlds.names[i * trials]
-        t = task_lib.get_task(name)
-        s = succ[i]
-        per_task[name] = {
-            "group": t.group, "trials": trials, "successes": int(s.sum()), "success_rate": float(s.mean()),
-            "mean_steps_when_solved": float(steps[i][s].mean()) if s.any() else None,
-            "max_steps": int(np.asarray(worlds.params.max_steps)[i * trials]),
-            "expert_steps": int(usage[i, :-2].sum()), "base_steps": int(usage[i, -2]),
-            "macro_steps": int(usage[i, -1]),
-        }
+    for i, name in enumerate(names):  # where each task's steps went: memory experts, base head, macro executor
+        per_task[name].update(expert_steps=int(usage[i, :-2].sum()), base_steps=int(usage[i, -2]),
+                              macro_steps=int(usage[i, -1]))
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n),
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),

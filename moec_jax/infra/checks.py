@@ -53,12 +53,6 @@ def seed(value: int, what: str = "--seed") -> int:
     return value
 
 
-def at_least(value, lo, what: str):
-    if value < lo:
-        raise ValueError(f"{what}={value!r} must be >= {lo}")
-    return value
-
-
 def name(value: str, what: str = "--name") -> str:
     """A plain directory name (letters, digits, '.', '_', '-'; not '.' or '..'; no separators)."""
     if not isinstance(value, str) or not _NAME.match(value) or value in (".", ".."):
