@@ -119,8 +119,9 @@ def demo_mix(demos: DemoSet) -> dict:
 
 
 # --------------------------------------------------------------------------- behaviour cloning
-def make_bc(policy: Policy, lr: float, batch: int, steps_per_chunk: int):
-    """-> (opt, chunk(params, opt_state, key, data) -> (params, opt_state, (loss [S], acc [S])), evaluate)."""
+def make_bc(policy: Policy, lr, batch: int, steps_per_chunk: int, smoothing: float = 0.0):
+    """-> (opt, chunk(params, opt_state, key, data) -> (params, opt_state, (loss [S], acc [S])), evaluate).
+    ``lr``: a float or an optax schedule; ``smoothing``: label smoothing of ``bc_loss``."""
     opt = optax.adam(lr)
 
     def apply_fn(p, o):
@@ -128,7 +129,7 @@ def make_bc(policy: Policy, lr: float, batch: int, steps_per_chunk: int):
 
     def loss_fn(p, obs, g, a):
         logits = apply_fn(p, (obs, g))[0]
-        loss = bc_loss(apply_fn, p, (obs, g), a, obs.action_mask, jnp.ones(a.shape, jnp.float32))
+        loss = bc_loss(apply_fn, p, (obs, g), a, obs.action_mask, jnp.ones(a.shape, jnp.float32), smoothing)
         return loss, jnp.mean((jnp.argmax(logits, -1) == a).astype(jnp.float32))
 
     def chunk(params, opt_state, key, data):
@@ -161,9 +162,10 @@ def _to_device(demos: DemoSet, idx: np.ndarray):
 
 
 def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: PretrainConfig, key, log=print,
-                      metrics=None) -> tuple:
+                      metrics=None, smoothing: float = 0.0) -> tuple:
     """BC of backbone + head.  Returns (params, info dict).  ``metrics``: a ``moec_jax.infra.metrics`` logger
-    (``bc/loss``, ``bc/acc`` per chunk, ``bc/heldout_loss``, ``bc/heldout_acc`` at the end)."""
+    (``bc/loss``, ``bc/acc`` per chunk, ``bc/heldout_loss``, ``bc/heldout_acc`` at the end);
+    ``smoothing``: label smoothing over the legal actions (``moec_jax.core.bc.bc_loss``)."""
     metrics = metrics or NullLogger()
     n = len(demos)
     rng = np.random.default_rng(cfg.seed)
@@ -172,7 +174,7 @@ def behaviour_cloning(policy: Policy, params: dict, demos: DemoSet, cfg: Pretrai
     hold, tr = perm[:n_hold], perm[n_hold:]
     train_data = _to_device(demos, np.sort(tr))
     chunk_len = min(cfg.log_every, max(cfg.bc_steps, 1))
-    opt, chunk, evaluate = make_bc(policy, cfg.bc_lr, cfg.bc_batch, chunk_len)
+    opt, chunk, evaluate = make_bc(policy, cfg.bc_lr, cfg.bc_batch, chunk_len, smoothing)
     chunk, evaluate = jax.jit(chunk), jax.jit(evaluate)
     opt_state = opt.init(params)
     done, hist, t0 = 0, [], time.perf_counter()

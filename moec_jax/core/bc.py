@@ -53,11 +53,14 @@ def _logits(apply_fn, params, obs):
     return out[0] if isinstance(out, (tuple, list)) else out
 
 
-def bc_loss(apply_fn: Callable, params: PyTree, obs: PyTree, actions, action_mask, weight):
+def bc_loss(apply_fn: Callable, params: PyTree, obs: PyTree, actions, action_mask, weight, smoothing: float = 0.0):
     """Weighted cross-entropy of the head's masked logits to the taken actions.
 
-    Args: actions int32[M], action_mask bool[M, A] or None, weight float32[M].
-    Returns float32[] sum_m w_m * (-log pi(a_m | o_m)) / max(sum_m w_m, 1e-8).
+    Args: actions int32[M], action_mask bool[M, A] or None, weight float32[M]; smoothing: label
+    smoothing over the legal actions (0 = the paper's plain cross-entropy; the base controller's
+    pretraining uses it to keep the policy's entropy off zero, see ``experiments.train_base``).
+    Returns float32[] sum_m w_m * l_m / max(sum_m w_m, 1e-8) with
+    l_m = (1 - smoothing) * (-log pi(a_m | o_m)) + smoothing * mean_{a legal} (-log pi(a | o_m)).
     """
     logits = _logits(apply_fn, params, obs)
     A = logits.shape[-1]
@@ -66,6 +69,10 @@ def bc_loss(apply_fn: Callable, params: PyTree, obs: PyTree, actions, action_mas
         logits = jnp.where(action_mask | taken, logits, -1e9)
     logp = jax.nn.log_softmax(logits, axis=-1)
     nll = -jnp.sum(jnp.where(taken, logp, 0.0), axis=-1)
+    if smoothing:
+        legal = jnp.ones_like(taken) if action_mask is None else (action_mask | taken)
+        uniform = -jnp.sum(jnp.where(legal, logp, 0.0), -1) / jnp.maximum(legal.sum(-1), 1)
+        nll = (1.0 - smoothing) * nll + smoothing * uniform
     return jnp.sum(nll * weight) / jnp.maximum(jnp.sum(weight), 1e-8)
 
 

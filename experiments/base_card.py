@@ -1,0 +1,307 @@
+"""The base controller's card: what the base can do, per task and per motor subgoal in context,
+next to the scripted teacher in the same worlds (issue #16).
+
+    python -m experiments.base_card [--ckpt moec_jax/checkpoints/backbone] [--trials 10] [--seed 0]
+        [--tasks all|GROUP|NAME ...] [--out benchmarks/results/base_card]
+
+Both controllers run the graph planner's plan of every task (``trials`` seeded worlds per task,
+the same reset keys for both) at Table 5's step limits (1500 short, 12000 long), frozen, in the one
+evaluation loop (:mod:`moec_jax.rl.rollout`: a death is a failure).  The base is the learned head on
+motor subgoals with the macro executor on the rest (:func:`moec_jax.scripted.dagger.plan_policy`,
+actions sampled); the teacher is :mod:`moec_jax.scripted.teacher`.
+
+1. **Per task** and per group (mean over the group's tasks), base vs teacher.
+2. **Per motor subgoal in context**: every motor segment of those episodes (a run of steps on
+   one plan row) is an attempt of its subgoal (verb + target, counts pooled), in the context it
+   started in: the world's biome, day or night, surface or underground (3 or more cells below
+   the surface column).  Success: the plan pointer moved past it (or the task was won on it).
+   Steps when solved, and the base's mean policy entropy (nats) over its steps.  Base and teacher
+   reach different subgoals (a base stuck on ``mine iron_ore`` never attempts ``mine diamond``), so
+   each cell says how many attempts each had.
+
+Writes ``OUT.json`` and ``OUT.md``; the README quotes the group table.
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import content
+from envs import tasks as task_lib
+from envs.types import AGENT_FEATURES, BIOMES
+from experiments.pretrain import _git_commit
+from moec_jax.infra import checks
+from moec_jax.infra.io import Progress, cpu_model, write_atomic, write_json
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained
+from moec_jax.rl import rollout as rollout_lib
+from moec_jax.scripted import dagger
+
+CARD_STREAM = 21
+DEFAULT_OUT = "benchmarks/results/base_card"
+# The paper's base controller under the same planner (Table 2, "w/o memory"), lower ends.
+PAPER_BARS = {"Wooden": 0.85, "Stone": 0.85, "Iron": 0.33, "Redstone": 0.22, "Armor": 0.20, "Golden": 0.04,
+              "Diamond": 0.05}
+UNDERGROUND_CELLS = 3
+_DAY, _DEPTH = AGENT_FEATURES.index("is_day"), AGENT_FEATURES.index("depth_below_surface")
+
+
+def subgoal_name(row) -> str:
+    return f"{task_lib.VERBS[int(row[0])]} {content.TAG_NAMES[int(row[1])]}"
+
+
+def _trace(c, a, ps, live):
+    return {"ptr": ps.teacher.ptr, "row": ps.row, "live": live, "turn": ps.learner_turn, "ent": ps.entropy,
+            "day": c.obs.agent[:, _DAY] > 0.5, "depth": c.obs.agent[:, _DEPTH], "biome": c.state.biome}
+
+
+def world_segments(ptr, row, turn, ent, day, depth, won: bool, height: int) -> list[dict]:
+    """Motor segments of one world's live steps (arrays ``[T]``: plan pointer, subgoal row ``[T, 3]``,
+    head in charge, entropy, is_day, depth below the surface as a fraction of ``height``): one dict
+    per maximal run of one pointer value on a motor row the head acted on, with its subgoal, the
+    light and depth at its start, solved (the pointer moved on, or ``won`` on the last segment),
+    steps and the mean entropy over the head's steps."""
+    out = []
+    if len(ptr) == 0:
+        return out
+    cut = np.flatnonzero(np.diff(ptr) != 0) + 1
+    for s, e in zip(np.r_[0, cut], np.r_[cut, len(ptr)]):
+        r, t = row[s], turn[s:e]
+        if not (0 <= r[0] <= task_lib.VERB["kill"]) or not t.any():
+            continue  # not a motor segment (or only the macro executor's pick-up)
+        last = e == len(ptr)
+        out.append({"subgoal": subgoal_name(r), "light": "day" if day[s] else "night",
+                    "depth": "underground" if depth[s] * height >= UNDERGROUND_CELLS else "surface",
+                    "solved": bool(won) if last else bool(ptr[e] > ptr[s]), "steps": int(e - s),
+                    "entropy": float(np.mean(ent[s:e][t]))})
+    return out
+
+
+def run_policy(act, params, names, env_params, rows, lens, key, chunk: int, desc: str, sp, height: int,
+               min_batch: int = 32):
+    """One task episode per world under ``act`` -> (success [N], steps [N], died [N], segments list).
+
+    Worlds that are done keep stepping in a vmapped batch (static shapes), so once at most a quarter of
+    the batch is still running, the running worlds are gathered into a batch a quarter the size (at
+    least ``min_batch``; one more compile per size).  The step keys are split per slot, so a world's
+    trajectory after a compaction is another sample of the same episode distribution, not a replay."""
+    n = len(names)
+    init = jax.jit(lambda k, p, r, ln: dagger.init_rollout(k, p, r, ln, sp))
+    run = jax.jit(lambda prm, k, c, p: rollout_lib.rollout(act, prm, k, c, p, sp, chunk, record=_trace))
+    carry = init(jax.random.split(key, n), env_params, rows, lens)
+    horizon = int(np.max(np.asarray(env_params.max_steps)))
+    slots = np.arange(n)  # world id of each batch slot (-1: padding, already done)
+    p_cur = env_params
+    per_world = [[] for _ in range(n)]
+    success, steps, died = np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, bool)
+
+    def harvest(c, sl):
+        real = sl >= 0
+        success[sl[real]] = np.asarray(c.success)[real]
+        steps[sl[real]] = np.asarray(c.steps)[real]
+        died[sl[real]] = (np.asarray(c.died_at) >= 0)[real]
+
+    with Progress(horizon, desc) as bar:
+        for i in range(-(-horizon // chunk)):
+            carry, tr = run(params, jax.random.fold_in(jax.random.fold_in(key, 1), i), carry, p_cur)
+            tr = jax.device_get(tr)
+            for j in np.flatnonzero(slots >= 0):
+                if tr["live"][:, j].any():
+                    per_world[slots[j]].append({k: v[:, j] for k, v in tr.items()})
+            bar.update(chunk)
+            done = np.asarray(carry.done) | (slots < 0)
+            if done.all():
+                break
+            size = len(slots)
+            if (~done).sum() <= size // 4 and size // 4 >= min_batch:
+                harvest(carry, slots)
+                keep = np.flatnonzero(~done)
+                new = size // 4
+                pick = np.r_[keep, np.flatnonzero(done)[: new - len(keep)]]
+                sel = jnp.asarray(pick)
+                carry, p_cur = (jax.tree.map(lambda x, sel=sel: x[sel], t) for t in (carry, p_cur))
+                slots = np.where(np.arange(new) < len(keep), slots[pick], -1)
+    harvest(carry, slots)
+    segs = []
+    for w in range(n):
+        if not per_world[w]:
+            continue
+        t = {k: np.concatenate([c[k] for c in per_world[w]]) for k in per_world[w][0]}
+        m = t["live"]
+        for sg in world_segments(t["ptr"][m], t["row"][m], t["turn"][m], t["ent"][m], t["day"][m], t["depth"][m],
+                                 bool(success[w]), height):
+            segs.append({"world": w, "biome": BIOMES[int(t["biome"][0])], **sg})
+    return success, steps, died, segs
+
+
+def _mean(xs):
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
+def subgoal_table(base_segs, teacher_segs) -> list[dict]:
+    cells = {}
+    for who, segs in (("base", base_segs), ("teacher", teacher_segs)):
+        for s in segs:
+            k = (s["subgoal"], s["biome"], s["light"], s["depth"])
+            cells.setdefault(k, {"base": [], "teacher": []})[who].append(s)
+    out = []
+    for (g, b, light, depth), v in sorted(cells.items()):
+        row = {"subgoal": g, "context": {"biome": b, "light": light, "depth": depth}}
+        for who in ("base", "teacher"):
+            ss = v[who]
+            row[who] = float(np.mean([s["solved"] for s in ss])) if ss else None
+            row[f"{who}_attempts"] = len(ss)
+            row[f"{who}_steps_when_solved"] = _mean([s["steps"] for s in ss if s["solved"]])
+        row["entropy"] = _mean([s["entropy"] for s in v["base"]])
+        out.append(row)
+    return out
+
+
+def subgoal_summary(base_segs, teacher_segs) -> dict:
+    """Per subgoal over all contexts: attempts, success and the base's entropy on solved / failed
+    attempts (where it fails is where experts start from)."""
+    out = {}
+    for g in sorted({s["subgoal"] for s in base_segs + teacher_segs}):
+        b = [s for s in base_segs if s["subgoal"] == g]
+        t = [s for s in teacher_segs if s["subgoal"] == g]
+        out[g] = {"base": float(np.mean([s["solved"] for s in b])) if b else None, "base_attempts": len(b),
+                  "teacher": float(np.mean([s["solved"] for s in t])) if t else None, "teacher_attempts": len(t),
+                  "entropy": _mean([s["entropy"] for s in b]),
+                  "entropy_failed": _mean([s["entropy"] for s in b if not s["solved"]]),
+                  "entropy_solved": _mean([s["entropy"] for s in b if s["solved"]])}
+    return out
+
+
+def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int = 250, log=print) -> dict:
+    t0 = time.perf_counter()
+    policy, params = load_pretrained(ckpt)
+    sp = policy.sp
+    names_all = []
+    for s in selectors:
+        names_all += [t.name for t in task_lib.tasks_in(s) if t.name not in names_all]
+    res = {"base": {}, "teacher": {}}
+    segs = {"base": [], "teacher": []}
+    per_task = {}
+    for horizon in ("short", "long"):
+        names = [n for n in names_all if task_lib.get_task(n).horizon == horizon]
+        if not names:
+            continue
+        world, env_params, rows, lens = dagger.task_worlds(trials, 10 ** 9, names)
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), CARD_STREAM), len(res["base"]))
+        for who, act in (("base", dagger.plan_policy(policy, sp)), ("teacher", dagger.teacher_plan_policy(sp))):
+            succ, steps, died, sg = run_policy(act, params, world, env_params, rows, lens, key, chunk,
+                                               f"{who} {horizon} tasks", sp, sp.height)
+            for s in sg:
+                s["task"] = world[s["world"]]
+            segs[who] += sg
+            table = rollout_lib.task_table(names, trials, succ, steps, np.asarray(env_params.max_steps))
+            d = died.reshape(len(names), trials)
+            for i, n in enumerate(names):
+                per_task.setdefault(n, {"group": table[n]["group"], "trials": trials, "max_steps": table[n]["max_steps"]})
+                per_task[n][who] = table[n]["success_rate"]
+                per_task[n][f"{who}_steps_when_solved"] = table[n]["mean_steps_when_solved"]
+                per_task[n][f"{who}_died"] = int(d[i].sum())
+            res[who][horizon] = True
+    groups = {}
+    for g in task_lib.GROUPS:
+        ts = [v for v in per_task.values() if v["group"] == g]
+        if ts:
+            groups[g] = {"base": float(np.mean([v["base"] for v in ts])),
+                         "teacher": float(np.mean([v["teacher"] for v in ts])), "tasks": len(ts),
+                         "bar": PAPER_BARS.get(g)}
+            if g in PAPER_BARS:
+                groups[g]["meets_bar"] = groups[g]["base"] >= PAPER_BARS[g]
+    card = {"groups": groups, "tasks": per_task, "subgoals": subgoal_table(segs["base"], segs["teacher"]),
+            "subgoal_summary": subgoal_summary(segs["base"], segs["teacher"]),
+            "meta": {"command": " ".join(["python -m experiments.base_card"] + sys.argv[1:]), "ckpt": str(ckpt),
+                     "git_commit": _git_commit(), "machine": cpu_model(), "platform": platform.platform(),
+                     "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M"), "trials": trials,
+                     "seed": seed, "step_limits": {"short": task_lib.SHORT_STEPS, "long": task_lib.LONG_STEPS},
+                     "policy": "base: learned head on motor subgoals (sampled) + macro executor; teacher: scripted",
+                     "loop": "moec_jax.rl.rollout (task episodes; a death is a failure)",
+                     "underground_cells": UNDERGROUND_CELLS, "paper_bars": PAPER_BARS,
+                     "wall_s": time.perf_counter() - t0}}
+    return card
+
+
+def _pct(x):
+    return "-" if x is None else f"{100 * x:.0f}"
+
+
+def markdown(card: dict) -> str:
+    m = card["meta"]
+    lines = [f"# Base controller card ({m['trials']} worlds per task, seed {m['seed']})", "",
+             (f"`{m['command']}`; checkpoint `{m['ckpt']}`; commit {m['git_commit']}; {m['machine']}; {m['date']}; "
+              f"{m['wall_s']:.0f} s.  Base: {m['policy']}.  Step limits {m['step_limits']}; deaths are failures."), "",
+             "| group | tasks | base % | teacher % | paper w/o memory (bar) | meets bar |", "|---|---:|---:|---:|---:|---|"]
+    for g, v in card["groups"].items():
+        bar = "-" if v["bar"] is None else f"{100 * v['bar']:.0f}"
+        ok = "-" if v["bar"] is None else ("yes" if v["meets_bar"] else "no")
+        lines.append(f"| {g} | {v['tasks']} | {_pct(v['base'])} | {_pct(v['teacher'])} | {bar} | {ok} |")
+    lines += ["", "## Motor subgoals (all contexts pooled)", "",
+              "| subgoal | base % (attempts) | teacher % (attempts) | base entropy (failed / solved) |",
+              "|---|---:|---:|---:|"]
+    for g, v in card["subgoal_summary"].items():
+        ef = "-" if v["entropy_failed"] is None else f"{v['entropy_failed']:.2f}"
+        es = "-" if v["entropy_solved"] is None else f"{v['entropy_solved']:.2f}"
+        lines.append(f"| {g} | {_pct(v['base'])} ({v['base_attempts']}) | {_pct(v['teacher'])} "
+                     f"({v['teacher_attempts']}) | {ef} / {es} |")
+    lines += ["", "## Motor subgoals per context", "",
+              "| subgoal | biome | light | depth | base % (n) | teacher % (n) | base steps | teacher steps | entropy |",
+              "|---|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in card["subgoals"]:
+        c = r["context"]
+        f = lambda x: "-" if x is None else f"{x:.0f}"
+        e = "-" if r["entropy"] is None else f"{r['entropy']:.2f}"
+        lines.append(f"| {r['subgoal']} | {c['biome']} | {c['light']} | {c['depth']} | {_pct(r['base'])} "
+                     f"({r['base_attempts']}) | {_pct(r['teacher'])} ({r['teacher_attempts']}) | "
+                     f"{f(r['base_steps_when_solved'])} | {f(r['teacher_steps_when_solved'])} | {e} |")
+    lines += ["", "## Tasks", "", "| task | group | base % | teacher % | base died | limit |", "|---|---|---:|---:|---:|---:|"]
+    for n, v in card["tasks"].items():
+        lines.append(f"| {n} | {v['group']} | {_pct(v['base'])} | {_pct(v['teacher'])} | {v['base_died']}/{v['trials']} "
+                     f"| {v['max_steps']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ckpt", default=str(DEFAULT_BACKBONE))
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tasks", nargs="+", default=["all"])
+    ap.add_argument("--out", default=DEFAULT_OUT, help="path prefix: writes OUT.json and OUT.md")
+    ap.add_argument("--chunk", type=int, default=250)
+    a = ap.parse_args(argv)
+    try:
+        if a.trials < 1:
+            raise ValueError(f"--trials={a.trials} must be >= 1")
+        if a.chunk < 1:
+            raise ValueError(f"--chunk={a.chunk} must be >= 1")
+        checks.seed(a.seed)
+        if not (Path(a.ckpt) / "manifest.json").exists():
+            raise ValueError(f"--ckpt {a.ckpt!r}: no checkpoint there (no manifest.json)")
+        for s in a.tasks:
+            task_lib.tasks_in(s)
+        checks.writable_file(a.out + ".json", "--out", suffix=".json")
+    except KeyError as e:
+        ap.error(str(e).strip('"'))
+    except ValueError as e:
+        ap.error(str(e))
+    card = base_card(a.ckpt, a.trials, a.seed, a.tasks, a.chunk)
+    write_json(a.out + ".json", card)
+    write_atomic(a.out + ".md", markdown(card))
+    for g, v in card["groups"].items():
+        print(f"{g}: base {_pct(v['base'])} % teacher {_pct(v['teacher'])} %", file=sys.stderr)
+    print(f"wrote {a.out}.json and {a.out}.md", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
