@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+SIGMA_ZERO_MEAN = ("half_count", "paper")
 ROUTING_VARIANTS = ("softmax", "uncertainty")
 INIT_FROM = ("base", "best")
 
@@ -63,6 +64,10 @@ class MoECConfig:
     gamma_route: float = 0.5  # fallback if max s_k < gamma_route (Sec. 3.2); not in paper
     uncertainty_eps: float = 1e-6  # epsilon of Eq. 17 (App. A.1)
     default_sigma: float = 1.0  # sigma for experts without history (App. A.1)
+    # Eq. 17 on 0/1 returns gives an expert that never succeeded sigma = eps / eps = 1, below that of
+    # one at 5 % success (4.36); 'half_count' (ours, a documented deviation) scores an all-zero
+    # history as half a success in n episodes instead; 'paper' keeps Eq. 17 literally.
+    sigma_zero_mean: str = "half_count"
 
     # --- growth (Eq. 9-10, 21-22) ----------------------------------------
     gamma_grow: float = 0.5  # low-confidence gate max alpha_k < gamma_grow (Eq. 9); not in paper
@@ -102,6 +107,7 @@ class MoECConfig:
         for name, (lo, lo_open, hi, hi_open) in _RANGES.items():
             _check_range(name, getattr(self, name), lo, lo_open, hi, hi_open)
         _check_choice("routing_variant", self.routing_variant, ROUTING_VARIANTS)
+        _check_choice("sigma_zero_mean", self.sigma_zero_mean, SIGMA_ZERO_MEAN)
         _check_choice("init_from", self.init_from, INIT_FROM)
 
     def replace(self, **changes: Any) -> "MoECConfig":

@@ -88,7 +88,7 @@ def cosine_to_keys(keys: jnp.ndarray, z: jnp.ndarray) -> jnp.ndarray:
 def expert_uncertainty(memory: ExpertMemory, cfg: MoECConfig) -> jnp.ndarray:
     """sigma_k = u_k for every slot (Eq. 17), float32[K]."""
     st = memory.stats
-    return uncertainty(st.returns, st.count, cfg.uncertainty_eps, cfg.default_sigma)
+    return uncertainty(st.returns, st.count, cfg.uncertainty_eps, cfg.default_sigma, zero_mean=cfg.sigma_zero_mean)
 
 
 def _masked_softmax(logits: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:

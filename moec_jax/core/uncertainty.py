@@ -50,11 +50,21 @@ def uncertainty(
     count: jnp.ndarray,
     eps: float = 1e-6,
     default: float = 1.0,
+    zero_mean: str = "half_count",
 ) -> jnp.ndarray:
     """Normalised return uncertainty sigma_k (Eq. 17), also u_k of Eq. 5.
 
     sigma_k = (sqrt(v_k) + eps) / (R_bar_k + eps), and ``default`` (1.0,
     "default high uncertainty", App. A.1) for experts with no recorded episode.
+
+    **Deviation (``zero_mean="half_count"``, the default).**  With the 0/1 indicator returns of
+    Eq. 13, Eq. 17 gives an expert whose n_k recorded episodes all failed sigma = eps / eps = 1,
+    lower than an expert at 1 success in 20 (sqrt(19) = 4.36): the router would prefer an expert
+    that never succeeded.  For Bernoulli returns sigma = sqrt((1 - p) / p) decreases in p; only
+    p = 0 breaks it.  So an all-zero history (R_bar_k <= eps) is scored as half a success in n_k
+    episodes (the usual continuity correction): p = 1 / (2 n_k), v = p (1 - p), which gives
+    sigma = sqrt(2 n_k - 1) (6.24 at n_k = 20, 1.0 at n_k = 1), above any history with a success.
+    ``zero_mean="paper"`` keeps Eq. 17 literally.
 
     Eq. 17 assumes non-negative returns, which holds for the sparse indicator
     rewards of Eq. 13; with a negative mean return sigma_k is negative (or
@@ -64,10 +74,18 @@ def uncertainty(
     Args:
       returns: float32[K, N] ring buffer of returns.
       count: int32[K] episodes ever pushed.
+      zero_mean: "half_count" | "paper" (static).
     Returns:
       float32[K].
     """
+    if zero_mean not in ("half_count", "paper"):
+        raise ValueError(f"zero_mean={zero_mean!r} must be 'half_count' or 'paper'")
     mean, var, n = return_moments(returns, count)
+    if zero_mean == "half_count":
+        zero = (mean <= eps) & (n > 0)
+        p = 1.0 / (2.0 * jnp.maximum(n, 1).astype(returns.dtype))
+        mean = jnp.where(zero, p, mean)
+        var = jnp.where(zero, p * (1.0 - p), var)
     sigma = (jnp.sqrt(var) + eps) / (mean + eps)
     return jnp.where(n > 0, sigma, jnp.asarray(default, returns.dtype))
 

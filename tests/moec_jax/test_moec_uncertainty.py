@@ -16,11 +16,15 @@ N = 5
 EPS = 1e-6
 
 
-def np_sigma(history, eps=EPS, default=1.0):
-    """Eq. 16-17 on a list of returns (biased variance); default with no history."""
+def np_sigma(history, eps=EPS, default=1.0, zero_mean="half_count"):
+    """Eq. 16-17 on a list of returns (biased variance); default with no history; an all-zero
+    history as half a success in n (our documented deviation) unless ``zero_mean="paper"``."""
     if len(history) == 0:
         return default
     r = np.asarray(history, np.float64)
+    if zero_mean == "half_count" and r.mean() <= eps:
+        p = 1 / (2 * len(r))
+        return (np.sqrt(p * (1 - p)) + eps) / (p + eps)
     return (np.sqrt(np.mean((r - r.mean()) ** 2)) + eps) / (r.mean() + eps)
 
 
@@ -50,11 +54,31 @@ def test_empty_partial_and_constant_history(sigma_fn):
     buf = np.zeros((4, N), np.float32)
     buf[1, :2] = [1.0, 0.0]        # partial: only 2 samples, no zero padding
     buf[2, :] = 1.0                # constant returns of 1 -> (0 + eps)/(1 + eps)
-    buf[3, :] = 0.0                # constant zero returns -> eps/eps = 1
-    got = np.asarray(sigma_fn(jnp.asarray(buf), jnp.asarray([0, 2, 7, N], jnp.int32)))
+    buf[3, :] = 0.0                # constant zero returns: Eq. 17 gives eps/eps = 1
+    counts = jnp.asarray([0, 2, 7, N], jnp.int32)
+    got = np.asarray(sigma_fn(jnp.asarray(buf), counts))
     # history [1, 0]: mean 0.5, biased var 0.25 -> (0.5 + eps) / (0.5 + eps) = 1
-    np.testing.assert_allclose(got, [1.0, 1.0, EPS / (1 + EPS), 1.0], rtol=1e-5)
+    # all zero over N = 5: half a success in 5 -> p = 0.1, sigma = sqrt(0.9 / 0.1) = 3
+    np.testing.assert_allclose(got, [1.0, 1.0, EPS / (1 + EPS), 3.0], rtol=1e-5)
+    literal = np.asarray(uncertainty(jnp.asarray(buf), counts, zero_mean="paper"))
+    np.testing.assert_allclose(literal, [1.0, 1.0, EPS / (1 + EPS), 1.0], rtol=1e-5)
     assert float(uncertainty(jnp.zeros((1, N)), jnp.zeros((1,), jnp.int32), default=3.0)[0]) == 3.0
+
+
+def test_half_count_never_favours_an_expert_that_never_succeeded():
+    """The Eq. 17 fix by hand, N = 20: 0/20 successes -> sqrt(39) = 6.245, 1/20 -> sqrt(19) = 4.359,
+    10/20 -> 1, 20/20 -> ~0: sigma falls as the success rate rises (Eq. 17 literally: 1, 4.359, ...)."""
+    n = 20
+    buf = np.zeros((4, n), np.float32)
+    buf[1, 0] = 1.0
+    buf[2, :10] = 1.0
+    buf[3, :] = 1.0
+    counts = jnp.full((4,), n, jnp.int32)
+    got = np.asarray(uncertainty(jnp.asarray(buf), counts))
+    np.testing.assert_allclose(got[:3], [np.sqrt(39.0), np.sqrt(19.0), 1.0], rtol=1e-4)
+    assert got[3] < 1e-5 and (np.diff(got) < 0).all()
+    paper = np.asarray(uncertainty(jnp.asarray(buf), counts, zero_mean="paper"))
+    assert paper[0] < paper[1]  # the degenerate case the fix removes
 
 
 @settings(max_examples=30, deadline=None)
