@@ -64,8 +64,11 @@ class BaseConfig:
     beta / beta_decay: the teacher's share of executed actions in round i is beta * beta_decay**i
     (0 once it falls below beta_min); batch_worlds: worlds vmapped per rollout call; bc_steps_first /
     bc_steps_round: Adam steps on the first data set / after each round; bc_batch, bc_lr,
-    smoothing: minibatch, learning rate and label smoothing; max_searches: teacher grid searches per
-    step; chunk: steps per jitted rollout call; net: the network."""
+    smoothing: minibatch, learning rate and label smoothing; teacher_radius: the labelling teacher
+    searches only blocks within this horizontal distance (0: the whole grid; the local teacher closes
+    part of the imitation gap); keep_best: measure the final network on fresh worlds too and ship
+    the one of the learner-only (beta = 0) measurements with the highest task success (DAgger is
+    stopped where held-out success stops rising); max_searches: teacher grid searches per step; chunk: steps per jitted rollout call; net: the network."""
 
     demo_trials: int = 24
     demo_steps: int = 600
@@ -81,6 +84,8 @@ class BaseConfig:
     bc_batch: int = 512
     bc_lr: float = 1e-3
     smoothing: float = 0.05
+    teacher_radius: int = 0
+    keep_best: bool = True
     max_searches: int = 16
     chunk: int = 250
     seed: int = 0
@@ -91,7 +96,7 @@ class BaseConfig:
                   "dagger_steps"):
             if getattr(self, f) < 1:
                 raise ValueError(f"BaseConfig.{f}={getattr(self, f)} must be >= 1")
-        for f in ("dagger_iters", "bc_steps_first", "bc_steps_round"):
+        for f in ("dagger_iters", "bc_steps_first", "bc_steps_round", "teacher_radius"):
             if getattr(self, f) < 0:
                 raise ValueError(f"BaseConfig.{f}={getattr(self, f)} must be >= 0")
         if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
@@ -126,7 +131,8 @@ class Collector:
 
     def _run(self, beta: float):
         if beta not in self._runs:
-            act = dagger.dagger_policy(self.policy, self.sp, beta=beta, max_searches=self.cfg.max_searches)
+            act = dagger.dagger_policy(self.policy, self.sp, beta=beta, max_searches=self.cfg.max_searches,
+                                       radius=self.cfg.teacher_radius or None)
             self._runs[beta] = jax.jit(lambda prm, k, c, p: rollout_lib.rollout(
                 act, prm, k, c, p, self.sp, self.cfg.chunk, record=dagger.record))
         return self._runs[beta]
@@ -210,20 +216,35 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
     params, info = behaviour_cloning(policy, params, ds, bc_cfg(cfg.bc_steps_first), k_bc, log, metrics,
                                      smoothing=cfg.smoothing)
     card["bc"] = {k: v for k, v in info.items() if k != "history"}
-    for i in range(cfg.dagger_iters):
-        beta = cfg.beta_at(i)
+    best = None  # (held-out success, round whose measurement it is, params)
+    for i in range(cfg.dagger_iters + int(cfg.keep_best)):
+        final = i == cfg.dagger_iters  # the last pass only measures the final network
+        beta = 0.0 if final else cfg.beta_at(i)
         kd = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), DAGGER_STREAM), i)
-        data, st = col.collect(params, beta, cfg.dagger_trials, cfg.dagger_steps, kd, f"dagger {i + 1} (beta {beta:.2f})")
-        chunks.append(data)
-        ds = as_demoset(chunks, {})
-        log(f"[train_base] dagger round {i + 1}: beta {beta:.2f}, task success {st['success']:.3f} on fresh worlds "
-            f"({json.dumps({g: round(v, 2) for g, v in st['groups'].items()})}), {st['transitions']} new labels, "
-            f"{len(ds)} in all, learner entropy {st['learner_entropy']:.3f}")
+        data, st = col.collect(params, beta, cfg.dagger_trials, cfg.dagger_steps, kd,
+                               "final measurement" if final else f"dagger {i + 1} (beta {beta:.2f})")
+        if beta == 0.0 and (best is None or st["success"] > best[0]):
+            best = (st["success"], i, params)
+        log(f"[train_base] {'final measurement' if final else f'dagger round {i + 1}'}: beta {beta:.2f}, task success "
+            f"{st['success']:.3f} on fresh worlds ({json.dumps({g: round(v, 2) for g, v in st['groups'].items()})}), "
+            f"learner entropy {st['learner_entropy']:.3f}")
         metrics.scalars(i + 1, {"success": st["success"], "entropy": st["learner_entropy"],
                                 **{f"group/{g}": v for g, v in st["groups"].items()}}, prefix="dagger")
+        if final:
+            card["final_measurement"] = st
+            break
+        chunks.append(data)
+        ds = as_demoset(chunks, {})
+        log(f"[train_base] {st['transitions']} new labels, {len(ds)} in all")
         params, info = behaviour_cloning(policy, params, ds, bc_cfg(cfg.bc_steps_round), jax.random.fold_in(k_bc, i + 1),
                                          log, metrics, smoothing=cfg.smoothing)
         card["rounds"].append({**st, "aggregated": len(ds), "bc": {k: v for k, v in info.items() if k != "history"}})
+    if cfg.keep_best and best is not None:
+        card["shipped"] = {"measured_in": "final measurement" if best[1] == cfg.dagger_iters else f"round {best[1] + 1}",
+                           "success": best[0], "after_rounds": best[1]}
+        params = best[2]
+        log(f"[train_base] shipping the network measured in {card['shipped']['measured_in']} "
+            f"(task success {best[0]:.3f}, trained on {best[1]} DAgger rounds)")
     card["transitions"] = len(ds)
     card["wall_s"] = time.perf_counter() - t_start
     path = save_pretrained(out, params, policy, {"dagger_rounds": cfg.dagger_iters}, card)

@@ -60,13 +60,14 @@ def teacher_carry(plan: jax.Array, plan_len: jax.Array, state: EnvState) -> teac
 
 
 def relabel(key: jax.Array, ts: teacher_lib.TeacherState, state: EnvState, sp: StaticEnvParams,
-            max_searches: int = 8):
+            max_searches: int = 8, radius: int | None = None):
     """The teacher's labels at the learner's states ``state [N]``: ``(action [N] i32, carry, row
     [N, 3] i32, learner_turn [N] bool)``.  ``row`` is the subgoal the label is for and
     ``learner_turn`` says the head is in charge there (a motor subgoal with an idle macro
-    executor); elsewhere the label is the macro executor's action."""
+    executor); elsewhere the label is the macro executor's action.  ``radius``: the local teacher's
+    search radius (``teacher.search_block``; None: the whole grid)."""
     learner_turn_prev = ~jax.vmap(macro_lib.busy)(ts.macro)
-    action, new = teacher_lib.teacher_step_batch(key, ts, state, sp, max_searches)
+    action, new = teacher_lib.teacher_step_batch(key, ts, state, sp, max_searches, radius)
     rows = jax.vmap(teacher_lib.current_row)(new)
     turn = jax.vmap(macro_lib.is_motor)(rows) & learner_turn_prev
     return action, new, rows, turn
@@ -89,14 +90,16 @@ def masked_entropy(logits: jax.Array) -> jax.Array:
     return -jnp.sum(jnp.where(p > 0, p * logp, 0.0), -1)
 
 
-def dagger_policy(net, sp: StaticEnvParams, beta: float = 0.0, max_searches: int = 8, greedy: bool = False):
+def dagger_policy(net, sp: StaticEnvParams, beta: float = 0.0, max_searches: int = 8, greedy: bool = False,
+                  radius: int | None = None):
     """A :mod:`moec_jax.rl.rollout` policy function: the learner ``net`` (a
     :class:`~moec_jax.nets.networks.Policy`, params ``{"backbone", "head"}``) acts on motor subgoals,
     the teacher's macro executor elsewhere; with probability ``beta`` (per world and step) the
-    teacher's action is executed instead of the learner's.  Its state is a :class:`DaggerState`."""
+    teacher's action is executed instead of the learner's.  Its state is a :class:`DaggerState`;
+    ``radius``: the labelling teacher's search radius (None: the whole grid)."""
     def act(params, key, ps: DaggerState, state, obs, cond):
         k_t, k_l, k_b = jax.random.split(key, 3)
-        label, ts, rows, turn = relabel(k_t, ps.teacher, state, sp, max_searches)
+        label, ts, rows, turn = relabel(k_t, ps.teacher, state, sp, max_searches, radius)
         logits, _ = net.apply(params, obs, rows)
         learner = jnp.argmax(logits, -1) if greedy else jax.random.categorical(k_l, logits)
         take = turn & (jax.random.uniform(k_b, turn.shape) >= beta)

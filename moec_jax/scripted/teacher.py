@@ -130,12 +130,14 @@ def _near_lava(blocks: jax.Array) -> jax.Array:
     return jax.lax.reduce_window(lava, jnp.int8(0), jax.lax.max, (3, 3, 3), (1, 1, 1), "SAME") > 0
 
 
-def search_block(state: EnvState, tag: jax.Array, sp: StaticEnvParams):
+def search_block(state: EnvState, tag: jax.Array, sp: StaticEnvParams, radius: int | None = None):
     """(found bool, cell ``[3]`` i32): the cheapest block to break for ``tag``.
 
     Cost: ``|dx| + |dz| + 1.5 |dy|`` plus 10 when it is 3+ blocks above the feet (needs
     pillaring); blocks next to lava and blocks the held tools cannot harvest are
-    excluded.  One pass over the ``[X, Y, Z]`` grid.
+    excluded.  One pass over the ``[X, Y, Z]`` grid.  ``radius`` (static): only blocks within
+    that horizontal Chebyshev distance count (the *local* teacher, whose choices are closer to
+    what a learner with a local view could make; ``None``: the whole grid).
     """
     ok = jnp.asarray(BLOCK_MATCH)[tag] & (_held_tiers(state.inventory) >= crafting.T["blk_min_tier"])
     mask = ok[state.blocks] & ~_near_lava(state.blocks)
@@ -144,6 +146,8 @@ def search_block(state: EnvState, tag: jax.Array, sp: StaticEnvParams):
     dyr = (jnp.arange(Y) - state.pos[1])[None, :, None]
     dz = jnp.abs(jnp.arange(Z) - state.pos[2])[None, None, :]
     cost = (dx + dz).astype(jnp.float32) + 1.5 * jnp.abs(dyr) + 10.0 * (dyr >= 3)
+    if radius is not None:
+        mask = mask & (jnp.maximum(dx, dz) <= radius)
     cost = jnp.where(mask, cost, jnp.inf)
     i = jnp.argmin(cost.reshape(-1))
     cell = jnp.stack(jnp.unravel_index(i, (X, Y, Z))).astype(jnp.int32)
@@ -168,10 +172,10 @@ def needs_search(ts: TeacherState, state: EnvState) -> jax.Array:
     return block_goal & ~valid & ~exploring
 
 
-def apply_search(key, ts: TeacherState, state: EnvState, sp: StaticEnvParams) -> TeacherState:
+def apply_search(key, ts: TeacherState, state: EnvState, sp: StaticEnvParams, radius: int | None = None) -> TeacherState:
     """Run the grid search for the current subgoal and store the target (or an explore goal)."""
     row = current_row(ts)
-    found, cell = search_block(state, jnp.clip(row[1], 0, content.NUM_TAGS - 1), sp)
+    found, cell = search_block(state, jnp.clip(row[1], 0, content.NUM_TAGS - 1), sp, radius)
     goal = jnp.where(found, cell, _explore_goal(key, state, sp))
     return ts.replace(target=goal, target_kind=jnp.where(found, BLOCK, EXPLORE), target_tag=row[1],
                       explore=jnp.where(found, 0, EXPLORE_STEPS))
@@ -373,7 +377,8 @@ def teacher_step(key, ts: TeacherState, state: EnvState, sp: StaticEnvParams):
     return act(ka, ts, state, sp)
 
 
-def teacher_step_batch(key, ts: TeacherState, state: EnvState, sp: StaticEnvParams, max_searches: int = 8):
+def teacher_step_batch(key, ts: TeacherState, state: EnvState, sp: StaticEnvParams, max_searches: int = 8,
+                       radius: int | None = None):
     """``N`` worlds (leading axis on ``ts`` and ``state``): (actions ``[N]`` i32, TeacherState).
 
     The grid search runs for at most ``max_searches`` (static) of the worlds that need
@@ -392,7 +397,7 @@ def teacher_step_batch(key, ts: TeacherState, state: EnvState, sp: StaticEnvPara
         idx = jnp.argsort(~need, stable=True)[:k]
         sub_ts = jax.tree.map(lambda x: x[idx], t)
         sub_state = jax.tree.map(lambda x: x[idx], state)
-        new = jax.vmap(lambda kk, a, s: apply_search(kk, a, s, sp))(keys[0][idx], sub_ts, sub_state)
+        new = jax.vmap(lambda kk, a, s: apply_search(kk, a, s, sp, radius))(keys[0][idx], sub_ts, sub_state)
         chosen = need[idx]
         merged = jax.tree.map(lambda nw, old: jnp.where(chosen.reshape((-1,) + (1,) * (nw.ndim - 1)), nw, old),
                               new, sub_ts)

@@ -110,12 +110,23 @@ def test_world_segments_book_each_motor_run():
     turn = np.array([1, 1, 1, 0, 1, 1, 1, 1], bool)
     ent = np.array([0.5, 0.7, 0.9, 0.0, 0.1, 0.1, 0.3, 0.3])
     day = np.array([1, 1, 1, 1, 0, 0, 0, 0], bool)
-    depth = np.array([0, 0, 0, 0, 0.2, 0.2, 0.2, 0.2])
-    segs = base_card.world_segments(ptr, row, turn, ent, day, depth, won=False, height=20)
+    depth = np.array([0.6, 0.6, 0.6, 0.6, 0.2, 0.2, 0.2, 0.2])  # feet at 12 cells, then 4 (sea level 10)
+    segs = base_card.world_segments(ptr, row, turn, ent, day, depth, won=False, height=20, sea_level=10)
     assert [s["subgoal"] for s in segs] == ["mine logs", "mine iron_ore"]
     assert segs[0]["solved"] and not segs[1]["solved"]  # the last one ran out without the task won
     assert segs[0]["steps"] == 3 and segs[1]["steps"] == 4
     assert (segs[0]["light"], segs[0]["depth"]) == ("day", "surface")
-    assert (segs[1]["light"], segs[1]["depth"]) == ("night", "underground")  # 0.2 * 20 = 4 cells down
+    assert (segs[1]["light"], segs[1]["depth"]) == ("night", "underground")  # 4 <= 10 - 3
     np.testing.assert_allclose(segs[0]["entropy"], 0.7)
-    assert base_card.world_segments(ptr, row, turn, ent, day, depth, won=True, height=20)[1]["solved"]
+    assert base_card.world_segments(ptr, row, turn, ent, day, depth, won=True, height=20, sea_level=10)[1]["solved"]
+
+
+def test_local_teacher_searches_only_within_its_radius(sp, hand_states):
+    from moec_jax.scripted import teacher
+    st = hand_states[2]  # one log, three cells ahead
+    tag = jnp.int32(content.TAG["logs"])
+    found_all, cell = teacher.search_block(st, tag, sp)
+    found_3, cell_3 = teacher.search_block(st, tag, sp, radius=3)
+    found_2, _ = teacher.search_block(st, tag, sp, radius=2)
+    assert bool(found_all) and bool(found_3) and not bool(found_2)
+    np.testing.assert_array_equal(np.asarray(cell), np.asarray(cell_3))
