@@ -13,8 +13,8 @@ actions sampled); the teacher is :mod:`moec_jax.scripted.teacher`.
 1. **Per task** and per group (mean over the group's tasks), base vs teacher.
 2. **Per motor subgoal in context**: every motor segment of those episodes (a run of steps on
    one plan row) is an attempt of its subgoal (verb + target, counts pooled), in the context it
-   started in: the world's biome, day or night, surface or underground (3 or more cells below
-   the surface column).  Success: the plan pointer moved past it (or the task was won on it).
+   started in: the world's biome, day or night, surface or underground (the feet 3 or more cells
+   below sea level; the ground of every biome is at or above it).  Success: the plan pointer moved past it (or the task was won on it).
    Steps when solved, and the base's mean policy entropy (nats) over its steps.  Base and teacher
    reach different subgoals (a base stuck on ``mine iron_ore`` never attempts ``mine diamond``), so
    each cell says how many attempts each had.
@@ -49,7 +49,7 @@ DEFAULT_OUT = "benchmarks/results/base_card"
 PAPER_BARS = {"Wooden": 0.85, "Stone": 0.85, "Iron": 0.33, "Redstone": 0.22, "Armor": 0.20, "Golden": 0.04,
               "Diamond": 0.05}
 UNDERGROUND_CELLS = 3
-_DAY, _DEPTH = AGENT_FEATURES.index("is_day"), AGENT_FEATURES.index("depth_below_surface")
+_DAY, _HEIGHT = AGENT_FEATURES.index("is_day"), AGENT_FEATURES.index("height")
 
 
 def subgoal_name(row) -> str:
@@ -58,12 +58,12 @@ def subgoal_name(row) -> str:
 
 def _trace(c, a, ps, live):
     return {"ptr": ps.teacher.ptr, "row": ps.row, "live": live, "turn": ps.learner_turn, "ent": ps.entropy,
-            "day": c.obs.agent[:, _DAY] > 0.5, "depth": c.obs.agent[:, _DEPTH], "biome": c.state.biome}
+            "day": c.obs.agent[:, _DAY] > 0.5, "depth": c.obs.agent[:, _HEIGHT], "biome": c.state.biome}
 
 
-def world_segments(ptr, row, turn, ent, day, depth, won: bool, height: int) -> list[dict]:
+def world_segments(ptr, row, turn, ent, day, depth, won: bool, height: int, sea_level: int) -> list[dict]:
     """Motor segments of one world's live steps (arrays ``[T]``: plan pointer, subgoal row ``[T, 3]``,
-    head in charge, entropy, is_day, depth below the surface as a fraction of ``height``): one dict
+    head in charge, entropy, is_day, the feet's height as a fraction of ``height``): one dict
     per maximal run of one pointer value on a motor row the head acted on, with its subgoal, the
     light and depth at its start, solved (the pointer moved on, or ``won`` on the last segment),
     steps and the mean entropy over the head's steps."""
@@ -77,14 +77,14 @@ def world_segments(ptr, row, turn, ent, day, depth, won: bool, height: int) -> l
             continue  # not a motor segment (or only the macro executor's pick-up)
         last = e == len(ptr)
         out.append({"subgoal": subgoal_name(r), "light": "day" if day[s] else "night",
-                    "depth": "underground" if depth[s] * height >= UNDERGROUND_CELLS else "surface",
+                    "depth": "underground" if depth[s] * height <= sea_level - UNDERGROUND_CELLS else "surface",
                     "solved": bool(won) if last else bool(ptr[e] > ptr[s]), "steps": int(e - s),
                     "entropy": float(np.mean(ent[s:e][t]))})
     return out
 
 
 def run_policy(act, params, names, env_params, rows, lens, key, chunk: int, desc: str, sp, height: int,
-               min_batch: int = 32):
+               min_batch: int = 32, reset_keys=None):
     """One task episode per world under ``act`` -> (success [N], steps [N], died [N], segments list).
 
     Worlds that are done keep stepping in a vmapped batch (static shapes), so once at most a quarter of
@@ -94,7 +94,7 @@ def run_policy(act, params, names, env_params, rows, lens, key, chunk: int, desc
     n = len(names)
     init = jax.jit(lambda k, p, r, ln: dagger.init_rollout(k, p, r, ln, sp))
     run = jax.jit(lambda prm, k, c, p: rollout_lib.rollout(act, prm, k, c, p, sp, chunk, record=_trace))
-    carry = init(jax.random.split(key, n), env_params, rows, lens)
+    carry = init(jax.random.split(key, n) if reset_keys is None else reset_keys, env_params, rows, lens)
     horizon = int(np.max(np.asarray(env_params.max_steps)))
     slots = np.arange(n)  # world id of each batch slot (-1: padding, already done)
     p_cur = env_params
@@ -135,7 +135,7 @@ def run_policy(act, params, names, env_params, rows, lens, key, chunk: int, desc
         t = {k: np.concatenate([c[k] for c in per_world[w]]) for k in per_world[w][0]}
         m = t["live"]
         for sg in world_segments(t["ptr"][m], t["row"][m], t["turn"][m], t["ent"][m], t["day"][m], t["depth"][m],
-                                 bool(success[w]), height):
+                                 bool(success[w]), height, sp.sea_level):
             segs.append({"world": w, "biome": BIOMES[int(t["biome"][0])], **sg})
     return success, steps, died, segs
 
@@ -179,36 +179,80 @@ def subgoal_summary(base_segs, teacher_segs) -> dict:
     return out
 
 
-def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int = 250, log=print) -> dict:
+def controller_base(pipe, worlds, key, desc: str):
+    """The base controller as MoEC runs it (``moec_jax.adapt.Pipeline`` with an empty memory: the
+    base head on motor subgoals, the macro executor, failure detection and the rule judge, which
+    replans planning errors) -> (success [N], steps [N], died [N], segments list)."""
+    sp = pipe.sp
+    per_world = [[] for _ in range(worlds.n)]
+    keys = ("ptr", "row", "live", "entropy", "day", "height", "expert")
+
+    def on_trace(tr):
+        live = np.asarray(tr["live"])
+        for w in np.flatnonzero(live.any(0)):
+            per_world[w].append({k: np.asarray(tr[k])[:, w] for k in keys})
+
+    with Progress(int(np.max(np.asarray(worlds.params.max_steps))), desc) as bar:
+        res = pipe.episode(key, worlds, pipe.empty_memory(), progress=bar.update, on_trace=on_trace)
+    success, steps = res.success, res.steps
+    # The controller carry has no death time; an episode that ended before its step limit without
+    # success ended by death (TimeStep.done is death, success or the limit).
+    died = ~success & (steps < np.asarray(worlds.params.max_steps))
+    biome = np.asarray(res.carry.state.biome)
+    segs = []
+    for w in range(worlds.n):
+        if not per_world[w]:
+            continue
+        t = {k: np.concatenate([c[k] for c in per_world[w]]) for k in keys}
+        m = t["live"] & (t["ptr"] >= 0)
+        turn = t["expert"][m] != -2  # controller.MACRO: the macro executor's steps
+        for sg in world_segments(t["ptr"][m], t["row"][m], turn, t["entropy"][m], t["day"][m],
+                                 t["height"][m] / sp.height, bool(success[w]), sp.height, sp.sea_level):
+            segs.append({"world": w, "biome": BIOMES[int(biome[w])], **sg})
+    return success, steps, died, segs, res
+
+
+def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int = 250, log=print,
+              encoder_ckpt: str | None = None) -> dict:
+    from moec_jax.adapt import Pipeline, PipelineConfig, make_worlds
+    from moec_jax.nets.pretrained import DEFAULT_ENCODER, load_encoder
     t0 = time.perf_counter()
     policy, params = load_pretrained(ckpt)
     sp = policy.sp
+    enc_params, enc_cfg, _ = load_encoder(encoder_ckpt or DEFAULT_ENCODER)
     names_all = []
     for s in selectors:
         names_all += [t.name for t in task_lib.tasks_in(s) if t.name not in names_all]
-    res = {"base": {}, "teacher": {}}
     segs = {"base": [], "teacher": []}
-    per_task = {}
-    for horizon in ("short", "long"):
+    per_task, judge = {}, {}
+    for h, horizon in enumerate(("short", "long")):
         names = [n for n in names_all if task_lib.get_task(n).horizon == horizon]
         if not names:
             continue
-        world, env_params, rows, lens = dagger.task_worlds(trials, 10 ** 9, names)
-        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), CARD_STREAM), len(res["base"]))
-        for who, act in (("base", dagger.plan_policy(policy, sp)), ("teacher", dagger.teacher_plan_policy(sp))):
-            succ, steps, died, sg = run_policy(act, params, world, env_params, rows, lens, key, chunk,
-                                               f"{who} {horizon} tasks", sp, sp.height)
+        worlds = make_worlds(names, trials, task_lib.SHORT_STEPS, task_lib.LONG_STEPS)
+        pipe = Pipeline(policy, params, enc_params["symbolic"], enc_cfg, PipelineConfig(encoder="symbolic", chunk=chunk),
+                        worlds.n, log=log)
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), CARD_STREAM), h)
+        succ_b, steps_b, died_b, sg_b, res = controller_base(pipe, worlds, key, f"base {horizon} tasks")
+        judge[horizon] = {"failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
+                          "control": int(res.control.sum())}
+        # The teacher in the same worlds: the reset keys Pipeline.episode derives from ``key``.
+        reset_keys = jax.random.split(jax.random.split(key)[0], worlds.n)
+        succ_t, steps_t, died_t, sg_t = run_policy(dagger.teacher_plan_policy(sp), params, worlds.names, worlds.params,
+                                                   worlds.plans, worlds.plan_lens, key, chunk,
+                                                   f"teacher {horizon} tasks", sp, sp.height, reset_keys=reset_keys)
+        for who, succ, steps, died, sg in (("base", succ_b, steps_b, died_b, sg_b),
+                                           ("teacher", succ_t, steps_t, died_t, sg_t)):
             for s in sg:
-                s["task"] = world[s["world"]]
+                s["task"] = worlds.names[s["world"]]
             segs[who] += sg
-            table = rollout_lib.task_table(names, trials, succ, steps, np.asarray(env_params.max_steps))
-            d = died.reshape(len(names), trials)
+            table = rollout_lib.task_table(names, trials, succ, steps, np.asarray(worlds.params.max_steps))
+            d = np.asarray(died).reshape(len(names), trials)
             for i, n in enumerate(names):
                 per_task.setdefault(n, {"group": table[n]["group"], "trials": trials, "max_steps": table[n]["max_steps"]})
                 per_task[n][who] = table[n]["success_rate"]
                 per_task[n][f"{who}_steps_when_solved"] = table[n]["mean_steps_when_solved"]
                 per_task[n][f"{who}_died"] = int(d[i].sum())
-            res[who][horizon] = True
     groups = {}
     for g in task_lib.GROUPS:
         ts = [v for v in per_task.values() if v["group"] == g]
@@ -218,14 +262,17 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
                          "bar": PAPER_BARS.get(g)}
             if g in PAPER_BARS:
                 groups[g]["meets_bar"] = groups[g]["base"] >= PAPER_BARS[g]
+    died = {w: sum(v[f"{w}_died"] for v in per_task.values()) for w in ("base", "teacher")}
     card = {"groups": groups, "tasks": per_task, "subgoals": subgoal_table(segs["base"], segs["teacher"]),
             "subgoal_summary": subgoal_summary(segs["base"], segs["teacher"]),
             "meta": {"command": " ".join(["python -m experiments.base_card"] + sys.argv[1:]), "ckpt": str(ckpt),
                      "git_commit": _git_commit(), "machine": cpu_model(), "platform": platform.platform(),
                      "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M"), "trials": trials,
                      "seed": seed, "step_limits": {"short": task_lib.SHORT_STEPS, "long": task_lib.LONG_STEPS},
-                     "policy": "base: learned head on motor subgoals (sampled) + macro executor; teacher: scripted",
-                     "loop": "moec_jax.rl.rollout (task episodes; a death is a failure)",
+                     "policy": ("base: the MoEC controller with an empty memory (base head on motor subgoals, "
+                                "actions sampled; macro executor; failure detection; rule judge, which replans "
+                                "planning errors); teacher: the scripted teacher on the same reset worlds"),
+                     "loop": "task episodes; a death is a failure", "judge": judge, "died": died,
                      "underground_cells": UNDERGROUND_CELLS, "paper_bars": PAPER_BARS,
                      "wall_s": time.perf_counter() - t0}}
     return card
@@ -239,7 +286,7 @@ def markdown(card: dict) -> str:
     m = card["meta"]
     lines = [f"# Base controller card ({m['trials']} worlds per task, seed {m['seed']})", "",
              (f"`{m['command']}`; checkpoint `{m['ckpt']}`; commit {m['git_commit']}; {m['machine']}; {m['date']}; "
-              f"{m['wall_s']:.0f} s.  Base: {m['policy']}.  Step limits {m['step_limits']}; deaths are failures."), "",
+              f"{m['wall_s']:.0f} s.  {m['policy']}.  Step limits {m['step_limits']}; deaths are failures."), "",
              "| group | tasks | base % | teacher % | paper w/o memory (bar) | meets bar |", "|---|---:|---:|---:|---:|---|"]
     for g, v in card["groups"].items():
         bar = "-" if v["bar"] is None else f"{100 * v['bar']:.0f}"

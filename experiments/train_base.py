@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import content, crafting
 from envs.types import StaticEnvParams
 from experiments.demos import OBS_FIELDS, DemoSet
 from experiments.pretrain import (
@@ -64,7 +65,9 @@ class BaseConfig:
     beta / beta_decay: the teacher's share of executed actions in round i is beta * beta_decay**i
     (0 once it falls below beta_min); batch_worlds: worlds vmapped per rollout call; bc_steps_first /
     bc_steps_round: Adam steps on the first data set / after each round; bc_batch, bc_lr,
-    smoothing: minibatch, learning rate and label smoothing; teacher_radius: the labelling teacher
+    smoothing: minibatch, learning rate and label smoothing; danger_repeat: transitions with a hostile
+    mob within 3 cells or lava within 2 are repeated this often in the BC data (they are rare, and
+    the base's deaths come from them); teacher_radius: the labelling teacher
     searches only blocks within this horizontal distance (0: the whole grid; the local teacher closes
     part of the imitation gap); keep_best: measure the final network on fresh worlds too and ship
     the one of the learner-only (beta = 0) measurements with the highest task success (DAgger is
@@ -83,7 +86,8 @@ class BaseConfig:
     bc_steps_round: int = 3000
     bc_batch: int = 512
     bc_lr: float = 1e-3
-    smoothing: float = 0.05
+    smoothing: float = 0.02
+    danger_repeat: int = 4
     teacher_radius: int = 0
     keep_best: bool = True
     max_searches: int = 16
@@ -92,7 +96,7 @@ class BaseConfig:
     net: NetworkConfig = NetworkConfig()
 
     def __post_init__(self):
-        for f in ("demo_trials", "demo_steps", "batch_worlds", "bc_batch", "max_searches", "chunk", "dagger_trials",
+        for f in ("danger_repeat", "demo_trials", "demo_steps", "batch_worlds", "bc_batch", "max_searches", "chunk", "dagger_trials",
                   "dagger_steps"):
             if getattr(self, f) < 1:
                 raise ValueError(f"BaseConfig.{f}={getattr(self, f)} must be >= 1")
@@ -179,14 +183,34 @@ class Collector:
         return data, stats
 
 
-def as_demoset(chunks: list[dict], meta: dict) -> DemoSet:
-    """Aggregate collected data sets into one :class:`experiments.demos.DemoSet`."""
+def danger_mask(obs: dict, sp: StaticEnvParams) -> np.ndarray:
+    """``[M]`` bool: a hostile mob within 3 cells (L1, egocentric offsets) or lava within 2 cells
+    (Chebyshev) of the feet, from stored observations (dict of ``[M, ...]`` arrays)."""
+    kind = obs["mob_kind"].astype(np.int64)
+    near = np.abs(obs["mob_rel"].astype(np.float32)).sum(-1) <= 3
+    hostile = (np.asarray(crafting.T["mob_hostile"])[kind] & (kind > 0) & near).any(-1)
+    r, h = sp.obs_radius, sp.obs_half_height
+    box = obs["blocks"][:, r - 2:r + 3, max(h - 2, 0):h + 3, r - 2:r + 3]
+    lava = (box == content.BLOCK["lava"]).reshape(len(box), -1).any(-1)
+    return hostile | lava
+
+
+def as_demoset(chunks: list[dict], meta: dict, sp: StaticEnvParams | None = None, danger_repeat: int = 1) -> DemoSet:
+    """Aggregate collected data sets into one :class:`experiments.demos.DemoSet`; with ``sp`` and
+    ``danger_repeat > 1`` the :func:`danger_mask` transitions appear ``danger_repeat`` times."""
     from envs.types import Observation
-    obs = Observation(**{f: np.concatenate([c["obs"][f] for c in chunks]) for f in OBS_FIELDS})
+    obs = {f: np.concatenate([c["obs"][f] for c in chunks]) for f in OBS_FIELDS}
     action = np.concatenate([c["action"] for c in chunks])
-    start = np.zeros(len(action), bool)
-    return DemoSet(obs=obs, action=action, subgoal=np.concatenate([c["subgoal"] for c in chunks]),
-                   episode_start=start, biome=np.concatenate([c["biome"] for c in chunks]), meta=meta)
+    subgoal = np.concatenate([c["subgoal"] for c in chunks])
+    biome = np.concatenate([c["biome"] for c in chunks])
+    if sp is not None and danger_repeat > 1:
+        d = np.flatnonzero(danger_mask(obs, sp))
+        idx = np.r_[np.arange(len(action)), np.repeat(d, danger_repeat - 1)]
+        obs = {f: x[idx] for f, x in obs.items()}
+        action, subgoal, biome = action[idx], subgoal[idx], biome[idx]
+        meta = {**meta, "danger_transitions": int(d.size)}
+    return DemoSet(obs=Observation(**obs), action=action, subgoal=subgoal, episode_start=np.zeros(len(action), bool),
+                   biome=biome, meta=meta)
 
 
 def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
@@ -211,8 +235,9 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
     chunks = [demo]
     bc_cfg = lambda steps: PretrainConfig(bc_steps=steps, bc_batch=cfg.bc_batch, bc_lr=cfg.bc_lr, holdout=0.02,
                                           seed=cfg.seed, log_every=500)
-    ds = as_demoset(chunks, {})
-    card["demos"]["mix"] = demo_mix(ds)
+    ds = as_demoset(chunks, {}, sp, cfg.danger_repeat)
+    card["demos"]["mix"] = demo_mix(as_demoset(chunks, {}))
+    card["demos"]["danger_transitions"] = ds.meta.get("danger_transitions", 0)
     params, info = behaviour_cloning(policy, params, ds, bc_cfg(cfg.bc_steps_first), k_bc, log, metrics,
                                      smoothing=cfg.smoothing)
     card["bc"] = {k: v for k, v in info.items() if k != "history"}
@@ -234,8 +259,9 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
             card["final_measurement"] = st
             break
         chunks.append(data)
-        ds = as_demoset(chunks, {})
-        log(f"[train_base] {st['transitions']} new labels, {len(ds)} in all")
+        ds = as_demoset(chunks, {}, sp, cfg.danger_repeat)
+        log(f"[train_base] {st['transitions']} new labels, {len(ds)} in all ({ds.meta.get('danger_transitions', 0)} "
+            f"with danger, repeated {cfg.danger_repeat}x)")
         params, info = behaviour_cloning(policy, params, ds, bc_cfg(cfg.bc_steps_round), jax.random.fold_in(k_bc, i + 1),
                                          log, metrics, smoothing=cfg.smoothing)
         card["rounds"].append({**st, "aggregated": len(ds), "bc": {k: v for k, v in info.items() if k != "history"}})

@@ -113,9 +113,10 @@ class Pipeline:
 
     # ---- one controller episode
     def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
-                stage: str | None = None) -> EpisodeResult:
+                stage: str | None = None, on_trace=None) -> EpisodeResult:
         """Run ``worlds`` from fresh resets (keys from ``key``) until all are done or the longest
-        step limit passes.  Nothing is learnt here; ``memory`` is only read."""
+        step limit passes.  Nothing is learnt here; ``memory`` is only read.  ``on_trace(trace)``
+        sees every chunk's controller trace (host arrays ``[chunk, N]``, ``controller.step``)."""
         if worlds.n != self.n:
             raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
         cp = cp or self.cp
@@ -138,6 +139,8 @@ class Pipeline:
             trace = jax.device_get(trace)
             seg.feed(trace, np.asarray(c.success), np.asarray(c.done))
             usage += C.expert_usage(trace, memory.capacity)
+            if on_trace is not None:
+                on_trace(trace)
 
         # The one evaluation loop's host driver (moec_jax.rl.rollout), with the controller scan as the chunk.
         carry = run_episodes(step_chunk, carry, k_run, horizon, self.cfg.chunk, progress=progress, on_chunk=on_chunk)

@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from envs import env as env_lib, render as render_lib, tasks as task_lib
-from envs.types import EnvParams, EnvState, Observation, StaticEnvParams
+from envs.types import AGENT_FEATURES, EnvParams, EnvState, Observation, StaticEnvParams
 from moec_jax.nets import clips as clip_lib
 from moec_jax.nets import encoder as enc_lib, features
 from moec_jax.control import failure
@@ -44,6 +44,7 @@ from moec_jax.rl.rollout import track_outcome
 
 PyTree = Any
 BASE, MACRO = -1, -2  # expert codes in the trace besides memory slots
+_IS_DAY = AGENT_FEATURES.index("is_day")
 
 
 @dataclass(frozen=True)
@@ -197,7 +198,9 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     """One step of all worlds: (carry, trace). ``judge``: a ``moec_jax.control.judge.JudgeCallback`` or None.
 
     trace: expert ``[N]`` i32 (memory slot, ``BASE`` or ``MACRO``), ptr ``[N]``, reward
-    ``[N]`` f32, failed ``[N]`` bool, psi ``[N]`` i32 (-1 where not judged), live ``[N]`` bool.
+    ``[N]`` f32, failed ``[N]`` bool, psi ``[N]`` i32 (-1 where not judged), live ``[N]`` bool,
+    row ``[N, 3]`` i32 the subgoal, entropy ``[N]`` f32 the acting head's policy entropy (nats),
+    day ``[N]`` bool, height ``[N]`` i32 the feet's cell above the floor, all at the state acted in.
     """
     sp, n = spec.sp, carry.ptr.shape[0]
     k_act, k_env, k_teach = jax.random.split(key, 3)
@@ -262,7 +265,12 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
         planning=carry.planning + (failed & live & (psi == 0)), control=carry.control + (control & live),
         fail_state=fail_state, fail_row=fail_row, fail_z=fail_z, has_fail=carry.has_fail | control,
         slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state)
-    trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live}
+    # What the card and the per-context reports read: the subgoal row, the routed head's entropy
+    # (nats), light and the feet's height at the state the action was chosen in.
+    logp = jax.nn.log_softmax(logits, -1)
+    entropy = -jnp.sum(jnp.where(logp > -1e8, jnp.exp(logp) * logp, 0.0), -1)
+    trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
+             "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y}
     return new, trace
 
 
