@@ -72,7 +72,8 @@ class RunConfig:
     world_height: the random agent's worlds only (MoEC runs in the backbone's world).
     adapt: the pipeline (controller chunk, encoder, judge, routing budget, each new expert's
     head-only PPO: ``ppo_envs`` worlds x H = 128 steps x ``ppo_updates``, episodes from the saved
-    failure state C_fail capped at ``ppo_episode_steps``, our reading of Sec. 3.3), with
+    failure state C_fail, each capped at the subgoal's failure budget from there (``ppo_episode_steps=0``,
+    the default; a positive value caps every episode at that many steps instead)), with
     ``adapt.moec`` (MoECConfig) and ``adapt.failure`` (failure thresholds, App. A.3).
     planner: ``graph`` (the exact recipe-graph planner) or ``llm`` (:class:`moec_jax.scripted.plan_errors.LLMPlanner`
     through the endpoint of ``MOEC_LLM_*``, for the first plans and the judge's replanning; a failed reply
@@ -124,7 +125,7 @@ class RunConfig:
                       ("step_limit_short", 1), ("step_limit_long", 1), ("devices", 1)):
             if getattr(self, f) < lo:
                 raise ValueError(f"{f}={getattr(self, f)} must be >= {lo}")
-        for f, lo in (("chunk", 1), ("ppo_envs", 1), ("ppo_updates", 1), ("ppo_episode_steps", 1),
+        for f, lo in (("chunk", 1), ("ppo_envs", 1), ("ppo_updates", 1), ("ppo_episode_steps", 0),
                       ("max_new_experts", 1), ("max_routes", 1), ("bc_samples", 2)):
             if getattr(self.adapt, f) < lo:
                 raise ValueError(f"adapt.{f}={getattr(self.adapt, f)} must be >= {lo}")

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import tasks as task_lib
 from envs.types import StaticEnvParams
 from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
 from moec_jax.adapt.worlds import Worlds
@@ -33,14 +34,17 @@ PyTree = Any
 @dataclass(frozen=True)
 class PipelineConfig:
     """What the adaptation and evaluation loops need (a run configuration builds it).  ppo_envs / ppo_updates: worlds and updates of each expert's head-only PPO
-    run; max_new_experts: heads trained per round; chunk: controller steps per jitted call."""
+    run; ppo_episode_steps: cap of each PPO episode from the failure state (0: the subgoal's failure
+    budget from there, ``failure.subgoal_budget``, so an expert can finish what the controller gave it;
+    Table 5's H = 128 is the rollout length per update, not an episode cap); max_new_experts: heads
+    trained per round; chunk: controller steps per jitted call."""
 
     moec: MoECConfig = MoECConfig()
     encoder: str = "symbolic"
     chunk: int = 250
     ppo_envs: int = 16
     ppo_updates: int = 8
-    ppo_episode_steps: int = 128
+    ppo_episode_steps: int = 0
     max_new_experts: int = 8
     bc_samples: int = 256
     consolidate: bool = True
@@ -189,7 +193,7 @@ class Pipeline:
             c = self.cfg
             pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
                                      updates_per_chunk=c.ppo_updates, total_updates=c.ppo_updates,
-                                     episode_steps=c.ppo_episode_steps)
+                                     episode_steps=c.ppo_episode_steps or 1500)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None, jax.jit(ppo.rollout)]
         return self._trainers[mode]
@@ -202,8 +206,10 @@ class Pipeline:
         E = self.cfg.ppo_envs
         rep = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), t)  # noqa: E731
         k_init, k_roll = jax.random.split(key)
+        limit = self.cfg.ppo_episode_steps or failure_lib.subgoal_budget(
+            self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, jnp.asarray(row, jnp.int32))))
         runner = init(k_init, params, rep(env_params), jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
-                      initial_states=rep(state))
+                      initial_states=rep(state), limits=jnp.full((E,), limit, jnp.int32))
         if self.mesh is not None:
             runner = sharding.shard_runner(runner, self.mesh)
         if chunk is None:  # compiled once per mode, with the runner's shardings when sharded
@@ -213,6 +219,7 @@ class Pipeline:
         m = jax.device_get(m)
         last = {f: float(np.asarray(getattr(m, f))[-1]) for f in m.__dataclass_fields__}
         last["episodes_total"] = float(np.asarray(m.episodes).sum())
+        last["episode_cap"] = int(limit)
         last["success_total"] = float((np.asarray(m.success_rate) * np.asarray(m.episodes)).sum())
         if int(runner.nonfinite_at) >= 0:
             self.log(f"[adapt] PPO produced a non-finite loss at update {int(runner.nonfinite_at)}; "

@@ -15,9 +15,10 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
      (the heads' job; craft / smelt / place / equip belong to the macro executor) passes through the
      growth gates (Eq. 9-10) at its failure pair (g_i, z_i); up to ``max_new_experts``
      new heads are trained with head-only PPO (Table 5, H = 128) on ``ppo_envs`` vmapped
-     copies of the saved failure state C_fail, every episode starting there and capped at
-     ``ppo_episode_steps`` (default H: "resumes from the failure point, and runs for a
-     capped horizon H", Sec. 3.3), and inserted as
+     copies of the saved failure state C_fail, every episode starting there ("resumes from the
+     failure point", Sec. 3.3) and running to the subgoal's failure budget from there (App. A.3's
+     timeout; H = 128 is the rollout length of each PPO update, Table 5, not an episode cap; a
+     positive ``ppo_episode_steps`` caps episodes instead), and inserted as
      (g_i, z_i, pi_k, stats_k) (stats_k: the finished episodes of the last PPO update);
   4. consolidation (Eq. 14-15) at the first idle point after every T_c = 5000
      environment steps (all adaptation steps: controller and PPO), followed by the

@@ -138,6 +138,16 @@ def _verb(row: jax.Array) -> jax.Array:
     return jnp.clip(row[..., 0], 0, NUM_VERBS - 1)
 
 
+def subgoal_budget(cfg: "FailureConfig", row, measure: int = 0) -> int:
+    """Host-side: the step budget of subgoal ``row`` ``[3]`` started with ``measure`` of its count
+    already there (App. A.3's timeout: ``budget[verb] + per_unit[verb] * missing units``)."""
+    v = int(row[0])
+    name = task_lib.VERBS[v] if 0 <= v < len(task_lib.VERBS) else None
+    if name is None:
+        raise ValueError(f"subgoal row {list(row)}: verb id {v} is not one of {list(task_lib.VERBS)}")
+    return int(cfg.budget[name]) + int(cfg.per_unit[name]) * max(int(row[2]) - int(measure), 0)
+
+
 def _budget(row: jax.Array, measure: jax.Array, fp: FailureParams) -> jax.Array:
     v = _verb(row)
     remaining = jnp.maximum(row[..., 2] - measure, 0)

@@ -8,7 +8,8 @@
 * Termination: the subgoal is complete (the executor moves on to the next subgoal), or the
   world's own termination (death, or the EnvParams task succeeding; pick params whose task
   does not end the episode early if that matters).
-* Truncation: ``ep_len >= episode_steps``, counted here from the episode's start.  The world's
+* Truncation: ``ep_len >= episode_steps`` (or the world's own ``limits`` cap given to ``init``),
+  counted here from the episode's start.  The world's
   own step limit (``state.step >= params.max_steps``) is *not* used: states restored from a
   failure point carry the step count of the episode they failed in.
 * After an episode ends: ``reset_to="fresh"`` generates a new world with ``VecEnv``'s reset policy
@@ -40,7 +41,8 @@ SHAPING = ("none", "progress")
 @struct.dataclass
 class SubgoalCarry:
     """state EnvState [N]; params EnvParams [N]; subgoal i32 [N, 3]; ep_len i32 [N];
-    initial / initial_obs: saved states [N] and their observations (None unless reset_to='initial')."""
+    initial / initial_obs: saved states [N] and their observations (None unless reset_to='initial');
+    limit i32 [N]: each world's episode length cap (None: ``SubgoalEnv.episode_steps`` for all)."""
 
     state: EnvState
     params: EnvParams
@@ -48,6 +50,7 @@ class SubgoalCarry:
     ep_len: jax.Array
     initial: Optional[EnvState] = None
     initial_obs: Optional[Observation] = None
+    limit: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -95,11 +98,14 @@ class SubgoalEnv:
     def vec(self) -> VecEnv:
         return VecEnv(self.num_envs, self.sp, reset_mode=self.reset_mode)
 
-    def init(self, key: jax.Array, params: EnvParams, subgoal, initial_states: Optional[EnvState] = None):
+    def init(self, key: jax.Array, params: EnvParams, subgoal, initial_states: Optional[EnvState] = None,
+             limits=None):
         """-> (SubgoalCarry, obs [N]).  ``params`` leaves [N, ...]; ``subgoal`` i32 [N, 3] (or [3], broadcast);
-        ``initial_states`` EnvState [N] to start from (default: fresh worlds)."""
+        ``initial_states`` EnvState [N] to start from (default: fresh worlds); ``limits`` i32 [N] (or a
+        scalar): per-world episode caps instead of ``episode_steps`` (e.g. each subgoal's failure budget)."""
         n = self.num_envs
         subgoal = jnp.broadcast_to(jnp.asarray(subgoal, jnp.int32), (n, 3))
+        limit = None if limits is None else jnp.broadcast_to(jnp.asarray(limits, jnp.int32), (n,))
         lead = jax.tree.leaves(params)[0].shape[:1]
         if lead != (n,):
             raise ValueError(f"params must be batched with leading axis num_envs={n} (use envs.batch_params); got {lead}")
@@ -108,14 +114,14 @@ class SubgoalEnv:
                 raise ValueError("reset_to='initial' needs initial_states (an EnvState batch of num_envs saved worlds)")
             state, ts = self.vec.reset(key, params)
             obs = ts.observation
-            return SubgoalCarry(state, params, subgoal, jnp.zeros((n,), jnp.int32)), obs
+            return SubgoalCarry(state, params, subgoal, jnp.zeros((n,), jnp.int32), limit=limit), obs
         lead = initial_states.pos.shape[:1]
         if lead != (n,):
             raise ValueError(f"initial_states must hold num_envs={n} worlds; got leading axis {lead}")
         obs = observe_states(initial_states, params, self.sp)
         keep = self.reset_to == "initial"
         return SubgoalCarry(initial_states, params, subgoal, jnp.zeros((n,), jnp.int32),
-                            initial_states if keep else None, obs if keep else None), obs
+                            initial_states if keep else None, obs if keep else None, limit), obs
 
     def condition(self, carry: SubgoalCarry) -> jax.Array:
         """The subgoal rows [N, 3] the policy is conditioned on."""
@@ -133,7 +139,8 @@ class SubgoalEnv:
             reward = reward + self.shaping_coef * prog / jnp.maximum(carry.subgoal[:, 2], 1)
         ep_len = carry.ep_len + 1
         terminated = done_sub | ts.terminated
-        truncated = ~terminated & (ep_len >= self.episode_steps)
+        cap = self.episode_steps if carry.limit is None else carry.limit
+        truncated = ~terminated & (ep_len >= cap)
         done = terminated | truncated
         out = StepOut(reward, terminated, truncated, done_sub, ts.observation)
         if self.reset_to == "initial":

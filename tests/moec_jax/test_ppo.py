@@ -184,3 +184,25 @@ def test_nonfinite_loss_stops_with_the_update_step_and_keeps_params(setup):
     assert e.value.update == 5 and int(kept.nonfinite_at) == 5
     for a, b in zip(jax.tree.leaves(bad.params), jax.tree.leaves(kept.params)):
         assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+
+
+def test_subgoal_env_caps_each_world_at_its_own_limit(sp, jit_reset, params):
+    """Per-world episode caps (each expert's failure budget): world 0 truncates after 3 steps,
+    world 1 after 5, and both restart from their saved state."""
+    from envs import actions as A
+    from moec_jax.rl.subgoal_env import SubgoalEnv
+    env = SubgoalEnv(2, sp, reset_to="initial", episode_steps=100)
+    state = jit_reset(jax.random.PRNGKey(0), params)[0]
+    states = jax.tree.map(lambda x: jnp.stack([x, x]), state)
+    p2 = jax.tree.map(lambda x: jnp.stack([x, x]), params)
+    row = tasks.subgoal_row("mine", "diamond", 1)  # not reachable in 6 steps
+    carry, _ = env.init(jax.random.PRNGKey(1), p2, row, initial_states=states, limits=jnp.array([3, 5]))
+    step = jax.jit(env.step)
+    truncs = []
+    for t in range(6):
+        carry, _, out = step(jax.random.PRNGKey(t), carry, jnp.full((2,), A.NOOP, jnp.int32))
+        truncs.append(np.asarray(out.truncated))
+    truncs = np.array(truncs)
+    np.testing.assert_array_equal(np.flatnonzero(truncs[:, 0]), [2, 5])  # every third step
+    np.testing.assert_array_equal(np.flatnonzero(truncs[:, 1]), [4])
+    np.testing.assert_array_equal(np.asarray(carry.ep_len), [0, 1])
