@@ -21,7 +21,8 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
      positive ``ppo_episode_steps`` caps episodes instead), and inserted as
      (g_i, z_i, pi_k, stats_k) (stats_k: the finished episodes of the last PPO update);
   4. consolidation (Eq. 14-15) at the first idle point after every T_c = 5000
-     environment steps (all adaptation steps: controller and PPO), followed by the
+     environment steps (all adaptation steps: controller and PPO); the idle points are the end
+     of the controller episode (after step 2) and the end of growth (after step 3), followed by the
      behaviour-cloning refinement of each merged head on both parents' trajectories
      (App. A.4: E = 3 epochs, lr 1e-4).
 * **Monolithic baseline** (``full_ft``): one shared policy, full-parameter PPO on exactly
@@ -90,6 +91,13 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         st.attribution.append([e.psi, e.code, e.memory_size, r, e.source])
     memory = pipe.update_stats(st.memory, res)
     env_steps = st.env_steps + res.env_steps
+    merges = []
+    # Idle point 1 (the episode is over, stats and keys updated): consolidate if T_c steps passed.
+    if consolidate and env_steps - st.last_consolidation >= m.consolidate_every:
+        memory, mg = _consolidate(pipe, memory, st, stream_key(seed, BC_STREAM, r, 0))
+        merges += [{**x, "at": "after the episode"} for x in mg]
+        st.last_consolidation = env_steps
+        st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
     # Growth gates (Eq. 9-10) at each control failure (psi = 1) pair (g_i, z_i).
     carry = res.carry
     has = np.asarray(carry.has_fail)
@@ -142,9 +150,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
             else:
                 t.pop("sample")
     st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
-    merges = []
+    # Idle point 2 (the new experts are in): consolidate if T_c steps passed since the last time.
     if consolidate and env_steps - st.last_consolidation >= m.consolidate_every:
-        memory, merges = _consolidate(pipe, memory, st, stream_key(seed, BC_STREAM, r))
+        memory, mg = _consolidate(pipe, memory, st, stream_key(seed, BC_STREAM, r))
+        merges += [{**x, "at": "after growth"} for x in mg]
         st.last_consolidation = env_steps
         st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
     st.history.append({

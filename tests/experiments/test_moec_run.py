@@ -134,6 +134,25 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     assert not np.array_equal(np.asarray(k_eval), np.asarray(k_adapt))
 
 
+def test_consolidation_fires_at_the_first_idle_point_of_a_round(pipeline_and_worlds):
+    """Two same-subgoal experts with one context key (a constructed mergeable pair) are merged at
+    the round's first idle point, the end of the controller episode, before growth (Sec. 3.4:
+    every T_c steps at the first idle point; T_c = 1 here)."""
+    from moec_jax.core import memory as mem_lib
+    cfg, pipe, worlds = pipeline_and_worlds
+    mem = pipe.empty_memory()
+    g = jnp.int32(int(np.asarray(worlds.plans)[0, 0, 1]))  # the first task's first subgoal tag
+    z = jax.random.normal(jax.random.PRNGKey(7), (mem.z.shape[-1],))
+    for _ in range(2):
+        mem, _ = mem_lib.insert(mem, g, z, pipe.base_params["head"], jnp.int32(0))
+    st = adapt.AdaptState(memory=mem, mono=None)
+    st = adapt.adapt_round(pipe, st, worlds, seed=3, monolithic=False, consolidate=True)
+    merges = st.history[0]["merges"]
+    assert [m["at"] for m in merges][:1] == ["after the episode"], merges
+    assert {merges[0]["kept"], merges[0]["freed"]} == {0, 1}
+    assert st.last_consolidation > 0
+
+
 def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, monkeypatch):
     assert run.main(_argv(ckpts, tmp_path, "whole"), cache=cache) == 0
     whole = json.loads((tmp_path / "whole" / "results.json").read_text())
