@@ -119,7 +119,67 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
             pairs[f"{name}_vs_{ref}"] = {k: pr[k] for k in ("wins", "losses", "p_value", "diff", "diff_ci95")}
     out["paired"] = pairs
     out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
+    out["own_context"] = own_context_summary(adaptation)
     out["protocol"] = protocol
+    return out
+
+
+def expert_rows(adaptation: dict) -> list[dict]:
+    """One row per trained head (every round): subgoal, context in words, PPO's last update, the
+    own-context check (base vs new head on held-out copies of C_fail and on fresh worlds of the
+    context) and whether it was inserted."""
+    rows = []
+    for h in adaptation.get("rounds", []):
+        for t in h.get("trained", []):
+            own = t.get("own") or {}
+            ppo = t.get("ppo", {})
+            rows.append({"round": h.get("round"), "task": t.get("task"), "subgoal": t.get("subgoal"),
+                         "context": t.get("context"), "inserted": t.get("inserted"),
+                         "ppo_success_last": ppo.get("success_rate"), "ppo_episodes_total": ppo.get("episodes_total"),
+                         "ppo_episode_cap": ppo.get("episode_cap"),
+                         "own_before": t.get("own_before"), "own_after": t.get("own_after"),
+                         "fresh_before": own.get("fresh", {}).get("base"), "fresh_after": own.get("fresh", {}).get("expert"),
+                         "budget": own.get("budget")})
+    return rows
+
+
+def expert_table(adaptation: dict) -> str:
+    """Markdown of :func:`expert_rows`, with the mean gain over the inserted heads."""
+    rows = expert_rows(adaptation)
+    if not rows:
+        return "No head was trained."
+    f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+    lines = ["Success % of the base head -> the new head on held-out copies of the failure state (report set) and "
+             "on fresh worlds of the same context; each within the subgoal's failure budget.", "",
+             "| round | task | subgoal | context | PPO success (last update) | own: base -> expert | fresh: base -> expert "
+             "| inserted |", "|---:|---|---|---|---:|---:|---:|---|"]
+    for r in rows:
+        c = r["context"] or {}
+        ctx = f"{c.get('biome', '?')}, t={c.get('time', '?')}, {c.get('below_surface', '?')} below surface"
+        lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {f(r['ppo_success_last'])} | "
+                     f"{f(r['own_before'])} -> {f(r['own_after'])} | {f(r['fresh_before'])} -> {f(r['fresh_after'])} | "
+                     f"{'yes' if r['inserted'] else 'no'} |")
+    s = own_context_summary(adaptation)
+    if "inserted" in s:
+        i = s["inserted"]
+        lines += ["", f"Inserted heads ({i['n']}): own context {100 * i['own_before']:.1f}% -> {100 * i['own_after']:.1f}% "
+                  f"({i['gain_points']:+.1f} points), fresh worlds {100 * i['fresh_before']:.1f}% -> "
+                  f"{100 * i['fresh_after']:.1f}%."]
+    return "\n".join(lines)
+
+
+def own_context_summary(adaptation: dict) -> dict:
+    """Mean own-context success of the base head and of the new heads on the report copies (and the
+    fresh worlds), over every trained head and over the inserted ones."""
+    rows = [r for r in expert_rows(adaptation) if r["own_before"] is not None]
+    out = {"heads": len(rows)}
+    for name, sel in (("all", rows), ("inserted", [r for r in rows if r["inserted"]])):
+        if sel:
+            out[name] = {"n": len(sel), "own_before": float(np.mean([r["own_before"] for r in sel])),
+                         "own_after": float(np.mean([r["own_after"] for r in sel])),
+                         "fresh_before": float(np.mean([r["fresh_before"] for r in sel])),
+                         "fresh_after": float(np.mean([r["fresh_after"] for r in sel]))}
+            out[name]["gain_points"] = 100 * (out[name]["own_after"] - out[name]["own_before"])
     return out
 
 
@@ -308,7 +368,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           "## Adaptation", "", adaptation_table(ad), "", adaptation_judge_note(ad), "",
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
-          "![experts](fig6_experts.png)", ""]
+          "![experts](fig6_experts.png)", "", "## Experts: own-context check", "", expert_table(ad), ""]
     log = attribution_log(ad)
     if len(log):
         staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)

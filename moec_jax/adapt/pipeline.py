@@ -26,9 +26,12 @@ from moec_jax.core.config import MoECConfig
 from moec_jax.infra import sharding
 from moec_jax.nets.networks import Policy
 from moec_jax.rl.ppo import PPOConfig, make_train
-from moec_jax.rl.rollout import run_episodes
+from moec_jax.rl import rollout as rollout_lib, subgoal_env
+from moec_jax.rl.rollout import network_policy as rollout_network_policy, run_episodes
 
 PyTree = Any
+INSERT_POLICIES = ("always", "if_better")
+OWN_CHUNK = 100  # steps per jitted call of the own-context check
 
 
 @dataclass(frozen=True)
@@ -37,7 +40,16 @@ class PipelineConfig:
     run; ppo_episode_steps: cap of each PPO episode from the failure state (0: the subgoal's failure
     budget from there, ``failure.subgoal_budget``, so an expert can finish what the controller gave it;
     Table 5's H = 128 is the rollout length per update, not an episode cap); max_new_experts: heads
-    trained per round; chunk: controller steps per jitted call."""
+    trained per round; chunk: controller steps per jitted call; own_copies: worlds per held-out set
+    of each new head's own-context check (``Pipeline.own_context``); insert: ``"always"`` (the
+    paper: every trained head is inserted) or ``"if_better"`` (only a head whose success on its
+    own context's decision copies beats the base head's)."""
+
+    def __post_init__(self):
+        if self.insert not in INSERT_POLICIES:
+            raise ValueError(f"PipelineConfig.insert={self.insert!r} must be one of {INSERT_POLICIES}")
+        if self.own_copies < 1:
+            raise ValueError(f"PipelineConfig.own_copies={self.own_copies} must be >= 1")
 
     moec: MoECConfig = MoECConfig()
     encoder: str = "symbolic"
@@ -50,6 +62,8 @@ class PipelineConfig:
     consolidate: bool = True
     judge: str = "rule"
     max_routes: int = 8
+    own_copies: int = 16
+    insert: str = "always"
     failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
 
 
@@ -105,6 +119,12 @@ class Pipeline:
         self._bc = jax.jit(functools.partial(bc_lib.bc_refine, head_apply, epochs=m.bc_epochs, lr=m.bc_lr,
                                              minibatch_size=m.bc_minibatch_size))
         self._trainers: dict[str, tuple] = {}
+        own_act = rollout_network_policy(policy)
+        sp_ = self.sp
+        self._own_step = jax.jit(lambda head, k, c, p, r: rollout_lib.rollout(
+            own_act, {"backbone": bb, "head": head}, k, c, p, sp_, OWN_CHUNK, rows=r)[0])
+        self._own_init = jax.jit(lambda s, p, r: rollout_lib.rollout_init(s, subgoal_env.observe_states(s, p, sp_), r))
+        self._own_reset = jax.jit(lambda k, p, r: rollout_lib.reset_init(k, p, sp_, rows=r))
 
     def reset_attribution(self) -> None:
         """Forget the judge verdicts logged so far (a cached pipeline reused for a new run)."""
@@ -229,6 +249,45 @@ class Pipeline:
             _, traj, _ = rollout(runner, k_roll)
             sample = _bc_sample(traj, self.cfg.bc_samples, k_roll)
         return runner.params, last, sample
+
+
+    # ---- the own-context check of a new head (issue #17)
+    def own_context(self, key, heads: dict, state, env_params, row) -> dict:
+        """Success of each head in ``heads`` (name -> head params) on held-out copies of one failure
+        context: ``C_fail`` (``state``, no batch axis) restored in ``own_copies`` worlds under fresh
+        keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken on one does not
+        select the other), and ``own_copies`` fresh worlds of the same context (``fresh``: the
+        world's biome, time of day and inventory, a new world).  Each copy runs subgoal ``row`` until
+        it holds or the subgoal's failure budget from there runs out (a death is a failure).
+        -> {set: {head name: success rate}} plus ``budget``."""
+        E = self.cfg.own_copies
+        row = jnp.asarray(row, jnp.int32)
+        rows = jnp.broadcast_to(row, (E, 3))
+        rep = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), t)  # noqa: E731
+        p_rep = rep(env_params)
+        budget = failure_lib.subgoal_budget(self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, row)))
+        fresh_p = p_rep.replace(
+            biome_probs=jnp.broadcast_to(jax.nn.one_hot(state.biome, env_params.biome_probs.shape[-1]), p_rep.biome_probs.shape),
+            start_time=jnp.broadcast_to(state.time, (E,)),
+            init_inventory=jnp.broadcast_to(state.inventory, p_rep.init_inventory.shape))
+        k_dec, k_rep, k_fresh = jax.random.split(key, 3)
+        start = {"decide": (k_dec, self._own_init(rep(state), p_rep, rows)),
+                 "report": (k_rep, self._own_init(rep(state), p_rep, rows)),
+                 "fresh": (k_fresh, self._own_reset(jax.random.split(jax.random.fold_in(k_fresh, 1), E), fresh_p, rows))}
+        out = {"budget": budget}
+        for name, (k, c0) in start.items():
+            out[name] = {}
+            step0 = np.asarray(c0.state.step)
+            for h, head in heads.items():
+                c = c0
+                for i in range(-(-budget // OWN_CHUNK)):
+                    c = self._own_step(head, jax.random.fold_in(k, i), c, p_rep if name != "fresh" else fresh_p, rows)
+                    if bool(np.asarray(c.success | c.done).all()):
+                        break
+                first = np.asarray(c.first)
+                ok = np.asarray(c.success) & (first - step0 <= budget)
+                out[name][h] = float(ok.mean())
+        return out
 
 
 def _bc_sample(traj, size: int, key) -> dict:

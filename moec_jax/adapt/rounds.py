@@ -47,7 +47,7 @@ import numpy as np
 
 from envs import tasks as task_lib
 from moec_jax.adapt.pipeline import Pipeline
-from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, PPO_STREAM, Worlds, stream_key
+from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, OWN_STREAM, PPO_STREAM, Worlds, stream_key
 from moec_jax.core import bc as bc_lib, memory as mem_lib
 from moec_jax.scripted.plans import row_text
 
@@ -121,8 +121,14 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         p, metrics, sample = pipe.train_head(k, "head_only", start, state_w, params_w, row)
         env_steps += cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
         heads.append(p["head"])
+        # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head.
+        own = pipe.own_context(stream_key(seed, OWN_STREAM, r, j), {"base": pipe.base_params["head"], "expert": p["head"]},
+                               state_w, params_w, row)
+        better = own["decide"]["expert"] > own["decide"]["base"]
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
-                        "sample": sample})
+                        "sample": sample, "own": own, "own_before": own["report"]["base"],
+                        "own_after": own["report"]["expert"], "better_on_decide": bool(better),
+                        "context": _context_words(state_w)})
         if monolithic and st.mono is not None:  # the same context and budget for the shared policy
             st.mono, _, _ = pipe.train_head(k, "full", st.mono, state_w, params_w, row)
         if progress is not None:
@@ -132,12 +138,14 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         pad = B - len(chosen)
         stack = jax.tree.map(lambda *xs: jnp.stack(xs), *(heads + [pipe.base_params["head"]] * pad))
         want = np.arange(B) < len(chosen)
+        if cfg.insert == "if_better":  # insert only heads that beat the base on their decision copies
+            want &= np.array([t["better_on_decide"] for t in trained] + [False] * pad)
         memory, info, ok = pipe._grow(memory, g[idx], carry.fail_z[idx], stack, jnp.int32(env_steps),
                                       jnp.asarray(want))
         slots, ok = np.asarray(info.slot), np.asarray(ok)
         for j, t in enumerate(trained):
-            t["inserted"] = bool(ok[j])
-            if ok[j]:
+            t["inserted"] = bool(ok[j] and want[j])
+            if ok[j] and want[j]:
                 s = int(slots[j])
                 inserted_slots.append(s)
                 st.bc_store[s] = t.pop("sample")
@@ -168,6 +176,16 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     })
     st.memory, st.env_steps, st.round = memory, env_steps, r + 1
     return st
+
+
+def _context_words(state) -> dict:
+    """The failure context in words (per-expert report): biome, light, depth, time of day."""
+    from envs import observation
+    from envs.types import BIOMES
+    s = jax.device_get(state)
+    surface = int(np.asarray(s.heightmap)[int(s.pos[0]), int(s.pos[2])])
+    return {"biome": BIOMES[int(s.biome)], "time": int(s.time), "y": int(s.pos[1]),
+            "below_surface": surface - int(s.pos[1]), "health": float(s.health)}
 
 
 def _distinct_contexts(cand, rows, z, delta, limit):

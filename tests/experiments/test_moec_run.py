@@ -153,6 +153,29 @@ def test_consolidation_fires_at_the_first_idle_point_of_a_round(pipeline_and_wor
     assert st.last_consolidation > 0
 
 
+def test_own_context_check_tells_a_head_that_succeeds_from_one_that_fails(pipeline_and_worlds, sp, jit_reset):
+    """The own-context check on a hand-built context (flat world, looking down at grass, subgoal
+    ``mine dirt``): a head that always attacks succeeds on every held-out copy of C_fail, one that
+    never acts on none; both sets (decide / report) and the fresh worlds are measured."""
+    from conftest import flat_state
+    from envs import actions as A
+    cfg, pipe, worlds = pipeline_and_worlds
+    params = jax.tree.map(lambda x: x[0], worlds.params)
+    state = flat_state(jit_reset(jax.random.PRNGKey(0), params)[0], sp).replace(pitch=jnp.int32(2))
+    base = pipe.base_params["head"]
+
+    def biased(action):
+        b = jnp.zeros_like(base["pi_out"]["bias"]).at[action].set(30.0)
+        return {**base, "pi_out": {**base["pi_out"], "bias": b}}
+
+    row = task_lib.subgoal_row("mine", "dirt", 1)
+    out = pipe.own_context(jax.random.PRNGKey(1), {"attack": biased(A.ATTACK), "idle": biased(A.NOOP)}, state, params, row)
+    assert out["budget"] == 60  # the test's failure budget, nothing of the count held yet
+    for name in ("decide", "report"):
+        assert out[name] == {"attack": 1.0, "idle": 0.0}, out
+    assert set(out["fresh"]) == {"attack", "idle"} and out["fresh"]["idle"] == 0.0
+
+
 def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, monkeypatch):
     assert run.main(_argv(ckpts, tmp_path, "whole"), cache=cache) == 0
     whole = json.loads((tmp_path / "whole" / "results.json").read_text())
