@@ -43,11 +43,14 @@ class PipelineConfig:
     trained per round; chunk: controller steps per jitted call; own_copies: worlds per held-out set
     of each new head's own-context check (``Pipeline.own_context``); insert: ``"always"`` (the
     paper: every trained head is inserted) or ``"if_better"`` (only a head whose success on its
-    own context's decision copies beats the base head's)."""
+    own context's decision copies beats the base head's); fail_capacity: control-failure snapshots kept
+    per episode (every one is a growth candidate; past this many the oldest are dropped)."""
 
     def __post_init__(self):
         if self.insert not in INSERT_POLICIES:
             raise ValueError(f"PipelineConfig.insert={self.insert!r} must be one of {INSERT_POLICIES}")
+        if self.fail_capacity < 1:
+            raise ValueError(f"PipelineConfig.fail_capacity={self.fail_capacity} must be >= 1")
         if self.own_copies < 1:
             raise ValueError(f"PipelineConfig.own_copies={self.own_copies} must be >= 1")
 
@@ -64,6 +67,7 @@ class PipelineConfig:
     max_routes: int = 8
     own_copies: int = 16
     insert: str = "always"
+    fail_capacity: int = 128
     failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
 
 
@@ -71,7 +75,7 @@ def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.Controlle
     """The controller a run uses: the backbone's world and network, the run's MoEC config,
     encoder, routing budget and failure thresholds."""
     return C.ControllerSpec(sp=policy.sp, net=policy, moec=cfg.moec, encoder=cfg.encoder, enc_cfg=enc_cfg,
-                            max_routes=cfg.max_routes, failure=cfg.failure)
+                            max_routes=cfg.max_routes, failure=cfg.failure, fail_capacity=cfg.fail_capacity)
 
 
 class Pipeline:
@@ -174,12 +178,14 @@ class Pipeline:
                              expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry)
 
     def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
-        """Worlds split over the mesh; the per-slot context sums (leading axis K) replicated."""
+        """Worlds split over the mesh; the per-slot context sums (leading axis K) and the failure
+        buffer (leading axis C) replicated."""
         if self.mesh is None:
             return carry
-        slot = sharding.replicate((carry.slot_z_sum, carry.slot_z_n), self.mesh)
-        carry = sharding.shard_worlds(carry.replace(slot_z_sum=None, slot_z_n=None), self.mesh)
-        return carry.replace(slot_z_sum=slot[0], slot_z_n=slot[1])
+        rep = ("slot_z_sum", "slot_z_n", "fail_state", "fail_row", "fail_z", "fail_world", "fail_n")
+        kept = sharding.replicate({f: getattr(carry, f) for f in rep}, self.mesh)
+        carry = sharding.shard_worlds(carry.replace(**{f: None for f in rep}), self.mesh)
+        return carry.replace(**kept)
 
     # ---- stats (App. A.1) and context keys (Eq. 23) from an episode
     def push_outcomes(self, memory, outcomes: list[tuple[int, bool]]):

@@ -11,7 +11,7 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
   2. every expert's stats get the outcomes of the subgoal episodes it was routed to
      (return = Eq. 13's sparse reward, success = the subgoal completed), and its mean
      context key z_bar folds in the mean of the contexts it was routed in (Eq. 23);
-  3. every world whose last failure was judged *control* (psi = 1) on a motor subgoal
+  3. every failure of the episode judged *control* (psi = 1) on a motor subgoal
      (the heads' job; craft / smelt / place / equip belong to the macro executor) passes through the
      growth gates (Eq. 9-10) at its failure pair (g_i, z_i); up to ``max_new_experts``
      new heads are trained with head-only PPO (Table 5, H = 128) on ``ppo_envs`` vmapped
@@ -98,24 +98,26 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         merges += [{**x, "at": "after the episode"} for x in mg]
         st.last_consolidation = env_steps
         st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
-    # Growth gates (Eq. 9-10) at each control failure (psi = 1) pair (g_i, z_i).
+    # Growth gates (Eq. 9-10) at every control failure (psi = 1) pair (g_i, z_i) of the episode.
     carry = res.carry
-    has = np.asarray(carry.has_fail)
+    n_fail = min(int(carry.fail_n), int(carry.fail_world.shape[0]))
     g = carry.fail_row[:, 1]
     gate = jax.device_get(pipe._gate(memory, g, carry.fail_z))
     rows = np.asarray(carry.fail_row)
+    fail_world = np.asarray(carry.fail_world)
     motor = np.isin(rows[:, 0], [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS])  # heads act on motor subgoals only
-    cand = [w for w in range(worlds.n) if has[w] and motor[w] and gate.grow[w]]
+    cand = [i for i in range(n_fail) if motor[i] and gate.grow[i]]
     chosen = _distinct_contexts(cand, rows, np.asarray(carry.fail_z), m.delta_novel,
                                 cfg.max_new_experts)
     B = cfg.max_new_experts
     idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
     init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
     heads, trained = [], []
-    for j, w in enumerate(chosen):
-        state_w = jax.tree.map(lambda x: x[w], carry.fail_state)
-        params_w = jax.tree.map(lambda x: x[w], worlds.params)
-        row = np.asarray(carry.fail_row[w])
+    for j, i in enumerate(chosen):
+        w = int(fail_world[i])
+        state_w = jax.tree.map(lambda x, i=i: x[i], carry.fail_state)
+        params_w = jax.tree.map(lambda x, w=w: x[w], worlds.params)
+        row = np.asarray(carry.fail_row[i])
         start = {"backbone": pipe.base_params["backbone"], "head": jax.tree.map(lambda x: x[j], init_heads)}
         k = stream_key(seed, PPO_STREAM, r, j)
         p, metrics, sample = pipe.train_head(k, "head_only", start, state_w, params_w, row)
@@ -168,7 +170,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "round": r, "env_steps": env_steps, "success_rate": float(res.success.mean()),
         "mean_return": float(res.ret.mean()),
         "failures": int(res.failures.sum()), "planning": int(res.planning.sum()), "control": int(res.control.sum()),
-        "control_failure_worlds": int(has.sum()), "growth_candidates": len(cand), "trained": trained,
+        "control_failures_kept": n_fail, "control_failure_worlds": int(len(set(fail_world[:n_fail].tolist()))),
+        "control_failures_dropped": int(carry.fail_n) - n_fail, "growth_candidates": len(cand),
+        "distinct_candidates": len(chosen), "trained": trained,
         "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
         "expert_episodes": len(res.expert_episodes),
         "judge": pipe.attribution.sources(n_before),

@@ -54,7 +54,8 @@ class ControllerSpec:
     encoder: ``"symbolic"`` (cheap, from observations) or ``"clip"`` (rendered frames,
     :mod:`moec_jax.nets.encoder`); policy: ``"heads"`` (routed heads) or ``"teacher"``;
     max_routes: routing decisions per step (static M of ``routing.route_decisions``);
-    greedy: take the arg-max action instead of sampling.
+    greedy: take the arg-max action instead of sampling; fail_capacity: control-failure snapshots
+    kept per episode (``ControllerCarry.fail_state``).
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -67,6 +68,7 @@ class ControllerSpec:
     policy: str = "heads"
     max_routes: int = 16
     greedy: bool = False
+    fail_capacity: int = 128
 
     def __post_init__(self):
         if self.encoder not in enc_lib.ENCODERS:
@@ -75,6 +77,8 @@ class ControllerSpec:
             raise ValueError(f"policy={self.policy!r} must be 'heads' or 'teacher'")
         if self.max_routes < 1:
             raise ValueError(f"max_routes={self.max_routes} must be >= 1")
+        if self.fail_capacity < 1:
+            raise ValueError(f"fail_capacity={self.fail_capacity} must be >= 1")
 
 
 @struct.dataclass
@@ -96,9 +100,11 @@ class ControllerCarry:
     symbolic rows (f32); z ``[N, D]`` the context embedding at the current subgoal's
     start; tracker FailureTracker; done / success bool, steps i32 (frozen at the first
     done), ret f32 episode return; failures / planning / control i32 counts;
-    fail_state EnvState the last control-failure snapshot (C_fail), with fail_row ``[N, 3]``
-    its subgoal g_i and fail_z ``[N, D]`` its context embedding z_i (for growth, Sec. 3.3),
-    has_fail bool; slot_z_sum ``[K, D]`` f32 / slot_z_n ``[K]`` i32 the sum and count of the
+    fail_state EnvState ``[C]``: a ring buffer of *every* control-failure snapshot (C_fail) of the
+    episode (``spec.fail_capacity`` = C; past C failures the oldest are overwritten), with fail_row
+    ``[C, 3]`` its subgoal g_i, fail_z ``[C, D]`` its context embedding z_i (for growth, Sec. 3.3),
+    fail_world ``[C]`` i32 the world it happened in, and fail_n i32 (no batch axis) the number of
+    control failures so far (entries ``[0, min(fail_n, C))`` are filled); slot_z_sum ``[K, D]`` f32 / slot_z_n ``[K]`` i32 the sum and count of the
     contexts each memory slot was routed in (folded into z_bar after the episode, Eq. 23);
     teacher TeacherState when ``spec.policy == "teacher"`` (else None).
     """
@@ -124,7 +130,8 @@ class ControllerCarry:
     fail_state: EnvState
     fail_row: jax.Array
     fail_z: jax.Array
-    has_fail: jax.Array
+    fail_world: jax.Array
+    fail_n: jax.Array
     slot_z_sum: jax.Array
     slot_z_n: jax.Array
     teacher: Any = None
@@ -171,8 +178,10 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         pending=jnp.zeros((n,), bool), clip=clip, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
         done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool), steps=zeros_i,
         ret=jnp.zeros((n,), jnp.float32), failures=zeros_i, planning=zeros_i, control=zeros_i,
-        fail_state=state, fail_row=jnp.zeros((n, 3), jnp.int32), fail_z=jnp.zeros((n, embed_dim), jnp.float32),
-        has_fail=jnp.zeros((n,), bool), slot_z_sum=jnp.zeros((spec.moec.capacity, embed_dim), jnp.float32),
+        fail_state=jax.tree.map(lambda x: jnp.zeros((spec.fail_capacity,) + x.shape[1:], x.dtype), state),
+        fail_row=jnp.zeros((spec.fail_capacity, 3), jnp.int32),
+        fail_z=jnp.zeros((spec.fail_capacity, embed_dim), jnp.float32),
+        fail_world=jnp.full((spec.fail_capacity,), -1, jnp.int32), fail_n=jnp.int32(0), slot_z_sum=jnp.zeros((spec.moec.capacity, embed_dim), jnp.float32),
         slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts)
 
 
@@ -252,18 +261,21 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
             plan, plan_len = out.plan, out.plan_len
             ptr = jnp.where(out.replanned, -1, ptr)  # re-start at the new plan's first subgoal
     control = failed & (psi != 0)
-    snap = (new_state, rows, z)
-    fail_state, fail_row, fail_z = jax.lax.cond(
-        control.any(), lambda: jax.tree.map(lambda a, b: jnp.where(_bcast(control, a), a, b), snap,
-                                            (carry.fail_state, carry.fail_row, carry.fail_z)),
-        lambda: (carry.fail_state, carry.fail_row, carry.fail_z))
+    # Every control failure is kept (ring buffer of C snapshots, in world order within a step).
+    C = spec.fail_capacity
+    pos = jnp.where(control, (carry.fail_n + jnp.cumsum(control) - 1) % C, C)  # C: not written (dropped)
+    snap = (new_state, rows, z, jnp.arange(n, dtype=jnp.int32))
+    buf = (carry.fail_state, carry.fail_row, carry.fail_z, carry.fail_world)
+    fail_state, fail_row, fail_z, fail_world = jax.lax.cond(
+        control.any(), lambda: jax.tree.map(lambda b, x: b.at[pos].set(x, mode="drop"), buf, snap), lambda: buf)
     code = jnp.where(use_macro, MACRO, jnp.where(cache.used_base, BASE, cache.index))
     new = carry.replace(
         state=new_state, obs=ts.observation, plan=plan, plan_len=plan_len, ptr=ptr, macro=macro_state,
         route=cache, pending=pending, z=z, tracker=tr, done=done, success=success, steps=steps,
         ret=carry.ret + jnp.where(live, ts.reward, 0.0), failures=carry.failures + (failed & live),
         planning=carry.planning + (failed & live & (psi == 0)), control=carry.control + (control & live),
-        fail_state=fail_state, fail_row=fail_row, fail_z=fail_z, has_fail=carry.has_fail | control,
+        fail_state=fail_state, fail_row=fail_row, fail_z=fail_z, fail_world=fail_world,
+        fail_n=carry.fail_n + jnp.sum(control).astype(jnp.int32),
         slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state)
     # What the card and the per-context reports read: the subgoal row, the routed head's entropy
     # (nats), light and the feet's height at the state the action was chosen in.

@@ -108,6 +108,10 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     st = adapt.adapt_round(pipe, st, worlds, seed=0, monolithic=True)
     h = st.history[0]
     assert h["control"] > 0 and len(h["inserted"]) >= 1, h
+    # Every control failure of the episode is kept as a candidate (none dropped at this size), and
+    # the buffered snapshots name the worlds they came from.
+    assert h["control_failures_kept"] == h["control"] and h["control_failures_dropped"] == 0
+    assert h["control_failure_worlds"] <= worlds.n and h["growth_candidates"] >= h["distinct_candidates"] >= 1
     assert int(np.asarray(st.memory.valid).sum()) >= 1
     same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
     assert all(jax.tree.leaves(same))
