@@ -52,6 +52,18 @@ UNDERGROUND_CELLS = 3
 _DAY, _HEIGHT = AGENT_FEATURES.index("is_day"), AGENT_FEATURES.index("height")
 
 
+def params_sha256(params) -> str:
+    """A fingerprint of a checkpoint's parameters (every leaf's bytes in tree order), so a card can be
+    matched to the checkpoint it measured wherever that is copied."""
+    import hashlib
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(params):
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def subgoal_name(row) -> str:
     return f"{task_lib.VERBS[int(row[0])]} {content.TAG_NAMES[int(row[1])]}"
 
@@ -266,6 +278,7 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
     card = {"groups": groups, "tasks": per_task, "subgoals": subgoal_table(segs["base"], segs["teacher"]),
             "subgoal_summary": subgoal_summary(segs["base"], segs["teacher"]),
             "meta": {"command": " ".join(["python -m experiments.base_card"] + sys.argv[1:]), "ckpt": str(ckpt),
+                     "params_sha256": params_sha256(params),
                      "git_commit": _git_commit(), "machine": cpu_model(), "platform": platform.platform(),
                      "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M"), "trials": trials,
                      "seed": seed, "step_limits": {"short": task_lib.SHORT_STEPS, "long": task_lib.LONG_STEPS},

@@ -249,7 +249,7 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
         data, st = col.collect(params, beta, cfg.dagger_trials, cfg.dagger_steps, kd,
                                "final measurement" if final else f"dagger {i + 1} (beta {beta:.2f})")
         if beta == 0.0 and (best is None or st["success"] > best[0]):
-            best = (st["success"], i, params)
+            best = (st["success"], i, params, len(ds))
         log(f"[train_base] {'final measurement' if final else f'dagger round {i + 1}'}: beta {beta:.2f}, task success "
             f"{st['success']:.3f} on fresh worlds ({json.dumps({g: round(v, 2) for g, v in st['groups'].items()})}), "
             f"learner entropy {st['learner_entropy']:.3f}")
@@ -267,7 +267,7 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
         card["rounds"].append({**st, "aggregated": len(ds), "bc": {k: v for k, v in info.items() if k != "history"}})
     if cfg.keep_best and best is not None:
         card["shipped"] = {"measured_in": "final measurement" if best[1] == cfg.dagger_iters else f"round {best[1] + 1}",
-                           "success": best[0], "after_rounds": best[1]}
+                           "success": best[0], "after_rounds": best[1], "trained_on_transitions": best[3]}
         params = best[2]
         log(f"[train_base] shipping the network measured in {card['shipped']['measured_in']} "
             f"(task success {best[0]:.3f}, trained on {best[1]} DAgger rounds)")
