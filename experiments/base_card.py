@@ -236,7 +236,7 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
     for s in selectors:
         names_all += [t.name for t in task_lib.tasks_in(s) if t.name not in names_all]
     segs = {"base": [], "teacher": []}
-    per_task, judge = {}, {}
+    per_task, judge, worlds_ok = {}, {}, {}
     for h, horizon in enumerate(("short", "long")):
         names = [n for n in names_all if task_lib.get_task(n).horizon == horizon]
         if not names:
@@ -255,6 +255,7 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
                                                    f"teacher {horizon} tasks", sp, sp.height, reset_keys=reset_keys)
         for who, succ, steps, died, sg in (("base", succ_b, steps_b, died_b, sg_b),
                                            ("teacher", succ_t, steps_t, died_t, sg_t)):
+            worlds_ok.setdefault(who, []).extend(bool(x) for x in succ)  # task-major, short then long
             for s in sg:
                 s["task"] = worlds.names[s["world"]]
             segs[who] += sg
@@ -275,7 +276,7 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
             if g in PAPER_BARS:
                 groups[g]["meets_bar"] = groups[g]["base"] >= PAPER_BARS[g]
     died = {w: sum(v[f"{w}_died"] for v in per_task.values()) for w in ("base", "teacher")}
-    card = {"groups": groups, "tasks": per_task, "subgoals": subgoal_table(segs["base"], segs["teacher"]),
+    card = {"groups": groups, "tasks": per_task, "world_success": worlds_ok, "subgoals": subgoal_table(segs["base"], segs["teacher"]),
             "subgoal_summary": subgoal_summary(segs["base"], segs["teacher"]),
             "meta": {"command": " ".join(["python -m experiments.base_card"] + sys.argv[1:]), "ckpt": str(ckpt),
                      "params_sha256": params_sha256(params),
