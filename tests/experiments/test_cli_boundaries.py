@@ -42,6 +42,13 @@ def _cases(tmp: Path):
         ("experiments.run", ["--set", "ablations=plan_errors", "plan_errors.drop_rate=0", "plan_errors.count_rate=0",
                              "plan_errors.swap_rate=0"], "non-zero plan_errors"),
         # pretraining, encoder, demos, solvability
+        ("experiments.train_base", ["--set", "teacher_radius=-1"], "teacher_radius=-1"),
+        ("experiments.train_base", ["--set", "betaa=0.5"], "betaa"),
+        ("experiments.train_base", ["--out", str(a_file)], "is a file"),
+        ("experiments.base_card", ["--trials", "0"], "--trials=0"),
+        ("experiments.base_card", ["--tasks", "iron_pickaxee"], "iron_pickaxee"),
+        ("experiments.base_card", ["--ckpt", str(a_dir)], "no checkpoint"),
+        ("experiments.base_deaths", ["--trials", "0"], "--trials=0"),
         ("experiments.pretrain", ["--demos", str(a_dir)], "is not a file"),
         ("experiments.pretrain", ["--set", "bc_lr=abc", "--bc-steps", "0"], "bc_lr='abc'"),
         ("experiments.pretrain", ["--bc-steps", "0", "--out", str(a_file)], "is a file"),
