@@ -26,6 +26,7 @@ import os
 import atexit
 import shutil
 import sys
+import threading
 import uuid
 from pathlib import Path
 from typing import Any, Mapping
@@ -161,6 +162,31 @@ def _is_closed_loop_noise(unraisable) -> bool:
     return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
 
 
+class _ClosedLoopFilter:
+    """While a restore runs, drop exactly the "Event loop is closed" RuntimeErrors that tensorstore's
+    callbacks can raise in background threads once a read has failed (as unraisable exceptions or as
+    thread exceptions); they can fire before the failure reaches our ``except``.  Anything else goes to
+    the previous hooks, which are put back on exit."""
+
+    def __enter__(self):
+        self.unraisable, self.thread = sys.unraisablehook, threading.excepthook
+
+        def unraisable(u):
+            if not _is_closed_loop_noise(u):
+                self.unraisable(u)
+
+        def thread(args):
+            if not _is_closed_loop_noise(args):
+                self.thread(args)
+
+        sys.unraisablehook, threading.excepthook = unraisable, thread
+        return self
+
+    def __exit__(self, *exc):
+        sys.unraisablehook, threading.excepthook = self.unraisable, self.thread
+        return False
+
+
 def _quiet_finalisation() -> None:
     """After a failed orbax read, tensorstore still holds callbacks for orbax's closed event loop.  When they
     fire (in a background thread, or while the interpreter shuts down) each raises "RuntimeError: Event loop
@@ -219,7 +245,8 @@ def restore_checkpoint(path: str | os.PathLike, templates: Mapping[str, PyTree])
             abstract = {_key(i): jax.ShapeDtypeStruct(tuple(d["shape"]), np.dtype(d["dtype"]))
                         for i, d in enumerate(expected)}
             try:
-                got = ckptr.restore(path / name, abstract)
+                with _ClosedLoopFilter():
+                    got = ckptr.restore(path / name, abstract)
             except Exception as e:  # noqa: BLE001 - orbax raises many types for unreadable data
                 _quiet_finalisation()
                 raise CheckpointError(f"checkpoint {str(path)!r}, tree {name!r} could not be read "
