@@ -184,7 +184,6 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
 
 def _context_words(state) -> dict:
     """The failure context in words (per-expert report): biome, light, depth, time of day."""
-    from envs import observation
     from envs.types import BIOMES
     s = jax.device_get(state)
     surface = int(np.asarray(s.heightmap)[int(s.pos[0]), int(s.pos[2])])

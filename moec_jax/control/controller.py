@@ -34,7 +34,7 @@ from envs.types import AGENT_FEATURES, EnvParams, EnvState, Observation, StaticE
 from moec_jax.nets import clips as clip_lib
 from moec_jax.nets import encoder as enc_lib, features
 from moec_jax.control import failure
-from moec_jax.scripted import macro as macro_lib, teacher as teacher_lib
+from moec_jax.scripted import dagger, macro as macro_lib, teacher as teacher_lib
 from moec_jax.core import routing
 from moec_jax.core.config import MoECConfig
 from moec_jax.scripted import plans
@@ -279,8 +279,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
         slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state)
     # What the card and the per-context reports read: the subgoal row, the routed head's entropy
     # (nats), light and the feet's height at the state the action was chosen in.
-    logp = jax.nn.log_softmax(logits, -1)
-    entropy = -jnp.sum(jnp.where(logp > -1e8, jnp.exp(logp) * logp, 0.0), -1)
+    entropy = dagger.masked_entropy(logits)
     trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
              "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y}
     return new, trace
