@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import tasks as task_lib
+from envs import env as env_lib, tasks as task_lib
 from envs.types import StaticEnvParams
 from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
 from moec_jax.adapt.worlds import Worlds
@@ -53,6 +53,8 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.fail_capacity={self.fail_capacity} must be >= 1")
         if self.own_copies < 1:
             raise ValueError(f"PipelineConfig.own_copies={self.own_copies} must be >= 1")
+        if not 0.0 <= self.ppo_fresh_fraction < 1.0:
+            raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
     moec: MoECConfig = MoECConfig()
     encoder: str = "symbolic"
@@ -60,6 +62,12 @@ class PipelineConfig:
     ppo_envs: int = 16
     ppo_updates: int = 8
     ppo_episode_steps: int = 0
+    ppo_fresh_fraction: float = 0.5
+
+    @property
+    def ppo_fresh_starts(self) -> int:
+        """How many of the ``ppo_envs`` PPO worlds start from a fresh world of the context."""
+        return min(int(round(self.ppo_fresh_fraction * self.ppo_envs)), self.ppo_envs - 1)
     max_new_experts: int = 8
     bc_samples: int = 256
     consolidate: bool = True
@@ -69,6 +77,38 @@ class PipelineConfig:
     insert: str = "always"
     fail_capacity: int = 128
     failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
+
+
+def _rep(tree, n: int):
+    """Every leaf broadcast to a leading axis of ``n``."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
+
+
+def context_params(env_params, state):
+    """World parameters ``[N]`` whose fresh resets share ``state``'s context: its biome, time of day and
+    inventory (a new world, so new terrain, ores and mobs).  ``env_params`` leaves ``[N, ...]``;
+    ``state`` one EnvState (no batch axis)."""
+    return env_params.replace(
+        biome_probs=jnp.broadcast_to(jax.nn.one_hot(state.biome, env_params.biome_probs.shape[-1]),
+                                     env_params.biome_probs.shape),
+        start_time=jnp.broadcast_to(state.time, env_params.start_time.shape),
+        init_inventory=jnp.broadcast_to(state.inventory, env_params.init_inventory.shape))
+
+
+def ppo_start_states(key, state, env_params, sp: StaticEnvParams, n: int, n_fresh: int):
+    """The ``n`` start states of one new expert's PPO worlds (issue #17): ``n - n_fresh`` copies of the
+    failure state C_fail (Sec. 3.3, "resumes from the failure point") and ``n_fresh`` fresh worlds of
+    its context (``context_params``: the subgoal's start state in that context, keys from ``key``).
+
+    Args: state EnvState (no batch axis); env_params EnvParams of the failing world (no batch axis);
+    n, n_fresh static ints.  Returns (EnvState [n], EnvParams [n])."""
+    p = _rep(env_params, n)
+    fail = _rep(state, n - n_fresh)
+    if n_fresh == 0:
+        return fail, p
+    fresh, _ = jax.vmap(lambda k, pp: env_lib.reset(k, pp, sp))(
+        jax.random.split(key, n_fresh), context_params(_rep(env_params, n_fresh), state))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), fail, fresh), p
 
 
 def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.ControllerSpec:
@@ -123,6 +163,10 @@ class Pipeline:
         self._bc = jax.jit(functools.partial(bc_lib.bc_refine, head_apply, epochs=m.bc_epochs, lr=m.bc_lr,
                                              minibatch_size=m.bc_minibatch_size))
         self._trainers: dict[str, tuple] = {}
+        self._vinit = self._vchunk = self._vroll = None
+        E, F = cfg.ppo_envs, cfg.ppo_fresh_starts
+        self._starts_fn = lambda k, s, p: ppo_start_states(k, s, p, self.sp, E, F)
+        self._starts = jax.jit(self._starts_fn)
         own_act = rollout_network_policy(policy)
         sp_ = self.sp
         self._own_step = jax.jit(lambda head, k, c, p, r: rollout_lib.rollout(
@@ -215,6 +259,7 @@ class Pipeline:
 
     # ---- PPO trainers (head-only for experts, full for the monolithic baseline)
     def trainer(self, mode: str):
+        """``[ppo, init, update_chunk, rollout]`` of PPO in ``mode`` (built and jitted once per mode)."""
         if mode not in self._trainers:
             c = self.cfg
             pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
@@ -224,29 +269,42 @@ class Pipeline:
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None, jax.jit(ppo.rollout)]
         return self._trainers[mode]
 
+    def _ppo_limit(self, state, row) -> int:
+        """Each PPO episode's cap: ``ppo_episode_steps``, or the subgoal's failure budget from ``state``."""
+        return self.cfg.ppo_episode_steps or failure_lib.subgoal_budget(
+            self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, jnp.asarray(row, jnp.int32))))
+
+    def _metrics(self, m, limit: int) -> dict:
+        """An expert's PPO metrics (``UpdateMetrics`` leaves ``[U]``, host): the last update's scalars,
+        totals, and the per-update learning curve (success rate and finished episodes)."""
+        last = {f: float(np.asarray(getattr(m, f))[-1]) for f in m.__dataclass_fields__}
+        eps, sr = np.asarray(m.episodes), np.asarray(m.success_rate)
+        last["episodes_total"] = float(eps.sum())
+        last["episode_cap"] = int(limit)
+        last["success_total"] = float((sr * eps).sum())
+        last["curve"] = {"success_rate": [round(float(x), 4) for x in sr], "episodes": [int(x) for x in eps],
+                         "entropy": [round(float(x), 4) for x in np.asarray(m.entropy)]}
+        return last
+
     def train_head(self, key, mode: str, params: dict, state, env_params, row):
-        """PPO (``mode``) from ``ppo_envs`` copies of one saved failure state ``state`` (EnvState, no
-        batch axis) on subgoal ``row [3]``.  -> (params, metrics dict of the last update, BC sample)."""
+        """PPO (``mode``) for one saved failure ``state`` (EnvState, no batch axis) on subgoal ``row [3]``:
+        ``ppo_envs`` worlds from ``ppo_start_states`` (C_fail copies and fresh worlds of its context).
+        -> (params, metrics dict (``_metrics``), BC sample of the trained head's trajectories or None)."""
         trainer = self.trainer(mode)
         ppo, init, chunk, rollout = trainer
         E = self.cfg.ppo_envs
-        rep = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), t)  # noqa: E731
-        k_init, k_roll = jax.random.split(key)
-        limit = self.cfg.ppo_episode_steps or failure_lib.subgoal_budget(
-            self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, jnp.asarray(row, jnp.int32))))
-        runner = init(k_init, params, rep(env_params), jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
-                      initial_states=rep(state), limits=jnp.full((E,), limit, jnp.int32))
+        k_init, k_roll, k_start = jax.random.split(key, 3)
+        limit = self._ppo_limit(state, row)
+        states, p_rep = self._starts(k_start, state, env_params)
+        runner = init(k_init, params, p_rep, jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
+                      initial_states=states, limits=jnp.full((E,), limit, jnp.int32))
         if self.mesh is not None:
             runner = sharding.shard_runner(runner, self.mesh)
         if chunk is None:  # compiled once per mode, with the runner's shardings when sharded
             chunk = trainer[2] = (sharding.jit_update_chunk(ppo, runner, self.mesh) if self.mesh is not None
                                   else jax.jit(ppo.update_chunk))
         runner, m = chunk(runner)
-        m = jax.device_get(m)
-        last = {f: float(np.asarray(getattr(m, f))[-1]) for f in m.__dataclass_fields__}
-        last["episodes_total"] = float(np.asarray(m.episodes).sum())
-        last["episode_cap"] = int(limit)
-        last["success_total"] = float((np.asarray(m.success_rate) * np.asarray(m.episodes)).sum())
+        metrics = self._metrics(jax.device_get(m), limit)
         if int(runner.nonfinite_at) >= 0:
             self.log(f"[adapt] PPO produced a non-finite loss at update {int(runner.nonfinite_at)}; "
                      "the parameters from before it are kept")
@@ -254,8 +312,74 @@ class Pipeline:
         if mode == "head_only":  # the expert's own trajectories, for BC refinement after a merge
             _, traj, _ = rollout(runner, k_roll)
             sample = _bc_sample(traj, self.cfg.bc_samples, k_roll)
-        return runner.params, last, sample
+        return runner.params, metrics, sample
 
+    def train_heads(self, keys, heads, states, env_params, rows, n: int):
+        """Head-only PPO of up to B new experts at once, vmapped over their stacked heads (issue #18):
+        the same program per head as ``train_head`` (same keys -> the same result up to float reduction
+        order; tested), one compile for B.
+
+        Args: keys [B, 2]; heads: stacked head params, leaves [B, ...]; states EnvState [B] (C_fail of
+        each); env_params EnvParams [B]; rows i32 [B, 3]; n: how many of the B rows are real (the rest
+        only pad to a fixed B, one compiled shape; their results are dropped).
+        Returns a list of n (head params, metrics, BC sample).  With a mesh of several devices, one
+        ``train_head`` after another (the sharded trainer)."""
+        bb = self.base_params["backbone"]
+        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        if self.mesh is not None and sharding.num_world_shards(self.mesh) > 1:
+            out = []
+            for j in range(n):
+                p, mt, smp = self.train_head(keys[j], "head_only", {"backbone": bb, "head": take(heads, j)},
+                                             take(states, j), take(env_params, j), np.asarray(rows[j]))
+                out.append((p["head"], mt, smp))
+            return out
+        runners, limits = self.expert_runners(keys, heads, states, env_params, rows, n)
+        runners, m = self.advance_experts(runners)
+        return self.finish_experts(runners, m, keys, limits, n)
+
+    def expert_runners(self, keys, heads, states, env_params, rows, n: int):
+        """The stacked PPO runners of B new experts (``train_heads``' arguments) and their episode caps
+        ``[B]`` (padding rows get 1)."""
+        if self._vinit is None:
+            # one device: no sharding constraints inside the vmapped program
+            ppo = dataclasses.replace(self.trainer("head_only")[0], mesh=None)
+            bb, E = self.base_params["backbone"], self.cfg.ppo_envs
+
+            def init_one(k, head, state, p, row, limit):
+                k_init, _, k_start = jax.random.split(k, 3)
+                st, p_rep = self._starts_fn(k_start, state, p)
+                return ppo.init(k_init, {"backbone": bb, "head": head}, p_rep, jnp.broadcast_to(row, (E, 3)),
+                                initial_states=st, limits=jnp.full((E,), limit, jnp.int32))
+
+            self._vinit = jax.jit(jax.vmap(init_one))
+            self._vchunk = jax.jit(jax.vmap(ppo.update_chunk))
+            self._vroll = jax.jit(jax.vmap(ppo.rollout))
+        B = int(np.shape(rows)[0])
+        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        limits = np.array([self._ppo_limit(take(states, j), np.asarray(rows[j])) if j < n else 1 for j in range(B)],
+                          np.int32)
+        runners = self._vinit(keys, heads, states, env_params, jnp.asarray(rows, jnp.int32), jnp.asarray(limits))
+        return runners, limits
+
+    def advance_experts(self, runners):
+        """``ppo_updates`` more PPO updates of every stacked runner (one vmapped scan).
+        -> (runners, UpdateMetrics leaves [B, ppo_updates])."""
+        return self._vchunk(runners)
+
+    def finish_experts(self, runners, m, keys, limits, n: int):
+        """-> n (head params, metrics, BC sample) from trained runners (``train_heads``' result)."""
+        k_roll = jax.vmap(lambda k: jax.random.split(k, 3)[1])(keys)
+        _, traj, _ = self._vroll(runners, k_roll)
+        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        m, bad = jax.device_get(m), np.asarray(runners.nonfinite_at)
+        out = []
+        for j in range(n):
+            if bad[j] >= 0:
+                self.log(f"[adapt] PPO of new expert {j} produced a non-finite loss at update {int(bad[j])}; "
+                         "the parameters from before it are kept")
+            sample = _bc_sample(take(traj, j), self.cfg.bc_samples, k_roll[j])
+            out.append((take(runners.params["head"], j), self._metrics(take(m, j), int(limits[j])), sample))
+        return out
 
     # ---- the own-context check of a new head (issue #17)
     def own_context(self, key, heads: dict, state, env_params, row) -> dict:
@@ -269,13 +393,10 @@ class Pipeline:
         E = self.cfg.own_copies
         row = jnp.asarray(row, jnp.int32)
         rows = jnp.broadcast_to(row, (E, 3))
-        rep = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + jnp.shape(x)), t)  # noqa: E731
+        rep = functools.partial(_rep, n=E)
         p_rep = rep(env_params)
         budget = failure_lib.subgoal_budget(self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, row)))
-        fresh_p = p_rep.replace(
-            biome_probs=jnp.broadcast_to(jax.nn.one_hot(state.biome, env_params.biome_probs.shape[-1]), p_rep.biome_probs.shape),
-            start_time=jnp.broadcast_to(state.time, (E,)),
-            init_inventory=jnp.broadcast_to(state.inventory, p_rep.init_inventory.shape))
+        fresh_p = context_params(p_rep, state)
         k_dec, k_rep, k_fresh = jax.random.split(key, 3)
         start = {"decide": (k_dec, self._own_init(rep(state), p_rep, rows)),
                  "report": (k_rep, self._own_init(rep(state), p_rep, rows)),

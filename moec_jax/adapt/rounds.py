@@ -14,9 +14,12 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
   3. every failure of the episode judged *control* (psi = 1) on a motor subgoal
      (the heads' job; craft / smelt / place / equip belong to the macro executor) passes through the
      growth gates (Eq. 9-10) at its failure pair (g_i, z_i); up to ``max_new_experts``
-     new heads are trained with head-only PPO (Table 5, H = 128) on ``ppo_envs`` vmapped
-     copies of the saved failure state C_fail, every episode starting there ("resumes from the
-     failure point", Sec. 3.3) and running to the subgoal's failure budget from there (App. A.3's
+     new heads are trained with head-only PPO (Table 5, H = 128), all at once (vmapped over the
+     stacked heads), each on ``ppo_envs`` worlds: copies of the saved failure state C_fail
+     ("resumes from the failure point", Sec. 3.3) and, a ``ppo_fresh_fraction`` of them, fresh
+     worlds of the failure's context (the subgoal's start state there; ours, so the head does not
+     learn one world by heart), every episode restarting where it began and running to the subgoal's
+     failure budget (App. A.3's
      timeout; H = 128 is the rollout length of each PPO update, Table 5, not an episode cap; a
      positive ``ppo_episode_steps`` caps episodes instead), and inserted as
      (g_i, z_i, pi_k, stats_k) (stats_k: the finished episodes of the last PPO update);
@@ -113,18 +116,21 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
     init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
     heads, trained = [], []
+    if chosen:  # head-only PPO of every new expert at once, vmapped over the B stacked heads
+        keys = jnp.stack([stream_key(seed, PPO_STREAM, r, j) for j in range(B)])
+        states_b = jax.tree.map(lambda x: x[idx], carry.fail_state)
+        params_b = jax.tree.map(lambda x: x[fail_world[idx]], worlds.params)
+        results = pipe.train_heads(keys, init_heads, states_b, params_b, rows[idx], len(chosen))
+        env_steps += len(chosen) * cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
     for j, i in enumerate(chosen):
         w = int(fail_world[i])
         state_w = jax.tree.map(lambda x, i=i: x[i], carry.fail_state)
         params_w = jax.tree.map(lambda x, w=w: x[w], worlds.params)
         row = np.asarray(carry.fail_row[i])
-        start = {"backbone": pipe.base_params["backbone"], "head": jax.tree.map(lambda x: x[j], init_heads)}
-        k = stream_key(seed, PPO_STREAM, r, j)
-        p, metrics, sample = pipe.train_head(k, "head_only", start, state_w, params_w, row)
-        env_steps += cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
-        heads.append(p["head"])
+        head, metrics, sample = results[j]
+        heads.append(head)
         # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head.
-        own = pipe.own_context(stream_key(seed, OWN_STREAM, r, j), {"base": pipe.base_params["head"], "expert": p["head"]},
+        own = pipe.own_context(stream_key(seed, OWN_STREAM, r, j), {"base": pipe.base_params["head"], "expert": head},
                                state_w, params_w, row)
         better = own["decide"]["expert"] > own["decide"]["base"]
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
@@ -132,7 +138,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                         "own_after": own["report"]["expert"], "better_on_decide": bool(better),
                         "context": _context_words(state_w)})
         if monolithic and st.mono is not None:  # the same context and budget for the shared policy
-            st.mono, _, _ = pipe.train_head(k, "full", st.mono, state_w, params_w, row)
+            st.mono, _, _ = pipe.train_head(keys[j], "full", st.mono, state_w, params_w, row)
         if progress is not None:
             progress(0)
     inserted_slots = []

@@ -302,3 +302,47 @@ def test_llm_planner_run_end_to_end_against_a_local_endpoint(ckpts, cache, tmp_p
     res = json.loads((tmp_path / "llm" / "results.json").read_text())
     assert res["meta"]["config"]["planner"] == "llm" and {"base", "moec"} <= set(res["evaluations"])
     assert any("wheat_seeds" in u for u in asked) and any("dirt" in u for u in asked)  # once per task, cached
+
+
+def test_ppo_start_states_mix_fail_copies_and_fresh_worlds_of_the_context(pipeline_and_worlds, sp, jit_reset):
+    """A new expert's PPO worlds: the first ``n - n_fresh`` restore C_fail exactly, the rest are new
+    worlds of its context (C_fail's biome, time of day and inventory, step 0, other terrain)."""
+    from moec_jax.adapt.pipeline import ppo_start_states
+    cfg, pipe, worlds = pipeline_and_worlds
+    params = jax.tree.map(lambda x: x[0], worlds.params)
+    state = jit_reset(jax.random.PRNGKey(3), params)[0]
+    state = state.replace(inventory=state.inventory.at[5].set(3), time=jnp.int32(777), step=jnp.int32(40))
+    states, p = ppo_start_states(jax.random.PRNGKey(4), state, params, sp, 4, 2)
+    assert states.pos.shape == (4, 3) and p.max_steps.shape == (4,)
+    for i in (0, 1):
+        same = jax.tree.map(lambda a, b, i=i: np.array_equal(np.asarray(a[i]), np.asarray(b)), states, state)
+        assert all(jax.tree.leaves(same))
+    for i in (2, 3):
+        assert int(states.biome[i]) == int(state.biome) and int(states.time[i]) == 777 % int(params.day_length)
+        assert np.array_equal(np.asarray(states.inventory[i]), np.asarray(state.inventory))
+        assert int(states.step[i]) == 0 and not np.array_equal(np.asarray(states.blocks[i]), np.asarray(state.blocks))
+    assert pipe.cfg.ppo_fresh_starts == 2  # ppo_envs = 4, half of them fresh by default
+
+
+def test_vmapped_expert_ppo_equals_sequential_ppo_per_head(pipeline_and_worlds, jit_reset):
+    """``train_heads`` (all new heads in one vmapped program) gives each head what ``train_head`` gives
+    it alone with the same key: the same parameters up to float reduction order, the same curve."""
+    cfg, pipe, worlds = pipeline_and_worlds
+    B = pipe.cfg.max_new_experts
+    params = jax.tree.map(lambda x: x[:B], worlds.params)
+    states = jax.vmap(lambda k, p: jit_reset(k, p)[0])(jax.random.split(jax.random.PRNGKey(5), B), params)
+    rows = np.asarray(worlds.plans)[:B, 0]
+    keys = jax.random.split(jax.random.PRNGKey(6), B)
+    base = pipe.base_params["head"]
+    heads = jax.tree.map(lambda x: jnp.stack([x] * B), base)
+    vm = pipe.train_heads(keys, heads, states, params, rows, B)
+    for j in range(B):
+        take = lambda t, j=j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        p, m, sample = pipe.train_head(keys[j], "head_only", {"backbone": pipe.base_params["backbone"], "head": base},
+                                       take(states), take(params), rows[j])
+        close = jax.tree.map(lambda a, b: np.allclose(np.asarray(a), np.asarray(b), atol=1e-5), vm[j][0], p["head"])
+        assert all(jax.tree.leaves(close)), j
+        moved = jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))), p["head"], base)
+        assert any(jax.tree.leaves(moved))  # PPO changed the head (the comparison is not of two no-ops)
+        assert vm[j][1]["curve"]["episodes"] == m["curve"]["episodes"] and vm[j][1]["episode_cap"] == m["episode_cap"]
+        assert np.array_equal(vm[j][2]["action"], sample["action"])
