@@ -28,8 +28,10 @@ from pathlib import Path
 from envs import content, tasks as task_lib
 from envs.types import StaticEnvParams
 from experiments.studies import StudyConfig
+from moec_jax.adapt.evaluation import PROTOCOLS
 from moec_jax.adapt.pipeline import PipelineConfig
-from moec_jax.core.config import CALIBRATED_THRESHOLDS, PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL, MoECConfig
+from moec_jax.core.config import (CALIBRATED_THRESHOLDS, FAILURE_THRESHOLDS, PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL,
+                                  MoECConfig)
 from moec_jax.infra import checks, config as config_lib
 from moec_jax.nets.encoder import ENCODERS
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER
@@ -47,7 +49,7 @@ DEFAULT_TASKS = ("wooden_pickaxe", "stone_pickaxe", "iron_pickaxe", "redstone_to
                  "iron_helmet", "yellow_dye", "cooked_beef", "wheat_seeds")
 
 
-THRESHOLDS = ("calibrated", "paper", "manual")
+THRESHOLDS = ("failures", "calibrated", "paper", "manual")
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,10 @@ class RunConfig:
     per task (adaptation rounds use the same tasks and count on their own seeds); seed.
     backbone / encoder_ckpt: checkpoints (default: the shipped ones, package data of ``moec_jax``; a run
     stores them as absolute paths, so its directory works from any folder).
-    thresholds: where delta_novel / delta_merge come from: ``calibrated`` (the calibration of
-    ``adapt.encoder``, ``CALIBRATED_THRESHOLDS``), ``paper`` (0.25 / 0.85, App. B.1) or ``manual``
+    thresholds: where delta_novel / delta_merge come from: ``failures`` (the default: calibrated on the
+    failure contexts of ``adapt.encoder``, ``FAILURE_THRESHOLDS``, so experts admitted as novel can later
+    merge), ``calibrated`` (the encoder's calibration on generated clips, ``CALIBRATED_THRESHOLDS``),
+    ``paper`` (0.25 / 0.85, App. B.1) or ``manual``
     (``adapt.moec.delta_novel`` / ``delta_merge`` as given; setting them under another mode is an error,
     since they would be ignored).
     adapt_rounds: adaptation episodes over all tasks.
@@ -83,6 +87,9 @@ class RunConfig:
     on the same worlds with corrupted plans, which the judge must attribute to planning (psi = 0) and
     repair by replanning.
     study: the monolithic-control studies' budgets (``studies`` says which run; their seed is the run's).
+    protocol: which worlds the frozen evaluation runs: ``held_out`` (its own seed stream, worlds adaptation
+    never saw) or ``rerun`` (Sec. 4.1's protocol: the first adaptation round's worlds reset and re-run
+    with the updated memory).
     """
 
     name: str = "default"
@@ -92,7 +99,7 @@ class RunConfig:
     seed: int = 0
     backbone: str = DEFAULT_BACKBONE
     encoder_ckpt: str = DEFAULT_ENCODER
-    thresholds: str = "calibrated"
+    thresholds: str = "failures"
     adapt_rounds: int = 2
     step_limit_short: int = 1500
     step_limit_long: int = 3000
@@ -105,12 +112,16 @@ class RunConfig:
     world_height: int = StaticEnvParams.height
     out_root: str = "runs"
     planner: str = "graph"
+    protocol: str = "held_out"
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
-    adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=8, max_new_experts=8)
+    # ppo_updates = 48: the learning curves of `python -m experiments.expert_curves`
+    # (benchmarks/results/expert_curves.json) level off there (own-context success 19.5 % -> 43-45 % at 48-56 updates).
+    adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=48, max_new_experts=8)
     study: StudyConfig = field(default_factory=StudyConfig)
 
     def __post_init__(self):
-        for f, allowed in (("agent", AGENTS), ("thresholds", THRESHOLDS), ("planner", PLANNERS)):
+        for f, allowed in (("agent", AGENTS), ("thresholds", THRESHOLDS), ("planner", PLANNERS),
+                           ("protocol", PROTOCOLS)):
             if getattr(self, f) not in allowed:
                 raise ValueError(f"{f}={getattr(self, f)!r} is not one of {allowed}")
         if self.adapt.encoder not in ENCODERS:
@@ -141,6 +152,10 @@ class RunConfig:
             raise ValueError("tasks is empty: give 'all', group names or task names")
         for sel in self.tasks:
             task_lib.tasks_in(sel)  # raises with the closest valid names
+        if self.thresholds == "failures" and self.adapt.encoder not in FAILURE_THRESHOLDS:
+            raise ValueError(f"thresholds='failures' has no failure-context calibration for adapt.encoder="
+                             f"{self.adapt.encoder!r} (calibrated: {sorted(FAILURE_THRESHOLDS)}); use thresholds="
+                             "calibrated|paper|manual or run python -m experiments.expert_curves --calibrate-only")
         if self.thresholds != "manual":
             paper = MoECConfig()
             if (self.adapt.moec.delta_novel, self.adapt.moec.delta_merge) != (paper.delta_novel, paper.delta_merge):
@@ -162,8 +177,9 @@ class RunConfig:
     def moec_config(self) -> MoECConfig:
         """``adapt.moec`` with the novelty / merge thresholds of ``thresholds``."""
         m = self.adapt.moec
-        if self.thresholds == "calibrated":
-            novel, merge = CALIBRATED_THRESHOLDS[self.adapt.encoder]
+        if self.thresholds in ("calibrated", "failures"):
+            table = CALIBRATED_THRESHOLDS if self.thresholds == "calibrated" else FAILURE_THRESHOLDS
+            novel, merge = table[self.adapt.encoder]
             return m.replace(delta_novel=novel, delta_merge=merge)
         if self.thresholds == "paper":
             return m.replace(delta_novel=PAPER_DELTA_NOVEL, delta_merge=PAPER_DELTA_MERGE)

@@ -120,45 +120,77 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     out["paired"] = pairs
     out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
     out["own_context"] = own_context_summary(adaptation)
+    out["experts"] = [{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
+                                              "fresh_after", "inserted", "eval_episodes", "eval_successes")}
+                      for r in expert_rows(adaptation, evals.get("moec"))]
     out["protocol"] = protocol
     return out
 
 
-def expert_rows(adaptation: dict) -> list[dict]:
-    """One row per trained head (every round): subgoal, context in words, PPO's last update, the
+def expert_rows(adaptation: dict, evaluation: dict | None = None) -> list[dict]:
+    """One row per trained head (every round): subgoal, context in words, PPO's learning curve, the
     own-context check (base vs new head on held-out copies of C_fail and on fresh worlds of the
-    context) and whether it was inserted."""
+    context), whether it was inserted, and, with ``evaluation`` (MoEC's frozen evaluation), the
+    subgoal episodes routed to it there, its successes and steps (for the head that holds its slot
+    at the end: the last one inserted there, if still live)."""
     rows = []
+    holder = {}
     for h in adaptation.get("rounds", []):
         for t in h.get("trained", []):
             own = t.get("own") or {}
             ppo = t.get("ppo", {})
+            curve = (ppo.get("curve") or {}).get("success_rate")
             rows.append({"round": h.get("round"), "task": t.get("task"), "subgoal": t.get("subgoal"),
-                         "context": t.get("context"), "inserted": t.get("inserted"),
+                         "context": t.get("context"), "inserted": t.get("inserted"), "slot": t.get("slot"),
                          "ppo_success_last": ppo.get("success_rate"), "ppo_episodes_total": ppo.get("episodes_total"),
-                         "ppo_episode_cap": ppo.get("episode_cap"),
+                         "ppo_episode_cap": ppo.get("episode_cap"), "ppo_curve": curve,
                          "own_before": t.get("own_before"), "own_after": t.get("own_after"),
                          "fresh_before": own.get("fresh", {}).get("base"), "fresh_after": own.get("fresh", {}).get("expert"),
                          "budget": own.get("budget")})
+            if t.get("slot") is not None:
+                holder[t["slot"]] = len(rows) - 1
+    freed = {m["freed"] for h in adaptation.get("rounds", []) for m in h.get("merges", [])}
+    used = (evaluation or {}).get("experts", {})
+    for slot, i in holder.items():
+        e = used.get(str(slot)) if evaluation is not None else None
+        if evaluation is not None:
+            e = e or {"episodes": 0, "successes": 0, "steps": 0}
+            rows[i].update(eval_episodes=e["episodes"], eval_successes=e["successes"], eval_steps=e["steps"],
+                           merged_away=slot in freed)
     return rows
 
 
-def expert_table(adaptation: dict) -> str:
+def expert_table(adaptation: dict, evaluation: dict | None = None) -> str:
     """Markdown of :func:`expert_rows`, with the mean gain over the inserted heads."""
-    rows = expert_rows(adaptation)
+    rows = expert_rows(adaptation, evaluation)
     if not rows:
         return "No head was trained."
     f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+
+    def curve(c):
+        if not c:
+            return "-"
+        q = max(1, len(c) // 4)  # mean PPO success over each quarter of the updates
+        return " / ".join(f"{100 * np.mean(c[i:i + q]):.0f}" for i in range(0, len(c), q))
+
+    def routed(r):
+        if "eval_episodes" not in r:
+            return "-"
+        n = r["eval_episodes"]
+        return f"{n} ({100 * r['eval_successes'] / n:.0f} %), {r['eval_steps']} steps" if n else "0"
+
     lines = ["Success % of the base head -> the new head on held-out copies of the failure state (report set) and "
-             "on fresh worlds of the same context; each within the subgoal's failure budget.", "",
-             "| round | task | subgoal | context | PPO success (last update) | own: base -> expert | fresh: base -> expert "
-             "| inserted |", "|---:|---|---|---|---:|---:|---:|---|"]
+             "on fresh worlds of the same context; each within the subgoal's failure budget. PPO curve: mean success "
+             "of the finished PPO episodes per quarter of the updates. Routed: subgoal episodes MoEC's evaluation "
+             "routed to the head (its success, its steps).", "",
+             "| round | task | subgoal | context | PPO curve | own: base -> expert | fresh: base -> expert "
+             "| inserted | routed in evaluation |", "|---:|---|---|---|---|---:|---:|---|---|"]
     for r in rows:
         c = r["context"] or {}
         ctx = f"{c.get('biome', '?')}, t={c.get('time', '?')}, {c.get('below_surface', '?')} below surface"
-        lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {f(r['ppo_success_last'])} | "
+        lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {curve(r['ppo_curve'])} | "
                      f"{f(r['own_before'])} -> {f(r['own_after'])} | {f(r['fresh_before'])} -> {f(r['fresh_after'])} | "
-                     f"{'yes' if r['inserted'] else 'no'} |")
+                     f"{'yes' if r['inserted'] else 'no'} | {routed(r)} |")
     s = own_context_summary(adaptation)
     if "inserted" in s:
         i = s["inserted"]
@@ -359,8 +391,10 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           f"{cfg.adapt_rounds} adaptation rounds, step limits {cfg.step_limit_short} (short) / "
           f"{cfg.step_limit_long} (long). Wall time {meta['wall_s']:.0f} s on {meta['machine']} "
           f"({meta.get('processor', '?')}, {meta['cpus']} CPUs, {meta['backend']}, jax {meta['jax']}), {meta['date']}.", "",
-          "Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds; "
-          "adaptation rollouts are never evaluated.", "",
+          ("Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds "
+           "(held-out worlds); adaptation rollouts are never evaluated." if getattr(cfg, "protocol", "held_out") == "held_out"
+           else "Evaluation re-runs the worlds of the first adaptation round, reset (Sec. 4.1's protocol), with the "
+                "memory read-only and no learning."), "",
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
           "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
           + " ".join(judge_note(n, ev[n]) for n in main if "judge" in ev[n]), "",
@@ -368,7 +402,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           "## Adaptation", "", adaptation_table(ad), "", adaptation_judge_note(ad), "",
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
-          "![experts](fig6_experts.png)", "", "## Experts: own-context check", "", expert_table(ad), ""]
+          "![experts](fig6_experts.png)", "", "## Experts: own-context check", "", expert_table(ad, ev.get("moec")), ""]
     log = attribution_log(ad)
     if len(log):
         staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)

@@ -280,7 +280,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 w = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
                                       plan_fn=plan_fn)
             res = adapt.evaluate_frozen(pipe, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
-                                        progress=lambda k: bar.update(k), desc=name)
+                                        progress=lambda k: bar.update(k), desc=name,
+                                        key=adapt.protocol_key(cfg.protocol, cfg.seed))
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["wall_s"] = time.time() - t0
@@ -344,7 +345,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
         evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock)
     studies = run_studies(cfg, out, log=log)
     results = {
-        "summary": report.summary(evals, {"rounds": json_safe(st.history)}),
+        "summary": report.summary(evals, {"rounds": json_safe(st.history)}, protocol=cfg.protocol),
         "evaluations": evals,
         "adaptation": {"rounds": json_safe(st.history), "count_curve": st.count_curve,
                        "count_curve_no_merge": no_merge.count_curve if no_merge else None,
@@ -352,8 +353,10 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
                        "memory": adapt.memory_summary(st.memory)},
         "studies": studies,
         "meta": meta(cfg, time.time() - t0) | (clock.meta() if clock else {}) | {
-            "protocol": "adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
-                        "runs with frozen memory and no learning"},
+            "protocol": ("adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
+                         "runs with frozen memory and no learning") if cfg.protocol == "held_out" else
+                        ("rerun (Sec. 4.1): the worlds of adaptation round 0 (seed stream 1) reset and re-run with "
+                         "frozen memory and no learning")},
     }
     write_json(out / "results.json", json_safe(results))
     write_atomic(out / "report.md", report.moec_report(results, cfg, out))

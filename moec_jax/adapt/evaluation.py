@@ -7,7 +7,7 @@ import numpy as np
 
 from envs import content
 from moec_jax.adapt.pipeline import Pipeline
-from moec_jax.adapt.worlds import EVAL_STREAM, Worlds, stream_key
+from moec_jax.adapt.worlds import ADAPT_STREAM, EVAL_STREAM, Worlds, stream_key
 from moec_jax.core import memory as mem_lib
 from moec_jax.rl.rollout import group_table, task_table
 
@@ -23,15 +23,19 @@ EXPERT_GROUPS = {
 
 
 def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: int, cp=None, judge=None,
-                    progress=None, desc: str = "") -> dict:
+                    progress=None, desc: str = "", key=None) -> dict:
     """The frozen protocol (Sec. 4.1): one episode of every evaluation world with ``memory`` read
-    only; per task success rate over its trials, per group mean +- std across tasks.
+    only; per task success rate over its trials, per group mean +- std across tasks; per memory slot
+    (``experts``) the subgoal episodes routed to it, its successes and its steps.
 
     cp: controller params (None: the pipeline's base controller; the full fine-tuning baseline
-    passes its own); judge: a judge for this evaluation only (None: the pipeline's)."""
+    passes its own); judge: a judge for this evaluation only (None: the pipeline's); key: the episode's
+    key (None: the evaluation stream of ``seed``, held-out worlds; ``rerun_key(seed)`` resets the
+    first adaptation round's worlds, the paper's protocol)."""
     n_before = len(pipe.attribution)
     with pipe.judge.using(judge):
-        res = pipe.episode(stream_key(seed, EVAL_STREAM), worlds, memory, cp=cp, progress=progress, stage=desc)
+        res = pipe.episode(stream_key(seed, EVAL_STREAM) if key is None else key, worlds, memory, cp=cp,
+                           progress=progress, stage=desc)
     verdicts = pipe.attribution.sources(n_before)
     names = worlds.names[::trials]  # task-major: one name per task
     per_task = task_table(names, trials, res.success, res.steps, np.asarray(worlds.params.max_steps))
@@ -39,11 +43,31 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
     for i, name in enumerate(names):  # where each task's steps went: memory experts, base head, macro executor
         per_task[name].update(expert_steps=int(usage[i, :-2].sum()), base_steps=int(usage[i, -2]),
                               macro_steps=int(usage[i, -1]))
-    return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n),
+    # Per memory slot: the subgoal episodes it was routed to, how many it completed, its steps.
+    experts = {}
+    for slot, ok in res.expert_episodes:
+        e = experts.setdefault(str(int(slot)), {"episodes": 0, "successes": 0, "steps": 0})
+        e["episodes"] += 1
+        e["successes"] += int(bool(ok))
+    for k in np.nonzero(res.usage[:, :-2].sum(0))[0]:
+        experts.setdefault(str(int(k)), {"episodes": 0, "successes": 0, "steps": 0})["steps"] = int(res.usage[:, k].sum())
+    return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
             "judge": {"backend": getattr(judge or pipe.judge.judge, "name", "rule"), **verdicts}}
+
+
+PROTOCOLS = ("held_out", "rerun")
+
+
+def protocol_key(protocol: str, seed: int):
+    """The evaluation episode's key under ``protocol``: ``held_out`` (the evaluation stream: worlds
+    adaptation never saw) or ``rerun`` (Sec. 4.1: "after adaptation, we reset the environment and re-run
+    the episode with the updated expert library": the worlds of the first adaptation round, reset)."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol={protocol!r} is not one of {PROTOCOLS}")
+    return stream_key(seed, EVAL_STREAM) if protocol == "held_out" else stream_key(seed, ADAPT_STREAM, 0)
 
 
 def restrict_memory(memory: mem_lib.ExpertMemory, keep) -> mem_lib.ExpertMemory:

@@ -314,6 +314,52 @@ class Pipeline:
             sample = _bc_sample(traj, self.cfg.bc_samples, k_roll)
         return runner.params, metrics, sample
 
+    def train_mono(self, key, params: dict, states, env_params, rows, n: int):
+        """The monolithic baseline's full-parameter PPO on one round's failure contexts, all at once: one
+        shared policy on ``B x ppo_envs`` worlds (B = ``max_new_experts``; context j's worlds are
+        ``ppo_start_states`` of it, as its expert's; with n < B real contexts they repeat in turn), for
+        ``round(ppo_updates * n / B)`` updates, so it takes as many environment steps as the n experts
+        (the same adaptation budget).  Its weights carry over from round to round (continual).
+
+        Args as ``train_heads`` (states / env_params / rows ``[B]``; only the first n are read) and
+        ``params`` the shared policy's {"backbone", "head"}.  -> (params, metrics)."""
+        B, E = int(np.shape(rows)[0]), self.cfg.ppo_envs
+        if "mono" not in self._trainers:
+            pc = PPOConfig.from_moec(self.cfg.moec, num_envs=B * E, mode="full", reset_to="initial",
+                                     updates_per_chunk=1, total_updates=1,
+                                     episode_steps=self.cfg.ppo_episode_steps or 1500)
+            ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
+            self._trainers["mono"] = [ppo, jax.jit(ppo.init), None, None]
+            self._mono_starts = jax.jit(jax.vmap(self._starts_fn))
+        trainer = self._trainers["mono"]
+        ppo, init = trainer[0], trainer[1]
+        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        ctx = np.arange(B) % n
+        k_init, k_start = jax.random.split(key)
+        st_b, p_b = self._mono_starts(jax.random.split(k_start, B), take(states, ctx), take(env_params, ctx))
+        flat = lambda t: jax.tree.map(lambda x: x.reshape((B * E,) + x.shape[2:]), t)  # noqa: E731
+        limits = np.repeat([self._ppo_limit(take(states, int(j)), np.asarray(rows[int(j)])) for j in ctx], E)
+        row_flat = np.repeat(np.asarray(rows)[ctx], E, axis=0)
+        runner = init(k_init, params, flat(p_b), jnp.asarray(row_flat, jnp.int32), initial_states=flat(st_b),
+                      limits=jnp.asarray(limits, jnp.int32))
+        if self.mesh is not None:
+            runner = sharding.shard_runner(runner, self.mesh)
+        if trainer[2] is None:
+            trainer[2] = (sharding.jit_update_chunk(ppo, runner, self.mesh) if self.mesh is not None
+                          else jax.jit(ppo.update_chunk))
+        updates = max(1, int(round(self.cfg.ppo_updates * n / B)))
+        ms = []
+        for _ in range(updates):
+            runner, m = trainer[2](runner)
+            ms.append(jax.device_get(m))
+        m = jax.tree.map(lambda *xs: np.concatenate(xs), *ms)
+        if int(runner.nonfinite_at) >= 0:
+            self.log(f"[adapt] the monolithic PPO produced a non-finite loss at update {int(runner.nonfinite_at)}; "
+                     "the parameters from before it are kept")
+        out = self._metrics(m, int(limits.max()))
+        out.update(updates=updates, env_steps=updates * B * E * self.cfg.moec.rollout_len, contexts=n)
+        return runner.params, out
+
     def train_heads(self, keys, heads, states, env_params, rows, n: int):
         """Head-only PPO of up to B new experts at once, vmapped over their stacked heads (issue #18):
         the same program per head as ``train_head`` (same keys -> the same result up to float reduction
@@ -382,13 +428,14 @@ class Pipeline:
         return out
 
     # ---- the own-context check of a new head (issue #17)
-    def own_context(self, key, heads: dict, state, env_params, row) -> dict:
+    def own_context(self, key, heads: dict, state, env_params, row, sets=("decide", "report", "fresh")) -> dict:
         """Success of each head in ``heads`` (name -> head params) on held-out copies of one failure
         context: ``C_fail`` (``state``, no batch axis) restored in ``own_copies`` worlds under fresh
         keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken on one does not
         select the other), and ``own_copies`` fresh worlds of the same context (``fresh``: the
         world's biome, time of day and inventory, a new world).  Each copy runs subgoal ``row`` until
         it holds or the subgoal's failure budget from there runs out (a death is a failure).
+        ``sets``: which of the three to measure (the same keys whichever are asked for).
         -> {set: {head name: success rate}} plus ``budget``."""
         E = self.cfg.own_copies
         row = jnp.asarray(row, jnp.int32)
@@ -403,6 +450,8 @@ class Pipeline:
                  "fresh": (k_fresh, self._own_reset(jax.random.split(jax.random.fold_in(k_fresh, 1), E), fresh_p, rows))}
         out = {"budget": budget}
         for name, (k, c0) in start.items():
+            if name not in sets:
+                continue
             out[name] = {}
             step0 = np.asarray(c0.state.step)
             for h, head in heads.items():

@@ -29,8 +29,9 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
      behaviour-cloning refinement of each merged head on both parents' trajectories
      (App. A.4: E = 3 epochs, lr 1e-4).
 * **Monolithic baseline** (``full_ft``): one shared policy, full-parameter PPO on exactly
-  the failure contexts MoEC trained experts on, with the same updates each (the same
-  adaptation budget), continuing its weights from context to context.
+  the failure contexts MoEC trained experts on, from the same start states, all of a round's
+  contexts at once (``Pipeline.train_mono``) for as many environment steps as the round's
+  experts took (the same adaptation budget), continuing its weights from round to round.
 * **Evaluation**: frozen memory, no learning, fresh fixed seeds (its own stream), T trials
   per task as parallel worlds; success = the task's target obtained (and equipped for
   Armor) within the step limit.
@@ -103,15 +104,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
     # Growth gates (Eq. 9-10) at every control failure (psi = 1) pair (g_i, z_i) of the episode.
     carry = res.carry
-    n_fail = min(int(carry.fail_n), int(carry.fail_world.shape[0]))
+    n_fail, cand, chosen = growth_candidates(pipe, memory, carry)
     g = carry.fail_row[:, 1]
-    gate = jax.device_get(pipe._gate(memory, g, carry.fail_z))
     rows = np.asarray(carry.fail_row)
     fail_world = np.asarray(carry.fail_world)
-    motor = np.isin(rows[:, 0], [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS])  # heads act on motor subgoals only
-    cand = [i for i in range(n_fail) if motor[i] and gate.grow[i]]
-    chosen = _distinct_contexts(cand, rows, np.asarray(carry.fail_z), m.delta_novel,
-                                cfg.max_new_experts)
     B = cfg.max_new_experts
     idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
     init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
@@ -137,10 +133,13 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                         "sample": sample, "own": own, "own_before": own["report"]["base"],
                         "own_after": own["report"]["expert"], "better_on_decide": bool(better),
                         "context": _context_words(state_w)})
-        if monolithic and st.mono is not None:  # the same context and budget for the shared policy
-            st.mono, _, _ = pipe.train_head(keys[j], "full", st.mono, state_w, params_w, row)
         if progress is not None:
             progress(0)
+    mono_metrics = None
+    if chosen and monolithic and st.mono is not None:  # the same contexts and budget for the shared policy
+        st.mono, mono_metrics = pipe.train_mono(stream_key(seed, PPO_STREAM, r, B), st.mono, states_b, params_b,
+                                                rows[idx], len(chosen))
+        mono_metrics.pop("curve", None)
     inserted_slots = []
     if chosen:
         pad = B - len(chosen)
@@ -155,6 +154,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
             t["inserted"] = bool(ok[j] and want[j])
             if ok[j] and want[j]:
                 s = int(slots[j])
+                t["slot"] = s
                 inserted_slots.append(s)
                 st.bc_store[s] = t.pop("sample")
                 # stats_k (Sec. 3.3): the finished episodes of the expert's last PPO update.
@@ -178,7 +178,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "failures": int(res.failures.sum()), "planning": int(res.planning.sum()), "control": int(res.control.sum()),
         "control_failures_kept": n_fail, "control_failure_worlds": int(len(set(fail_world[:n_fail].tolist()))),
         "control_failures_dropped": int(carry.fail_n) - n_fail, "growth_candidates": len(cand),
-        "distinct_candidates": len(chosen), "trained": trained,
+        "distinct_candidates": len(chosen), "trained": trained, "mono": mono_metrics,
         "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
         "expert_episodes": len(res.expert_episodes),
         "judge": pipe.attribution.sources(n_before),
@@ -186,6 +186,23 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     })
     st.memory, st.env_steps, st.round = memory, env_steps, r + 1
     return st
+
+
+def growth_candidates(pipe: Pipeline, memory, carry):
+    """The control failures of an episode that pass the growth gates (Eq. 9-10) on a motor subgoal (the
+    heads' job; craft / smelt / place / equip belong to the macro executor), and those of them with
+    distinct (g, z) pairs, at most ``max_new_experts`` (``_distinct_contexts``).
+
+    carry: the controller's carry after the episode (its failure buffer).  -> (failures kept, candidate
+    indices into the buffer, chosen indices)."""
+    m, cfg = pipe.cfg.moec, pipe.cfg
+    n_fail = min(int(carry.fail_n), int(carry.fail_world.shape[0]))
+    gate = jax.device_get(pipe._gate(memory, carry.fail_row[:, 1], carry.fail_z))
+    rows = np.asarray(carry.fail_row)
+    motor = np.isin(rows[:, 0], [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS])
+    cand = [i for i in range(n_fail) if motor[i] and gate.grow[i]]
+    chosen = _distinct_contexts(cand, rows, np.asarray(carry.fail_z), m.delta_novel, cfg.max_new_experts)
+    return n_fail, cand, chosen
 
 
 def _context_words(state) -> dict:

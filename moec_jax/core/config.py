@@ -39,6 +39,14 @@ PAPER_DELTA_MERGE = 0.85  # App. B.1
 # (benchmarks/results/encoder_calibration.json, "recommended"); the MoECConfig defaults are the clip
 # encoder's, the encoder that plays MineCLIP's role.
 CALIBRATED_THRESHOLDS = {"clip": (0.783, 0.581), "symbolic": (0.917, 0.877)}
+# (delta_novel, delta_merge) calibrated on *failure contexts* (issue #17) by
+# `python -m experiments.expert_curves --calibrate-only [--set adapt.encoder=clip]`
+# (benchmarks/results/failure_thresholds.json): over the same-subgoal pairs of the control failures of the
+# default preset's base episode, delta_novel = 1 - the median key cosine, delta_merge = 1 - delta_novel +
+# 0.10 (the paper's margin between its gates, 0.85 - (1 - 0.25)), so that experts admitted as novel can merge
+# once their mean keys move closer.  The clip calibration above separates contexts of generated clips,
+# whose same-context pairs are closer than an expert's routed contexts ever get: no run merged with it.
+FAILURE_THRESHOLDS = {"clip": (0.522, 0.578), "symbolic": (0.489, 0.611)}
 
 
 @dataclasses.dataclass(frozen=True)

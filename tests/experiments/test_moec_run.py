@@ -56,7 +56,8 @@ def test_presets_validate_and_bad_arguments_fail_before_work(capsys, tmp_path):
     groups = {task_lib.get_task(n).group for n in d.task_names()}
     assert groups == set(task_lib.GROUPS)  # at least one task per group
     assert cfg_lib.preset("paper").task_names().__len__() == 77
-    assert d.moec_config().delta_novel == pytest.approx(0.917)  # the symbolic encoder's calibration
+    assert d.moec_config().delta_novel == pytest.approx(0.489)  # the symbolic encoder, calibrated on failure contexts
+    assert cfg_lib.apply_overrides(d, ["thresholds=calibrated"]).moec_config().delta_novel == pytest.approx(0.917)
     with pytest.raises(ValueError, match="tau"):
         cfg_lib.apply_overrides(d, ["adapt.moec.tau=-1"])
     with pytest.raises(ValueError, match="thresholds=manual"):
@@ -132,6 +133,11 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     res = adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed)
     assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, np.asarray(b)), before, st.memory)))
     assert res["episodes"] == worlds.n and sum(t["trials"] for t in res["tasks"].values()) == worlds.n
+    # Per expert in the evaluation: its routed episodes add up to the episode count, its steps to the tasks'.
+    ex = res["experts"]
+    assert sum(e["episodes"] for e in ex.values()) == res["expert_episodes"]
+    assert sum(e["steps"] for e in ex.values()) == sum(t["expert_steps"] for t in res["tasks"].values())
+    assert all(0 <= e["successes"] <= e["episodes"] and int(k) in h["inserted"] for k, e in ex.items())
     assert pipe._run._cache_size() == 1  # one compile for every chunk of every episode (one-device mesh)
     k_eval = adapt.stream_key(0, adapt.EVAL_STREAM)
     k_adapt = adapt.stream_key(0, adapt.ADAPT_STREAM, 0)

@@ -1,0 +1,62 @@
+"""The expert-level evidence of issue #17 by hand: the failure-context calibration of the gates, the
+evaluation protocols' keys, and the per-expert report (own context, PPO curve, routing in evaluation)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from experiments import expert_curves, report
+from moec_jax import adapt
+
+
+def test_failure_context_thresholds_by_hand():
+    # Three failures on one subgoal (verb 1, tag 7) and one on another: the same-subgoal pairs are
+    # (0, 1), (0, 2), (1, 2) with cosines 0.6, 0.0, 0.8 (median 0.6); the other subgoal is ignored.
+    rows = np.array([[1, 7, 1], [1, 7, 1], [1, 7, 1], [1, 9, 1]])
+    z = np.array([[1.0, 0.0], [0.6, 0.8], [0.0, 1.0], [1.0, 0.0]])
+    out = expert_curves.failure_thresholds(rows, z * 3.0)  # keys need not be unit length
+    assert out["pairs"] == 3
+    assert out["delta_novel"] == pytest.approx(0.4)  # 1 - median cosine
+    assert out["delta_merge"] == pytest.approx(0.6 + 0.10)  # 1 - delta_novel + the paper's 0.85 - 0.75
+    assert out["cos_quantiles"]["0.5"] == pytest.approx(0.6)
+    assert expert_curves.failure_thresholds(rows[:1], z[:1]) == {"pairs": 0}
+
+
+def test_protocol_keys():
+    assert np.array_equal(np.asarray(adapt.protocol_key("held_out", 3)),
+                          np.asarray(adapt.stream_key(3, adapt.EVAL_STREAM)))
+    # Sec. 4.1's re-run: the first adaptation round's worlds, reset.
+    assert np.array_equal(np.asarray(adapt.protocol_key("rerun", 3)),
+                          np.asarray(adapt.stream_key(3, adapt.ADAPT_STREAM, 0)))
+    with pytest.raises(ValueError, match="held_out"):
+        adapt.protocol_key("heldout", 3)
+
+
+def _trained(subgoal, inserted, slot, curve, before, after):
+    t = {"task": "t", "subgoal": subgoal, "context": {"biome": "plains", "time": 0, "below_surface": 2},
+         "inserted": inserted, "ppo": {"success_rate": curve[-1], "curve": {"success_rate": curve}},
+         "own": {"fresh": {"base": 0.1, "expert": 0.2}, "budget": 100}, "own_before": before, "own_after": after}
+    if slot is not None:
+        t["slot"] = slot
+    return t
+
+
+def test_expert_rows_join_the_evaluation_routing_by_slot():
+    ad = {"rounds": [
+        {"round": 0, "trained": [_trained("mine logs x1", True, 0, [0.0, 0.5], 0.25, 0.5),
+                                 _trained("mine dirt x1", False, None, [0.0, 0.0], 0.5, 0.25)], "merges": []},
+        # round 1 reuses slot 0's neighbour 1 and merges 1 into 0
+        {"round": 1, "trained": [_trained("mine logs x1", True, 1, [1.0, 1.0], 0.5, 1.0)],
+         "merges": [{"kept": 0, "freed": 1}]}]}
+    ev = {"experts": {"0": {"episodes": 4, "successes": 3, "steps": 120}}}
+    rows = report.expert_rows(ad, ev)
+    assert [r["slot"] for r in rows] == [0, None, 1]
+    assert (rows[0]["eval_episodes"], rows[0]["eval_successes"], rows[0]["eval_steps"]) == (4, 3, 120)
+    assert "eval_episodes" not in rows[1]  # not inserted: never routed
+    assert rows[2]["eval_episodes"] == 0 and rows[2]["merged_away"] is True
+    assert rows[0]["ppo_curve"] == [0.0, 0.5]
+    md = report.expert_table(ad, ev)
+    assert "4 (75 %), 120 steps" in md and "| 0 / 50 |" in md
+    s = report.summary({}, ad)
+    assert [e["own_after"] for e in s["experts"]] == [0.5, 0.25, 1.0]
+    assert s["merges"] == 1
