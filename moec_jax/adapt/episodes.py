@@ -13,46 +13,67 @@ class SegmentTracker:
     """Host-side: cuts each world's trace into *expert episodes*, the stretches in which one
     memory expert ran one subgoal (from its routing to the subgoal's end).  An episode
     succeeds when the plan pointer moves past the subgoal (or the task succeeds on it) and
-    fails when failure detection fires, the world ends, or the horizon is reached."""
+    fails when failure detection fires, the world ends, or the horizon is reached.
+
+    Vectorised over worlds (issue #18): one pass of array operations per trace step, instead of a
+    Python step per world and step; the episodes come out in the order of the per-world reading
+    (world by world within a chunk), which the FIFO of each expert's stats depends on.  Per world:
+    ``slot`` / ``ptr`` of the running episode (-1: none) and the ``(slot, ptr)`` a failure closed
+    (not re-opened: the judge keeps C_fail and the subgoal goes on under the same decision)."""
 
     def __init__(self, n: int):
-        self.open = [None] * n  # (slot, ptr) of the running expert episode
-        self.closed_key = [None] * n  # (slot, ptr) closed by a failure: not re-opened
+        self.slot = np.full(n, -1, np.int64)
+        self.ptr = np.full(n, -1, np.int64)
+        self.closed_slot = np.full(n, -1, np.int64)
+        self.closed_ptr = np.full(n, -2, np.int64)
         self.episodes: list[tuple[int, bool]] = []
 
     def feed(self, trace: dict, success: np.ndarray, done: np.ndarray) -> None:
         """One chunk's trace ``[T, N]``; ``success`` / ``done`` ``[N]``: the carry after the chunk."""
         e, p = np.asarray(trace["expert"]), np.asarray(trace["ptr"])
         f, live = np.asarray(trace["failed"]), np.asarray(trace["live"])
-        for w in range(e.shape[1]):
-            for t in np.nonzero(live[:, w])[0]:
-                self._step(w, int(e[t, w]), int(p[t, w]), bool(f[t, w]))
-            if done[w] and self.open[w] is not None:  # the world ended in this chunk (maybe on its last step)
-                self._close(w, bool(success[w]))
+        T = e.shape[0]
+        closed = []  # (world, step, slot, ok)
 
-    def _step(self, w, code, ptr, failed):
-        cur = self.open[w]
-        if cur is not None and ptr != cur[1]:
-            self._close(w, ptr > cur[1])  # moved on (success) or replanned (ptr = -1: failure)
-            cur = None
-        if cur is not None and code != cur[0] and code != C.MACRO:
+        def close(mask, t, ok):
+            w = np.nonzero(mask)[0]
+            closed.append((w, np.full(w.size, t), self.slot[w].copy(), np.broadcast_to(ok, mask.shape)[w].copy()))
+            self.slot[w] = -1
+            self.ptr[w] = -1
+
+        for t in range(T):
+            code, ptr, lv = e[t], p[t], live[t]
+            is_open = self.slot >= 0
+            moved = lv & is_open & (ptr != self.ptr)  # moved on (success) or replanned (ptr = -1: failure)
+            close(moved, t, ptr > self.ptr)
+            is_open = self.slot >= 0
             # Same subgoal, new decision: the world had been waiting for routing (more than max_routes
             # started on one step) and ran on its previous decision until now.
-            self.open[w] = cur = (code, ptr) if code >= 0 else None
-        if cur is None and code >= 0 and ptr >= 0 and (code, ptr) != self.closed_key[w]:
-            self.open[w] = cur = (code, ptr)
-        if cur is not None and failed:
-            self.closed_key[w] = cur
-            self._close(w, False)
+            switch = lv & is_open & (code != self.slot) & (code != C.MACRO)
+            self.slot = np.where(switch, np.where(code >= 0, code, -1), self.slot)
+            self.ptr = np.where(switch & (code >= 0), ptr, np.where(switch, -1, self.ptr))
+            start = (lv & (self.slot < 0) & (code >= 0) & (ptr >= 0)
+                     & ~((code == self.closed_slot) & (ptr == self.closed_ptr)))
+            self.slot = np.where(start, code, self.slot)
+            self.ptr = np.where(start, ptr, self.ptr)
+            fail = lv & (self.slot >= 0) & np.asarray(f[t], bool)
+            self.closed_slot = np.where(fail, self.slot, self.closed_slot)
+            self.closed_ptr = np.where(fail, self.ptr, self.closed_ptr)
+            close(fail, t, False)
+        close(np.asarray(done, bool) & (self.slot >= 0), T, np.asarray(success, bool))  # ended in this chunk
+        self._append(closed)
 
-    def _close(self, w, ok):
-        self.episodes.append((self.open[w][0], bool(ok)))
-        self.open[w] = None
+    def _append(self, closed) -> None:
+        if not closed:
+            return
+        w, t, slot, ok = (np.concatenate(x) for x in zip(*closed))
+        order = np.lexsort((t, w))  # world by world, in time
+        self.episodes += [(int(s), bool(k)) for s, k in zip(slot[order], ok[order])]
 
     def finish(self) -> list[tuple[int, bool]]:
-        for w in range(len(self.open)):
-            if self.open[w] is not None:
-                self._close(w, False)
+        w = np.nonzero(self.slot >= 0)[0]
+        self.episodes += [(int(s), False) for s in self.slot[w]]
+        self.slot[w] = -1
         return self.episodes
 
 

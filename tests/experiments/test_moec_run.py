@@ -352,3 +352,63 @@ def test_vmapped_expert_ppo_equals_sequential_ppo_per_head(pipeline_and_worlds, 
         assert any(jax.tree.leaves(moved))  # PPO changed the head (the comparison is not of two no-ops)
         assert vm[j][1]["curve"]["episodes"] == m["curve"]["episodes"] and vm[j][1]["episode_cap"] == m["episode_cap"]
         assert np.array_equal(vm[j][2]["action"], sample["action"])
+
+
+class _ScalarTracker:
+    """The per-world, per-step reading of expert episodes (the tracker before issue #18's vectorisation),
+    kept as the reference the vectorised ``SegmentTracker`` must equal."""
+
+    def __init__(self, n):
+        self.open, self.closed_key, self.episodes = [None] * n, [None] * n, []
+
+    def feed(self, trace, success, done):
+        e, p, f, live = (np.asarray(trace[k]) for k in ("expert", "ptr", "failed", "live"))
+        for w in range(e.shape[1]):
+            for t in np.nonzero(live[:, w])[0]:
+                code, ptr, cur = int(e[t, w]), int(p[t, w]), self.open[w]
+                if cur is not None and ptr != cur[1]:
+                    self._close(w, ptr > cur[1])
+                    cur = None
+                if cur is not None and code != cur[0] and code != -2:
+                    self.open[w] = cur = (code, ptr) if code >= 0 else None
+                if cur is None and code >= 0 and ptr >= 0 and (code, ptr) != self.closed_key[w]:
+                    self.open[w] = cur = (code, ptr)
+                if cur is not None and f[t, w]:
+                    self.closed_key[w] = cur
+                    self._close(w, False)
+            if done[w] and self.open[w] is not None:
+                self._close(w, bool(success[w]))
+
+    def _close(self, w, ok):
+        self.episodes.append((self.open[w][0], bool(ok)))
+        self.open[w] = None
+
+    def finish(self):
+        for w in range(len(self.open)):
+            if self.open[w] is not None:
+                self._close(w, False)
+        return self.episodes
+
+
+def test_vectorised_segment_tracker_equals_the_per_world_reading_on_random_traces():
+    """Random controller traces (experts, base head, macro; plan pointers that advance, stall or are
+    replanned to -1; failures; worlds that end mid-chunk), fed in several chunks: the same episodes in
+    the same order as the scalar reference."""
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        n, T, chunks = int(rng.integers(1, 9)), int(rng.integers(1, 30)), int(rng.integers(1, 4))
+        ref, vec = _ScalarTracker(n), adapt.SegmentTracker(n)
+        ptr = np.zeros(n, np.int64)
+        for _ in range(chunks):
+            expert = rng.choice([-2, -1, 0, 1, 2, 3], size=(T, n), p=[0.2, 0.2, 0.2, 0.2, 0.1, 0.1])
+            steps = []
+            for t in range(T):
+                ptr = np.where(rng.random(n) < 0.15, ptr + 1, ptr)
+                ptr = np.where(rng.random(n) < 0.05, -1, np.where(ptr < 0, 0, ptr))
+                steps.append(ptr.copy())
+            trace = {"expert": expert, "ptr": np.stack(steps), "failed": rng.random((T, n)) < 0.1,
+                     "live": rng.random((T, n)) < 0.9}
+            done, success = rng.random(n) < 0.3, rng.random(n) < 0.5
+            ref.feed(trace, success, done)
+            vec.feed(trace, success, done)
+        assert vec.finish() == ref.finish(), trial
