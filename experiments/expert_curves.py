@@ -125,15 +125,12 @@ def main(argv=None) -> dict:
     keys = jnp.stack([adapt.stream_key(cfg.seed, adapt.PPO_STREAM, 0, j) for j in range(B)])
     runners, limits = pipe.expert_runners(keys, heads, states, params, rows, n)
     take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
-    sets = ("report", "fresh")
+    sets = ("report", "fresh")  # the decide copies are the insertion decision's, not needed here
 
     def measure(hs, label):
-        out = []
-        for j in range(n):
-            k = adapt.stream_key(cfg.seed, adapt.OWN_STREAM, 0, j)
-            own = pipe.own_context(k, {label: take(hs, j)}, take(states, j), take(params, j), rows[j], sets=sets)
-            out.append({s: own[s][label] for s in sets})
-        return out
+        own = pipe.own_contexts(jnp.stack([adapt.stream_key(cfg.seed, adapt.OWN_STREAM, 0, j) for j in range(B)]),
+                                {label: hs}, states, params, rows, n)
+        return [{s: o[s][label] for s in sets} for o in own]
 
     stride = pipe.cfg.ppo_updates
     experts = [{"subgoal": row_text(rows[j]), "task": worlds.names[int(fail_world[j])], "episode_cap": int(limits[j]),

@@ -217,7 +217,12 @@ def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
                                    "judge/control": h["control"], "sps": sps}, prefix="" if label == "adapt" else prefix)
     for j, t in enumerate(h["trained"]):  # one tag per expert: they are logged at the same step
         tag = f"r{h['round']}_{j}_" + t["subgoal"].replace(" ", "_")
-        metrics.scalars(st.env_steps, t["ppo"], prefix=f"{prefix}/ppo/{tag}")
+        metrics.scalars(st.env_steps, {k: v for k, v in t["ppo"].items() if k != "curve"}, prefix=f"{prefix}/ppo/{tag}")
+        curve = t["ppo"].get("curve") or {}
+        for u in range(len(curve.get("success_rate", []))):  # its learning curve, step = PPO update
+            metrics.scalars(u + 1, {k: v[u] for k, v in curve.items()}, prefix=f"{prefix}/ppo_curve/{tag}")
+    if h.get("mono"):
+        metrics.scalars(st.env_steps, {k: v for k, v in h["mono"].items() if k != "curve"}, prefix=f"{prefix}/mono")
 
 
 def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:

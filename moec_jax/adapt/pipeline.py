@@ -27,11 +27,12 @@ from moec_jax.infra import sharding
 from moec_jax.nets.networks import Policy
 from moec_jax.rl.ppo import PPOConfig, make_train
 from moec_jax.rl import rollout as rollout_lib, subgoal_env
-from moec_jax.rl.rollout import network_policy as rollout_network_policy, run_episodes
+from moec_jax.rl.rollout import run_episodes
 
 PyTree = Any
 INSERT_POLICIES = ("always", "if_better")
 OWN_CHUNK = 100  # steps per jitted call of the own-context check
+OWN_SETS = ("decide", "report", "fresh")
 
 
 @dataclass(frozen=True)
@@ -167,12 +168,7 @@ class Pipeline:
         E, F = cfg.ppo_envs, cfg.ppo_fresh_starts
         self._starts_fn = lambda k, s, p: ppo_start_states(k, s, p, self.sp, E, F)
         self._starts = jax.jit(self._starts_fn)
-        own_act = rollout_network_policy(policy)
-        sp_ = self.sp
-        self._own_step = jax.jit(lambda head, k, c, p, r: rollout_lib.rollout(
-            own_act, {"backbone": bb, "head": head}, k, c, p, sp_, OWN_CHUNK, rows=r)[0])
-        self._own_init = jax.jit(lambda s, p, r: rollout_lib.rollout_init(s, subgoal_env.observe_states(s, p, sp_), r))
-        self._own_reset = jax.jit(lambda k, p, r: rollout_lib.reset_init(k, p, sp_, rows=r))
+        self._own_init_b = self._own_step_b = None
 
     def reset_attribution(self) -> None:
         """Forget the judge verdicts logged so far (a cached pipeline reused for a new run)."""
@@ -428,42 +424,79 @@ class Pipeline:
         return out
 
     # ---- the own-context check of a new head (issue #17)
-    def own_context(self, key, heads: dict, state, env_params, row, sets=("decide", "report", "fresh")) -> dict:
-        """Success of each head in ``heads`` (name -> head params) on held-out copies of one failure
-        context: ``C_fail`` (``state``, no batch axis) restored in ``own_copies`` worlds under fresh
-        keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken on one does not
-        select the other), and ``own_copies`` fresh worlds of the same context (``fresh``: the
-        world's biome, time of day and inventory, a new world).  Each copy runs subgoal ``row`` until
-        it holds or the subgoal's failure budget from there runs out (a death is a failure).
-        ``sets``: which of the three to measure (the same keys whichever are asked for).
+    def own_context(self, key, heads: dict, state, env_params, row, sets=OWN_SETS) -> dict:
+        """``own_contexts`` for one failure context: ``heads`` name -> head params (no stacking axis),
+        ``state`` / ``env_params`` without a batch axis, ``row [3]``.
         -> {set: {head name: success rate}} plus ``budget``."""
-        E = self.cfg.own_copies
-        row = jnp.asarray(row, jnp.int32)
-        rows = jnp.broadcast_to(row, (E, 3))
-        rep = functools.partial(_rep, n=E)
-        p_rep = rep(env_params)
-        budget = failure_lib.subgoal_budget(self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, row)))
-        fresh_p = context_params(p_rep, state)
-        k_dec, k_rep, k_fresh = jax.random.split(key, 3)
-        start = {"decide": (k_dec, self._own_init(rep(state), p_rep, rows)),
-                 "report": (k_rep, self._own_init(rep(state), p_rep, rows)),
-                 "fresh": (k_fresh, self._own_reset(jax.random.split(jax.random.fold_in(k_fresh, 1), E), fresh_p, rows))}
-        out = {"budget": budget}
-        for name, (k, c0) in start.items():
-            if name not in sets:
-                continue
-            out[name] = {}
-            step0 = np.asarray(c0.state.step)
-            for h, head in heads.items():
-                c = c0
-                for i in range(-(-budget // OWN_CHUNK)):
-                    c = self._own_step(head, jax.random.fold_in(k, i), c, p_rep if name != "fresh" else fresh_p, rows)
-                    if bool(np.asarray(c.success | c.done).all()):
-                        break
-                first = np.asarray(c.first)
-                ok = np.asarray(c.success) & (first - step0 <= budget)
-                out[name][h] = float(ok.mean())
-        return out
+        one = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)  # noqa: E731
+        return self.own_contexts(jnp.asarray(key)[None], {h: one(p) for h, p in heads.items()}, one(state),
+                                 one(env_params), np.asarray(row)[None], 1, sets=sets)[0]
+
+    def own_contexts(self, keys, heads: dict, states, env_params, rows, n: int, sets=OWN_SETS) -> list[dict]:
+        """Success of each head on held-out copies of its own failure context, for B contexts in one
+        batched rollout.  Per context j (``states[j]``: C_fail; ``keys[j]``): ``own_copies`` copies of
+        C_fail under fresh keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken
+        on one does not select the other), and ``own_copies`` fresh worlds of the same context
+        (``fresh``: the world's biome, time of day and inventory, a new world).  Each copy runs subgoal
+        ``rows[j]`` until it holds or the subgoal's failure budget from there runs out (a death is a
+        failure).  Every head of context j meets the same copies under the same per-world keys (common
+        random numbers: the paired difference is not diluted by independent noise).
+
+        Args: keys [B, 2]; heads: name -> stacked head params, leaves [B, ...] (head h of context j
+        is ``heads[h][j]``); states EnvState [B]; env_params EnvParams [B]; rows i32 [B, 3]; n: the
+        real contexts (the rest pad to a fixed B; not run past step 0).  Returns n dicts
+        {set: {head name: success rate}, "budget": int}."""
+        names = list(heads)
+        B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
+        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        budgets = np.array([failure_lib.subgoal_budget(self.cfg.failure, np.asarray(rows[j]), int(
+            task_lib.subgoal_measure(take(states, j), jnp.asarray(rows[j], jnp.int32)))) if j < n else 0
+                            for j in range(B)], np.int64)
+        key_sh = (B, S, H, E)
+        if self._own_init_b is None:
+            sp_ = self.sp
+
+            def init_one(k, state, p, row):  # -> per (set, copy): start state, params, key
+                k_sets = jax.random.split(k, S)  # decide, report, fresh
+                p_rep = _rep(p, E)
+                fresh_p = context_params(p_rep, state)
+                fresh, _ = jax.vmap(lambda kk, pp: env_lib.reset(kk, pp, sp_))(
+                    jax.random.split(jax.random.fold_in(k_sets[2], 1), E), fresh_p)
+                st = jax.tree.map(lambda c, f: jnp.stack([c, c, f]), _rep(state, E), fresh)
+                pp = jax.tree.map(lambda a, f: jnp.stack([a, a, f]), p_rep, fresh_p)
+                wk = jax.vmap(lambda kk: jax.random.split(kk, E))(k_sets)
+                return st, pp, wk
+
+            def init(ks, sts, ps, rws, hs):
+                st, pp, wk = jax.vmap(init_one)(ks, sts, ps, rws)  # leaves [B, S, E, ...]
+                over_h = lambda t: jax.tree.map(  # noqa: E731
+                    lambda x: jnp.broadcast_to(x[:, :, None], x.shape[:2] + (H,) + x.shape[2:]).reshape((-1,) + x.shape[3:]), t)
+                st, pp, wk = over_h(st), over_h(pp), over_h(wk)
+                r = jnp.broadcast_to(rws[:, None, None, None], key_sh + (3,)).reshape(-1, 3)
+                heads_w = jax.tree.map(lambda *xs: jnp.broadcast_to(jnp.stack(xs, 1)[:, None, :, None],
+                                                                    (B, S, H, E) + xs[0].shape[1:]).reshape(
+                    (-1,) + xs[0].shape[1:]), *hs)
+                c0 = rollout_lib.rollout_init(st, subgoal_env.observe_states(st, pp, sp_), r)
+                return c0, pp, wk, r, heads_w
+
+            act = rollout_lib.per_world_policy(self.policy)
+            bb = self.base_params["backbone"]
+            self._own_init_b = jax.jit(init)
+            self._own_step_b = jax.jit(lambda hw, wk, c, pp, r, t0: rollout_lib.rollout(
+                act, {"backbone": bb, "heads": hw}, wk, c, pp, sp_, OWN_CHUNK, rows=r, step0=t0)[0])
+        c, pp, wk, r, heads_w = self._own_init_b(keys, states, env_params, jnp.asarray(rows, jnp.int32),
+                                                 [heads[h] for h in names])
+        step0 = np.asarray(c.state.step)
+        budget_w = np.broadcast_to(budgets[:, None, None, None], key_sh).reshape(-1)
+        for i in range(-(-int(budgets.max()) // OWN_CHUNK)):
+            c = self._own_step_b(heads_w, wk, c, pp, r, jnp.int32(i * OWN_CHUNK))
+            over = np.asarray(c.state.step) - step0 >= budget_w
+            if bool((np.asarray(c.success | c.done) | over).all()):
+                break
+        ok = (np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)).reshape(key_sh).mean(-1)
+        return [{"budget": int(budgets[j]),
+                 **{s: {h: float(ok[j, si, hi]) for hi, h in enumerate(names)} for si, s in enumerate(OWN_SETS)
+                    if s in sets}} for j in range(n)]
 
 
 def _bc_sample(traj, size: int, key) -> dict:

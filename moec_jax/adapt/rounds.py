@@ -118,16 +118,20 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         params_b = jax.tree.map(lambda x: x[fail_world[idx]], worlds.params)
         results = pipe.train_heads(keys, init_heads, states_b, params_b, rows[idx], len(chosen))
         env_steps += len(chosen) * cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
+        # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head,
+        # every new head in one batched rollout.
+        new_heads = jax.tree.map(lambda *xs: jnp.stack(xs), *([h for h, _, _ in results]
+                                                             + [pipe.base_params["head"]] * (B - len(chosen))))
+        base_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), pipe.base_params["head"])
+        owns = pipe.own_contexts(jnp.stack([stream_key(seed, OWN_STREAM, r, j) for j in range(B)]),
+                                 {"base": base_b, "expert": new_heads}, states_b, params_b, rows[idx], len(chosen))
     for j, i in enumerate(chosen):
         w = int(fail_world[i])
         state_w = jax.tree.map(lambda x, i=i: x[i], carry.fail_state)
-        params_w = jax.tree.map(lambda x, w=w: x[w], worlds.params)
         row = np.asarray(carry.fail_row[i])
         head, metrics, sample = results[j]
         heads.append(head)
-        # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head.
-        own = pipe.own_context(stream_key(seed, OWN_STREAM, r, j), {"base": pipe.base_params["head"], "expert": head},
-                               state_w, params_w, row)
+        own = owns[j]
         better = own["decide"]["expert"] > own["decide"]["base"]
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
                         "sample": sample, "own": own, "own_before": own["report"]["base"],

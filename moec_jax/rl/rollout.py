@@ -98,21 +98,32 @@ def reset_init(keys: jax.Array, env_params, sp: StaticEnvParams, rows: jax.Array
 
 
 def rollout(act: Act, params, key: jax.Array, carry: RolloutCarry, env_params, sp: StaticEnvParams, steps: int,
-            rows: jax.Array | None = None, record: Callable | None = None):
+            rows: jax.Array | None = None, record: Callable | None = None, step0=0):
     """``steps`` (static) steps of every world in one ``lax.scan``: ``(carry, trace)``.
 
     Per step the key splits into the policy's key and the worlds' keys (``split(k_env, N)``).
+    Per-world keys (``key [N, 2]``): world i's step-t key is ``fold_in(key[i], t)``, split into its
+    policy key and its world key, so a world's noise does not depend on the rest of the batch
+    (two batches holding the same world under the same key draw the same noise: common random
+    numbers for paired comparisons); the policy then gets keys ``[N, 2]``; ``step0``: the first step's
+    index t (a later chunk of the same episode continues the sequence).
     ``record(carry_before, action, policy_state_after, live) -> pytree`` builds the trace (e.g. the
     teacher's demonstrations); ``None``: no trace.  Finished worlds keep stepping (static shapes)
     but their outcome is frozen."""
     n = carry.done.shape[0]
+    per_world = jnp.ndim(key) == 2
 
     def body(c: RolloutCarry, k):
-        k_act, k_env = jax.random.split(k)
+        if per_world:
+            ks = jax.vmap(jax.random.split)(jax.vmap(jax.random.fold_in, (0, None))(key, k))
+            k_act, k_envs = ks[:, 0], ks[:, 1]
+        else:
+            k_act, k_env = jax.random.split(k)
+            k_envs = jax.random.split(k_env, n)
         a, ps = act(params, k_act, c.policy, c.state, c.obs, rows)
         a = jnp.asarray(a, jnp.int32)
         state, ts = jax.vmap(lambda kk, s, aa, p: env_lib.step(kk, s, aa, p, sp))(
-            jax.random.split(k_env, n), c.state, a, env_params)
+            k_envs, c.state, a, env_params)
         trace = record(c, a, ps, ~c.done) if record is not None else None
         if rows is None:
             done, success, n_steps, live = track_outcome(c.done, c.success, c.steps, ts)
@@ -133,7 +144,8 @@ def rollout(act: Act, params, key: jax.Array, carry: RolloutCarry, env_params, s
             collected=c.collected + jnp.where(alive, jnp.maximum(m - c.measure, 0), 0))
         return new, trace
 
-    return jax.lax.scan(body, carry, jax.random.split(key, steps))
+    xs = jnp.arange(steps) + step0 if per_world else jax.random.split(key, steps)
+    return jax.lax.scan(body, carry, xs)
 
 
 # --------------------------------------------------------------------------- policies
@@ -144,6 +156,15 @@ def network_policy(net, greedy: bool = False) -> Act:
         logits, _ = net.apply(params, obs, cond)
         a = jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits)
         return a.astype(jnp.int32), ps
+    return act
+
+
+def per_world_policy(net) -> Act:
+    """A :class:`~moec_jax.nets.networks.Policy` where world i acts with its own head: ``params =
+    {"backbone": ..., "heads": leaves [N, ...]}``; per-world keys ``[N, 2]`` (see :func:`rollout`)."""
+    def act(params, key, ps, state, obs, cond):
+        logits, _ = net.apply_heads_per_world(params["backbone"], params["heads"], obs, cond)
+        return jax.vmap(jax.random.categorical)(key, logits).astype(jnp.int32), ps
     return act
 
 
