@@ -43,6 +43,7 @@ the failure state itself (Sec. 3.3: "resumes from the failure point").
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import jax
@@ -89,8 +90,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     r, m, cfg = st.round, pipe.cfg.moec, pipe.cfg
     consolidate = cfg.consolidate if consolidate is None else consolidate
     n_before = len(pipe.attribution)
+    wall, t0 = {}, time.perf_counter()
     res = pipe.episode(stream_key(seed, ADAPT_STREAM, r), worlds, st.memory, progress=progress,
                        stage=f"round {r}")
+    wall["episode"] = time.perf_counter() - t0
     for e in pipe.attribution.entries[n_before:]:
         st.attribution.append([e.psi, e.code, e.memory_size, r, e.source])
     memory = pipe.update_stats(st.memory, res)
@@ -116,7 +119,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         keys = jnp.stack([stream_key(seed, PPO_STREAM, r, j) for j in range(B)])
         states_b = jax.tree.map(lambda x: x[idx], carry.fail_state)
         params_b = jax.tree.map(lambda x: x[fail_world[idx]], worlds.params)
+        t0 = time.perf_counter()
         results = pipe.train_heads(keys, init_heads, states_b, params_b, rows[idx], len(chosen))
+        wall["ppo"], t0 = time.perf_counter() - t0, time.perf_counter()
         env_steps += len(chosen) * cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
         # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head,
         # every new head in one batched rollout.
@@ -125,6 +130,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         base_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), pipe.base_params["head"])
         owns = pipe.own_contexts(jnp.stack([stream_key(seed, OWN_STREAM, r, j) for j in range(B)]),
                                  {"base": base_b, "expert": new_heads}, states_b, params_b, rows[idx], len(chosen))
+        wall["own_context"], t0 = time.perf_counter() - t0, time.perf_counter()
     for j, i in enumerate(chosen):
         w = int(fail_world[i])
         state_w = jax.tree.map(lambda x, i=i: x[i], carry.fail_state)
@@ -144,6 +150,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         st.mono, mono_metrics = pipe.train_mono(stream_key(seed, PPO_STREAM, r, B), st.mono, states_b, params_b,
                                                 rows[idx], len(chosen))
         mono_metrics.pop("curve", None)
+        wall["mono"] = time.perf_counter() - t0
     inserted_slots = []
     if chosen:
         pad = B - len(chosen)
@@ -183,6 +190,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "control_failures_kept": n_fail, "control_failure_worlds": int(len(set(fail_world[:n_fail].tolist()))),
         "control_failures_dropped": int(carry.fail_n) - n_fail, "growth_candidates": len(cand),
         "distinct_candidates": len(chosen), "trained": trained, "mono": mono_metrics,
+        "wall_s": {k: round(v, 1) for k, v in wall.items()},
         "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
         "expert_episodes": len(res.expert_episodes),
         "judge": pipe.attribution.sources(n_before),
