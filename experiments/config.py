@@ -11,8 +11,10 @@ expert-PPO budget, with ``adapt.moec`` = :class:`~moec_jax.core.config.MoECConfi
 Presets (``python -m experiments.run --preset NAME``):
 
 * ``default`` -- one task of every group, 6 trials, 2 adaptation rounds, the
-  symbolic context encoder and long tasks capped at 3000 steps: about 10 minutes on a
-  2-core CPU (the caps are this preset's deviations from Table 5, for CPU time).
+  symbolic context encoder and long tasks capped at 3000 steps, evaluated on held-out worlds and
+  by the paper's re-run, without the monolithic baseline (``--set baselines=full_ft`` adds it, about
+  9 minutes more): about 10 minutes on a 2-core CPU (the caps are this preset's deviations from
+  Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
   step limits, every baseline, ablation and study.
 * ``smoke`` -- two subgoal tasks, tiny budgets: a plumbing check in about a minute.
@@ -87,9 +89,10 @@ class RunConfig:
     on the same worlds with corrupted plans, which the judge must attribute to planning (psi = 0) and
     repair by replanning.
     study: the monolithic-control studies' budgets (``studies`` says which run; their seed is the run's).
-    protocol: which worlds the frozen evaluation runs: ``held_out`` (its own seed stream, worlds adaptation
-    never saw) or ``rerun`` (Sec. 4.1's protocol: the first adaptation round's worlds reset and re-run
-    with the updated memory).
+    protocols: which worlds the frozen evaluation runs, the first the run's headline: ``held_out`` (its own
+    seed stream, worlds adaptation never saw) and / or ``rerun`` (Sec. 4.1's protocol: the first adaptation
+    round's worlds reset and re-run with the updated memory); a second protocol evaluates the base, the
+    full fine-tune and MoEC again as ``<variant>@<protocol>``.
     """
 
     name: str = "default"
@@ -112,7 +115,7 @@ class RunConfig:
     world_height: int = StaticEnvParams.height
     out_root: str = "runs"
     planner: str = "graph"
-    protocol: str = "held_out"
+    protocols: tuple[str, ...] = ("held_out",)
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
     # ppo_updates = 48: the learning curves of `python -m experiments.expert_curves`
     # (benchmarks/results/expert_curves.json) level off there (own-context success 19.5 % -> 43-45 % at 48-56 updates).
@@ -120,15 +123,17 @@ class RunConfig:
     study: StudyConfig = field(default_factory=StudyConfig)
 
     def __post_init__(self):
-        for f, allowed in (("agent", AGENTS), ("thresholds", THRESHOLDS), ("planner", PLANNERS),
-                           ("protocol", PROTOCOLS)):
+        for f, allowed in (("agent", AGENTS), ("thresholds", THRESHOLDS), ("planner", PLANNERS)):
             if getattr(self, f) not in allowed:
                 raise ValueError(f"{f}={getattr(self, f)!r} is not one of {allowed}")
         if self.adapt.encoder not in ENCODERS:
             raise ValueError(f"adapt.encoder={self.adapt.encoder!r} is not one of {ENCODERS}")
         if self.adapt.judge not in JUDGES:
             raise ValueError(f"adapt.judge={self.adapt.judge!r} is not one of {JUDGES}")
-        for f, allowed in (("baselines", BASELINES), ("ablations", ABLATIONS), ("studies", STUDIES)):
+        if not self.protocols or len(set(self.protocols)) != len(self.protocols):
+            raise ValueError(f"protocols={self.protocols!r} must name each of {PROTOCOLS} at most once, at least one")
+        for f, allowed in (("baselines", BASELINES), ("ablations", ABLATIONS), ("studies", STUDIES),
+                           ("protocols", PROTOCOLS)):
             for v in getattr(self, f):
                 if v not in allowed:
                     raise ValueError(f"{f}: {v!r} is not one of {allowed}")
@@ -161,6 +166,11 @@ class RunConfig:
             if (self.adapt.moec.delta_novel, self.adapt.moec.delta_merge) != (paper.delta_novel, paper.delta_merge):
                 raise ValueError(f"adapt.moec.delta_novel / delta_merge are set but thresholds={self.thresholds!r} "
                                  "replaces them; add --set thresholds=manual to use them")
+
+    @property
+    def protocol(self) -> str:
+        """The headline protocol (the first of ``protocols``)."""
+        return self.protocols[0]
 
     @property
     def encoder(self) -> str:
@@ -202,11 +212,14 @@ def _adapt(**kw) -> PipelineConfig:
 
 
 PRESETS = {
-    "default": RunConfig(),
+    # The monolithic baseline's equal-budget full-parameter PPO costs about 4.5 of this CPU's minutes per
+    # round; it runs with --set baselines=full_ft (and in the paper preset).
+    "default": RunConfig(baselines=(), protocols=("held_out", "rerun")),
     "smoke": RunConfig(name="smoke", tasks=("dirt", "wheat_seeds"), trials=2, adapt_rounds=1,
                        step_limit_short=300, step_limit_long=300, baselines=(),
                        adapt=_adapt(chunk=100, ppo_envs=8, ppo_updates=2, max_new_experts=2)),
     "paper": RunConfig(name="paper", tasks=("all",), trials=10, adapt_rounds=3, step_limit_long=12000,
+                       protocols=("held_out", "rerun"),
                        ablations=("groups", "memory_size", "no_merge", "llm_judge"), studies=STUDIES,
                        adapt=_adapt(encoder="clip")),
     "random": RunConfig(name="random", agent="random", tasks=("all",), trials=2, adapt=_adapt(chunk=500)),

@@ -378,6 +378,20 @@ def adaptation_table(adaptation: dict) -> str:
     return "\n".join(lines)
 
 
+def protocol_notes(results: dict) -> list[str]:
+    """One line per further evaluation protocol (``results["summaries"]``): means and the paired tests."""
+    lines = []
+    for p, sm in (results.get("summaries") or {}).items():
+        if p == results.get("summary", {}).get("protocol"):
+            continue
+        means = ", ".join(f"{n} {100 * sm[n]:.1f}%" for n in ("base", "full_ft", "moec") if n in sm)
+        pairs = "; ".join(f"{k.replace('_vs_', ' vs ')}: +{v['wins']} / -{v['losses']}, p = {_p(v['p_value'])}, "
+                          f"interval [{100 * v['diff_ci95'][0]:+.1f}, {100 * v['diff_ci95'][1]:+.1f}]"
+                          for k, v in sm.get("paired", {}).items())
+        lines += [f"- Protocol `{p}`: {means}; {pairs}.", ""]
+    return lines
+
+
 def moec_report(results: dict, cfg, out: Path) -> str:
     ev, ad, meta = results["evaluations"], results["adaptation"], results["meta"]
     main = [n for n in ("base", "full_ft", "moec") if n in ev]
@@ -396,6 +410,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
            else "Evaluation re-runs the worlds of the first adaptation round, reset (Sec. 4.1's protocol), with the "
                 "memory read-only and no learning."), "",
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
+          *protocol_notes(results),
           "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
           + " ".join(judge_note(n, ev[n]) for n in main if "judge" in ev[n]), "",
           "## Per task (success %)", "", per_task(ev, main), "",

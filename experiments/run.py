@@ -225,12 +225,22 @@ def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
         metrics.scalars(st.env_steps, {k: v for k, v in h["mono"].items() if k != "curve"}, prefix=f"{prefix}/mono")
 
 
+def protocol_evals(evals: dict, protocol: str, headline: str) -> dict:
+    """The evaluations of one protocol under the plain variant names (``moec@rerun`` -> ``moec``)."""
+    if protocol == headline:
+        return {n: e for n, e in evals.items() if "@" not in n}
+    tail = f"@{protocol}"
+    return {n[: -len(tail)]: e for n, e in evals.items() if n.endswith(tail)}
+
+
 def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     """(name, how) of every evaluation the config asks for, in report order."""
     out = [("base", {"memory": "empty"})]
     if "full_ft" in cfg.baselines:
         out.append(("full_ft", {"memory": "empty", "params": "mono"}))
     out.append(("moec", {"memory": "all"}))
+    for p in cfg.protocols[1:]:  # the main variants again under each further protocol
+        out += [(f"{n}@{p}", {**how, "protocol": p}) for n, how in list(out) if n in ("base", "full_ft", "moec")]
     if "groups" in cfg.ablations:
         for i, g in enumerate(adapt.EXPERT_GROUPS):
             out.append((f"moec_w_{g}", {"memory": "groups", "groups": tuple(list(adapt.EXPERT_GROUPS)[:i + 1])}))
@@ -286,7 +296,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                                       plan_fn=plan_fn)
             res = adapt.evaluate_frozen(pipe, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
                                         progress=lambda k: bar.update(k), desc=name,
-                                        key=adapt.protocol_key(cfg.protocol, cfg.seed))
+                                        key=adapt.protocol_key(how.get("protocol", cfg.protocol), cfg.seed))
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["wall_s"] = time.time() - t0
@@ -351,6 +361,8 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
     studies = run_studies(cfg, out, log=log)
     results = {
         "summary": report.summary(evals, {"rounds": json_safe(st.history)}, protocol=cfg.protocol),
+        "summaries": {p: report.summary(protocol_evals(evals, p, cfg.protocol), {"rounds": json_safe(st.history)},
+                                        protocol=p) for p in cfg.protocols},
         "evaluations": evals,
         "adaptation": {"rounds": json_safe(st.history), "count_curve": st.count_curve,
                        "count_curve_no_merge": no_merge.count_curve if no_merge else None,

@@ -32,7 +32,7 @@ from moec_jax.rl.rollout import run_episodes
 PyTree = Any
 INSERT_POLICIES = ("always", "if_better")
 OWN_CHUNK = 100  # steps per jitted call of the own-context check
-OWN_SETS = ("decide", "report", "fresh")
+OWN_SETS = ("decide", "report", "fresh", "decide_fresh")
 
 
 @dataclass(frozen=True)
@@ -436,8 +436,9 @@ class Pipeline:
         """Success of each head on held-out copies of its own failure context, for B contexts in one
         batched rollout.  Per context j (``states[j]``: C_fail; ``keys[j]``): ``own_copies`` copies of
         C_fail under fresh keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken
-        on one does not select the other), and ``own_copies`` fresh worlds of the same context
-        (``fresh``: the world's biome, time of day and inventory, a new world).  Each copy runs subgoal
+        on one does not select the other), and ``own_copies`` fresh worlds of the same context, twice
+        (``fresh``, reported, and ``decide_fresh``, for the decision: the world's biome, time of day and
+        inventory, a new world).  Each copy runs subgoal
         ``rows[j]`` until it holds or the subgoal's failure budget from there runs out (a death is a
         failure).  Every head of context j meets the same copies under the same per-world keys (common
         random numbers: the paired difference is not diluted by independent noise).
@@ -445,7 +446,7 @@ class Pipeline:
         Args: keys [B, 2]; heads: name -> stacked head params, leaves [B, ...] (head h of context j
         is ``heads[h][j]``); states EnvState [B]; env_params EnvParams [B]; rows i32 [B, 3]; n: the
         real contexts (the rest pad to a fixed B; not run past step 0).  Returns n dicts
-        {set: {head name: success rate}, "budget": int}."""
+        {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}}}."""
         names = list(heads)
         B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
@@ -457,22 +458,23 @@ class Pipeline:
             sp_ = self.sp
 
             def init_one(k, state, p, row):  # -> per (set, copy): start state, params, key
-                k_sets = jax.random.split(k, S)  # decide, report, fresh
+                k_sets = jax.random.split(k, S)  # decide, report, fresh, decide_fresh
                 p_rep = _rep(p, E)
                 fresh_p = context_params(p_rep, state)
-                fresh, _ = jax.vmap(lambda kk, pp: env_lib.reset(kk, pp, sp_))(
-                    jax.random.split(jax.random.fold_in(k_sets[2], 1), E), fresh_p)
-                st = jax.tree.map(lambda c, f: jnp.stack([c, c, f]), _rep(state, E), fresh)
-                pp = jax.tree.map(lambda a, f: jnp.stack([a, a, f]), p_rep, fresh_p)
+                fresh, fresh_d = (jax.vmap(lambda kk, pp: env_lib.reset(kk, pp, sp_)[0])(
+                    jax.random.split(jax.random.fold_in(k_sets[i], 1), E), fresh_p) for i in (2, 3))
+                st = jax.tree.map(lambda c, f, d: jnp.stack([c, c, f, d]), _rep(state, E), fresh, fresh_d)
+                pp = jax.tree.map(lambda a, f: jnp.stack([a, a, f, f]), p_rep, fresh_p)
                 wk = jax.vmap(lambda kk: jax.random.split(kk, E))(k_sets)
                 return st, pp, wk
 
-            def init(ks, sts, ps, rws, hs):
+            def init(ks, sts, ps, rws, hs):  # shapes from the arguments: one trace per (B, heads)
+                B, H = rws.shape[0], len(hs)
                 st, pp, wk = jax.vmap(init_one)(ks, sts, ps, rws)  # leaves [B, S, E, ...]
                 over_h = lambda t: jax.tree.map(  # noqa: E731
                     lambda x: jnp.broadcast_to(x[:, :, None], x.shape[:2] + (H,) + x.shape[2:]).reshape((-1,) + x.shape[3:]), t)
                 st, pp, wk = over_h(st), over_h(pp), over_h(wk)
-                r = jnp.broadcast_to(rws[:, None, None, None], key_sh + (3,)).reshape(-1, 3)
+                r = jnp.broadcast_to(rws[:, None, None, None], (B, S, H, E, 3)).reshape(-1, 3)
                 heads_w = jax.tree.map(lambda *xs: jnp.broadcast_to(jnp.stack(xs, 1)[:, None, :, None],
                                                                     (B, S, H, E) + xs[0].shape[1:]).reshape(
                     (-1,) + xs[0].shape[1:]), *hs)
@@ -493,10 +495,13 @@ class Pipeline:
             over = np.asarray(c.state.step) - step0 >= budget_w
             if bool((np.asarray(c.success | c.done) | over).all()):
                 break
-        ok = (np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)).reshape(key_sh).mean(-1)
+        won = (np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)).reshape(key_sh)
+        ok = won.mean(-1)
         return [{"budget": int(budgets[j]),
                  **{s: {h: float(ok[j, si, hi]) for hi, h in enumerate(names)} for si, s in enumerate(OWN_SETS)
-                    if s in sets}} for j in range(n)]
+                    if s in sets},
+                 "outcomes": {s: {h: [bool(x) for x in won[j, si, hi]] for hi, h in enumerate(names)}
+                              for si, s in enumerate(OWN_SETS) if s in sets}} for j in range(n)]
 
 
 def _bc_sample(traj, size: int, key) -> dict:

@@ -22,7 +22,7 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
      failure budget (App. A.3's
      timeout; H = 128 is the rollout length of each PPO update, Table 5, not an episode cap; a
      positive ``ppo_episode_steps`` caps episodes instead), and inserted as
-     (g_i, z_i, pi_k, stats_k) (stats_k: the finished episodes of the last PPO update);
+     (g_i, z_i, pi_k, stats_k) (stats_k: its held-out outcomes on the own-context check's decide copies);
   4. consolidation (Eq. 14-15) at the first idle point after every T_c = 5000
      environment steps (all adaptation steps: controller and PPO); the idle points are the end
      of the controller episode (after step 2) and the end of growth (after step 3), followed by the
@@ -138,7 +138,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         head, metrics, sample = results[j]
         heads.append(head)
         own = owns[j]
-        better = own["decide"]["expert"] > own["decide"]["base"]
+        # The insertion decision reads the decide copies of C_fail and of fresh worlds of the context.
+        better = (own["decide"]["expert"] + own["decide_fresh"]["expert"]
+                  > own["decide"]["base"] + own["decide_fresh"]["base"])
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
                         "sample": sample, "own": own, "own_before": own["report"]["base"],
                         "own_after": own["report"]["expert"], "better_on_decide": bool(better),
@@ -168,12 +170,12 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                 t["slot"] = s
                 inserted_slots.append(s)
                 st.bc_store[s] = t.pop("sample")
-                # stats_k (Sec. 3.3): the finished episodes of the expert's last PPO update.
-                n_ep = int(min(t["ppo"]["episodes"], m.history_len))
-                wins = int(round(t["ppo"]["success_rate"] * n_ep))
-                if n_ep:
-                    outcomes = [(s, i < wins) for i in range(n_ep)]
-                    memory = pipe.push_outcomes(memory, outcomes)
+                # stats_k (Sec. 3.3; its first values are ours): the head's held-out outcomes on the decide
+                # copies of C_fail and of fresh worlds of its context, alternating, the last history_len kept
+                # (training episodes would flatter a head that learnt its one world by heart).
+                o = t["own"]["outcomes"]
+                seq = [x for pair in zip(o["decide"]["expert"], o["decide_fresh"]["expert"]) for x in pair]
+                memory = pipe.push_outcomes(memory, [(s, ok_) for ok_ in seq[-m.history_len:]])
             else:
                 t.pop("sample")
     st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])

@@ -102,6 +102,10 @@ def pipeline_and_worlds(ckpts, cache, tmp_path_factory):
     return cfg, run.build_pipeline(cfg, worlds.n, cache), worlds
 
 
+def own_sum(t, head):
+    return t["own"]["decide"][head] + t["own"]["decide_fresh"][head]
+
+
 def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_and_worlds):
     cfg, pipe, worlds = pipeline_and_worlds
     mem0 = pipe.empty_memory()
@@ -117,13 +121,15 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
     assert all(jax.tree.leaves(same))
     slot = h["inserted"][0]
-    # stats_k (Sec. 3.3): the inserted expert's FIFO holds exactly the finished episodes of its last PPO
-    # update (capped at the history length), with their successes; it has its own BC store.
+    # stats_k: the inserted expert's FIFO holds its held-out outcomes on the decide copies of C_fail and of
+    # fresh worlds of its context, alternating (the last history_len); it has its own BC store.
     t0 = next(t for t in h["trained"] if t.get("inserted"))
-    n_ep = int(min(t0["ppo"]["episodes"], pipe.cfg.moec.history_len))
-    assert int(st.memory.stats.count[slot]) == n_ep and slot in st.bc_store
-    wins = int(round(t0["ppo"]["success_rate"] * n_ep))
-    assert float(np.asarray(st.memory.stats.successes[slot]).sum()) == wins
+    o = t0["own"]["outcomes"]
+    seq = [x for pair in zip(o["decide"]["expert"], o["decide_fresh"]["expert"]) for x in pair][-pipe.cfg.moec.history_len:]
+    assert int(st.memory.stats.count[slot]) == len(seq) == min(2 * pipe.cfg.own_copies, pipe.cfg.moec.history_len)
+    assert slot in st.bc_store and t0["slot"] == slot
+    assert float(np.asarray(st.memory.stats.successes[slot]).sum()) == sum(seq)
+    assert t0["better_on_decide"] == (own_sum(t0, "expert") > own_sum(t0, "base"))
     # The monolithic baseline trained its backbone on the same contexts; MoEC's backbone is untouched.
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), st.mono["backbone"], pipe.base_params["backbone"])
     assert any(jax.tree.leaves(moved))
@@ -217,7 +223,8 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert cut["meta"]["wall_s"] == pytest.approx(sum(procs))  # summed across the kill and the resume
     no_wall = lambda ev: {k: {f: x for f, x in v.items() if f != "wall_s"} for k, v in ev.items()}  # noqa: E731
     assert no_wall(cut["evaluations"]) == no_wall(whole["evaluations"])
-    assert cut["adaptation"]["rounds"] == whole["adaptation"]["rounds"]
+    no_round_wall = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
+    assert no_round_wall(cut["adaptation"]["rounds"]) == no_round_wall(whole["adaptation"]["rounds"])
     assert cut["adaptation"]["count_curve"] == whole["adaptation"]["count_curve"]
     report = (tmp_path / "cut" / "report.md").read_text()
     assert "Table 1" in report and (tmp_path / "cut" / "fig_groups.png").stat().st_size > 0
