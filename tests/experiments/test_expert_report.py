@@ -60,3 +60,35 @@ def test_expert_rows_join_the_evaluation_routing_by_slot():
     s = report.summary({}, ad)
     assert [e["own_after"] for e in s["experts"]] == [0.5, 0.25, 1.0]
     assert s["merges"] == 1
+
+
+def _run(seed, base, moec, rerun_moec):
+    ev = lambda ws: {"tasks": {"t": {"success_rate": float(np.mean(ws))}}, "world_success": ws}  # noqa: E731
+    cfg = {"seed": seed, "name": f"s{seed}", "out_root": "runs", "trials": len(base), "protocols": ["held_out", "rerun"]}
+    res = {"evaluations": {"base": ev(base), "moec": ev(moec), "base@rerun": ev(base), "moec@rerun": ev(rerun_moec)},
+           "summary": {"own_context": {"inserted": {"gain_points": 10.0 * (seed + 1)}}, "merges": seed},
+           "meta": {"wall_s": 100.0}}
+    return cfg, res
+
+
+def test_seeds_pool_worlds_across_seeds_and_refuse_mixed_configurations():
+    from experiments import seeds
+    runs = [_run(0, [True, False, False, True], [True, True, False, True], [True] * 4),
+            _run(1, [False, False, True, True], [True, False, True, True], [False] * 4)]
+    out = seeds.pool(runs)
+    h = out["protocols"]["held_out"]
+    assert h["per_seed"]["base"] == [0.5, 0.5] and h["per_seed"]["moec"] == [0.75, 0.75]
+    assert h["mean"]["moec"] == pytest.approx(0.75) and h["std"]["moec"] == pytest.approx(0.0)
+    pr = h["paired"]["moec_vs_base"]
+    assert (pr["wins"], pr["losses"], pr["both"], pr["worlds"]) == (2, 0, 4, 8)  # the 8 worlds of both seeds
+    assert pr["p_value"] == pytest.approx(0.5) and pr["diff_per_seed"] == [0.25, 0.25]
+    r = out["protocols"]["rerun"]["paired"]["moec_vs_base"]
+    assert (r["wins"], r["losses"]) == (2, 2)
+    assert h["own_context_gain_points"] == [10.0, 20.0] and h["merges"] == [0, 1]
+    assert "moec vs base, all 8 worlds" in seeds.markdown(out)
+    bad = _run(2, [True], [True], [True])
+    bad[0]["trials"] = 9
+    with pytest.raises(ValueError, match="trials"):
+        seeds.pool([runs[0], bad])
+    with pytest.raises(ValueError, match="repeat"):
+        seeds.pool([runs[0], runs[0]])

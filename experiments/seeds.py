@@ -1,0 +1,121 @@
+"""Runs of one configuration over several adaptation seeds, pooled (issue #17: claims are the mean and
+spread over seeds, never one run).
+
+``python -m experiments.seeds RUN_DIR [RUN_DIR ...] --out DIR``
+
+Each ``RUN_DIR`` is a finished ``experiments.run`` directory (``results.json``); they must share
+everything but ``seed`` and ``name``.  For every protocol the runs evaluated: per seed, the mean
+success of each variant; over seeds, mean and standard deviation; and MoEC paired with the base
+(and with the full fine-tune, where it ran) on all worlds of all seeds pooled (each world is one
+pair; the seeds' worlds are disjoint): wins, losses, the exact McNemar p-value and a bootstrap 95 %
+interval of the difference.  Writes ``DIR/results.json`` and ``DIR/report.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import report
+from experiments.run import protocol_evals
+from moec_jax.infra.io import write_atomic, write_json
+
+SAME_EXCEPT = ("seed", "name", "out_root")
+MAIN = ("base", "full_ft", "moec")
+
+
+def load(run_dir: Path) -> tuple[dict, dict]:
+    """(config.json, results.json) of a finished run; a clear error otherwise."""
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())
+        res = json.loads((run_dir / "results.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{str(run_dir)!r} is not a finished run directory ({e})") from e
+    return cfg, res
+
+
+def pool(runs: list[tuple[dict, dict]]) -> dict:
+    """The pooled comparison of ``runs`` (see the module docstring)."""
+    cfg0 = runs[0][0]
+    for cfg, _ in runs[1:]:
+        diff = sorted(k for k in set(cfg) | set(cfg0) if k not in SAME_EXCEPT and cfg.get(k) != cfg0.get(k))
+        if diff:
+            raise ValueError(f"the runs differ in {diff}, not only in their seed; pool runs of one configuration")
+    seeds = [c["seed"] for c, _ in runs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {seeds} repeat: each run must have its own adaptation seed")
+    protocols = cfg0.get("protocols") or [runs[0][1]["summary"].get("protocol", "held_out")]
+    out = {"seeds": seeds, "runs": [c["name"] for c, _ in runs], "protocols": {}}
+    for p in protocols:
+        per = [protocol_evals(r["evaluations"], p, protocols[0]) for _, r in runs]
+        variants = [v for v in MAIN if all(v in e and "tasks" in e[v] for e in per)]
+        means = {v: [float(np.mean([t["success_rate"] for t in e[v]["tasks"].values()])) for e in per] for v in variants}
+        entry = {"per_seed": means,
+                 "mean": {v: float(np.mean(x)) for v, x in means.items()},
+                 "std": {v: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0 for v, x in means.items()},
+                 "paired": {}}
+        pooled = {v: [ok for e in per for ok in e[v]["world_success"]] for v in variants}
+        for a, b in (("moec", "base"), ("moec", "full_ft")):
+            if a in pooled and b in pooled:
+                pr = report.paired({a: {"world_success": pooled[a]}, b: {"world_success": pooled[b]}}, a, b)
+                per_seed = [float(np.mean(e[a]["world_success"]) - np.mean(e[b]["world_success"])) for e in per]
+                entry["paired"][f"{a}_vs_{b}"] = {**{k: pr[k] for k in ("wins", "losses", "both", "worlds", "p_value",
+                                                                        "diff", "diff_ci95")},
+                                                  "diff_per_seed": per_seed}
+        own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
+        entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
+        entry["merges"] = [r["summary"].get("merges") for _, r in runs]
+        out["protocols"][p] = entry
+    out["wall_s"] = [r["meta"]["wall_s"] for _, r in runs]
+    return out
+
+
+def markdown(pooled: dict) -> str:
+    f = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    lines = [f"# Pooled over adaptation seeds {pooled['seeds']} (runs {', '.join(pooled['runs'])})", ""]
+    for p, e in pooled["protocols"].items():
+        vs = list(e["mean"])
+        lines += [f"## Protocol `{p}`", "", "| seed | " + " | ".join(vs) + " |", "|---:|" + "---:|" * len(vs)]
+        for i, s in enumerate(pooled["seeds"]):
+            lines.append(f"| {s} | " + " | ".join(f(e["per_seed"][v][i]) for v in vs) + " |")
+        lines.append("| **mean ± std** | " + " | ".join(f"**{f(e['mean'][v])} ± {f(e['std'][v])}**" for v in vs) + " |")
+        lines.append("")
+        for k, pr in e["paired"].items():
+            a, b = k.split("_vs_")
+            lines.append(f"- {a} vs {b}, all {pr['worlds']} worlds of the {len(pooled['seeds'])} seeds paired: "
+                         f"+{pr['wins']} / -{pr['losses']} (both solved {pr['both']}), exact McNemar p = "
+                         f"{report._p(pr['p_value'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
+                         f"[{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}]; per seed "
+                         + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"]) + ".")
+        gains = [g for g in e["own_context_gain_points"] if g is not None]
+        if gains:
+            lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "
+                         f"(mean {np.mean(gains):+.1f}); merges per seed: {e['merges']}.")
+        lines.append("")
+    lines.append(f"Wall time per run: {', '.join(f'{w:.0f} s' for w in pooled['wall_s'])}.")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", type=Path, help="finished run directories of one configuration")
+    ap.add_argument("--out", type=Path, required=True, help="directory for results.json and report.md")
+    a = ap.parse_args(argv)
+    if len(a.runs) < 2:
+        ap.error("give at least two runs (one per seed)")
+    try:
+        pooled = pool([load(r) for r in a.runs])
+    except ValueError as e:
+        ap.error(str(e))
+    pooled["command"] = "python -m experiments.seeds " + " ".join(argv if argv is not None else sys.argv[1:])
+    write_json(a.out / "results.json", pooled)
+    write_atomic(a.out / "report.md", markdown(pooled))
+    print(markdown(pooled))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
