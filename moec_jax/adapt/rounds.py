@@ -22,7 +22,7 @@ Host orchestration over jitted pure pieces; every compiled function is built onc
      failure budget (App. A.3's
      timeout; H = 128 is the rollout length of each PPO update, Table 5, not an episode cap; a
      positive ``ppo_episode_steps`` caps episodes instead), and inserted as
-     (g_i, z_i, pi_k, stats_k) (stats_k: its held-out outcomes on the own-context check's decide copies);
+     (g_i, z_i, pi_k, stats_k) (stats_k: its held-out outcomes on the own-context check's decide fresh worlds);
   4. consolidation (Eq. 14-15) at the first idle point after every T_c = 5000
      environment steps (all adaptation steps: controller and PPO); the idle points are the end
      of the controller episode (after step 2) and the end of growth (after step 3), followed by the
@@ -138,9 +138,12 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         head, metrics, sample = results[j]
         heads.append(head)
         own = owns[j]
-        # The insertion decision reads the decide copies of C_fail and of fresh worlds of the context.
+        # The insertion decision reads the decide copies of C_fail and of fresh worlds of the context: better
+        # over both, and not worse on the fresh worlds (a head that learnt C_fail's world by heart can win
+        # its copies and lose every new world of the context, which is where routing will send it).
         better = (own["decide"]["expert"] + own["decide_fresh"]["expert"]
-                  > own["decide"]["base"] + own["decide_fresh"]["base"])
+                  > own["decide"]["base"] + own["decide_fresh"]["base"]
+                  and own["decide_fresh"]["expert"] >= own["decide_fresh"]["base"])
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
                         "sample": sample, "own": own, "own_before": own["report"]["base"],
                         "own_after": own["report"]["expert"], "better_on_decide": bool(better),
@@ -171,10 +174,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                 inserted_slots.append(s)
                 st.bc_store[s] = t.pop("sample")
                 # stats_k (Sec. 3.3; its first values are ours): the head's held-out outcomes on the decide
-                # copies of C_fail and of fresh worlds of its context, alternating, the last history_len kept
-                # (training episodes would flatter a head that learnt its one world by heart).
-                o = t["own"]["outcomes"]
-                seq = [x for pair in zip(o["decide"]["expert"], o["decide_fresh"]["expert"]) for x in pair]
+                # fresh worlds of its context, where routing will use it (its training episodes, or copies of
+                # C_fail, would flatter a head that learnt one world by heart), the last history_len kept.
+                seq = t["own"]["outcomes"]["decide_fresh"]["expert"]
                 memory = pipe.push_outcomes(memory, [(s, ok_) for ok_ in seq[-m.history_len:]])
             else:
                 t.pop("sample")

@@ -121,15 +121,15 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
     assert all(jax.tree.leaves(same))
     slot = h["inserted"][0]
-    # stats_k: the inserted expert's FIFO holds its held-out outcomes on the decide copies of C_fail and of
-    # fresh worlds of its context, alternating (the last history_len); it has its own BC store.
+    # stats_k: the inserted expert's FIFO holds its held-out outcomes on the decide fresh worlds of its
+    # context (the last history_len); it has its own BC store.
     t0 = next(t for t in h["trained"] if t.get("inserted"))
-    o = t0["own"]["outcomes"]
-    seq = [x for pair in zip(o["decide"]["expert"], o["decide_fresh"]["expert"]) for x in pair][-pipe.cfg.moec.history_len:]
-    assert int(st.memory.stats.count[slot]) == len(seq) == min(2 * pipe.cfg.own_copies, pipe.cfg.moec.history_len)
+    seq = t0["own"]["outcomes"]["decide_fresh"]["expert"][-pipe.cfg.moec.history_len:]
+    assert int(st.memory.stats.count[slot]) == len(seq) == min(pipe.cfg.own_copies, pipe.cfg.moec.history_len)
     assert slot in st.bc_store and t0["slot"] == slot
     assert float(np.asarray(st.memory.stats.successes[slot]).sum()) == sum(seq)
-    assert t0["better_on_decide"] == (own_sum(t0, "expert") > own_sum(t0, "base"))
+    assert t0["better_on_decide"] == (own_sum(t0, "expert") > own_sum(t0, "base")
+                                      and t0["own"]["decide_fresh"]["expert"] >= t0["own"]["decide_fresh"]["base"])
     # The monolithic baseline trained its backbone on the same contexts; MoEC's backbone is untouched.
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), st.mono["backbone"], pipe.base_params["backbone"])
     assert any(jax.tree.leaves(moved))
