@@ -118,3 +118,28 @@ def test_subgoal_episodes_run_past_the_tasks_step_limit(dying, run_fns):
     short = env_params.replace(max_steps=jnp.full((2,), 2, jnp.int32))
     c = sub_run(jax.random.PRNGKey(1), R.rollout_init(states, obs, rows=rows), short, rows)
     assert not bool(c.done[1]) and int(c.steps[1]) == 3
+
+
+def test_per_world_keys_make_a_world_independent_of_its_batch(jit_reset, sp, params):
+    """With per-world keys ``[N, 2]`` a world draws the same noise (its policy key and its world key) in
+    any batch that holds it under the same key, and chunked calls continue the key sequence (step0)."""
+    def _rand(p, key, ps, state, obs, cond):  # per-world keys [N, 2] -> one uniform action each
+        return jax.vmap(lambda k: jax.random.randint(k, (), 0, NUM_ACTIONS))(key).astype(jnp.int32), ps
+
+    states = jax.vmap(lambda k: jit_reset(k, params)[0])(jax.random.split(jax.random.PRNGKey(1), 3))
+    p3 = jax.tree.map(lambda a: jnp.stack([a] * 3), params)
+    c3 = R.rollout_init(states, jax.vmap(lambda k: jit_reset(k, params)[1].observation)(jax.random.split(jax.random.PRNGKey(1), 3)))
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    run = jax.jit(lambda k, c, p, t0: R.rollout(_rand, None, k, c, p, sp, 6, step0=t0)[0])
+    full = run(keys, c3, p3, 0)
+    one = jax.tree.map(lambda x: x[1:2], c3)
+    alone = run(keys[1:2], one, jax.tree.map(lambda x: x[1:2], p3), 0)
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a[1]), np.asarray(b[0])), full.state, alone.state)
+    assert all(jax.tree.leaves(same))
+    assert not np.array_equal(np.asarray(full.state.mobs.pos[0]), np.asarray(full.state.mobs.pos[1])) or \
+        not np.array_equal(np.asarray(full.state.pos[0]), np.asarray(full.state.pos[1]))  # the worlds differ
+    # two chunks of 3 with step0 = 0, 3 equal one chunk of 6
+    run3 = jax.jit(lambda k, c, p, t0: R.rollout(_rand, None, k, c, p, sp, 3, step0=t0)[0])
+    two = run3(keys, run3(keys, c3, p3, 0), p3, 3)
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)), two.state, full.state)
+    assert all(jax.tree.leaves(same))
