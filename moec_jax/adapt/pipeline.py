@@ -75,7 +75,9 @@ class PipelineConfig:
     judge: str = "rule"
     max_routes: int = 8
     own_copies: int = 16
-    insert: str = "always"
+    # if_better (ours): on seed 0 of the default preset it measured 73.3 % vs always's 66.7 % (held out;
+    # README, benchmarks/results/runs/); the paper's policy is insert=always.
+    insert: str = "if_better"
     fail_capacity: int = 128
     failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
 

@@ -419,3 +419,27 @@ def test_vectorised_segment_tracker_equals_the_per_world_reading_on_random_trace
             ref.feed(trace, success, done)
             vec.feed(trace, success, done)
         assert vec.finish() == ref.finish(), trial
+
+
+def test_a_trained_expert_succeeds_where_the_base_head_mostly_fails(pipeline_and_worlds, sp, jit_reset):
+    """A tiny-world failure context (flat world, looking down at grass, ``mine dirt x1`` within a 60-step
+    budget) where the base head rarely attacks: head-only PPO from that context (C_fail copies and fresh
+    worlds of it, the round's vmapped trainer) makes a head that measurably succeeds on held-out copies."""
+    from conftest import flat_state
+    from envs import actions as A
+    cfg, pipe, worlds = pipeline_and_worlds
+    params = jax.tree.map(lambda x: x[0], worlds.params)
+    state = flat_state(jit_reset(jax.random.PRNGKey(0), params)[0], sp).replace(pitch=jnp.int32(2))
+    base = pipe.base_params["head"]
+    weak = {**base, "pi_out": {**base["pi_out"], "bias": jnp.zeros_like(base["pi_out"]["bias"]).at[A.ATTACK].set(0.5)}}
+    row = np.asarray(task_lib.subgoal_row("mine", "dirt", 1))
+    B = pipe.cfg.max_new_experts
+    stack = lambda t: jax.tree.map(lambda x: jnp.stack([jnp.asarray(x)] * B), t)  # noqa: E731
+    keys = jax.random.split(jax.random.PRNGKey(11), B)
+    runners, limits = pipe.expert_runners(keys, stack(weak), stack(state), stack(params), np.stack([row] * B), 1)
+    for _ in range(16):
+        runners, m = pipe.advance_experts(runners)
+    trained = jax.tree.map(lambda x: x[0], runners.params["head"])
+    out = pipe.own_context(jax.random.PRNGKey(12), {"base": weak, "expert": trained}, state, params, row)
+    assert out["report"]["base"] <= 0.6, out
+    assert out["report"]["expert"] >= out["report"]["base"] + 0.25, out
