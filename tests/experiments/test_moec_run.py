@@ -23,7 +23,7 @@ TASKS = ("dirt", "wheat_seeds")
 SETTINGS = ["trials=2", "adapt_rounds=2", "adapt.chunk=50", "adapt.ppo_envs=4", "adapt.ppo_updates=1",
             "adapt.max_new_experts=2", "step_limit_short=150", "step_limit_long=150", "adapt.failure.budget=60",
             "adapt.failure.window=25", "adapt.failure.per_unit=0", "thresholds=manual", "adapt.moec.delta_novel=0.05",
-            "adapt.moec.delta_merge=0.877", "adapt.moec.consolidate_every=1"]
+            "adapt.moec.delta_merge=0.877", "adapt.moec.consolidate_every=1", "adapt.insert=always"]
 
 
 @pytest.fixture(scope="module")
