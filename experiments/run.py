@@ -128,8 +128,19 @@ def bytes_per_world(sp: StaticEnvParams) -> int:
     return 8 * int(np.prod(sp.shape))
 
 
+def git_commit() -> str | None:
+    """The commit of the checkout this code runs from (None outside a git checkout)."""
+    import subprocess
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True,
+                             timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
 def meta(cfg, wall: float) -> dict:
-    return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
             "machine": platform.platform(), "processor": cpu_model(),
             "cpus": __import__("os").cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__}
 
