@@ -134,3 +134,18 @@ def test_resume_with_a_missing_bc_store_is_refused_before_work(tmp_path, capsys)
     with pytest.raises(SystemExit) as e:
         run.parse(["--resume", str(d)])
     assert e.value.code == 2 and "round_001.bc_store.npz" in capsys.readouterr().err
+
+
+def test_expert_curves_and_seeds_refuse_bad_arguments_before_work(capsys, tmp_path):
+    from experiments import expert_curves, seeds
+    for argv, needle in ((["--points", "0"], "--points"), (["--out", str(tmp_path / "x.txt")], ".json"),
+                         (["--preset", "random"], "moec agent"), (["--preset", "nope"], "preset"),
+                         (["--set", "adapt.ppo_updates=0"], "ppo_updates")):
+        with pytest.raises(SystemExit):
+            expert_curves.parse(argv)
+        assert needle in capsys.readouterr().err, argv
+    for argv, needle in (([str(tmp_path), "--out", str(tmp_path / "o")], "at least two"),
+                         ([str(tmp_path), str(tmp_path / "b"), "--out", str(tmp_path / "o")], "not a finished run")):
+        with pytest.raises(SystemExit):
+            seeds.main(argv)
+        assert needle in capsys.readouterr().err, argv
