@@ -149,7 +149,7 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None) -> list[dict]:
                          "budget": own.get("budget")})
             if t.get("slot") is not None:
                 holder[t["slot"]] = len(rows) - 1
-    freed = {m["freed"] for h in adaptation.get("rounds", []) for m in h.get("merges", [])}
+    freed = {m.get("freed") for h in adaptation.get("rounds", []) for m in h.get("merges", [])}
     used = (evaluation or {}).get("experts", {})
     for slot, i in holder.items():
         e = used.get(str(slot)) if evaluation is not None else None
