@@ -100,10 +100,10 @@ def best_tool(inventory, tool_class):
     return jnp.where(has_class, tier, 0), jnp.where(has_class, speed, 1)
 
 
-def _recompute_column(blocks, heightmap, x, z):
+def _column_top(blocks, x, z):
+    """1 + the highest opaque y of column (x, z) (the heightmap's definition), i32."""
     col = T["blk_solid"][blocks[x, :, z]]
-    top = jnp.max(jnp.where(col, jnp.arange(1, col.shape[0] + 1), 0))
-    return heightmap.at[x, z].set(top)
+    return jnp.max(jnp.where(col, jnp.arange(1, col.shape[0] + 1), 0))
 
 
 def _move(state: EnvState, action) -> EnvState:
@@ -157,7 +157,9 @@ def _attack(key, state: EnvState, action) -> EnvState:
     give = broken & drops & (drop_item > 0)
     inv = inv.at[drop_item].add(jnp.where(give, count, 0))
     blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(broken, B["air"], b).astype(jnp.uint8))
-    heightmap = jnp.where(broken, _recompute_column(blocks, state.heightmap, cell[0], cell[2]), state.heightmap)
+    # Only the mined column can change: update that one cell instead of selecting the whole [X, Z] map.
+    x, z = cell[0], cell[2]
+    heightmap = state.heightmap.at[x, z].set(jnp.where(broken, _column_top(blocks, x, z), state.heightmap[x, z]))
     return state.replace(
         blocks=blocks, heightmap=heightmap, inventory=inv, mobs=mobs, kills=kills,
         mine_target=jnp.where(mine, cell, state.mine_target),

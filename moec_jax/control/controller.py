@@ -55,7 +55,8 @@ class ControllerSpec:
     :mod:`moec_jax.nets.encoder`); policy: ``"heads"`` (routed heads) or ``"teacher"``;
     max_routes: routing decisions per step (static M of ``routing.route_decisions``);
     greedy: take the arg-max action instead of sampling; fail_capacity: control-failure snapshots
-    kept per episode (``ControllerCarry.fail_state``).
+    kept per episode (``ControllerCarry.fail_state``); head_tile: worlds per tile when the routed
+    memory heads are applied (``routing.apply_grouped``; a speed knob, not a result-changing one).
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -68,6 +69,7 @@ class ControllerSpec:
     policy: str = "heads"
     max_routes: int = 16
     greedy: bool = False
+    head_tile: int = 8
     fail_capacity: int = 128
 
     def __post_init__(self):
@@ -77,6 +79,8 @@ class ControllerSpec:
             raise ValueError(f"policy={self.policy!r} must be 'heads' or 'teacher'")
         if self.max_routes < 1:
             raise ValueError(f"max_routes={self.max_routes} must be >= 1")
+        if self.head_tile < 1:
+            raise ValueError(f"head_tile={self.head_tile} must be >= 1")
         if self.fail_capacity < 1:
             raise ValueError(f"fail_capacity={self.fail_capacity} must be >= 1")
 
@@ -225,9 +229,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # A world still waiting from an earlier step is routed now (unless its subgoal ended).
     cache, z, pending, z_sum, z_n = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec)
     # Action from the routed head (Eq. 11) on the frozen backbone.
-    expert = jnp.clip(cache.index, 0, memory.capacity - 1)
-    heads = routing.select_head_params(routing.gather_heads(memory.heads, expert), cp.base_head, cache.used_base)
-    logits, _ = spec.net.apply_heads_per_world(cp.backbone, heads, obs, rows)
+    expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
+    logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)
     sampled = jnp.argmax(logits, -1) if spec.greedy else jax.random.categorical(k_act, logits)
     teacher_state = carry.teacher
     if spec.policy == "teacher":

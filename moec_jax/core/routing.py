@@ -163,6 +163,53 @@ def select_head_params(expert_params: PyTree, base_params: PyTree, used_base: jn
     return jax.tree_util.tree_map(pick, expert_params, base_params)
 
 
+def apply_grouped(fn, heads: PyTree, index: jnp.ndarray, inputs: PyTree, tile: int = 8) -> PyTree:
+    """``out[b] = fn(heads[index[b]], inputs[b])`` for the worlds with ``index[b] >= 0``, reading each
+    head's parameters once per tile of ``tile`` worlds instead of once per world.
+
+    The per-world gather of ``gather_heads`` moves ``B`` copies of a head through memory (at 1024
+    worlds and a 256-wide head, about 0.7 GB per step), which made it the controller's bottleneck on
+    CPU.  Here the worlds are sorted by head, each head's worlds are cut into tiles of ``tile`` rows,
+    and a ``while`` loop over the tiles actually in use gathers one head per tile and applies ``fn``
+    to its ``[tile, ...]`` rows (a grouped matmul, as in MegaBlocks, with static shapes).  The trip
+    count is ``sum_k ceil(n_k / tile)`` over the heads in use, so worlds on the base head (``index <
+    0``) cost nothing here: the caller applies the shared base head densely.
+
+    Args:
+      fn: ``(head_params, inputs[T, ...]) -> outputs[T, ...]`` (a pytree), batched over its rows.
+      heads: leaves ``[K, ...]``.  index: int32 ``[B]``, ``-1`` for worlds not to compute.
+      inputs: leaves ``[B, ...]``.  tile: rows per tile (static).
+    Returns leaves ``[B, ...]``; rows with ``index < 0`` are zeros.  Not differentiable (the loop's
+    trip count depends on ``index``): it serves acting, not training.
+    """
+    b = index.shape[0]
+    k = jax.tree_util.tree_leaves(heads)[0].shape[0]
+    tile = max(1, min(int(tile), b))
+    grp = jnp.where(index >= 0, jnp.minimum(index, k - 1), k)  # k: not computed, sorts last
+    order = jnp.argsort(grp, stable=True)
+    cnt = jnp.bincount(grp, length=k + 1)[:k]
+    row_start = jnp.cumsum(cnt) - cnt  # first sorted row of head g
+    tiles_of = (cnt + tile - 1) // tile
+    tile_end = jnp.cumsum(tiles_of)  # tiles of heads <= g
+    tile_first = tile_end - tiles_of
+    sorted_in = jax.tree_util.tree_map(lambda x: x[order], inputs)
+    row_in = jax.tree_util.tree_map(lambda x: x[:tile], sorted_in)
+    shapes = jax.eval_shape(fn, jax.tree_util.tree_map(lambda h: h[0], heads), row_in)
+    out0 = jax.tree_util.tree_map(lambda s: jnp.zeros((b,) + s.shape[1:], s.dtype), shapes)
+
+    def body(t, out):
+        g = jnp.minimum(jnp.searchsorted(tile_end, t, side="right"), k - 1)
+        rows = row_start[g] + (t - tile_first[g]) * tile + jnp.arange(tile)
+        valid = rows < row_start[g] + cnt[g]
+        x = jax.tree_util.tree_map(lambda a: a[jnp.minimum(rows, b - 1)], sorted_in)
+        y = fn(jax.tree_util.tree_map(lambda h: h[g], heads), x)
+        dest = jnp.where(valid, rows, b)
+        return jax.tree_util.tree_map(lambda o, v: o.at[dest].set(v, mode="drop"), out, y)
+
+    out_sorted = jax.lax.fori_loop(0, tile_end[-1], body, out0)
+    return jax.tree_util.tree_map(lambda o: jnp.zeros_like(o).at[order].set(o), out_sorted)
+
+
 def routed_head_params(memory: ExpertMemory, result: RouteResult, base_params: PyTree) -> PyTree:
     """``gather_heads`` then ``select_head_params``: leaves [B, ...]."""
     return select_head_params(gather_heads(memory.heads, result.index), base_params, result.used_base)

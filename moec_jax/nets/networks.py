@@ -33,6 +33,7 @@ import numpy as np
 
 from envs import actions, content, tasks
 from envs.types import NUM_AGENT_FEATURES, Observation, StaticEnvParams
+from moec_jax.core.routing import apply_grouped
 
 PyTree = Any
 MASKED_LOGIT = -1e9  # logit of an invalid action (softmax probability exactly 0 in float32)
@@ -196,6 +197,22 @@ class Policy:
         """
         z_o, z_g = self.features(backbone_params, obs, subgoal)
         return jax.vmap(self.apply_head)(heads_b, z_o, z_g, obs.action_mask)
+
+    def apply_routed(self, backbone_params, heads_k: PyTree, base_head: PyTree, index, obs: Observation,
+                     subgoal, tile: int = 8):
+        """World b acts with memory head ``heads_k[index[b]]``, or the shared base head where ``index[b] < 0``.
+
+        heads_k leaves ``[K, ...]``, index i32 ``[B]``, obs leaves ``[B, ...]``, subgoal ``[B, 3]`` ->
+        (logits [B, A], value [B]).  Equal to ``apply_heads_per_world`` on the gathered heads, but
+        the base head runs as one dense matmul and the memory heads through
+        ``routing.apply_grouped`` (each head read once per tile of worlds, not once per world).
+        """
+        z_o, z_g = self.features(backbone_params, obs, subgoal)
+        mask = obs.action_mask
+        base = self.apply_head(base_head, z_o, z_g, mask)
+        expert = apply_grouped(lambda h, x: self.apply_head(h, *x), heads_k, index, (z_o, z_g, mask), tile)
+        use = index >= 0
+        return (jnp.where(use[:, None], expert[0], base[0]), jnp.where(use, expert[1], base[1]))
 
 
 def stack_heads(heads: list) -> PyTree:

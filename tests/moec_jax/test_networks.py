@@ -72,6 +72,30 @@ def test_per_world_heads_match_single_head_application(pol_params):
         np.testing.assert_allclose(value[b], vb, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("tile", [1, 2, 8])
+def test_routed_heads_equal_the_per_world_gather(pol_params, tile):
+    """apply_routed (dense base head + grouped memory heads) == gathering every world's head."""
+    pol, params = pol_params
+    K, n = 4, 11
+    heads = stack_heads([pol.init_head(jax.random.PRNGKey(20 + k)) for k in range(K)])
+    idx = jnp.array([2, -1, 0, 2, 2, -1, 3, 2, 0, -1, 2])  # -1: the base head; slot 1 unused
+    obs = pol.dummy_obs((n,))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(5))
+    obs = obs.replace(blocks=jax.random.randint(k1, obs.blocks.shape, 0, 30).astype(jnp.uint8),
+                      action_mask=jax.random.uniform(k2, obs.action_mask.shape) < 0.7)
+    g = jnp.broadcast_to(jnp.asarray(tasks.SUBGOALS["log"]), (n, 3))
+    run = jax.jit(lambda i: pol.apply_routed(params["backbone"], heads, params["head"], i, obs, g, tile))
+    logits, value = run(idx)
+    gathered = jax.tree.map(lambda h, b: jnp.where(
+        (idx < 0).reshape((n,) + (1,) * (h.ndim - 1)), b[None], h[jnp.maximum(idx, 0)]), heads, params["head"])
+    ref_l, ref_v = pol.apply_heads_per_world(params["backbone"], gathered, obs, g)
+    np.testing.assert_allclose(logits, ref_l, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(value, ref_v, rtol=1e-5, atol=1e-5)
+    # all on the base head: the grouped loop runs zero tiles
+    l0, _ = run(jnp.full((n,), -1))
+    np.testing.assert_allclose(l0, pol.apply(params, obs, g)[0], rtol=1e-5, atol=1e-5)
+
+
 def test_param_report_counts_and_bytes(pol_params):
     pol, params = pol_params
     rep = param_report(params)
