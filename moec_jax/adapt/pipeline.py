@@ -477,17 +477,19 @@ class Pipeline:
                     lambda x: jnp.broadcast_to(x[:, :, None], x.shape[:2] + (H,) + x.shape[2:]).reshape((-1,) + x.shape[3:]), t)
                 st, pp, wk = over_h(st), over_h(pp), over_h(wk)
                 r = jnp.broadcast_to(rws[:, None, None, None], (B, S, H, E, 3)).reshape(-1, 3)
-                heads_w = jax.tree.map(lambda *xs: jnp.broadcast_to(jnp.stack(xs, 1)[:, None, :, None],
-                                                                    (B, S, H, E) + xs[0].shape[1:]).reshape(
-                    (-1,) + xs[0].shape[1:]), *hs)
+                # Heads stacked [B * H] (head h of context j at j * H + h); world (j, s, h, e) acts with
+                # head j * H + h, so no head is copied per world.
+                heads_k = jax.tree.map(lambda *xs: jnp.stack(xs, 1).reshape((B * H,) + xs[0].shape[1:]), *hs)
+                index = jnp.broadcast_to((jnp.arange(B)[:, None] * H + jnp.arange(H)[None])[:, None, :, None],
+                                         (B, S, H, E)).reshape(-1).astype(jnp.int32)
                 c0 = rollout_lib.rollout_init(st, subgoal_env.observe_states(st, pp, sp_), r)
-                return c0, pp, wk, r, heads_w
+                return c0, pp, wk, r, {"heads": heads_k, "index": index}
 
             act = rollout_lib.per_world_policy(self.policy)
             bb = self.base_params["backbone"]
             self._own_init_b = jax.jit(init)
             self._own_step_b = jax.jit(lambda hw, wk, c, pp, r, t0: rollout_lib.rollout(
-                act, {"backbone": bb, "heads": hw}, wk, c, pp, sp_, OWN_CHUNK, rows=r, step0=t0)[0])
+                act, {"backbone": bb, **hw}, wk, c, pp, sp_, OWN_CHUNK, rows=r, step0=t0)[0])
         c, pp, wk, r, heads_w = self._own_init_b(keys, states, env_params, jnp.asarray(rows, jnp.int32),
                                                  [heads[h] for h in names])
         step0 = np.asarray(c.state.step)

@@ -33,6 +33,7 @@ from flax import struct
 
 from envs import env as env_lib, tasks as task_lib
 from envs.types import EnvState, Observation, StaticEnvParams
+from moec_jax.core.routing import apply_grouped
 
 Act = Callable[..., tuple[jax.Array, Any]]
 
@@ -159,11 +160,15 @@ def network_policy(net, greedy: bool = False) -> Act:
     return act
 
 
-def per_world_policy(net) -> Act:
-    """A :class:`~moec_jax.nets.networks.Policy` where world i acts with its own head: ``params =
-    {"backbone": ..., "heads": leaves [N, ...]}``; per-world keys ``[N, 2]`` (see :func:`rollout`)."""
+def per_world_policy(net, tile: int = 16) -> Act:
+    """A :class:`~moec_jax.nets.networks.Policy` where world i acts with head ``index[i]`` of a stack:
+    ``params = {"backbone": ..., "heads": leaves [K, ...], "index": i32 [N]}`` (every index in
+    ``[0, K)``); per-world keys ``[N, 2]`` (see :func:`rollout`).  The heads are applied per tile of
+    ``tile`` worlds (``routing.apply_grouped``), so a head shared by many worlds is read once per tile."""
     def act(params, key, ps, state, obs, cond):
-        logits, _ = net.apply_heads_per_world(params["backbone"], params["heads"], obs, cond)
+        z_o, z_g = net.features(params["backbone"], obs, cond)
+        logits, _ = apply_grouped(lambda h, x: net.apply_head(h, *x), params["heads"], params["index"],
+                                  (z_o, z_g, obs.action_mask), tile)
         return jax.vmap(jax.random.categorical)(key, logits).astype(jnp.int32), ps
     return act
 
