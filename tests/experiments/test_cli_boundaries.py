@@ -1,8 +1,9 @@
 """Every command line fails fast on bad input: exit code 2, one clear line naming the bad value and
 what is allowed, no traceback, before any compile (seconds), and nothing written.
 
-Each case runs the CLI in a fresh subprocess from an empty temporary folder (the package is installed,
-so the modules are found from anywhere), then checks the folder is still empty."""
+Each case runs the CLI's ``main`` in this process from an empty temporary folder, a few also in a fresh
+subprocess (``python -m``; the package is installed, so the modules are found from anywhere), then
+checks the folder is still empty."""
 from __future__ import annotations
 
 import json
@@ -96,27 +97,59 @@ def _run(tmp: Path, module: str, args: list[str]):
     return p, time.perf_counter() - t0
 
 
-def test_every_cli_fails_fast_on_bad_input(tmp_path):
-    """All the cases in one test (the subprocesses share nothing; one setup of the folder)."""
+_MAIN = {"experiments.studies": "experiments.studies.cli"}  # modules whose ``main`` lives elsewhere
+SUBPROCESS = {0, 15, 45}  # cases also run as ``python -m`` in a fresh process (the real entry point)
+
+
+def _run_in_process(module: str, args: list[str], monkeypatch, capsys):
+    """``module.main(args)`` in this process: (exit code, stderr, seconds).  Importing jax once for
+    all cases instead of once per subprocess keeps the suite fast; the checks are the same."""
+    import importlib
+
+    monkeypatch.delenv("MOEC_NUM_PROCESSES", raising=False)
+    for k in [k for k in os.environ if k.startswith("MOEC_LLM_")]:
+        monkeypatch.delenv(k)
+    if module == "experiments.launch" and args[-1] == "experiments.run" and "--coordinator" not in args:
+        monkeypatch.setenv("MOEC_NUM_PROCESSES", "two")
+    main = importlib.import_module(_MAIN.get(module, module)).main
+    capsys.readouterr()
+    t0 = time.perf_counter()
+    try:
+        code = main(list(args))
+    except SystemExit as e:
+        code = e.code
+    except Exception as e:  # noqa: BLE001 - reported as the failure it is
+        import traceback
+        return 1, "Traceback\n" + "".join(traceback.format_exception(e)), time.perf_counter() - t0
+    return code, capsys.readouterr().err, time.perf_counter() - t0
+
+
+def test_every_cli_fails_fast_on_bad_input(tmp_path, monkeypatch, capsys):
+    """All the cases in one test, in this process (a few also as subprocesses); one setup of the folder."""
     (tmp_path / "a_file").write_text("in the way\n")
     (tmp_path / "a_dir").mkdir()
+    monkeypatch.chdir(tmp_path)
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     bad = []
-    for module, args, needle in _cases(tmp_path):
-        p, secs = _run(tmp_path, module, args)
-        err = p.stderr.strip().splitlines()
-        last = err[-1] if err else ""
-        problems = []
-        if p.returncode != 2:
-            problems.append(f"exit {p.returncode}")
-        if "Traceback" in p.stderr:
-            problems.append("traceback")
-        if needle not in last:
-            problems.append(f"last line {last!r} lacks {needle!r}")
-        if secs > LIMIT_S:
-            problems.append(f"took {secs:.1f} s")
-        if problems:
-            bad.append(f"{module} {' '.join(args)}: {'; '.join(problems)}\n{p.stderr[-600:]}")
+    for i, (module, args, needle) in enumerate(_cases(tmp_path)):
+        runs = [_run_in_process(module, args, monkeypatch, capsys)]
+        if i in SUBPROCESS:
+            p, secs = _run(tmp_path, module, args)
+            runs.append((p.returncode, p.stderr, secs))
+        for code, stderr, secs in runs:
+            err = stderr.strip().splitlines()
+            last = err[-1] if err else ""
+            problems = []
+            if code != 2:
+                problems.append(f"exit {code}")
+            if "Traceback" in stderr:
+                problems.append("traceback")
+            if needle not in last:
+                problems.append(f"last line {last!r} lacks {needle!r}")
+            if secs > LIMIT_S:
+                problems.append(f"took {secs:.1f} s")
+            if problems:
+                bad.append(f"{module} {' '.join(args)}: {'; '.join(problems)}\n{stderr[-600:]}")
     after = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     assert not bad, "\n\n".join(bad)
     assert after == before, f"something was written: {sorted(set(after) - set(before))}"
