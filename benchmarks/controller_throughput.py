@@ -1,6 +1,7 @@
 """Controller throughput: the full MoEC controller step vs the bare world, in one process.
 
-    python -m benchmarks.controller_throughput --num-envs 64 256 1024 --encoder symbolic clip [--out FILE]
+    python -m benchmarks.controller_throughput --num-envs 64 256 1024 --encoder symbolic clip \
+        [--clip-render every_step routed] [--out FILE]
 
 For each world count and context encoder it times, compile excluded, a jitted ``lax.scan`` of
 ``--steps`` steps of
@@ -11,6 +12,9 @@ For each world count and context encoder it times, compile excluded, a jitted ``
   the rule judge as an ``io_callback`` on failure steps; the worlds are the default preset's ten tasks
   cycled, with the shipped base controller and encoder;
 * the **bare world** (:func:`envs.env.step` under uniformly random valid actions) on the same worlds.
+
+Both are timed from the state after a first, untimed call of ``--steps`` steps (compilation and the
+episode start, where every world routes its first subgoal at once), i.e. in steady state.
 
 One JSON line per (encoder, worlds): ``encoder``, ``num_envs``, ``sps`` (controller env steps / s),
 ``env_sps``, ``ratio_vs_env`` (the limit is 1.0), ``compile_s``, ``judge_calls`` and the machine and
@@ -63,11 +67,12 @@ def _memory(spec: C.ControllerSpec, base_head, k: int, key) -> mem_lib.ExpertMem
     return mem
 
 
-def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone: str, encoder_ckpt: str) -> dict:
+def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone: str, encoder_ckpt: str,
+          clip_render: str = "every_step") -> dict:
     policy, params = load_pretrained(backbone)
     enc_params, enc_cfg, _ = load_encoder(encoder_ckpt)
     novel, merge = CALIBRATED_THRESHOLDS[encoder]
-    pc = adapt.PipelineConfig(encoder=encoder)
+    pc = adapt.PipelineConfig(encoder=encoder, clip_render=clip_render)
     pc = dataclasses.replace(pc, moec=pc.moec.replace(delta_novel=novel, delta_merge=merge))
     spec = adapt.controller_spec(policy, enc_cfg, pc)
     cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"], encoder=enc_params[encoder])
@@ -77,7 +82,13 @@ def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone
     init = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, pc.moec.embed_dim))
     carry0 = init(jax.random.split(jax.random.PRNGKey(0), n), worlds.params, worlds.plans, worlds.plan_lens)
     run = jax.jit(lambda k, c: C.run(k, c, worlds.params, cp, memory, spec, steps, judge=cb)[0])
-    compile_s, run_s, _ = timed(run, jax.random.PRNGKey(1), carry0, repeats=repeats)
+    # The first call compiles and runs the episode start, where every world starts its first subgoal at
+    # once (a burst of routing decisions); the timed calls continue from there (steady state).
+    t0 = time.perf_counter()
+    warm = jax.block_until_ready(run(jax.random.PRNGKey(0), carry0))
+    first_s = time.perf_counter() - t0
+    _, run_s, _ = timed(run, jax.random.PRNGKey(1), warm, repeats=repeats)
+    compile_s = first_s
 
     sp = policy.sp
 
@@ -91,10 +102,11 @@ def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone
             return (s, ts.observation), None
         return jax.lax.scan(body, (state, obs), jax.random.split(key, steps))[0]
 
-    env_compile_s, env_s, _ = timed(jax.jit(bare), jax.random.PRNGKey(2), carry0.state, carry0.obs, repeats=repeats)
+    env_compile_s, env_s, _ = timed(jax.jit(bare), jax.random.PRNGKey(2), warm.state, warm.obs, repeats=repeats)
     sps, env_sps = n * steps / run_s, n * steps / env_s
-    return {"bench": "controller_throughput", "encoder": encoder, "num_envs": n, "steps": steps, "experts": experts,
-            "sps": sps, "env_sps": env_sps, "ratio_vs_env": sps / env_sps, "compile_s": compile_s - run_s,
+    return {"bench": "controller_throughput", "encoder": encoder, "num_envs": n,
+            "clip_render": clip_render if encoder == "clip" else None, "max_routes": spec.max_routes, "steps": steps, "experts": experts,
+            "sps": sps, "env_sps": env_sps, "ratio_vs_env": sps / env_sps, "compile_s": compile_s - run_s, "timed_from_step": steps,
             "env_compile_s": env_compile_s - env_s, "judge_calls": cb.calls, "machine": machine_info(),
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
@@ -103,6 +115,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-envs", type=int, nargs="+", default=[64, 256, 1024])
     ap.add_argument("--encoder", nargs="+", default=list(ENCODERS), choices=ENCODERS)
+    ap.add_argument("--clip-render", nargs="+", default=["every_step", "routed"], choices=C.CLIP_RENDERS,
+                    help="how the clip encoder's frames are made (ControllerSpec.clip_render); one row each")
     ap.add_argument("--steps", type=int, default=100, help="controller steps per timed call")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--experts", type=int, default=32, help="experts in the memory routed over")
@@ -118,8 +132,9 @@ def main(argv=None) -> int:
     except ValueError as e:
         ap.error(str(e))
     for enc in a.encoder:
-        for n in a.num_envs:
-            emit(bench(n, enc, a.steps, a.repeats, a.experts, a.backbone, a.encoder_ckpt), a.out)
+        for cr in (a.clip_render if enc == "clip" else ["every_step"]):
+            for n in a.num_envs:
+                emit(bench(n, enc, a.steps, a.repeats, a.experts, a.backbone, a.encoder_ckpt, cr), a.out)
     return 0
 
 

@@ -45,13 +45,16 @@ class PipelineConfig:
     of each new head's own-context check (``Pipeline.own_context``); insert: ``"always"`` (the
     paper: every trained head is inserted) or ``"if_better"`` (only a head whose success on its
     own context's decision copies beats the base head's); fail_capacity: control-failure snapshots kept
-    per episode (every one is a growth candidate; past this many the oldest are dropped)."""
+    per episode (every one is a growth candidate; past this many the oldest are dropped); clip_render:
+    how the clip encoder's frames are made (``ControllerSpec.clip_render``)."""
 
     def __post_init__(self):
         if self.insert not in INSERT_POLICIES:
             raise ValueError(f"PipelineConfig.insert={self.insert!r} must be one of {INSERT_POLICIES}")
         if self.fail_capacity < 1:
             raise ValueError(f"PipelineConfig.fail_capacity={self.fail_capacity} must be >= 1")
+        if self.clip_render not in C.CLIP_RENDERS:
+            raise ValueError(f"PipelineConfig.clip_render={self.clip_render!r} must be one of {C.CLIP_RENDERS}")
         if self.own_copies < 1:
             raise ValueError(f"PipelineConfig.own_copies={self.own_copies} must be >= 1")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
@@ -74,6 +77,7 @@ class PipelineConfig:
     consolidate: bool = True
     judge: str = "rule"
     max_routes: int = 8
+    clip_render: str = "every_step"
     own_copies: int = 16
     # if_better (ours): on seed 0 of the default preset it measured 73.3 % vs always's 66.7 % (held out;
     # README, benchmarks/results/runs/); the paper's policy is insert=always.
@@ -118,7 +122,8 @@ def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.Controlle
     """The controller a run uses: the backbone's world and network, the run's MoEC config,
     encoder, routing budget and failure thresholds."""
     return C.ControllerSpec(sp=policy.sp, net=policy, moec=cfg.moec, encoder=cfg.encoder, enc_cfg=enc_cfg,
-                            max_routes=cfg.max_routes, failure=cfg.failure, fail_capacity=cfg.fail_capacity)
+                            max_routes=cfg.max_routes, failure=cfg.failure, fail_capacity=cfg.fail_capacity,
+                            clip_render=cfg.clip_render)
 
 
 class Pipeline:

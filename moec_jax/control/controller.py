@@ -44,6 +44,7 @@ from moec_jax.rl.rollout import track_outcome
 
 PyTree = Any
 BASE, MACRO = -1, -2  # expert codes in the trace besides memory slots
+CLIP_RENDERS = ("every_step", "routed")
 _IS_DAY = AGENT_FEATURES.index("is_day")
 
 
@@ -56,7 +57,12 @@ class ControllerSpec:
     max_routes: routing decisions per step (static M of ``routing.route_decisions``);
     greedy: take the arg-max action instead of sampling; fail_capacity: control-failure snapshots
     kept per episode (``ControllerCarry.fail_state``); head_tile: worlds per tile when the routed
-    memory heads are applied (``routing.apply_grouped``; a speed knob, not a result-changing one).
+    memory heads are applied (``routing.apply_grouped``; a speed knob, not a result-changing one);
+    clip_render (``encoder="clip"`` only): ``"every_step"`` renders every world's frame every step
+    (App. A.2's clip exactly), ``"routed"`` keeps the last 16 *poses* (agent cell, yaw, pitch, time of
+    day, mobs) and renders the 16 frames only for the worlds routed on a step, from the current
+    blocks (a block mined or placed in the last 16 steps shows in its present state in every frame;
+    ``benchmarks.clip_fidelity`` measures how far such clips are from exact ones in the encoder's space).
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -70,6 +76,7 @@ class ControllerSpec:
     max_routes: int = 16
     greedy: bool = False
     head_tile: int = 8
+    clip_render: str = "every_step"
     fail_capacity: int = 128
 
     def __post_init__(self):
@@ -79,6 +86,8 @@ class ControllerSpec:
             raise ValueError(f"policy={self.policy!r} must be 'heads' or 'teacher'")
         if self.max_routes < 1:
             raise ValueError(f"max_routes={self.max_routes} must be >= 1")
+        if self.clip_render not in CLIP_RENDERS:
+            raise ValueError(f"clip_render={self.clip_render!r} must be one of {CLIP_RENDERS}")
         if self.head_tile < 1:
             raise ValueError(f"head_tile={self.head_tile} must be >= 1")
         if self.fail_capacity < 1:
@@ -141,14 +150,72 @@ class ControllerCarry:
     teacher: Any = None
 
 
+def _routed_clips(spec: ControllerSpec) -> bool:
+    return spec.encoder == "clip" and spec.clip_render == "routed"
+
+
 def _frame(state: EnvState, obs: Observation, params: EnvParams, spec: ControllerSpec) -> jax.Array:
+    if _routed_clips(spec):
+        return pose_row(state)
     if spec.encoder == "clip":
         return render_lib.render(state, params, spec.sp, spec.render)
     return features.symbolic_features(obs)
 
 
 def _frame_ndim(spec: ControllerSpec) -> int:
-    return 3 if spec.encoder == "clip" else 1
+    return 3 if spec.encoder == "clip" and not _routed_clips(spec) else 1
+
+
+def pose_row(state: EnvState) -> jax.Array:
+    """What a frame needs besides the present blocks, as one i32 row ``[6 + 4 M + 10]``: the agent's
+    cell (3), yaw, pitch, time of day, the M mob kinds and M mob cells (``M = mob_capacity``), then an
+    undo record of the only two cells a step can change (``envs.env``: mining changes the attack
+    target, placing the place cell): each cell (3) and its block id, then the heightmap of their two
+    columns, all read in this (pre-step) state."""
+    m = state.mobs
+    cells = jnp.stack([env_lib.attack_target(state)[0], env_lib.place_cell(state)[0]])
+    cells = jnp.clip(cells, 0, jnp.array(state.blocks.shape) - 1)
+    ids = state.blocks[cells[:, 0], cells[:, 1], cells[:, 2]]
+    hm = state.heightmap[cells[:, 0], cells[:, 2]]
+    undo = jnp.concatenate([jnp.concatenate([cells, ids[:, None].astype(jnp.int32)], 1).reshape(-1), hm])
+    return jnp.concatenate([state.pos, jnp.stack([state.yaw, state.pitch, state.time]), m.kind,
+                            m.pos.reshape(-1), undo]).astype(jnp.int32)
+
+
+def posed(state: EnvState, row: jax.Array) -> EnvState:
+    """``state``'s blocks and heightmap seen with the pose (agent, time, mobs) of ``pose_row`` ``row``."""
+    m = state.mobs
+    k = m.kind.shape[0]
+    mobs = m.replace(kind=row[6:6 + k].astype(m.kind.dtype),
+                     pos=row[6 + k:6 + 4 * k].reshape(k, 3).astype(m.pos.dtype))
+    return state.replace(pos=row[:3].astype(state.pos.dtype), yaw=row[3].astype(state.yaw.dtype),
+                         pitch=row[4].astype(state.pitch.dtype), time=row[5].astype(state.time.dtype), mobs=mobs)
+
+
+def _undo(blocks, heightmap, row):
+    """Blocks and heightmap before the step whose pose row is ``row`` (its undo record written back)."""
+    u = row[-10:]
+    cells, ids, hm = u[:8].reshape(2, 4)[:, :3], u[:8].reshape(2, 4)[:, 3], u[8:]
+    for i in (1, 0):  # the attack cell's value wins where the two cells coincide (both were read before)
+        c = cells[i]
+        blocks = blocks.at[c[0], c[1], c[2]].set(ids[i].astype(blocks.dtype))
+        heightmap = heightmap.at[c[0], c[2]].set(hm[i].astype(heightmap.dtype))
+    return blocks, heightmap
+
+
+def render_clip(state: EnvState, poses: jax.Array, params: EnvParams, spec: ControllerSpec) -> jax.Array:
+    """``[16, H, W, 3]`` uint8: the frames of one world's pose clip ``poses [16, F]`` (oldest first; the
+    newest is ``state``'s).  Frame t's blocks are ``state``'s with the undo records of the steps after t
+    written back, newest first, so the frames equal those rendered at their own steps."""
+    def back(bh, row):
+        bh = _undo(*bh, row)
+        return bh, bh
+
+    _, (bs, hs) = jax.lax.scan(back, (state.blocks, state.heightmap), poses[:-1], reverse=True)
+    bs = jnp.concatenate([bs, state.blocks[None]])
+    hs = jnp.concatenate([hs, state.heightmap[None]])
+    return jax.vmap(lambda b, h, r: render_lib.render(posed(state.replace(blocks=b, heightmap=h), r), params,
+                                                      spec.sp, spec.render))(bs, hs, poses)
 
 
 _row = plans.plan_row
@@ -189,13 +256,33 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts)
 
 
-def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, need, rows, spec: ControllerSpec):
+def _encode_selected(carry: ControllerCarry, params: EnvParams, cp: ControllerParams, sel, spec: ControllerSpec):
+    """``[m, D]`` context embeddings of the worlds ``sel`` (``n``: padding).  With routed clips the
+    frames are rendered here, one world at a time and only for the real rows (a loop whose trip count is
+    the number of worlds routed on this step, so a step that routes nobody renders nothing)."""
+    n = carry.ptr.shape[0]
+    rows = jnp.minimum(sel, n - 1)
+    if not _routed_clips(spec):
+        return enc_lib.encode(spec.encoder, cp.encoder, carry.clip[rows], spec.enc_cfg)
+    d = carry.z.shape[-1]
+
+    def one(i, z):
+        w = rows[i]
+        at = lambda t: jax.tree.map(lambda x: x[w], t)  # noqa: E731
+        frames = render_clip(at(carry.state), carry.clip[w], at(params), spec)
+        return z.at[i].set(enc_lib.encode(spec.encoder, cp.encoder, frames[None], spec.enc_cfg)[0].astype(z.dtype))
+
+    return jax.lax.fori_loop(0, jnp.sum(sel < n), one, jnp.zeros((sel.shape[0], d), carry.z.dtype))
+
+
+def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, need, rows, spec: ControllerSpec,
+           params: EnvParams):
     """``routing.route_decisions`` for the worlds that need a decision, encoding only the
     clips of the (at most ``max_routes``) worlds it will route this step."""
     n = need.shape[0]
     m = min(spec.max_routes, n)
     sel = jnp.nonzero(need, size=m, fill_value=n)[0]  # the rows route_decisions picks
-    z_sel = enc_lib.encode(spec.encoder, cp.encoder, carry.clip[jnp.minimum(sel, n - 1)], spec.enc_cfg)
+    z_sel = _encode_selected(carry, params, cp, sel, spec)
     z = carry.z.at[sel].set(z_sel, mode="drop")
     cache, pending, _ = routing.route_decisions(memory, carry.route, need, rows[:, 1], z, spec.moec, m)
     # Contexts in which each memory expert was chosen: summed per slot for z_bar (Eq. 23).
@@ -227,7 +314,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     clip = clip_lib.clip_push(carry.clip, frames, _frame_ndim(spec))
     carry = carry.replace(clip=clip)
     # A world still waiting from an earlier step is routed now (unless its subgoal ended).
-    cache, z, pending, z_sum, z_n = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec)
+    cache, z, pending, z_sum, z_n = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec, params)
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
     logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)

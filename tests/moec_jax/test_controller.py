@@ -73,3 +73,35 @@ def test_heads_policy_routes_a_matching_expert_and_falls_back_to_base(sp):
     usage = C.expert_usage(trace, K)
     assert usage.shape == (N, K + 2) and usage.sum() == int(np.asarray(trace["live"]).sum())
     assert np.isfinite(np.asarray(out.z)).all()
+
+
+def test_routed_clips_render_the_frames_of_their_own_steps(sp, params, jit_reset):
+    """clip_render="routed": 16 pose rows (with the undo records of the cells a step can change) and the
+    newest state give back, frame by frame, the frames rendered at their own steps, while the agent
+    mines, places, moves and turns."""
+    from envs import actions as A, content, env as env_lib, render as render_lib
+    from tests.conftest import flat_state, give
+
+    state = flat_state(jit_reset(jax.random.PRNGKey(4), params)[0], sp).replace(pitch=jnp.int32(2))
+    state = give(state, dirt=8, wooden_pickaxe=1)
+    place = A.PLACE_START + content.PLACEABLE.index("dirt")
+    acts = np.random.default_rng(0).choice(
+        [A.ATTACK] * 6 + [place] * 3 + [A.FORWARD, A.TURN_LEFT, A.LOOK_UP, A.LOOK_DOWN, A.JUMP], size=40)
+    spec = C.ControllerSpec(sp=sp, net=Policy(sp=sp), encoder="clip", clip_render="routed")
+
+    def body(s, xs):
+        k, a = xs
+        out = (C.pose_row(s), render_lib.render(s, params, sp, spec.render), s)
+        return env_lib.step(k, s, a, params, sp)[0], out
+
+    run = jax.jit(lambda s: jax.lax.scan(body, s, (jax.random.split(jax.random.PRNGKey(5), len(acts)),
+                                                   jnp.asarray(acts, jnp.int32))))
+    _, (poses, frames, states) = run(state)
+    assert int((np.asarray(states.blocks[0]) != np.asarray(states.blocks[-1])).sum()) >= 3  # the world changed
+    clip = jax.jit(lambda s, p: C.render_clip(s, p, params, spec))
+    for end in (16, 28, 40):
+        last = jax.tree.map(lambda x: x[end - 1], states)
+        got = clip(last, poses[end - 16:end])
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(frames[end - 16:end]))
+    with pytest.raises(ValueError, match="clip_render"):
+        C.ControllerSpec(clip_render="sometimes")
