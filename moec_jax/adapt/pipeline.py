@@ -77,7 +77,7 @@ class PipelineConfig:
     consolidate: bool = True
     judge: str = "rule"
     max_routes: int = 8
-    clip_render: str = "every_step"
+    clip_render: str = "routed"
     own_copies: int = 16
     # if_better (ours): on seed 0 of the default preset it measured 73.3 % vs always's 66.7 % (held out;
     # README, benchmarks/results/runs/); the paper's policy is insert=always.

@@ -76,7 +76,7 @@ class ControllerSpec:
     max_routes: int = 16
     greedy: bool = False
     head_tile: int = 8
-    clip_render: str = "every_step"
+    clip_render: str = "routed"
     fail_capacity: int = 128
 
     def __post_init__(self):
