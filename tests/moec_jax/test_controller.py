@@ -105,3 +105,39 @@ def test_routed_clips_render_the_frames_of_their_own_steps(sp, params, jit_reset
         np.testing.assert_array_equal(np.asarray(got), np.asarray(frames[end - 16:end]))
     with pytest.raises(ValueError, match="clip_render"):
         C.ControllerSpec(clip_render="sometimes")
+
+
+@pytest.mark.slow  # two compiles of the whole controller with the clip encoder: about 150 s alone, 300 s loaded
+def test_routed_clips_route_like_every_step_clips_in_the_controller(sp):
+    """The whole controller with the clip encoder: routed clips (rendered at routing only) give the same
+    context embeddings, routing decisions and actions as clips rendered every step, same keys."""
+    import dataclasses
+
+    from envs import render as render_lib
+
+    names = ["dirt", "dirt", "wheat_seeds", "oak_log"]
+    spec, cp, mem, params, _ = _setup(sp, "heads", names, ["plains", "plains", "plains", "forest"])
+    ecfg = enc_lib.EncoderConfig(embed_dim=D, frame_height=16, frame_width=16, width=32, heads=2, text_width=32)
+    rp = render_lib.RenderParams(width=16, height=16)
+    cp = cp.replace(encoder=enc_lib.init_clip_model(jax.random.PRNGKey(9), ecfg))
+    every = dataclasses.replace(spec, encoder="clip", enc_cfg=ecfg, render=rp, clip_render="every_step")
+    routed = dataclasses.replace(every, clip_render="routed")
+    plans = [planner.plan_task(n) for n in names]
+    rows = jnp.asarray(np.stack([planner.plan_array(pl)[0] for pl in plans]))
+    lens = jnp.asarray([len(pl) for pl in plans], jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(2), N)
+    c_every = C.init_carry(keys, params, rows, lens, every, D)
+    # A memory expert keyed by world 0's first context, so that routing has a real choice to make.
+    z0 = enc_lib.encode("clip", cp.encoder, c_every.clip[:1], ecfg)[0]
+    mem = mem_lib.insert(mem, jnp.int32(tasks.SUBGOALS["dirt"][1]), z0, cp.base_head, jnp.int32(0))[0]
+    out = {}
+    for name, s in (("every", every), ("routed", routed)):
+        carry = C.init_carry(keys, params, rows, lens, s, D)
+        out[name] = jax.jit(lambda k, c, s=s: C.run(k, c, params, cp, mem, s, 40))(jax.random.PRNGKey(3), carry)
+    (ce, te), (cr, tr) = out["every"], out["routed"]
+    assert cr.clip.shape == (N, 16, C.pose_row(jax.tree.map(lambda x: x[0], cr.state)).shape[0])  # poses, not frames
+    np.testing.assert_allclose(np.asarray(cr.z), np.asarray(ce.z), atol=1e-5)
+    for k in ("expert", "ptr", "failed", "live"):
+        np.testing.assert_array_equal(np.asarray(tr[k]), np.asarray(te[k]), err_msg=k)
+    assert (np.asarray(te["expert"]) == 0).any()  # the memory expert was routed to
+    np.testing.assert_array_equal(np.asarray(cr.state.pos), np.asarray(ce.state.pos))
