@@ -204,7 +204,8 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
         while st.round < cfg.adapt_rounds:
             t0, steps0 = time.perf_counter(), st.env_steps
             st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic, consolidate=consolidate,
-                                   progress=lambda k: bar.update(k))
+                                   progress=lambda k: bar.update(k),
+                                   bars=lambda desc, total, unit: Progress(total, f"{label} {desc}", unit=unit))
             adapt.save_round(out, st, keep=2)
             if clock is not None:
                 clock.tick()

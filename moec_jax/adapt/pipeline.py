@@ -33,6 +33,15 @@ PyTree = Any
 INSERT_POLICIES = ("always", "if_better")
 OWN_CHUNK = 100  # steps per jitted call of the own-context check
 OWN_SETS = ("decide", "report", "fresh", "decide_fresh")
+RESET_CHUNK = 64  # worlds per call of the one compiled world generation (reset) a pipeline holds
+PPO_CHUNK_MAX = 8  # at most this many PPO updates per jitted call (a progress tick between calls)
+
+
+def ppo_chunk(updates: int) -> int:
+    """Updates per jitted PPO call: the largest divisor of ``updates`` up to ``PPO_CHUNK_MAX``, so
+    ``updates`` is whole calls of one compiled scan (the runner carries its key: splitting the
+    scan changes no result)."""
+    return max(d for d in range(1, min(PPO_CHUNK_MAX, updates) + 1) if updates % d == 0)
 
 
 @dataclass(frozen=True)
@@ -102,20 +111,19 @@ def context_params(env_params, state):
         init_inventory=jnp.broadcast_to(state.inventory, env_params.init_inventory.shape))
 
 
-def ppo_start_states(key, state, env_params, sp: StaticEnvParams, n: int, n_fresh: int):
-    """The ``n`` start states of one new expert's PPO worlds (issue #17): ``n - n_fresh`` copies of the
-    failure state C_fail (Sec. 3.3, "resumes from the failure point") and ``n_fresh`` fresh worlds of
-    its context (``context_params``: the subgoal's start state in that context, keys from ``key``).
+def fresh_start_args(key, state, env_params, n_fresh: int):
+    """The reset arguments of one new expert's ``n_fresh`` fresh PPO worlds: keys ``[n_fresh, 2]`` (from
+    ``key``) and ``context_params`` ``[n_fresh]`` of the failing world's ``env_params`` and ``state``."""
+    return jax.random.split(key, n_fresh), context_params(_rep(env_params, n_fresh), state)
 
-    Args: state EnvState (no batch axis); env_params EnvParams of the failing world (no batch axis);
-    n, n_fresh static ints.  Returns (EnvState [n], EnvParams [n])."""
-    p = _rep(env_params, n)
-    fail = _rep(state, n - n_fresh)
-    if n_fresh == 0:
-        return fail, p
-    fresh, _ = jax.vmap(lambda k, pp: env_lib.reset(k, pp, sp))(
-        jax.random.split(key, n_fresh), context_params(_rep(env_params, n_fresh), state))
-    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), fail, fresh), p
+
+def assemble_starts(state, env_params, fresh, n: int):
+    """(EnvState [n], EnvParams [n]): ``n - n_fresh`` copies of C_fail ``state``, then the ``fresh``
+    states ``[n_fresh]`` (None when there are none); the failing world's params repeated."""
+    fail = _rep(state, n - (0 if fresh is None else jax.tree.leaves(fresh)[0].shape[0]))
+    if fresh is None:
+        return fail, _rep(env_params, n)
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), fail, fresh), _rep(env_params, n)
 
 
 def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.ControllerSpec:
@@ -152,7 +160,11 @@ class Pipeline:
         self.judge = judge_lib.JudgeCallback(judge_lib.make_judge(cfg.judge), self.sp, log=self.attribution,
                                              replan=replan or judge_lib.default_replanner, send_states=send_states)
         spec, D = self.spec, m.embed_dim
-        self._init = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, D))
+        sp = self.sp
+        # World generation is the largest program to compile (about as long as the controller step), and
+        # every phase needs fresh worlds: one compiled reset of RESET_CHUNK worlds serves them all.
+        self._reset_chunk = jax.jit(jax.vmap(lambda k, p: env_lib.reset(k, p, sp)))
+        self._init = jax.jit(lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, spec, D))
         self._run = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, cfg.chunk, judge=self.judge))
         self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
         self._init_heads = jax.jit(
@@ -171,11 +183,42 @@ class Pipeline:
         self._bc = jax.jit(functools.partial(bc_lib.bc_refine, head_apply, epochs=m.bc_epochs, lr=m.bc_lr,
                                              minibatch_size=m.bc_minibatch_size))
         self._trainers: dict[str, tuple] = {}
-        self._vinit = self._vchunk = self._vroll = None
+        self._vinit = self._vchunk = None
         E, F = cfg.ppo_envs, cfg.ppo_fresh_starts
-        self._starts_fn = lambda k, s, p: ppo_start_states(k, s, p, self.sp, E, F)
-        self._starts = jax.jit(self._starts_fn)
-        self._own_init_b = self._own_step_b = None
+        self._fresh_args = jax.jit(jax.vmap(lambda k, s, p: fresh_start_args(k, s, p, F)))
+        self._assemble = jax.jit(jax.vmap(lambda s, p, f: assemble_starts(s, p, f, E)))
+        self._own_args_b = self._own_init_b = self._own_step_b = None
+
+    def reset_worlds(self, keys, params):
+        """Fresh resets of M worlds: (EnvState [M], TimeStep [M]) for keys ``[M, 2]`` and EnvParams
+        ``[M]``, in calls of the pipeline's one compiled reset of ``RESET_CHUNK`` worlds (the last call
+        padded with repeats of world 0, dropped).  A world's reset depends on its key and params alone."""
+        M = int(np.shape(keys)[0])
+        outs = []
+        for i in range(0, M, RESET_CHUNK):
+            idx = np.arange(i, i + RESET_CHUNK)
+            idx[idx >= M] = 0
+            out = self._reset_chunk(jnp.asarray(keys)[idx], jax.tree.map(lambda x: x[idx], params))
+            outs.append(jax.tree.map(lambda x: x[:min(RESET_CHUNK, M - i)], out))
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
+
+    def start_states(self, keys, states, env_params):
+        """The ``ppo_envs`` start states of B new experts' PPO worlds (issue #17), per context: ``ppo_envs -
+        ppo_fresh_starts`` copies of the failure state C_fail (Sec. 3.3, "resumes from the failure point"),
+        then ``ppo_fresh_starts`` fresh worlds of its context (``context_params``: the subgoal's start state
+        in that context; reset keys split from ``keys[j]``, ``fresh_start_args``).
+
+        Args: keys ``[B, 2]``; C_fail ``states`` EnvState [B]; the failing worlds' EnvParams [B].
+        Returns (EnvState [B, ppo_envs], EnvParams [B, ppo_envs])."""
+        B, F = int(np.shape(keys)[0]), self.cfg.ppo_fresh_starts
+        fresh = None
+        if F > 0:
+            kf, pf = self._fresh_args(keys, states, env_params)  # [B, F, ...]
+            flat = jax.tree.map(lambda x: x.reshape((B * F,) + x.shape[2:]), (kf, pf))
+            fresh = jax.tree.map(lambda x: x.reshape((B, F) + x.shape[1:]), self.reset_worlds(*flat)[0])
+        if fresh is None:
+            return jax.vmap(lambda s, p: assemble_starts(s, p, None, self.cfg.ppo_envs))(states, env_params)
+        return self._assemble(states, env_params, fresh)
 
     def reset_attribution(self) -> None:
         """Forget the judge verdicts logged so far (a cached pipeline reused for a new run)."""
@@ -196,7 +239,8 @@ class Pipeline:
             raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
         cp = cp or self.cp
         k_reset, k_run = jax.random.split(key)
-        carry = self._init(jax.random.split(k_reset, self.n), worlds.params, worlds.plans, worlds.plan_lens)
+        state, ts = self.reset_worlds(jax.random.split(k_reset, self.n), worlds.params)
+        carry = self._init(state, ts.observation, worlds.params, worlds.plans, worlds.plan_lens)
         env_params = worlds.params
         if self.mesh is not None:
             env_params = sharding.shard_worlds(env_params, self.mesh)
@@ -262,14 +306,16 @@ class Pipeline:
 
     # ---- PPO trainers (head-only for experts, full for the monolithic baseline)
     def trainer(self, mode: str):
-        """``[ppo, init, update_chunk, rollout]`` of PPO in ``mode`` (built and jitted once per mode)."""
+        """``[ppo, init, update_chunk]`` of PPO in ``mode`` (built and jitted once per mode; head-only PPO
+        keeps ``bc_samples`` transitions of its latest rollout, ``RunnerState.sample``)."""
         if mode not in self._trainers:
             c = self.cfg
             pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
-                                     updates_per_chunk=c.ppo_updates, total_updates=c.ppo_updates,
+                                     updates_per_chunk=ppo_chunk(c.ppo_updates), total_updates=c.ppo_updates,
+                                     sample_size=c.bc_samples if mode == "head_only" else 0,
                                      episode_steps=c.ppo_episode_steps or 1500)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
-            self._trainers[mode] = [ppo, jax.jit(ppo.init), None, jax.jit(ppo.rollout)]
+            self._trainers[mode] = [ppo, jax.jit(ppo.init), None]
         return self._trainers[mode]
 
     def _ppo_limit(self, state, row) -> int:
@@ -289,16 +335,18 @@ class Pipeline:
                          "entropy": [round(float(x), 4) for x in np.asarray(m.entropy)]}
         return last
 
-    def train_head(self, key, mode: str, params: dict, state, env_params, row):
+    def train_head(self, key, mode: str, params: dict, state, env_params, row, progress=None):
         """PPO (``mode``) for one saved failure ``state`` (EnvState, no batch axis) on subgoal ``row [3]``:
-        ``ppo_envs`` worlds from ``ppo_start_states`` (C_fail copies and fresh worlds of its context).
+        ``ppo_envs`` worlds from ``start_states`` (C_fail copies and fresh worlds of its context).
+        progress: called with the updates done after each jitted chunk (or None).
         -> (params, metrics dict (``_metrics``), BC sample of the trained head's trajectories or None)."""
         trainer = self.trainer(mode)
-        ppo, init, chunk, rollout = trainer
+        ppo, init, chunk = trainer
         E = self.cfg.ppo_envs
-        k_init, k_roll, k_start = jax.random.split(key, 3)
+        k_init, _, k_start = jax.random.split(key, 3)
         limit = self._ppo_limit(state, row)
-        states, p_rep = self._starts(k_start, state, env_params)
+        one = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)  # noqa: E731
+        states, p_rep = jax.tree.map(lambda x: x[0], self.start_states(one(k_start), one(state), one(env_params)))
         runner = init(k_init, params, p_rep, jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
                       initial_states=states, limits=jnp.full((E,), limit, jnp.int32))
         if self.mesh is not None:
@@ -306,26 +354,25 @@ class Pipeline:
         if chunk is None:  # compiled once per mode, with the runner's shardings when sharded
             chunk = trainer[2] = (sharding.jit_update_chunk(ppo, runner, self.mesh) if self.mesh is not None
                                   else jax.jit(ppo.update_chunk))
-        runner, m = chunk(runner)
-        metrics = self._metrics(jax.device_get(m), limit)
+        runner, m = _chunked(chunk, runner, self.cfg.ppo_updates, progress)
+        metrics = self._metrics(m, limit)
         if int(runner.nonfinite_at) >= 0:
             self.log(f"[adapt] PPO produced a non-finite loss at update {int(runner.nonfinite_at)}; "
                      "the parameters from before it are kept")
-        sample = None
-        if mode == "head_only":  # the expert's own trajectories, for BC refinement after a merge
-            _, traj, _ = rollout(runner, k_roll)
-            sample = _bc_sample(traj, self.cfg.bc_samples, k_roll)
+        # the expert's own trajectories (its last PPO rollout), for BC refinement after a merge
+        sample = _bc_sample(runner.sample) if runner.sample is not None else None
         return runner.params, metrics, sample
 
-    def train_mono(self, key, params: dict, states, env_params, rows, n: int):
+    def train_mono(self, key, params: dict, states, env_params, rows, n: int, progress=None):
         """The monolithic baseline's full-parameter PPO on one round's failure contexts, all at once: one
         shared policy on ``B x ppo_envs`` worlds (B = ``max_new_experts``; context j's worlds are
-        ``ppo_start_states`` of it, as its expert's; with n < B real contexts they repeat in turn), for
+        ``start_states`` of it, as its expert's; with n < B real contexts they repeat in turn), for
         ``round(ppo_updates * n / B)`` updates, so it takes as many environment steps as the n experts
         (the same adaptation budget).  Its weights carry over from round to round (continual).
 
         Args as ``train_heads`` (states / env_params / rows ``[B]``; only the first n are read) and
-        ``params`` the shared policy's {"backbone", "head"}.  -> (params, metrics)."""
+        ``params`` the shared policy's {"backbone", "head"}; progress: called with 1 after each update,
+        or None.  -> (params, metrics)."""
         B, E = int(np.shape(rows)[0]), self.cfg.ppo_envs
         if "mono" not in self._trainers:
             pc = PPOConfig.from_moec(self.cfg.moec, num_envs=B * E, mode="full", reset_to="initial",
@@ -333,13 +380,12 @@ class Pipeline:
                                      episode_steps=self.cfg.ppo_episode_steps or 1500)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers["mono"] = [ppo, jax.jit(ppo.init), None, None]
-            self._mono_starts = jax.jit(jax.vmap(self._starts_fn))
         trainer = self._trainers["mono"]
         ppo, init = trainer[0], trainer[1]
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
         ctx = np.arange(B) % n
         k_init, k_start = jax.random.split(key)
-        st_b, p_b = self._mono_starts(jax.random.split(k_start, B), take(states, ctx), take(env_params, ctx))
+        st_b, p_b = self.start_states(jax.random.split(k_start, B), take(states, ctx), take(env_params, ctx))
         flat = lambda t: jax.tree.map(lambda x: x.reshape((B * E,) + x.shape[2:]), t)  # noqa: E731
         limits = np.repeat([self._ppo_limit(take(states, int(j)), np.asarray(rows[int(j)])) for j in ctx], E)
         row_flat = np.repeat(np.asarray(rows)[ctx], E, axis=0)
@@ -350,12 +396,8 @@ class Pipeline:
         if trainer[2] is None:
             trainer[2] = (sharding.jit_update_chunk(ppo, runner, self.mesh) if self.mesh is not None
                           else jax.jit(ppo.update_chunk))
-        updates = max(1, int(round(self.cfg.ppo_updates * n / B)))
-        ms = []
-        for _ in range(updates):
-            runner, m = trainer[2](runner)
-            ms.append(jax.device_get(m))
-        m = jax.tree.map(lambda *xs: np.concatenate(xs), *ms)
+        updates = self.mono_updates(n, B)
+        runner, m = _chunked(trainer[2], runner, updates, progress)
         if int(runner.nonfinite_at) >= 0:
             self.log(f"[adapt] the monolithic PPO produced a non-finite loss at update {int(runner.nonfinite_at)}; "
                      "the parameters from before it are kept")
@@ -363,14 +405,19 @@ class Pipeline:
         out.update(updates=updates, env_steps=updates * B * E * self.cfg.moec.rollout_len, contexts=n)
         return runner.params, out
 
-    def train_heads(self, keys, heads, states, env_params, rows, n: int):
+    def mono_updates(self, n: int, B: int) -> int:
+        """The monolithic baseline's PPO updates for n of B contexts (``train_mono``: n experts' budget)."""
+        return max(1, int(round(self.cfg.ppo_updates * n / B)))
+
+    def train_heads(self, keys, heads, states, env_params, rows, n: int, progress=None):
         """Head-only PPO of up to B new experts at once, vmapped over their stacked heads (issue #18):
         the same program per head as ``train_head`` (same keys -> the same result up to float reduction
         order; tested), one compile for B.
 
         Args: keys [B, 2]; heads: stacked head params, leaves [B, ...]; states EnvState [B] (C_fail of
         each); env_params EnvParams [B]; rows i32 [B, 3]; n: how many of the B rows are real (the rest
-        only pad to a fixed B, one compiled shape; their results are dropped).
+        only pad to a fixed B, one compiled shape; their results are dropped); progress: called with
+        the head-updates done (of ``n * ppo_updates``) after each jitted chunk, or None.
         Returns a list of n (head params, metrics, BC sample).  With a mesh of several devices, one
         ``train_head`` after another (the sharded trainer)."""
         bb = self.base_params["backbone"]
@@ -379,11 +426,12 @@ class Pipeline:
             out = []
             for j in range(n):
                 p, mt, smp = self.train_head(keys[j], "head_only", {"backbone": bb, "head": take(heads, j)},
-                                             take(states, j), take(env_params, j), np.asarray(rows[j]))
+                                             take(states, j), take(env_params, j), np.asarray(rows[j]),
+                                             progress=progress)
                 out.append((p["head"], mt, smp))
             return out
         runners, limits = self.expert_runners(keys, heads, states, env_params, rows, n)
-        runners, m = self.advance_experts(runners)
+        runners, m = self.advance_experts(runners, None if progress is None else (lambda k: progress(k * n)))
         return self.finish_experts(runners, m, keys, limits, n)
 
     def expert_runners(self, keys, heads, states, env_params, rows, n: int):
@@ -394,39 +442,38 @@ class Pipeline:
             ppo = dataclasses.replace(self.trainer("head_only")[0], mesh=None)
             bb, E = self.base_params["backbone"], self.cfg.ppo_envs
 
-            def init_one(k, head, state, p, row, limit):
-                k_init, _, k_start = jax.random.split(k, 3)
-                st, p_rep = self._starts_fn(k_start, state, p)
+            def init_one(k, head, st, p_rep, row, limit):
+                k_init = jax.random.split(k, 3)[0]
                 return ppo.init(k_init, {"backbone": bb, "head": head}, p_rep, jnp.broadcast_to(row, (E, 3)),
                                 initial_states=st, limits=jnp.full((E,), limit, jnp.int32))
 
             self._vinit = jax.jit(jax.vmap(init_one))
             self._vchunk = jax.jit(jax.vmap(ppo.update_chunk))
-            self._vroll = jax.jit(jax.vmap(ppo.rollout))
         B = int(np.shape(rows)[0])
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
         limits = np.array([self._ppo_limit(take(states, j), np.asarray(rows[j])) if j < n else 1 for j in range(B)],
                           np.int32)
-        runners = self._vinit(keys, heads, states, env_params, jnp.asarray(rows, jnp.int32), jnp.asarray(limits))
+        k_start = jax.vmap(lambda k: jax.random.split(k, 3)[2])(keys)
+        st, p_rep = self.start_states(k_start, states, env_params)
+        runners = self._vinit(keys, heads, st, p_rep, jnp.asarray(rows, jnp.int32), jnp.asarray(limits))
         return runners, limits
 
-    def advance_experts(self, runners):
-        """``ppo_updates`` more PPO updates of every stacked runner (one vmapped scan).
-        -> (runners, UpdateMetrics leaves [B, ppo_updates])."""
-        return self._vchunk(runners)
+    def advance_experts(self, runners, progress=None):
+        """``ppo_updates`` more PPO updates of every stacked runner (vmapped scans of ``ppo_chunk``
+        updates; progress: called with the updates done after each, or None).
+        -> (runners, UpdateMetrics leaves [B, ppo_updates], host)."""
+        return _chunked(self._vchunk, runners, self.cfg.ppo_updates, progress, axis=1)
 
     def finish_experts(self, runners, m, keys, limits, n: int):
         """-> n (head params, metrics, BC sample) from trained runners (``train_heads``' result)."""
-        k_roll = jax.vmap(lambda k: jax.random.split(k, 3)[1])(keys)
-        _, traj, _ = self._vroll(runners, k_roll)
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
-        m, bad = jax.device_get(m), np.asarray(runners.nonfinite_at)
+        bad = np.asarray(runners.nonfinite_at)
         out = []
         for j in range(n):
             if bad[j] >= 0:
                 self.log(f"[adapt] PPO of new expert {j} produced a non-finite loss at update {int(bad[j])}; "
                          "the parameters from before it are kept")
-            sample = _bc_sample(take(traj, j), self.cfg.bc_samples, k_roll[j])
+            sample = _bc_sample(take(runners.sample, j))
             out.append((take(runners.params["head"], j), self._metrics(take(m, j), int(limits[j])), sample))
         return out
 
@@ -439,7 +486,16 @@ class Pipeline:
         return self.own_contexts(jnp.asarray(key)[None], {h: one(p) for h, p in heads.items()}, one(state),
                                  one(env_params), np.asarray(row)[None], 1, sets=sets)[0]
 
-    def own_contexts(self, keys, heads: dict, states, env_params, rows, n: int, sets=OWN_SETS) -> list[dict]:
+    def own_budgets(self, states, rows, n: int) -> np.ndarray:
+        """i64 [B]: each own-context copy's step budget, the subgoal ``rows[j]``'s failure budget from
+        ``states[j]`` (0 for the B - n padding rows).  The check runs ``ceil(max / OWN_CHUNK)`` calls at most."""
+        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
+        return np.array([failure_lib.subgoal_budget(self.cfg.failure, np.asarray(rows[j]), int(
+            task_lib.subgoal_measure(take(states, j), jnp.asarray(rows[j], jnp.int32)))) if j < n else 0
+                         for j in range(int(np.shape(rows)[0]))], np.int64)
+
+    def own_contexts(self, keys, heads: dict, states, env_params, rows, n: int, sets=OWN_SETS,
+                     progress=None) -> list[dict]:
         """Success of each head on held-out copies of its own failure context, for B contexts in one
         batched rollout.  Per context j (``states[j]``: C_fail; ``keys[j]``): ``own_copies`` copies of
         C_fail under fresh keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken
@@ -452,32 +508,33 @@ class Pipeline:
 
         Args: keys [B, 2]; heads: name -> stacked head params, leaves [B, ...] (head h of context j
         is ``heads[h][j]``); states EnvState [B]; env_params EnvParams [B]; rows i32 [B, 3]; n: the
-        real contexts (the rest pad to a fixed B; not run past step 0).  Returns n dicts
+        real contexts (the rest pad to a fixed B; not run past step 0); progress: called with the steps
+        run (``OWN_CHUNK`` per call, up to ``own_budgets(...).max()``), or None.  Returns n dicts
         {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}}}."""
         names = list(heads)
         B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
-        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
-        budgets = np.array([failure_lib.subgoal_budget(self.cfg.failure, np.asarray(rows[j]), int(
-            task_lib.subgoal_measure(take(states, j), jnp.asarray(rows[j], jnp.int32)))) if j < n else 0
-                            for j in range(B)], np.int64)
+        budgets = self.own_budgets(states, rows, n)
         key_sh = (B, S, H, E)
         if self._own_init_b is None:
             sp_ = self.sp
 
-            def init_one(k, state, p, row):  # -> per (set, copy): start state, params, key
+            def args_one(k, state, p):  # -> reset keys [2, E] and params [E] of the two fresh sets
                 k_sets = jax.random.split(k, S)  # decide, report, fresh, decide_fresh
+                fresh_k = jnp.stack([jax.random.split(jax.random.fold_in(k_sets[i], 1), E) for i in (2, 3)])
+                return fresh_k, context_params(_rep(p, E), state)
+
+            def init_one(k, state, p, fresh):  # -> per (set, copy): start state, params, key
+                k_sets = jax.random.split(k, S)
                 p_rep = _rep(p, E)
                 fresh_p = context_params(p_rep, state)
-                fresh, fresh_d = (jax.vmap(lambda kk, pp: env_lib.reset(kk, pp, sp_)[0])(
-                    jax.random.split(jax.random.fold_in(k_sets[i], 1), E), fresh_p) for i in (2, 3))
-                st = jax.tree.map(lambda c, f, d: jnp.stack([c, c, f, d]), _rep(state, E), fresh, fresh_d)
+                st = jax.tree.map(lambda c, f: jnp.stack([c, c, f[0], f[1]]), _rep(state, E), fresh)
                 pp = jax.tree.map(lambda a, f: jnp.stack([a, a, f, f]), p_rep, fresh_p)
                 wk = jax.vmap(lambda kk: jax.random.split(kk, E))(k_sets)
                 return st, pp, wk
 
-            def init(ks, sts, ps, rws, hs):  # shapes from the arguments: one trace per (B, heads)
+            def init(ks, sts, ps, rws, hs, fresh):  # shapes from the arguments: one trace per (B, heads)
                 B, H = rws.shape[0], len(hs)
-                st, pp, wk = jax.vmap(init_one)(ks, sts, ps, rws)  # leaves [B, S, E, ...]
+                st, pp, wk = jax.vmap(init_one)(ks, sts, ps, fresh)  # leaves [B, S, E, ...]
                 over_h = lambda t: jax.tree.map(  # noqa: E731
                     lambda x: jnp.broadcast_to(x[:, :, None], x.shape[:2] + (H,) + x.shape[2:]).reshape((-1,) + x.shape[3:]), t)
                 st, pp, wk = over_h(st), over_h(pp), over_h(wk)
@@ -492,15 +549,22 @@ class Pipeline:
 
             act = rollout_lib.per_world_policy(self.policy)
             bb = self.base_params["backbone"]
+            self._own_args_b = jax.jit(jax.vmap(args_one))
             self._own_init_b = jax.jit(init)
             self._own_step_b = jax.jit(lambda hw, wk, c, pp, r, t0: rollout_lib.rollout(
                 act, {"backbone": bb, **hw}, wk, c, pp, sp_, OWN_CHUNK, rows=r, step0=t0)[0])
+        fk, fp = self._own_args_b(keys, states, env_params)  # [B, 2, E, 2], [B, E]
+        fp2 = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], (B, 2) + x.shape[1:]).reshape((B * 2 * E,) + x.shape[2:]), fp)
+        fresh = self.reset_worlds(fk.reshape(B * 2 * E, -1), fp2)[0]
+        fresh = jax.tree.map(lambda x: x.reshape((B, 2, E) + x.shape[1:]), fresh)
         c, pp, wk, r, heads_w = self._own_init_b(keys, states, env_params, jnp.asarray(rows, jnp.int32),
-                                                 [heads[h] for h in names])
+                                                 [heads[h] for h in names], fresh)
         step0 = np.asarray(c.state.step)
         budget_w = np.broadcast_to(budgets[:, None, None, None], key_sh).reshape(-1)
         for i in range(-(-int(budgets.max()) // OWN_CHUNK)):
             c = self._own_step_b(heads_w, wk, c, pp, r, jnp.int32(i * OWN_CHUNK))
+            if progress is not None:
+                progress(OWN_CHUNK)
             over = np.asarray(c.state.step) - step0 >= budget_w
             if bool((np.asarray(c.success | c.done) | over).all()):
                 break
@@ -513,10 +577,21 @@ class Pipeline:
                               for si, s in enumerate(OWN_SETS) if s in sets}} for j in range(n)]
 
 
-def _bc_sample(traj, size: int, key) -> dict:
-    """``size`` transitions (obs, cond, action, action mask) drawn from a rollout ``[T, E]``."""
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (traj.obs, traj.cond, traj.action))
-    total = flat[2].shape[0]
-    idx = jax.random.choice(key, total, (size,), replace=total < size)
-    obs, cond, act = jax.device_get(jax.tree.map(lambda x: x[idx], flat))
+def _chunked(chunk, runner, updates: int, progress=None, axis: int = 0):
+    """``updates`` PPO updates as calls of the compiled ``chunk`` (K updates each, ``ppo_chunk``),
+    ``progress(K)`` after each.  -> (runner, UpdateMetrics on the host, leaves concatenated along
+    the update ``axis`` (1 for vmapped runners))."""
+    ms = []
+    while sum(np.shape(m.policy_loss)[axis] for m in ms) < updates:
+        runner, m = chunk(runner)
+        ms.append(jax.device_get(m))
+        if progress is not None:
+            progress(int(np.shape(m.policy_loss)[axis]))
+    return runner, jax.tree.map(lambda *xs: np.concatenate(xs, axis), *ms)
+
+
+def _bc_sample(sample) -> dict:
+    """A BC sample on the host: ``RunnerState.sample`` (``bc_samples`` transitions {obs, cond, action}
+    drawn from the head's latest PPO rollout, ``PPOConfig.sample_size``)."""
+    obs, cond, act = jax.device_get((sample["obs"], sample["cond"], sample["action"]))
     return {"obs": obs, "cond": np.asarray(cond), "action": np.asarray(act)}

@@ -42,6 +42,7 @@ the failure state itself (Sec. 3.3: "resumes from the failure point").
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -80,13 +81,15 @@ class AdaptState:
 
 
 def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, monolithic: bool,
-                consolidate: bool | None = None, progress=None) -> AdaptState:
+                consolidate: bool | None = None, progress=None, bars=None) -> AdaptState:
     """One adaptation round (module docstring, steps 1-4).  Pure in its inputs: the keys come
     from ``(seed, round)``, so a resumed run repeats exactly what an uninterrupted one does.
 
     monolithic: also train ``st.mono`` (the full fine-tuning baseline) on the same contexts;
     consolidate: merge experts (Sec. 3.4); ``None`` takes ``pipe.cfg.consolidate`` (False is
-    Fig. 6's no-merge arm); progress: a callable taking env steps done (or None)."""
+    Fig. 6's no-merge arm); progress: a callable taking the controller episode's env steps done (or
+    None); bars: ``bars(desc, total, unit)`` -> a context manager with ``update(n)`` (a progress bar,
+    ``moec_jax.infra.io.Progress``) for the PPO and own-context phases, or None for silence."""
     r, m, cfg = st.round, pipe.cfg.moec, pipe.cfg
     consolidate = cfg.consolidate if consolidate is None else consolidate
     n_before = len(pipe.attribution)
@@ -120,7 +123,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         states_b = jax.tree.map(lambda x: x[idx], carry.fail_state)
         params_b = jax.tree.map(lambda x: x[fail_world[idx]], worlds.params)
         t0 = time.perf_counter()
-        results = pipe.train_heads(keys, init_heads, states_b, params_b, rows[idx], len(chosen))
+        with _bar(bars, f"round {r}: PPO of {len(chosen)} experts", len(chosen) * cfg.ppo_updates, "update") as bar:
+            results = pipe.train_heads(keys, init_heads, states_b, params_b, rows[idx], len(chosen),
+                                       progress=None if bar is None else bar.update)
         wall["ppo"], t0 = time.perf_counter() - t0, time.perf_counter()
         env_steps += len(chosen) * cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
         # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head,
@@ -128,8 +133,11 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         new_heads = jax.tree.map(lambda *xs: jnp.stack(xs), *([h for h, _, _ in results]
                                                              + [pipe.base_params["head"]] * (B - len(chosen))))
         base_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), pipe.base_params["head"])
-        owns = pipe.own_contexts(jnp.stack([stream_key(seed, OWN_STREAM, r, j) for j in range(B)]),
-                                 {"base": base_b, "expert": new_heads}, states_b, params_b, rows[idx], len(chosen))
+        own_total = int(pipe.own_budgets(states_b, rows[idx], len(chosen)).max())
+        with _bar(bars, f"round {r}: own-context check", own_total, "step") as bar:
+            owns = pipe.own_contexts(jnp.stack([stream_key(seed, OWN_STREAM, r, j) for j in range(B)]),
+                                     {"base": base_b, "expert": new_heads}, states_b, params_b, rows[idx],
+                                     len(chosen), progress=None if bar is None else bar.update)
         wall["own_context"], t0 = time.perf_counter() - t0, time.perf_counter()
     for j, i in enumerate(chosen):
         w = int(fail_world[i])
@@ -152,8 +160,11 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
             progress(0)
     mono_metrics = None
     if chosen and monolithic and st.mono is not None:  # the same contexts and budget for the shared policy
-        st.mono, mono_metrics = pipe.train_mono(stream_key(seed, PPO_STREAM, r, B), st.mono, states_b, params_b,
-                                                rows[idx], len(chosen))
+        mono_updates = pipe.mono_updates(len(chosen), B)
+        with _bar(bars, f"round {r}: full fine-tuning PPO", mono_updates, "update") as bar:
+            st.mono, mono_metrics = pipe.train_mono(stream_key(seed, PPO_STREAM, r, B), st.mono, states_b,
+                                                    params_b, rows[idx], len(chosen),
+                                                    progress=None if bar is None else bar.update)
         mono_metrics.pop("curve", None)
         wall["mono"] = time.perf_counter() - t0
     inserted_slots = []
@@ -202,6 +213,11 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     })
     st.memory, st.env_steps, st.round = memory, env_steps, r + 1
     return st
+
+
+def _bar(bars, desc: str, total: int, unit: str):
+    """``bars(desc, total, unit)``, or a context yielding None when ``bars`` is None."""
+    return contextlib.nullcontext() if bars is None else bars(desc, total, unit)
 
 
 def growth_candidates(pipe: Pipeline, memory, carry):

@@ -34,10 +34,10 @@ def json_safe(obj):
 class Progress:
     """A progress bar on stderr with rate and ETA (``tqdm``; in a non-terminal it prints a line at
     most every few seconds instead of redrawing): ``with Progress(total, "eval") as p: p.update(n)``.
-    ``disable=True`` keeps it silent."""
+    ``disable=True`` keeps it silent; ``unit`` names what ``update`` counts (steps, updates)."""
 
-    def __init__(self, total: int, desc: str = "", stream=None, disable: bool = False):
-        self.total, self.desc = max(1, int(total)), desc
+    def __init__(self, total: int, desc: str = "", stream=None, disable: bool = False, unit: str = "step"):
+        self.total, self.desc, self.unit = max(1, int(total)), desc, unit
         self.stream = stream if stream is not None else sys.stderr
         self.disable = disable
         self._bar = None
@@ -56,7 +56,7 @@ class Progress:
         if self._bar is None:
             tty = hasattr(self.stream, "isatty") and self.stream.isatty()
             self._bar = tqdm(total=self.total, desc=self.desc, file=self.stream, disable=self.disable,
-                             dynamic_ncols=tty, mininterval=0.2 if tty else 5.0, leave=True, unit="step",
+                             dynamic_ncols=tty, mininterval=0.2 if tty else 5.0, leave=True, unit=self.unit,
                              unit_scale=True)
         return self
 

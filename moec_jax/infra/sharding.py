@@ -249,22 +249,23 @@ def describe(x: jax.Array) -> dict:
 # --------------------------------------------------------------------------- PPO
 def runner_shardings(runner, mesh: Mesh, axis: str = WORLDS):
     """A ``ppo.RunnerState`` of shardings: ``env``, ``obs``, ``ep_return`` over worlds; ``params``,
-    ``opt_state``, ``key``, ``update``, ``nonfinite_at`` replicated."""
+    ``opt_state``, ``key``, ``update``, ``nonfinite_at`` and the kept ``sample`` (if any) replicated."""
     ws, rs = world_sharding(mesh, axis), replicated(mesh)
     over = lambda t, s: jax.tree.map(lambda _: s, t)
     return runner.replace(params=over(runner.params, rs), opt_state=over(runner.opt_state, rs),
                           env=over(runner.env, ws), obs=over(runner.obs, ws), ep_return=ws, key=rs, update=rs,
-                          nonfinite_at=rs)
+                          nonfinite_at=rs, sample=over(runner.sample, rs))
 
 
 def shard_runner(runner, mesh: Mesh, axis: str = WORLDS):
     """Place a ``ppo.RunnerState`` as :func:`runner_shardings` says (worlds split, the rest replicated)."""
     per_world = shard_worlds((runner.env, runner.obs, runner.ep_return), mesh, axis)
-    rep = replicate((runner.params, runner.opt_state, runner.key, runner.update, runner.nonfinite_at), mesh)
+    rep = replicate((runner.params, runner.opt_state, runner.key, runner.update, runner.nonfinite_at,
+                     runner.sample), mesh)
     env, obs, ep_return = per_world
-    params, opt_state, key, update, nonfinite_at = rep
+    params, opt_state, key, update, nonfinite_at, sample = rep
     return runner.replace(params=params, opt_state=opt_state, env=env, obs=obs, ep_return=ep_return, key=key,
-                          update=update, nonfinite_at=nonfinite_at)
+                          update=update, nonfinite_at=nonfinite_at, sample=sample)
 
 
 def jit_update_chunk(ppo, runner, mesh: Mesh, axis: str = WORLDS):

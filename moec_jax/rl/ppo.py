@@ -77,6 +77,9 @@ class PPOConfig:
     shaping_coef: float = 0.0
     updates_per_chunk: int = 1
     total_updates: int = 10
+    # not in paper: transitions (obs, cond, action) of the latest update's rollout kept in
+    # RunnerState.sample (0: none); the BC store of a new expert's trajectories (App. A.4)
+    sample_size: int = 0
 
     def __post_init__(self):
         hints = typing.get_type_hints(type(self))
@@ -95,6 +98,8 @@ class PPOConfig:
         for name in ("discount", "gae_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
+        if self.sample_size < 0:
+            raise ValueError(f"PPOConfig.sample_size={self.sample_size!r} must be >= 0")
         for name in ("vf_coef", "ent_coef", "shaping_coef"):
             if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be finite and >= 0")
@@ -224,7 +229,9 @@ class RunnerState:
 
     params {"backbone", "head"}; opt_state over the trainable part; env: the adapter's carry;
     obs [N] next observation; ep_return f32 [N] running return; key; update i32 updates done;
-    nonfinite_at i32 first update whose loss was not finite (-1: none).
+    nonfinite_at i32 first update whose loss was not finite (-1: none); sample: ``cfg.sample_size``
+    transitions {"obs", "cond" i32 [S, 3], "action" i32 [S]} drawn from the latest update's rollout
+    (zeros before the first update; None when ``sample_size`` is 0).
     """
 
     params: PyTree
@@ -235,6 +242,7 @@ class RunnerState:
     key: jax.Array
     update: jax.Array
     nonfinite_at: jax.Array
+    sample: Any = None
 
 
 @struct.dataclass
@@ -303,10 +311,14 @@ class PPO:
             raise ValueError(f"params must be {{'backbone': ..., 'head': ...}}, got keys {sorted(params)}")
         k_env, k_run = jax.random.split(key)
         carry, obs = self.env.init(k_env, *env_args, **env_kwargs)
-        n = self.cfg.num_envs
+        n, S = self.cfg.num_envs, self.cfg.sample_size
+        sample = None
+        if S:
+            sample = {"obs": jax.tree.map(lambda x: jnp.zeros((S,) + x.shape[1:], x.dtype), obs),
+                      "cond": jnp.zeros((S, 3), jnp.int32), "action": jnp.zeros((S,), jnp.int32)}
         return RunnerState(params=params, opt_state=self.optimizer().init(self.trainable(params)), env=carry,
                            obs=obs, ep_return=jnp.zeros((n,), jnp.float32), key=k_run,
-                           update=jnp.int32(0), nonfinite_at=jnp.int32(-1))
+                           update=jnp.int32(0), nonfinite_at=jnp.int32(-1), sample=sample)
 
     def _value(self, params, obs, cond):
         return self.policy.head_from_features(params["head"], self.policy.features(params["backbone"], obs, cond), obs)[1]
@@ -356,6 +368,13 @@ class PPO:
                                   last_value, c.discount, c.gae_lambda)
         flat = jax.tree.map(lambda x: x.reshape((c.batch_size,) + x.shape[2:]), (traj, adv, target))
         params = runner.params
+        sample = runner.sample
+        if c.sample_size:  # fold_in: a key of its own, the update's other draws unchanged
+            idx = jax.random.choice(jax.random.fold_in(k_perm, 1), c.batch_size, (c.sample_size,),
+                                    replace=c.batch_size < c.sample_size)
+            sample = jax.tree.map(lambda x: jnp.take(x, idx, axis=0),
+                                  {"obs": flat[0].obs, "cond": flat[0].cond.astype(jnp.int32),
+                                   "action": flat[0].action})
         grad_fn = jax.value_and_grad(self._minibatch_loss, has_aux=True)
 
         def minibatch(carry, idx):
@@ -387,7 +406,7 @@ class PPO:
             finite=finite.astype(jnp.float32))
         bad_now = ~finite & (runner.nonfinite_at < 0)
         runner = runner.replace(params=self.combine(params, trainable), opt_state=opt_state,
-                                update=runner.update + 1,
+                                update=runner.update + 1, sample=sample,
                                 nonfinite_at=jnp.where(bad_now, runner.update, runner.nonfinite_at))
         return runner, metrics
 

@@ -319,13 +319,15 @@ def test_llm_planner_run_end_to_end_against_a_local_endpoint(ckpts, cache, tmp_p
 
 def test_ppo_start_states_mix_fail_copies_and_fresh_worlds_of_the_context(pipeline_and_worlds, sp, jit_reset):
     """A new expert's PPO worlds: the first ``n - n_fresh`` restore C_fail exactly, the rest are new
-    worlds of its context (C_fail's biome, time of day and inventory, step 0, other terrain)."""
-    from moec_jax.adapt.pipeline import ppo_start_states
+    worlds of its context (C_fail's biome, time of day and inventory, step 0, other terrain), reset
+    from their own keys (the pipeline's one compiled reset, in chunks, equals a reset per world)."""
+    from moec_jax.adapt.pipeline import fresh_start_args
     cfg, pipe, worlds = pipeline_and_worlds
     params = jax.tree.map(lambda x: x[0], worlds.params)
     state = jit_reset(jax.random.PRNGKey(3), params)[0]
     state = state.replace(inventory=state.inventory.at[5].set(3), time=jnp.int32(777), step=jnp.int32(40))
-    states, p = ppo_start_states(jax.random.PRNGKey(4), state, params, sp, 4, 2)
+    one = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)  # noqa: E731
+    states, p = jax.tree.map(lambda x: x[0], pipe.start_states(one(jax.random.PRNGKey(4)), one(state), one(params)))
     assert states.pos.shape == (4, 3) and p.max_steps.shape == (4,)
     for i in (0, 1):
         same = jax.tree.map(lambda a, b, i=i: np.array_equal(np.asarray(a[i]), np.asarray(b)), states, state)
@@ -335,6 +337,11 @@ def test_ppo_start_states_mix_fail_copies_and_fresh_worlds_of_the_context(pipeli
         assert np.array_equal(np.asarray(states.inventory[i]), np.asarray(state.inventory))
         assert int(states.step[i]) == 0 and not np.array_equal(np.asarray(states.blocks[i]), np.asarray(state.blocks))
     assert pipe.cfg.ppo_fresh_starts == 2  # ppo_envs = 4, half of them fresh by default
+    keys, fresh_p = fresh_start_args(jax.random.PRNGKey(4), state, params, 2)
+    for i in (0, 1):
+        alone = jit_reset(keys[i], jax.tree.map(lambda x, i=i: x[i], fresh_p))[0]
+        same = jax.tree.map(lambda a, b, i=i: np.array_equal(np.asarray(a[2 + i]), np.asarray(b)), states, alone)
+        assert all(jax.tree.leaves(same)), i
 
 
 def test_vmapped_expert_ppo_equals_sequential_ppo_per_head(pipeline_and_worlds, jit_reset):
@@ -348,7 +355,9 @@ def test_vmapped_expert_ppo_equals_sequential_ppo_per_head(pipeline_and_worlds, 
     keys = jax.random.split(jax.random.PRNGKey(6), B)
     base = pipe.base_params["head"]
     heads = jax.tree.map(lambda x: jnp.stack([x] * B), base)
-    vm = pipe.train_heads(keys, heads, states, params, rows, B)
+    ticks = []
+    vm = pipe.train_heads(keys, heads, states, params, rows, B, progress=ticks.append)
+    assert sum(ticks) == B * pipe.cfg.ppo_updates  # the PPO bar counts every head-update once
     for j in range(B):
         take = lambda t, j=j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
         p, m, sample = pipe.train_head(keys[j], "head_only", {"backbone": pipe.base_params["backbone"], "head": base},
@@ -359,6 +368,24 @@ def test_vmapped_expert_ppo_equals_sequential_ppo_per_head(pipeline_and_worlds, 
         assert any(jax.tree.leaves(moved))  # PPO changed the head (the comparison is not of two no-ops)
         assert vm[j][1]["curve"]["episodes"] == m["curve"]["episodes"] and vm[j][1]["episode_cap"] == m["episode_cap"]
         assert np.array_equal(vm[j][2]["action"], sample["action"])
+
+
+def test_ppo_runs_in_whole_chunks_and_reports_each():
+    """``ppo_chunk`` divides the update count (one compiled scan length); ``_chunked`` calls the chunk
+    until the count is reached, ticks progress per call and concatenates metrics along the update axis."""
+    from moec_jax.adapt.pipeline import PPO_CHUNK_MAX, _chunked, ppo_chunk
+    from moec_jax.rl.ppo import UpdateMetrics
+    assert [ppo_chunk(u) for u in (1, 7, 8, 12, 48, 50)] == [1, 7, 8, 6, 8, 5]
+    assert all(u % ppo_chunk(u) == 0 and ppo_chunk(u) <= PPO_CHUNK_MAX for u in range(1, 200))
+    fields = UpdateMetrics.__dataclass_fields__
+
+    def chunk(r, k=4, b=3):  # runner = updates done; metrics leaves [b, k] (vmapped over b heads)
+        return r + k, UpdateMetrics(**{f: np.tile(np.arange(r, r + k, dtype=np.float32), (b, 1)) for f in fields})
+
+    ticks = []
+    r, m = _chunked(chunk, 0, 12, ticks.append, axis=1)
+    assert r == 12 and ticks == [4, 4, 4]
+    assert np.array_equal(m.policy_loss, np.tile(np.arange(12, dtype=np.float32), (3, 1)))
 
 
 class _ScalarTracker:

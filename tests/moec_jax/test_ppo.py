@@ -173,6 +173,27 @@ def test_no_retracing_across_updates(trained):
     assert len(traces) == 2 and traces[0] > 0 and traces[1] == traces[0], traces
 
 
+def test_kept_sample_is_drawn_from_the_rollout_without_changing_training(setup, trained):
+    """``sample_size``: the runner keeps that many transitions of its latest rollout (the BC store's
+    sample) from a key of its own, so the trained parameters equal those of a run that keeps none."""
+    ppo, _, runner0 = setup
+    runner0_ref, runner_ref, _, _ = trained
+    ppo_s = make_train(ppo.cfg.replace(sample_size=20), TINY, policy=ppo.policy)
+    r = ppo_s.init(jax.random.PRNGKey(1), runner0.params, batch_params(
+        tasks.task_params("dirt").replace(hostile_spawn_rate=jnp.float32(0.0)), N_ENVS),
+        jnp.asarray(tasks.SUBGOALS["dirt"]), initial_states=runner0.env.initial)
+    assert r.sample["action"].shape == (20,) and not np.asarray(r.sample["action"]).any()  # zeros before any update
+    chunk = jax.jit(ppo_s.update_chunk)
+    r, _ = chunk(r)
+    first = np.asarray(r.sample["action"])
+    r, _ = chunk(r)
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)), r.params, runner_ref.params)
+    assert all(jax.tree.leaves(same))  # the sample's key is its own: training is unchanged
+    assert np.array_equal(np.asarray(r.sample["cond"]), np.broadcast_to(np.asarray(tasks.SUBGOALS["dirt"]), (20, 3)))
+    assert not np.array_equal(first, np.asarray(r.sample["action"]))  # redrawn from each new rollout
+    assert jax.tree.leaves(r.sample["obs"])[0].shape[0] == 20
+
+
 def test_nonfinite_loss_stops_with_the_update_step_and_keeps_params(setup):
     ppo, chunk, runner0 = setup
     head = jax.tree.map(lambda x: x, runner0.params["head"])
