@@ -194,11 +194,14 @@ class Pipeline:
         ``[M]``, in calls of the pipeline's one compiled reset of ``RESET_CHUNK`` worlds (the last call
         padded with repeats of world 0, dropped).  A world's reset depends on its key and params alone."""
         M = int(np.shape(keys)[0])
+        # Host copies: every call then has the same (default) input placement, whatever the caller's
+        # arrays were (mesh-sharded failure states, fresh keys), so the reset compiles once.
+        keys, params = np.asarray(keys), jax.tree.map(np.asarray, params)
         outs = []
         for i in range(0, M, RESET_CHUNK):
             idx = np.arange(i, i + RESET_CHUNK)
             idx[idx >= M] = 0
-            out = self._reset_chunk(jnp.asarray(keys)[idx], jax.tree.map(lambda x: x[idx], params))
+            out = self._reset_chunk(keys[idx], jax.tree.map(lambda x: x[idx], params))
             outs.append(jax.tree.map(lambda x: x[:min(RESET_CHUNK, M - i)], out))
         return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
 
@@ -567,6 +570,8 @@ class Pipeline:
                 progress(OWN_CHUNK)
             over = np.asarray(c.state.step) - step0 >= budget_w
             if bool((np.asarray(c.success | c.done) | over).all()):
+                if progress is not None:  # every copy is decided: the rest of the budget is not needed
+                    progress(max(0, int(budgets.max()) - (i + 1) * OWN_CHUNK))
                 break
         won = (np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)).reshape(key_sh)
         ok = won.mean(-1)
