@@ -1,5 +1,5 @@
 """The front door: ``python -m experiments.run [--preset NAME] [--tasks ...] [--trials N] [--seed S]
-[--name NAME] [--set key=value ...] [--resume runs/NAME]``.
+[--name NAME] [--set key=value ...] [--resume runs/NAME] [--compile-cache DIR|off]``.
 
 With the ``moec`` agent (every preset but ``random``) it loads the shipped base controller
 (``moec_jax/checkpoints/backbone``) and context encoder (``moec_jax/checkpoints/encoder``), runs the adaptation
@@ -17,7 +17,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -33,6 +35,10 @@ from moec_jax.infra import checks
 from moec_jax.infra.io import Progress, cpu_model, json_safe, write_atomic, write_json
 
 
+# Compiles are most of a short run on CPU; programs with the judge's host callback are not cached by JAX.
+DEFAULT_COMPILE_CACHE = "~/.cache/moec_jax/xla"
+
+
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
     """-> (config, resuming).  Exits with a message naming the bad value on bad input."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -45,7 +51,23 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
                     help="override any config key, dotted for nested ones (trials=3, adapt.moec.tau=0.2, "
                          "adapt.failure.budget=mine:800); repeat --set for several; a key given twice is an error")
     ap.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR with its saved config")
+    ap.add_argument("--compile-cache", metavar="DIR", default=None,
+                    help="JAX's persistent compilation cache: compiled programs are kept in DIR and a later run "
+                         "loads them instead of compiling (results are unchanged); 'off' disables it. Default "
+                         f"from the command line: $JAX_COMPILATION_CACHE_DIR or {DEFAULT_COMPILE_CACHE}/<cpu model>")
     a = ap.parse_args(argv)
+    cache_dir = a.compile_cache
+    if cache_dir is None and argv is None:  # the command line, not main([...]) from Python (tests)
+        # one folder per processor model: XLA compiles for the host CPU's features
+        cpu = re.sub(r"[^A-Za-z0-9]+", "-", cpu_model()).strip("-") or "cpu"
+        cache_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(Path(DEFAULT_COMPILE_CACHE).expanduser() / cpu)
+    if cache_dir and cache_dir != "off":
+        d = Path(cache_dir).expanduser().absolute()
+        there = next(p for p in (d, *d.parents) if p.exists())  # JAX creates the rest on its first write
+        if not there.is_dir() or not os.access(there, os.W_OK):
+            ap.error(f"--compile-cache {cache_dir!r}: {str(there)!r} is not a writable directory; give another "
+                     "directory or 'off'")
+        jax.config.update("jax_compilation_cache_dir", str(d))
     if a.resume:
         if a.preset or a.tasks or a.trials or a.seed is not None or a.name or a.set:
             ap.error("--resume takes the run's saved configuration; do not combine it with other options")
@@ -142,7 +164,8 @@ def git_commit() -> str | None:
 def meta(cfg, wall: float) -> dict:
     return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
             "machine": platform.platform(), "processor": cpu_model(),
-            "cpus": __import__("os").cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__}
+            "cpus": os.cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__,
+            "compile_cache": jax.config.jax_compilation_cache_dir or None}
 
 
 def run_random(cfg, out: Path, clock: RunClock | None = None) -> dict:

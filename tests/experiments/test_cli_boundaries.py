@@ -33,6 +33,7 @@ def _cases(tmp: Path):
         ("experiments.run", ["--seed", "99999999999999999999"], "seed=99999999999999999999"),
         ("experiments.run", ["--trials", "100000000"], "GiB"),
         ("experiments.run", ["--set", f"out_root={a_file}"], "is a file"),
+        ("experiments.run", ["--compile-cache", f"{a_file}/cache"], "--compile-cache"),
         ("experiments.run", ["--name", ".."], "name='..'"),
         ("experiments.run", ["--name", "."], "name='.'"),
         ("experiments.run", ["--set", "trails=3"], "did you mean trials"),
