@@ -323,6 +323,30 @@ class PPO:
     def _value(self, params, obs, cond):
         return self.policy.head_from_features(params["head"], self.policy.features(params["backbone"], obs, cond), obs)[1]
 
+    def _final_values(self, truncated, params, final_obs, cond):
+        """f32 [N]: V(final observation) where a world was truncated (the bootstrap of GAE), else 0.
+
+        Computed only on steps where some world truncated (``lax.cond``).  Under ``jax.vmap`` (the B
+        experts' PPO in one program, ``Pipeline.train_heads``) a batched predicate would turn that cond
+        into a select that runs the backbone on every step (30 % of the vmapped rollout, measured); the
+        custom batching rule keeps one cond, on whether any world of any batch member truncated."""
+
+        def values(t, p, o, c):
+            return jnp.where(t, self._value(p, o, c), 0.0)
+
+        @jax.custom_batching.custom_vmap
+        def final_values(t, p, o, c):
+            return jax.lax.cond(t.any(), lambda: values(t, p, o, c), lambda: jnp.zeros(t.shape, jnp.float32))
+
+        @final_values.def_vmap
+        def _rule(axis_size, in_batched, t, p, o, c):
+            axes = [jax.tree.map(lambda b: 0 if b else None, ib) for ib in in_batched]
+            batched = jax.vmap(values, in_axes=tuple(axes))
+            zeros = jnp.zeros((axis_size,) + t.shape[int(bool(in_batched[0])):], jnp.float32)
+            return jax.lax.cond(t.any(), lambda: batched(t, p, o, c), lambda: zeros), True
+
+        return final_values(truncated, params, final_obs, cond)
+
     def rollout(self, runner: RunnerState, key: jax.Array):
         """H steps of N worlds in one scan -> (runner, Transition [T, N, ...], last_value [N])."""
         params, pol, env = runner.params, self.policy, self.env
@@ -336,13 +360,12 @@ class PPO:
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits, -1), action[:, None], -1)[:, 0]
             carry, next_obs, out = env.step(k_env, r.env, action, )
-            final_value = jax.lax.cond(out.truncated.any(), lambda: self._value(params, out.final_obs, cond),
-                                       lambda: jnp.zeros_like(value))
+            final_value = self._final_values(out.truncated, params, out.final_obs, cond)
             ep_ret = r.ep_return + out.reward
             done = out.terminated | out.truncated
             tr = Transition(obs=r.obs, cond=cond, feats=feats if keep_feats else None, action=action, logp=logp,
                             value=value, reward=out.reward, terminated=out.terminated, truncated=out.truncated,
-                            success=out.success, final_value=jnp.where(out.truncated, final_value, 0.0),
+                            success=out.success, final_value=final_value,
                             episode_return=jnp.where(done, ep_ret, 0.0))
             return r.replace(env=carry, obs=next_obs, ep_return=jnp.where(done, 0.0, ep_ret)), tr
 
