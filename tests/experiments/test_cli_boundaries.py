@@ -85,6 +85,8 @@ def _cases(tmp: Path):
         ("benchmarks.ppo_throughput", ["--num-envs", "3", "--rollout-len", "3"], "not divisible"),
         ("benchmarks.scaling", ["--devices", "0"], "--devices [0]"),
         ("benchmarks.render_throughput", ["--ckpt", BACKBONE], "not a context encoder"),
+        ("benchmarks.expert_ppo", ["--repeats", "0"], "--repeats 0"),
+        ("benchmarks.expert_ppo", ["--preset", "random"], "trains no experts"),
     ]
 
 
