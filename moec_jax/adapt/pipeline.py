@@ -382,7 +382,7 @@ class Pipeline:
                                      updates_per_chunk=1, total_updates=1,
                                      episode_steps=self.cfg.ppo_episode_steps or 1500)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
-            self._trainers["mono"] = [ppo, jax.jit(ppo.init), None, None]
+            self._trainers["mono"] = [ppo, jax.jit(ppo.init), None]
         trainer = self._trainers["mono"]
         ppo, init = trainer[0], trainer[1]
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
