@@ -93,6 +93,10 @@ class RunConfig:
     seed stream, worlds adaptation never saw) and / or ``rerun`` (Sec. 4.1's protocol: the first adaptation
     round's worlds reset and re-run with the updated memory); a second protocol evaluates the base, the
     full fine-tune and MoEC again as ``<variant>@<protocol>``.
+    eval_copies: evaluation variants that differ only in their memory mask (the base controller, MoEC, the
+    ``groups`` and ``memory_size`` ablations) and share a protocol are played as copies of the worlds in one
+    episode, this many at a time (:func:`moec_jax.adapt.evaluate_variants`; every copy equals its separate
+    evaluation); 1 plays each variant alone.
     """
 
     name: str = "default"
@@ -116,6 +120,7 @@ class RunConfig:
     out_root: str = "runs"
     planner: str = "graph"
     protocols: tuple[str, ...] = ("held_out",)
+    eval_copies: int = 1
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
     # ppo_updates = 48: the learning curves of `python -m experiments.expert_curves`
     # (benchmarks/results/expert_curves.json) level off there (own-context success 19.5 % -> 43-45 % at 48-56 updates).
@@ -138,7 +143,7 @@ class RunConfig:
                 if v not in allowed:
                     raise ValueError(f"{f}: {v!r} is not one of {allowed}")
         for f, lo in (("trials", 1), ("world_size", 8), ("world_height", 16), ("adapt_rounds", 0),
-                      ("step_limit_short", 1), ("step_limit_long", 1), ("devices", 1)):
+                      ("step_limit_short", 1), ("step_limit_long", 1), ("devices", 1), ("eval_copies", 1)):
             if getattr(self, f) < lo:
                 raise ValueError(f"{f}={getattr(self, f)} must be >= {lo}")
         for f, lo in (("chunk", 1), ("ppo_envs", 1), ("ppo_updates", 1), ("ppo_episode_steps", 0),

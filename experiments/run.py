@@ -139,6 +139,8 @@ def validate(cfg: cfg_lib.RunConfig, ap: argparse.ArgumentParser) -> None:
                 sp = StaticEnvParams(**manifest["config"]["static_env_params"])
     try:
         checks.world_batch(n, bytes_per_world(sp))
+        if cfg.eval_copies > 1:
+            checks.world_batch(n * cfg.eval_copies, bytes_per_world(sp), what="tasks x trials x eval_copies")
         checks.writable_dir(Path(cfg.out_root) / cfg.name, "out_root / name")
     except ValueError as e:
         ap.error(str(e))
@@ -290,27 +292,74 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     return out
 
 
+def _maskable(how: dict) -> bool:
+    """A variant that differs from MoEC only in which memory slots are live (batchable as a copy)."""
+    return how["memory"] in ("empty", "all", "groups", "fraction") and not {"params", "judge", "plans"} & set(how)
+
+
+def variant_mask(how: dict, memory, seed: int) -> np.ndarray:
+    """bool ``[K]``: the slots of the adapted ``memory`` a maskable variant keeps (``empty``: none)."""
+    kind = how["memory"]
+    if kind == "empty":
+        return np.zeros(np.shape(memory.valid), bool)
+    if kind == "all":
+        return np.asarray(memory.valid)
+    if kind == "groups":
+        return adapt.group_mask(memory, how["groups"])
+    return adapt.size_mask(memory, how["fraction"], seed)
+
+
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None) -> dict:
+    """Every variant of ``variants``, resuming from the ``evals/*.json`` already written.  Variants that
+    differ only in their memory mask and share a protocol run as copies of one episode, up to
+    ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each equals its separate evaluation)."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
     evals = {}
     todo = variants(cfg, st)
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
+    path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
+    proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
+
+    def record(name, res, wall):
+        res["wall_s"] = wall
+        evals[name] = res
+        write_json(path(name), res)
+        if clock is not None:
+            clock.tick()
+        if metrics is not None:
+            metrics.scalars(st.env_steps, {"success": sum(t["success_rate"] for t in res["tasks"].values())
+                                           / len(res["tasks"]), "wall_s": wall}, prefix=f"eval/{name}")
+
     with Progress(len(todo) * horizon, "evaluate") as bar:
-        for name, how in todo:
-            path = out / "evals" / f"{name}.json"
-            if path.exists():
-                evals[name] = json.loads(path.read_text())
+        for i, (name, how) in enumerate(todo):
+            if name in evals:
+                continue
+            if path(name).exists():
+                evals[name] = json.loads(path(name).read_text())
                 bar.update(horizon)
                 continue
+            if cfg.eval_copies > 1 and _maskable(how):
+                batch = [(n2, h2) for n2, h2 in todo[i:] if n2 not in evals and not path(n2).exists()
+                         and _maskable(h2) and proto(h2) == proto(how)][:cfg.eval_copies]
+                if len(batch) > 1:
+                    t0 = time.time()
+                    names = [n2 for n2, _ in batch]
+                    masks = np.stack([variant_mask(h2, st.memory, cfg.seed) for _, h2 in batch])
+                    results = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names,
+                                                      progress=lambda k, v=len(batch): bar.update(k * v),
+                                                      key=adapt.protocol_key(proto(how), cfg.seed))
+                    wall = time.time() - t0
+                    for n2, res in zip(names, results):  # the batch's wall time, shared evenly
+                        res["batch"] = {"variants": names, "wall_s": wall}
+                        record(n2, res, wall / len(batch))
+                    continue
             memory, cp = st.memory, pipe.cp
             if how["memory"] == "empty":
                 memory = pipe.empty_memory()
-            elif how["memory"] == "groups":
-                memory = adapt.restrict_memory(memory, adapt.group_mask(memory, how["groups"]))
-            elif how["memory"] == "fraction":
-                memory = adapt.restrict_memory(memory, adapt.size_mask(memory, how["fraction"], cfg.seed))
+            elif how["memory"] in ("groups", "fraction"):
+                memory = adapt.restrict_memory(memory, variant_mask(how, memory, cfg.seed))
             if how.get("params") == "mono":
                 cp = C.ControllerParams(backbone=st.mono["backbone"], base_head=st.mono["head"], encoder=pipe.cp.encoder)
             judge = None
@@ -320,7 +369,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 except (ValueError, KeyError) as e:
                     log(f"[run] {name}: skipped, no LLM endpoint configured ({e})")
                     evals[name] = {"skipped": f"no LLM endpoint configured: {e}"}
-                    write_json(path, evals[name])
+                    write_json(path(name), evals[name])
                     bar.update(horizon)
                     continue
             t0 = time.time()
@@ -331,18 +380,11 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                                       plan_fn=plan_fn)
             res = adapt.evaluate_frozen(pipe, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
                                         progress=lambda k: bar.update(k), desc=name,
-                                        key=adapt.protocol_key(how.get("protocol", cfg.protocol), cfg.seed))
+                                        key=adapt.protocol_key(proto(how), cfg.seed))
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
-            res["wall_s"] = time.time() - t0
             res["experts_live"] = int(jnp.sum(memory.valid))
-            evals[name] = res
-            write_json(path, res)
-            if clock is not None:
-                clock.tick()
-            if metrics is not None:
-                metrics.scalars(st.env_steps, {"success": sum(t["success_rate"] for t in res["tasks"].values())
-                                               / len(res["tasks"]), "wall_s": res["wall_s"]}, prefix=f"eval/{name}")
+            record(name, res, time.time() - t0)
     return evals
 
 

@@ -27,6 +27,7 @@ class SegmentTracker:
         self.closed_slot = np.full(n, -1, np.int64)
         self.closed_ptr = np.full(n, -2, np.int64)
         self.episodes: list[tuple[int, bool]] = []
+        self.worlds: list[int] = []  # the world of each episode
 
     def feed(self, trace: dict, success: np.ndarray, done: np.ndarray) -> None:
         """One chunk's trace ``[T, N]``; ``success`` / ``done`` ``[N]``: the carry after the chunk."""
@@ -69,10 +70,12 @@ class SegmentTracker:
         w, t, slot, ok = (np.concatenate(x) for x in zip(*closed))
         order = np.lexsort((t, w))  # world by world, in time
         self.episodes += [(int(s), bool(k)) for s, k in zip(slot[order], ok[order])]
+        self.worlds += [int(x) for x in w[order]]
 
     def finish(self) -> list[tuple[int, bool]]:
         w = np.nonzero(self.slot >= 0)[0]
         self.episodes += [(int(s), False) for s in self.slot[w]]
+        self.worlds += [int(x) for x in w]
         self.slot[w] = -1
         return self.episodes
 
@@ -80,7 +83,9 @@ class SegmentTracker:
 @dataclass
 class EpisodeResult:
     """One controller episode of ``N`` worlds (host arrays).  usage ``[N, K + 2]`` steps per
-    memory slot, then base head, then macro executor; expert_episodes [(slot, success)]."""
+    memory slot, then base head, then macro executor; expert_episodes [(slot, success)], with
+    expert_worlds the world of each; carry the final controller carry (None for one copy of a batched
+    episode, ``copy``)."""
 
     success: np.ndarray
     steps: np.ndarray
@@ -91,4 +96,18 @@ class EpisodeResult:
     usage: np.ndarray
     expert_episodes: list
     env_steps: int
-    carry: C.ControllerCarry
+    carry: C.ControllerCarry | None
+    expert_worlds: list | None = None
+
+    def copy(self, v: int, copies: int) -> "EpisodeResult":
+        """Copy ``v`` of an episode of ``copies`` copies of ``N / copies`` worlds
+        (``controller.ControllerSpec.copies``): its rows, its expert episodes in their order, world
+        indices within the copy; no carry (the per-slot context sums and failure buffer are shared)."""
+        n = self.success.shape[0] // copies
+        rows = slice(v * n, (v + 1) * n)
+        mine = [i for i, w in enumerate(self.expert_worlds) if w // n == v]
+        steps = self.steps[rows]
+        return EpisodeResult(success=self.success[rows], steps=steps, ret=self.ret[rows], failures=self.failures[rows],
+                             planning=self.planning[rows], control=self.control[rows], usage=self.usage[rows],
+                             expert_episodes=[self.expert_episodes[i] for i in mine], env_steps=int(steps.sum()),
+                             carry=None, expert_worlds=[self.expert_worlds[i] - v * n for i in mine])

@@ -2,6 +2,8 @@
 (Table 2's expert groups, Fig. 3's memory sizes)."""
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -37,6 +39,37 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
         res = pipe.episode(stream_key(seed, EVAL_STREAM) if key is None else key, worlds, memory, cp=cp,
                            progress=progress, stage=desc)
     verdicts = pipe.attribution.sources(n_before)
+    return summarise(res, worlds, trials, verdicts, getattr(judge or pipe.judge.judge, "name", "rule"))
+
+
+def evaluate_variants(pipe: Pipeline, worlds: Worlds, trials: int, memory, masks, seed: int, names, progress=None,
+                      key=None) -> list[dict]:
+    """The frozen protocol for V variants of ``memory`` that differ only in their live slots
+    (``masks`` bool ``[V, K]``, e.g. ``restrict_memory``'s masks and the base controller's empty one),
+    in one episode of V copies of ``worlds`` (``Pipeline.episode(masks=...)``): every copy sees the
+    resets, action noise and env keys a separate ``evaluate_frozen`` of its masked memory would, so
+    each result is that evaluation's (tested).  ``names [V]`` label each copy's judge verdicts (their
+    ``stage``; ``world`` within the copy).  Returns one ``evaluate_frozen`` dict per variant."""
+    masks = np.asarray(masks, bool)
+    if len(names) != masks.shape[0]:
+        raise ValueError(f"{len(names)} names for {masks.shape[0]} masks")
+    n_before = len(pipe.attribution)
+    V, n = masks.shape[0], worlds.n
+    res = pipe.episode(stream_key(seed, EVAL_STREAM) if key is None else key, worlds, memory, progress=progress,
+                       stage="+".join(names), masks=masks)
+    log = pipe.attribution
+    log.entries[n_before:] = [dataclasses.replace(e, stage=names[e.world // n], world=e.world % n)
+                              for e in log.entries[n_before:]]
+    out = []
+    for v in range(V):
+        verdicts = log.sources(n_before, stage=names[v])
+        r = summarise(res.copy(v, V), worlds, trials, verdicts, getattr(pipe.judge.judge, "name", "rule"))
+        out.append(r | {"experts_live": int(np.sum(np.asarray(memory.valid) & masks[v]))})
+    return out
+
+
+def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str) -> dict:
+    """An evaluation's dict from its ``EpisodeResult`` (``evaluate_frozen``'s fields)."""
     names = worlds.names[::trials]  # task-major: one name per task
     per_task = task_table(names, trials, res.success, res.steps, np.asarray(worlds.params.max_steps))
     usage = res.usage.reshape(-1, trials, res.usage.shape[-1]).sum(1)
@@ -55,7 +88,7 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
-            "judge": {"backend": getattr(judge or pipe.judge.judge, "name", "rule"), **verdicts}}
+            "judge": {"backend": judge_name, **verdicts}}
 
 
 PROTOCOLS = ("held_out", "rerun")

@@ -166,6 +166,7 @@ class Pipeline:
         self._reset_chunk = jax.jit(jax.vmap(lambda k, p: env_lib.reset(k, p, sp)))
         self._init = jax.jit(lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, spec, D))
         self._run = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, cfg.chunk, judge=self.judge))
+        self._runs_copies: dict[int, Callable] = {}  # copies V -> the controller scan of V x n worlds
         self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
         self._init_heads = jax.jit(
             lambda mem, g, z, base: growth.initial_head_params(mem, routing.route(mem, g, z, m), base, m))
@@ -233,28 +234,54 @@ class Pipeline:
         return mem_lib.create_memory(m.capacity, self.base_params["head"], m.embed_dim, m.history_len)
 
     # ---- one controller episode
+    def _run_copies(self, copies: int) -> Callable:
+        if copies not in self._runs_copies:
+            spec = dataclasses.replace(self.spec, copies=copies)
+            chunk, judge = self.cfg.chunk, self.judge
+            self._runs_copies[copies] = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
+        return self._runs_copies[copies]
+
     def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
-                stage: str | None = None, on_trace=None) -> EpisodeResult:
+                stage: str | None = None, on_trace=None, masks=None) -> EpisodeResult:
         """Run ``worlds`` from fresh resets (keys from ``key``) until all are done or the longest
         step limit passes.  Nothing is learnt here; ``memory`` is only read.  ``on_trace(trace)``
-        sees every chunk's controller trace (host arrays ``[chunk, N]``, ``controller.step``)."""
+        sees every chunk's controller trace (host arrays ``[chunk, N]``, ``controller.step``).
+
+        masks: optional bool ``[V, K]``: V variants of ``memory`` that differ only in which slots are
+        live (Table 2's expert groups, Fig. 3's sizes, the base controller as the empty mask), played in
+        one scan of V copies of the worlds (``ControllerSpec.copies``: the same resets, action noise and
+        env keys for every copy).  The result then has ``V x n`` rows, copy v's in ``result.copy(v, V)``;
+        ``progress`` counts scan steps, up to the horizon, as without copies."""
         if worlds.n != self.n:
             raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
         cp = cp or self.cp
+        V = 1
+        if masks is not None:
+            masks = np.asarray(masks, bool)
+            if masks.ndim != 2 or masks.shape[1] != memory.capacity or masks.shape[0] < 1:
+                raise ValueError(f"masks must be bool [V >= 1, K = {memory.capacity}], got shape {masks.shape}")
+            V = masks.shape[0]
         k_reset, k_run = jax.random.split(key)
         state, ts = self.reset_worlds(jax.random.split(k_reset, self.n), worlds.params)
-        carry = self._init(state, ts.observation, worlds.params, worlds.plans, worlds.plan_lens)
-        env_params = worlds.params
+        env_params, plans, plan_lens = worlds.params, worlds.plans, worlds.plan_lens
+        if masks is not None:  # V copies of every world, in copy-major order
+            state, ts, env_params, plans, plan_lens = jax.tree.map(
+                lambda x: jnp.concatenate([jnp.asarray(x)] * V), (state, ts, env_params, plans, plan_lens))
+        carry = self._init(state, ts.observation, env_params, plans, plan_lens)
+        if masks is not None:
+            carry = carry.replace(slot_mask=jnp.asarray(np.repeat(masks, self.n, axis=0)))
+        run = self._run if masks is None else self._run_copies(V)
+        n_all = V * self.n
         if self.mesh is not None:
             env_params = sharding.shard_worlds(env_params, self.mesh)
             memory, cp = sharding.replicate((memory, cp), self.mesh)
         horizon = int(np.max(np.asarray(worlds.params.max_steps)))
-        seg = SegmentTracker(self.n)
-        usage = np.zeros((self.n, memory.capacity + 2), np.int64)
+        seg = SegmentTracker(n_all)
+        usage = np.zeros((n_all, memory.capacity + 2), np.int64)
         self.judge.stage = stage
 
         def step_chunk(k, c):  # the same input shardings every call: one compile
-            return self._run(k, self._place(c), env_params, cp, memory)
+            return run(k, self._place(c), env_params, cp, memory)
 
         def on_chunk(c, trace):
             nonlocal usage
@@ -269,7 +296,8 @@ class Pipeline:
         steps = np.asarray(carry.steps)
         return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
-                             expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry)
+                             expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry,
+                             expert_worlds=seg.worlds)
 
     def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
         """Worlds split over the mesh; the per-slot context sums (leading axis K) and the failure

@@ -100,11 +100,14 @@ class AttributionLog:
             out.entries += [self.entries[i] for i in keep]
         return out
 
-    def sources(self, start: int = 0) -> dict:
-        """Where the verdicts from entry ``start`` on came from: ``{"counts": {source: n}, "fallback_reasons":
-        {reason: n}}`` (an LLM judge that fell back is visible here, not only in the logs)."""
+    def sources(self, start: int = 0, stage: Any = None) -> dict:
+        """Where the verdicts from entry ``start`` on (of ``stage`` only, if given) came from: ``{"counts":
+        {source: n}, "fallback_reasons": {reason: n}}`` (an LLM judge that fell back is visible here, not
+        only in the logs)."""
         counts, reasons = {}, {}
         for e in self.entries[start:]:
+            if stage is not None and e.stage != stage:
+                continue
             counts[e.source] = counts.get(e.source, 0) + 1
             if e.source == "fallback":
                 r = e.reason.split(":", 1)[0] if e.reason else "unknown"

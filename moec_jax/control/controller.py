@@ -63,6 +63,12 @@ class ControllerSpec:
     day, mobs) and renders the 16 frames only for the worlds routed on a step, from the current
     blocks (a block mined or placed in the last 16 steps shows in its present state in every frame;
     ``benchmarks.clip_fidelity`` measures how far such clips are from exact ones in the encoder's space).
+    copies: the world batch ``N`` is ``copies`` copies of ``N / copies`` worlds (row ``r`` is world
+    ``r % (N / copies)`` of copy ``r // (N / copies)``) that share their randomness: every copy of a world
+    draws that world's action noise and env keys, and each copy routes at most ``max_routes`` worlds per
+    step of its own.  Copies that differ only in their memory mask (``ControllerCarry.slot_mask``: the
+    ablation variants of Table 2 and Fig. 3, the base controller as the empty mask) then run in one scan,
+    and each copy plays the episode a separate run of ``N / copies`` worlds would (issue #18).
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -78,6 +84,7 @@ class ControllerSpec:
     head_tile: int = 8
     clip_render: str = "routed"
     fail_capacity: int = 128
+    copies: int = 1
 
     def __post_init__(self):
         if self.encoder not in enc_lib.ENCODERS:
@@ -92,6 +99,10 @@ class ControllerSpec:
             raise ValueError(f"head_tile={self.head_tile} must be >= 1")
         if self.fail_capacity < 1:
             raise ValueError(f"fail_capacity={self.fail_capacity} must be >= 1")
+        if self.copies < 1:
+            raise ValueError(f"copies={self.copies} must be >= 1")
+        if self.copies > 1 and self.policy != "heads":
+            raise ValueError(f"copies={self.copies} needs policy='heads' (the teacher draws its own per-world keys)")
 
 
 @struct.dataclass
@@ -119,7 +130,8 @@ class ControllerCarry:
     fail_world ``[C]`` i32 the world it happened in, and fail_n i32 (no batch axis) the number of
     control failures so far (entries ``[0, min(fail_n, C))`` are filled); slot_z_sum ``[K, D]`` f32 / slot_z_n ``[K]`` i32 the sum and count of the
     contexts each memory slot was routed in (folded into z_bar after the episode, Eq. 23);
-    teacher TeacherState when ``spec.policy == "teacher"`` (else None).
+    teacher TeacherState when ``spec.policy == "teacher"`` (else None); slot_mask ``[N, K]`` bool the
+    memory slots each world may be routed to (on top of ``memory.valid``; None: every live slot).
     """
 
     state: EnvState
@@ -148,6 +160,7 @@ class ControllerCarry:
     slot_z_sum: jax.Array
     slot_z_n: jax.Array
     teacher: Any = None
+    slot_mask: Any = None
 
 
 def _routed_clips(spec: ControllerSpec) -> bool:
@@ -280,11 +293,12 @@ def _route(carry: ControllerCarry, memory: ExpertMemory, cp: ControllerParams, n
     """``routing.route_decisions`` for the worlds that need a decision, encoding only the
     clips of the (at most ``max_routes``) worlds it will route this step."""
     n = need.shape[0]
-    m = min(spec.max_routes, n)
-    sel = jnp.nonzero(need, size=m, fill_value=n)[0]  # the rows route_decisions picks
+    m = min(spec.max_routes, n // spec.copies)  # per copy
+    sel = routing.decision_rows(need, m, spec.copies)  # the rows route_decisions picks
     z_sel = _encode_selected(carry, params, cp, sel, spec)
     z = carry.z.at[sel].set(z_sel, mode="drop")
-    cache, pending, _ = routing.route_decisions(memory, carry.route, need, rows[:, 1], z, spec.moec, m)
+    cache, pending, _ = routing.route_decisions(memory, carry.route, need, rows[:, 1], z, spec.moec, m,
+                                                copies=spec.copies, live=carry.slot_mask)
     # Contexts in which each memory expert was chosen: summed per slot for z_bar (Eq. 23).
     chosen = need & ~pending & ~cache.used_base
     slot = jnp.where(chosen, jnp.clip(cache.index, 0, memory.capacity - 1), memory.capacity)
@@ -303,6 +317,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     day ``[N]`` bool, height ``[N]`` i32 the feet's cell above the floor, all at the state acted in.
     """
     sp, n = spec.sp, carry.ptr.shape[0]
+    if n % spec.copies:
+        raise ValueError(f"{n} worlds cannot be split into copies={spec.copies}")
     k_act, k_env, k_teach = jax.random.split(key, 3)
     state, obs = carry.state, carry.obs
     ptr = _advance_batch(carry, state)
@@ -318,7 +334,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
     logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)
-    sampled = jnp.argmax(logits, -1) if spec.greedy else jax.random.categorical(k_act, logits)
+    sampled = jnp.argmax(logits, -1) if spec.greedy else sample_actions(k_act, logits, spec.copies)
     teacher_state = carry.teacher
     if spec.policy == "teacher":
         synced = carry.teacher.replace(ptr=ptr, plan=carry.plan, plan_len=carry.plan_len)  # after replanning
@@ -330,7 +346,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     action = jnp.where(use_macro, m_act, sampled).astype(jnp.int32)
     macro_state = jax.tree.map(lambda a, b: jnp.where(_bcast(use_macro, a), a, b), m_state, carry.macro)
     new_state, ts = jax.vmap(lambda k, s, a, p: env_lib.step(k, s, a, p, sp))(
-        jax.random.split(k_env, n), state, action, params)
+        world_keys(k_env, n, spec.copies), state, action, params)
     # Episode outcome: the one definition of success / done shared with every evaluation loop.
     done, success, steps, live = track_outcome(carry.done, carry.success, carry.steps, ts)
     # Failure detection (App. A.3) and the judge (Sec. 3.3), only on failure steps.
@@ -345,7 +361,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
             new_state, carry.tracker, rows, reason, ptr)
         out = judge(failed, ctx, states=new_state, plan=plan, plan_len=plan_len,
                     goal=(params.target_tag, params.target_count, params.require_equip),
-                    memory_size=memory.valid.sum())
+                    memory_size=live_slots(memory, carry.slot_mask))
         psi = out.psi
         if out.plan is not None:
             plan, plan_len = out.plan, out.plan_len
@@ -373,6 +389,31 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
              "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y}
     return new, trace
+
+
+def sample_actions(key, logits: jax.Array, copies: int = 1) -> jax.Array:
+    """``[N]`` i32 actions drawn from ``logits [N, A]``, Gumbel-max as ``jax.random.categorical``; with
+    ``copies > 1`` the ``N / copies`` rows of Gumbel noise are shared by every copy (``ControllerSpec.copies``),
+    so copy ``v``'s actions are those a separate run of its rows would draw (bitwise, given its logits)."""
+    if copies == 1:
+        return jax.random.categorical(key, logits)
+    n = logits.shape[0] // copies
+    noise = jax.random.gumbel(key, (n,) + logits.shape[1:], logits.dtype)
+    return jnp.argmax(jnp.tile(noise, (copies, 1)) + logits, -1)
+
+
+def world_keys(key, n: int, copies: int = 1) -> jax.Array:
+    """``[n, 2]`` per-world keys ``split(key, n)``; with ``copies > 1`` those of ``n / copies`` worlds,
+    repeated for every copy."""
+    return jax.random.split(key, n) if copies == 1 else jnp.tile(jax.random.split(key, n // copies), (copies, 1))
+
+
+def live_slots(memory: ExpertMemory, slot_mask=None):
+    """The number of memory experts a world can be routed to: i32 scalar, or ``[N]`` under a per-world
+    ``slot_mask [N, K]`` (what the judge records as the memory size of a verdict)."""
+    if slot_mask is None:
+        return memory.valid.sum()
+    return (memory.valid[None] & slot_mask).sum(-1)
 
 
 def _advance_batch(carry: ControllerCarry, state: EnvState) -> jax.Array:

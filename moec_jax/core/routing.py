@@ -66,12 +66,14 @@ class RouteResult:
     has_candidate: jnp.ndarray
 
 
-def candidate_mask(memory: ExpertMemory, g: jnp.ndarray) -> jnp.ndarray:
+def candidate_mask(memory: ExpertMemory, g: jnp.ndarray, live: jnp.ndarray | None = None) -> jnp.ndarray:
     """Stage 1 subgoal filter K(g_i) = {k : g_k = g_i} over live slots (Eq. 3).
 
-    Args: g int32[B]. Returns bool[B, K].
+    Args: g int32[B]; live: optional bool[B, K], the slots each world may use (an ablation's memory
+    mask, on top of ``memory.valid``). Returns bool[B, K].
     """
-    return memory.valid[None, :] & (memory.g[None, :] == g[:, None])
+    cand = memory.valid[None, :] & (memory.g[None, :] == g[:, None])
+    return cand if live is None else cand & live
 
 
 def cosine_to_keys(keys: jnp.ndarray, z: jnp.ndarray) -> jnp.ndarray:
@@ -100,7 +102,8 @@ def _masked_softmax(logits: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     return e / jnp.maximum(e.sum(-1, keepdims=True), jnp.finfo(logits.dtype).tiny)
 
 
-def route(memory: ExpertMemory, g: jnp.ndarray, z: jnp.ndarray, cfg: MoECConfig) -> RouteResult:
+def route(memory: ExpertMemory, g: jnp.ndarray, z: jnp.ndarray, cfg: MoECConfig,
+          live: jnp.ndarray | None = None) -> RouteResult:
     """Two-stage routing for a batch of worlds (Eq. 3-7, Eq. 18, fallback of Sec. 3.2).
 
     Args:
@@ -108,10 +111,11 @@ def route(memory: ExpertMemory, g: jnp.ndarray, z: jnp.ndarray, cfg: MoECConfig)
       g: int32[B] current subgoal ids g_i.
       z: float32[B, D] context embeddings z_i = f_enc(c_i) (Eq. 4); normalised here.
       cfg: MoECConfig (static): tau, beta, routing_variant, gamma_route, eps, default sigma.
+      live: optional bool[B, K] per-world slot mask (``candidate_mask``); None: every live slot.
     Returns:
       RouteResult (see class docstring).
     """
-    cand = candidate_mask(memory, g)
+    cand = candidate_mask(memory, g, live)
     has = cand.any(-1)
     sim = cosine_to_keys(memory.z, z)
     sigma = expert_uncertainty(memory, cfg)
@@ -231,8 +235,22 @@ def empty_route_cache(batch: int) -> RouteCache:
     return RouteCache(index=jnp.full((batch,), -1, jnp.int32), used_base=jnp.ones((batch,), bool))
 
 
+def decision_rows(need: jnp.ndarray, max_decisions: int, copies: int = 1) -> jnp.ndarray:
+    """int32[copies * M]: the rows ``route_decisions`` routes, the first ``M = max_decisions`` needing
+    worlds of each of ``copies`` equal blocks of ``need`` (bool[B]) in world order, ascending, padded
+    with ``B`` at the end (so the real rows come first).  ``copies = 1``: the first M of all."""
+    B = need.shape[0]
+    if copies == 1:
+        return jnp.nonzero(need, size=max_decisions, fill_value=B)[0]
+    n = B // copies
+    sel = jax.vmap(lambda x: jnp.nonzero(x, size=max_decisions, fill_value=n)[0])(need.reshape(copies, n))
+    sel = jnp.where(sel < n, sel + n * jnp.arange(copies)[:, None], B).reshape(-1)
+    return jnp.sort(sel)
+
+
 def route_decisions(memory: ExpertMemory, cache: RouteCache, need: jnp.ndarray, g: jnp.ndarray,
-                    z: jnp.ndarray, cfg: MoECConfig, max_decisions: int):
+                    z: jnp.ndarray, cfg: MoECConfig, max_decisions: int, copies: int = 1,
+                    live: jnp.ndarray | None = None):
     """Route only the worlds that start a subgoal (Sec. 3.2: c_i is the context
     "when subgoal g_i begins"), at most ``max_decisions`` per call.
 
@@ -244,16 +262,18 @@ def route_decisions(memory: ExpertMemory, cache: RouteCache, need: jnp.ndarray, 
 
     Args:
       cache: RouteCache for B worlds. need: bool[B]. g: int32[B]. z: float32[B, D].
-      max_decisions: M (static).
+      max_decisions: M (static). copies (static): B is that many blocks of worlds with M decisions
+      each (``decision_rows``; ``controller.ControllerSpec.copies``). live: optional bool[B, K]
+      per-world slot mask (``candidate_mask``).
     Returns:
-      (RouteCache, pending bool[B], RouteResult of the M routed rows; rows
+      (RouteCache, pending bool[B], RouteResult of the ``copies * M`` routed rows; rows
       beyond the number of needing worlds are padding).
     """
     B = need.shape[0]
-    sel = jnp.nonzero(need, size=max_decisions, fill_value=B)[0]
+    sel = decision_rows(need, max_decisions, copies)
     real = sel < B
     rows = jnp.minimum(sel, B - 1)
-    result = route(memory, g[rows], z[rows], cfg)
+    result = route(memory, g[rows], z[rows], cfg, None if live is None else live[rows])
     dest = jnp.where(real, sel, B)  # padding rows are dropped by the scatter
     cache = RouteCache(index=cache.index.at[dest].set(result.index, mode="drop"),
                        used_base=cache.used_base.at[dest].set(result.used_base, mode="drop"))

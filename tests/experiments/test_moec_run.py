@@ -14,6 +14,7 @@ from experiments import config as cfg_lib, run
 from envs import tasks as task_lib
 from moec_jax import adapt
 from moec_jax.adapt import state as adapt_state
+from moec_jax.core import memory as mem_lib
 from moec_jax.nets.pretrained import save_pretrained
 from moec_jax.nets import encoder as enc_lib
 from moec_jax.nets import pretrained
@@ -206,8 +207,8 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
             raise KeyboardInterrupt("simulated kill after round 1")
 
     monkeypatch.setattr(adapt_state, "save_state", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        run.main(_argv(ckpts, tmp_path, "cut"), cache=cache)
+    with pytest.raises(KeyboardInterrupt):  # and its evaluations batched: base and MoEC as copies of one episode
+        run.main(_argv(ckpts, tmp_path, "cut", extra=["eval_copies=2"]), cache=cache)
     assert not (tmp_path / "cut" / "results.json").exists()
     first = json.loads((tmp_path / "cut" / "wall.json").read_text())["processes"]
     assert len(first) == 1 and first[0] > 0  # the killed process's time, up to its last finished round
@@ -221,8 +222,12 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     procs = cut["meta"]["wall_s_processes"]
     assert len(procs) == 2 and procs[0] == pytest.approx(first[0])
     assert cut["meta"]["wall_s"] == pytest.approx(sum(procs))  # summed across the kill and the resume
-    no_wall = lambda ev: {k: {f: x for f, x in v.items() if f != "wall_s"} for k, v in ev.items()}  # noqa: E731
+    no_wall = lambda ev: {k: {f: x for f, x in v.items() if f not in ("wall_s", "batch")} for k, v in ev.items()}  # noqa: E731
     assert no_wall(cut["evaluations"]) == no_wall(whole["evaluations"])
+    # The batched path ran, one episode per protocol (the default preset has two).
+    assert cut["evaluations"]["moec"]["batch"]["variants"] == ["base", "moec"]
+    assert cut["evaluations"]["base@rerun"]["batch"]["variants"] == ["base@rerun", "moec@rerun"]
+    assert "batch" not in whole["evaluations"]["moec"]
     no_round_wall = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
     assert no_round_wall(cut["adaptation"]["rounds"]) == no_round_wall(whole["adaptation"]["rounds"])
     assert cut["adaptation"]["count_curve"] == whole["adaptation"]["count_curve"]
@@ -470,3 +475,52 @@ def test_a_trained_expert_succeeds_where_the_base_head_mostly_fails(pipeline_and
     out = pipe.own_context(jax.random.PRNGKey(12), {"base": weak, "expert": trained}, state, params, row)
     assert out["report"]["base"] <= 0.6, out
     assert out["report"]["expert"] >= out["report"]["base"] + 0.25, out
+
+
+def _memory_from_failures(pipe, worlds, seed: int = 0, scale: float = 0.5):
+    """A memory of experts keyed on the control failures of one base episode (up to 4), each a
+    perturbed copy of the base head, so routing sends worlds to them and they act unlike the base."""
+    res = pipe.episode(adapt.stream_key(seed, adapt.EVAL_STREAM), worlds, pipe.empty_memory())
+    n = min(int(res.carry.fail_n), 4)
+    assert n >= 2, "the tiny world's base episode should have control failures"
+    mem = pipe.empty_memory()
+    base = pipe.base_params["head"]
+    for i in range(n):
+        leaves, tree = jax.tree.flatten(base)
+        ks = jax.random.split(jax.random.PRNGKey(100 + i), len(leaves))
+        head = tree.unflatten([x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, ks)])
+        mem, _ = mem_lib.insert(
+            mem, res.carry.fail_row[i, 1], res.carry.fail_z[i], head, jnp.int32(0))
+    return mem
+
+
+def test_batched_variants_equal_separate_evaluations(pipeline_and_worlds):
+    """Issue #18: variants that differ only in their memory mask (base = empty, a group, all) played as
+    copies in one episode give each variant the evaluation a separate run gives it, field for field."""
+    cfg, pipe, worlds = pipeline_and_worlds
+    mem = _memory_from_failures(pipe, worlds)
+    valid = np.asarray(mem.valid)
+    half = valid & (np.arange(valid.size) < int(valid.sum()) // 2)
+    masks = np.stack([np.zeros_like(valid), half, valid])
+    names = ["base", "moec_half", "moec"]
+    # Two batches of two copies (the compiled scan of the run test's eval_copies=2 serves both); MoEC's
+    # full memory sits beside the empty mask in one and beside half the experts in the other.
+    batched = adapt.evaluate_variants(pipe, worlds, cfg.trials, mem, masks[[0, 2]], cfg.seed, names[::2])
+    other = adapt.evaluate_variants(pipe, worlds, cfg.trials, mem, masks[[1, 2]], cfg.seed, names[1:])
+    assert other[1] == batched[1]  # a copy's episode does not depend on its neighbour
+    batched = [batched[0], other[0], batched[1]]
+    separate = [adapt.evaluate_frozen(pipe, worlds, cfg.trials, pipe.empty_memory(), cfg.seed, desc="base")]
+    separate += [adapt.evaluate_frozen(pipe, worlds, cfg.trials, adapt.restrict_memory(mem, m), cfg.seed, desc=nm)
+                 for m, nm in zip(masks[1:], names[1:])]
+    for b, s, m in zip(batched, separate, masks):
+        assert b.pop("experts_live") == int(m.sum())
+        assert b == s
+    # Not vacuous: the full memory's experts ran, and the variants did not all play the same episode.
+    assert sum(t["expert_steps"] for t in batched[2]["tasks"].values()) > 0
+    assert sum(t["expert_steps"] for t in batched[0]["tasks"].values()) == 0
+    assert batched[0]["experts"] == {} and batched[2]["experts"] != batched[1]["experts"]
+    # The judge's verdicts of the batched episode are labelled by variant, with worlds within the copy.
+    staged = {e.stage for e in pipe.attribution.entries}
+    assert set(names) <= staged and all(0 <= e.world < worlds.n for e in pipe.attribution.entries)
+    with pytest.raises(ValueError, match="masks must be bool"):
+        pipe.episode(adapt.stream_key(0, adapt.EVAL_STREAM), worlds, mem, masks=np.ones((2, 3), bool))

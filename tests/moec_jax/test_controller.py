@@ -141,3 +141,20 @@ def test_routed_clips_route_like_every_step_clips_in_the_controller(sp):
         np.testing.assert_array_equal(np.asarray(tr[k]), np.asarray(te[k]), err_msg=k)
     assert (np.asarray(te["expert"]) == 0).any()  # the memory expert was routed to
     np.testing.assert_array_equal(np.asarray(cr.state.pos), np.asarray(ce.state.pos))
+
+
+def test_copies_share_action_noise_and_env_keys():
+    """``ControllerSpec.copies``: copy v of a world draws the action and env keys a run of the
+    world alone draws (bitwise), so copies differ only where their logits differ."""
+    key = jax.random.PRNGKey(3)
+    logits = jax.random.normal(jax.random.PRNGKey(4), (5, 7))
+    tiled = jnp.concatenate([logits, logits + 0.0, logits.at[2].add(3.0)])
+    a1 = np.asarray(C.sample_actions(key, logits))
+    a3 = np.asarray(C.sample_actions(key, tiled, copies=3))
+    np.testing.assert_array_equal(a3[:5], a1)
+    np.testing.assert_array_equal(a3[5:10], a1)
+    np.testing.assert_array_equal(a3[10:], np.asarray(C.sample_actions(key, tiled[10:])))
+    np.testing.assert_array_equal(np.asarray(C.world_keys(key, 15, copies=3)),
+                                  np.tile(np.asarray(jax.random.split(key, 5)), (3, 1)))
+    with pytest.raises(ValueError, match="copies"):
+        C.ControllerSpec(copies=2, policy="teacher")

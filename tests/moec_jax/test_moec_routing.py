@@ -193,3 +193,31 @@ def test_route_decisions_matches_route_and_defers_overflow(route_jit):
     assert not bool(pending.any())
     done = np.array([1, 4, 5, 9, 11])
     np.testing.assert_array_equal(cache.index[done], full.index[done])
+
+
+def test_per_world_slot_mask_matches_a_restricted_memory(route_jit):
+    """A world's ``live`` row routes exactly as the memory with only those slots valid (issue #18's
+    batched ablation variants: one memory, a mask per world)."""
+    mem = random_memory(21)
+    g, z = queries(21)
+    rng = np.random.default_rng(21)
+    live = rng.random((B, K)) < 0.5
+    got = jax.jit(route, static_argnums=3)(mem, g, z, CFG, jnp.asarray(live))
+    for b in range(B):
+        want = route_jit(mem.replace(valid=mem.valid & jnp.asarray(live[b])), g[b:b + 1], z[b:b + 1], CFG)
+        for f in ("index", "used_base", "best_score", "confidence"):
+            np.testing.assert_array_equal(np.asarray(getattr(got, f))[b], np.asarray(getattr(want, f))[0])
+    assert (np.asarray(got.index) != np.asarray(route_jit(mem, g, z, CFG).index)).any()  # the mask mattered
+
+
+def test_decision_rows_give_each_copy_its_own_budget():
+    """Copies of a world batch route their first M needing worlds each, as separate batches would."""
+    from moec_jax.core.routing import decision_rows
+    need = np.zeros(12, bool)  # 3 copies of 4 worlds
+    need[[0, 1, 2, 3, 5, 10]] = True
+    sel = np.asarray(decision_rows(jnp.asarray(need), 2, copies=3))
+    np.testing.assert_array_equal(sel, [0, 1, 5, 10, 12, 12])  # copy 0: its first 2; copy 1: 5; copy 2: 10
+    np.testing.assert_array_equal(np.asarray(decision_rows(jnp.asarray(need), 2)), [0, 1])
+    for v in range(3):  # each copy's rows are those of its own batch, shifted
+        own = np.asarray(decision_rows(jnp.asarray(need[4 * v:4 * v + 4]), 2))
+        np.testing.assert_array_equal(sel[(sel >= 4 * v) & (sel < 4 * v + 4)] - 4 * v, own[own < 4])

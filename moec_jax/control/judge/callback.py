@@ -123,8 +123,8 @@ class JudgeCallback:
             check, LLM prompt, and the pass-through when replanning).
           goal: optional ``(target_tag [N] i32, target_count [N] i32, require_equip [N] bool)``
             (e.g. from ``EnvParams``); with ``replan`` set, psi = 0 worlds are replanned.
-          memory_size: i32 scalar (e.g. ``memory.num_valid``), recorded for the stage
-            binning of Fig. 4 / Table 6.
+          memory_size: i32 scalar (e.g. ``memory.num_valid``), or ``[N]`` one per world (worlds with
+            their own memory masks), recorded for the stage binning of Fig. 4 / Table 6.
         Returns:
           :class:`JudgeOutput`; ordinary steps take the ``skip`` branch of a
           ``lax.cond`` and make no host call.
@@ -181,8 +181,9 @@ class JudgeCallback:
             new_plan = np.asarray(o["plan"], np.int32).copy()
             new_len = np.asarray(o["plan_len"], np.int32).copy()
             replanned = np.zeros((n,), bool)
-        mem = int(np.asarray(o["memory_size"]))
+        sizes = np.asarray(o["memory_size"])
         for hc in hcs:
+            mem = int(sizes) if sizes.ndim == 0 else int(sizes[hc.world])
             j = self._judge_one(hc)
             psi[hc.world], code[hc.world] = j.psi, CODE[j.code]
             rec = JudgeRecord(self.calls - 1, hc.world, hc.step, mem, self.stage, j)
