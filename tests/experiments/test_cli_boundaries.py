@@ -88,6 +88,8 @@ def _cases(tmp: Path):
         ("benchmarks.scaling", ["--devices", "0"], "--devices [0]"),
         ("benchmarks.render_throughput", ["--ckpt", BACKBONE], "not a context encoder"),
         ("benchmarks.expert_ppo", ["--repeats", "0"], "--repeats 0"),
+        ("benchmarks.eval_batching", [str(a_dir)], "no config.json"),
+        ("benchmarks.eval_batching", [str(a_dir), "--copies", "1"], "--copies 1"),
         ("benchmarks.expert_ppo", ["--preset", "random"], "trains no experts"),
     ]
 
