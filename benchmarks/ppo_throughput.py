@@ -1,6 +1,6 @@
 """PPO training throughput: env steps per second of rollout + update, compile excluded.
 
-    python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax] [--devices N]
+    python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax] [--breakdown] [--devices N]
 
 One jitted ``PPO.update_chunk`` (``--updates`` updates of ``num_envs x rollout_len`` steps) from
 ``moec_jax.rl.ppo``, timed with ``benchmarks.common.timed`` (first call = compile, then the median of
@@ -10,7 +10,8 @@ the *same* PPO code, config and head run Craftax-Classic-Symbolic-v1 in the same
 is an MLP of the same widths on Craftax's flat symbolic observation (Dense(torso) -> relu ->
 Dense(torso) -> relu), the subgoal embedding is a constant zero vector, all actions valid, and the
 same optimistic reset policy (N/64 fresh worlds per step) as ``benchmarks.env_throughput``.
-Prints one JSON line per (env, mode); VoxelCraft rows carry ``ratio_vs_craftax``.
+Prints one JSON line per (env, mode); VoxelCraft rows carry ``ratio_vs_craftax``; ``--breakdown`` adds
+each row's rollout and minibatch-gradient times (``breakdown``).
 The runner's worlds are split over a ``--devices``-device mesh (default all devices; params and
 optimiser state replicated, ``moec_jax.infra.sharding.jit_update_chunk``); one device is the same code
 on a one-device mesh.
@@ -135,19 +136,37 @@ def _craftax(cfg: PPOConfig, net: NetworkConfig, key, resets_per_step: int):
     return ppo, runner, params
 
 
-def run_one(name, ppo, runner, params, repeats, mesh=None):
+def breakdown(ppo, runner, params, repeats) -> dict:
+    """Where one update's time goes (one device, compile excluded): ``rollout_s`` (H steps of policy and
+    env), ``minibatch_grad_s`` (one minibatch's loss gradient, in the update's mode) and ``grads_s`` (that
+    times epochs x minibatches); the rest of an update is GAE, the minibatch gathers and the optimiser."""
+    c = ppo.cfg
+    _, rollout_s, (_, traj, _) = timed(jax.jit(ppo.rollout), runner, jax.random.PRNGKey(1), repeats=repeats)
+    flat = jax.tree.map(lambda x: x.reshape((c.batch_size,) + x.shape[2:]), traj)
+    mb = jax.tree.map(lambda x: x[:c.minibatch_size], flat)
+    zeros = jnp.zeros((c.minibatch_size,), jnp.float32)
+    grad = jax.jit(jax.value_and_grad(ppo._minibatch_loss, has_aux=True))
+    _, grad_s, _ = timed(grad, ppo.trainable(params), params, mb, zeros, zeros, repeats=max(repeats, 3))
+    return {"rollout_s": rollout_s, "minibatch_grad_s": grad_s, "grads_s": grad_s * c.epochs * c.num_minibatches}
+
+
+def run_one(name, ppo, runner, params, repeats, mesh=None, parts: bool = False):
     mesh = mesh or sharding.make_mesh(1)
+    plain = runner
     runner = sharding.shard_runner(runner, mesh)
     chunk = sharding.jit_update_chunk(ppo, runner, mesh)
     first, med, (_, m) = timed(chunk, runner, repeats=repeats)
     steps = ppo.cfg.updates_per_chunk * ppo.cfg.batch_size
     rep = param_report(params)
-    return {"env": name, "mode": ppo.cfg.mode, "num_envs": ppo.cfg.num_envs, "rollout_len": ppo.cfg.rollout_len,
-            "updates_per_call": ppo.cfg.updates_per_chunk, "env_steps_per_call": steps, "sps": steps / med,
-            "seconds_per_update": med / ppo.cfg.updates_per_chunk, "compile_s": first - med,
-            "params": rep["total"]["params"], "head_params": rep["head"]["params"],
-            "devices": sharding.num_world_shards(mesh),
-            "finite": bool(jnp.all(m.finite == 1.0))}
+    row = {"env": name, "mode": ppo.cfg.mode, "num_envs": ppo.cfg.num_envs, "rollout_len": ppo.cfg.rollout_len,
+           "updates_per_call": ppo.cfg.updates_per_chunk, "env_steps_per_call": steps, "sps": steps / med,
+           "seconds_per_update": med / ppo.cfg.updates_per_chunk, "compile_s": first - med,
+           "params": rep["total"]["params"], "head_params": rep["head"]["params"],
+           "devices": sharding.num_world_shards(mesh),
+           "finite": bool(jnp.all(m.finite == 1.0))}
+    if parts:
+        row.update(breakdown(ppo, plain, params, repeats))
+    return row
 
 
 def main(argv=None):
@@ -158,6 +177,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--modes", nargs="+", choices=["head_only", "full"], default=["head_only", "full"])
     ap.add_argument("--compare", choices=["craftax"], default=None)
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also time each row's rollout and one minibatch gradient (rollout_s, minibatch_grad_s, grads_s)")
     ap.add_argument("--out", default=None, help=f"write all rows as JSON here (e.g. {RESULTS}); default: print only")
     sharding.add_cli_args(ap)
     a = ap.parse_args(argv)
@@ -186,10 +207,10 @@ def main(argv=None):
     rows = []
     for mode in a.modes:
         cfg = cfgs[mode]
-        row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh)
+        row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown)
         if a.compare == "craftax":
             R = max(1, a.num_envs // 64)
-            crow = run_one("craftax-classic-symbolic", *_craftax(cfg, net, key, R), a.repeats, mesh)
+            crow = run_one("craftax-classic-symbolic", *_craftax(cfg, net, key, R), a.repeats, mesh, a.breakdown)
             emit(crow)
             rows.append(crow)
             row["ratio_vs_craftax"] = row["sps"] / crow["sps"]
