@@ -378,6 +378,24 @@ def adaptation_table(adaptation: dict) -> str:
     return "\n".join(lines)
 
 
+def merge_gate_table(adaptation: dict, delta_merge: float, gamma_merge: float) -> str:
+    """Eq. 23's two gates for the closest same-subgoal pairs at the end of every round (``merge_gates``
+    of the round history): why experts did or did not merge.  Empty when no round recorded any pair."""
+    rows = [(h["round"], x) for h in adaptation.get("rounds", []) for x in h.get("merge_gates") or []]
+    if not rows:
+        return ""
+    yes = lambda b: "yes" if b else "no"  # noqa: E731
+    lines = [f"Same-subgoal pairs at the end of each round, closest first. A pair merges when cos(z_bar) > "
+             f"delta_merge = {delta_merge:g} **and** |s_i - s_j| < gamma = {gamma_merge:g} (Eq. 23; s = rolling success "
+             "rate over the last N episodes).", "",
+             "| round | subgoal | slots | cos(z_bar) | success s_i / s_j | close | reliable |",
+             "|---:|---|---|---:|---|---|---|"]
+    for r, x in rows:
+        lines.append(f"| {r} | {x['subgoal']} | {x['slots'][0]}, {x['slots'][1]} | {x['cos']:.3f} | "
+                     f"{x['success'][0]:.2f} / {x['success'][1]:.2f} | {yes(x['close'])} | {yes(x['reliable'])} |")
+    return "\n".join(lines)
+
+
 def protocol_notes(results: dict) -> list[str]:
     """One line per further evaluation protocol (``results["summaries"]``): means and the paired tests."""
     lines = []
@@ -390,6 +408,15 @@ def protocol_notes(results: dict) -> list[str]:
                           for k, v in sm.get("paired", {}).items())
         lines += [f"- Protocol `{p}`: {means}; {pairs}.", ""]
     return lines
+
+
+def _section(title: str, body: str) -> list[str]:
+    return [title, "", body, ""] if body else []
+
+
+def _merge_thresholds(cfg) -> tuple[float, float]:
+    m = cfg.moec_config()  # the thresholds the run used (``thresholds`` resolved)
+    return m.delta_merge, m.gamma_merge
 
 
 def moec_report(results: dict, cfg, out: Path) -> str:
@@ -415,6 +442,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           + " ".join(judge_note(n, ev[n]) for n in main if "judge" in ev[n]), "",
           "## Per task (success %)", "", per_task(ev, main), "",
           "## Adaptation", "", adaptation_table(ad), "", adaptation_judge_note(ad), "",
+          *_section("### Merge gates", merge_gate_table(ad, *_merge_thresholds(cfg))),
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
           "![experts](fig6_experts.png)", "", "## Experts: own-context check", "", expert_table(ad, ev.get("moec")), ""]

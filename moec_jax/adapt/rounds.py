@@ -51,10 +51,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import tasks as task_lib
+from envs import content, tasks as task_lib
 from moec_jax.adapt.pipeline import Pipeline
 from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, OWN_STREAM, PPO_STREAM, Worlds, stream_key
-from moec_jax.core import bc as bc_lib, memory as mem_lib
+from moec_jax.core import bc as bc_lib, consolidation, memory as mem_lib
 from moec_jax.scripted.plans import row_text
 
 
@@ -207,6 +207,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "distinct_candidates": len(chosen), "trained": trained, "mono": mono_metrics,
         "wall_s": {k: round(v, 1) for k, v in wall.items()},
         "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
+        # Eq. 23's two gates for the closest same-subgoal pairs at the end of the round (why merges did not happen).
+        "merge_gates": [{"subgoal": content.TAG_NAMES[x["g"]], **{k: v for k, v in x.items() if k != "g"}}
+                        for x in consolidation.merge_gates(memory, m)],
         "expert_episodes": len(res.expert_episodes),
         "judge": pipe.attribution.sources(n_before),
         "expert_episode_success": float(np.mean([ok for _, ok in res.expert_episodes])) if res.expert_episodes else None,

@@ -77,6 +77,26 @@ def merge_eligibility(memory: ExpertMemory, cfg: MoECConfig):
     return same & close & reliable, cos
 
 
+def merge_gates(memory: ExpertMemory, cfg: MoECConfig, limit: int = 10) -> list[dict]:
+    """Host-side: why same-subgoal pairs do or do not merge.  Every pair (i < j) of live experts with the
+    same subgoal, highest cos(z_bar) first (at most ``limit``), with both gates of Eq. 23: ``close`` =
+    cos(z_bar_i, z_bar_j) > delta_merge and ``reliable`` = |s_i - s_j| < gamma_merge.
+
+    Returns ``[{"slots": [i, j], "g": int, "cos": float, "success": [s_i, s_j], "close": bool,
+    "reliable": bool}]`` (python scalars, for ``results.json``)."""
+    import numpy as np
+    eligible, cos = merge_eligibility(memory, cfg)
+    del eligible
+    cos, g = np.asarray(cos), np.asarray(memory.g)
+    v, s = np.asarray(memory.valid), np.asarray(memory.stats.success_rate)
+    pairs = [(i, j) for i in np.nonzero(v)[0] for j in np.nonzero(v)[0] if i < j and g[i] == g[j]]
+    pairs.sort(key=lambda p: (-cos[p], p))
+    return [{"slots": [int(i), int(j)], "g": int(g[i]), "cos": round(float(cos[i, j]), 4),
+             "success": [round(float(s[i]), 4), round(float(s[j]), 4)],
+             "close": bool(cos[i, j] > cfg.delta_merge), "reliable": bool(abs(s[i] - s[j]) < cfg.gamma_merge)}
+            for i, j in pairs[:limit]]
+
+
 def select_pairs(eligible: jnp.ndarray, cos: jnp.ndarray):
     """Greedy disjoint pairs by descending cosine.
 

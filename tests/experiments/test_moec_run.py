@@ -119,6 +119,11 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     assert h["control_failures_kept"] == h["control"] and h["control_failures_dropped"] == 0
     assert h["control_failure_worlds"] <= worlds.n and h["growth_candidates"] >= h["distinct_candidates"] >= 1
     assert int(np.asarray(st.memory.valid).sum()) >= 1
+    # Eq. 23's gates for every remaining same-subgoal pair are in the round's record (the report's "why").
+    g = np.asarray(st.memory.g)[np.asarray(st.memory.valid)]
+    n_pairs = sum(int(c) * (int(c) - 1) // 2 for c in np.unique(g, return_counts=True)[1])
+    assert len(h["merge_gates"]) == min(n_pairs, 10)
+    assert all(x["close"] == (x["cos"] > pipe.cfg.moec.delta_merge) for x in h["merge_gates"])
     same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
     assert all(jax.tree.leaves(same))
     slot = h["inserted"][0]

@@ -215,3 +215,21 @@ def test_vmap_over_memories_matches_single(consolidate_jit):
         np.testing.assert_array_equal(rep_v.pairs[b], rep.pairs)
         for a, c in zip(jax.tree_util.tree_leaves(out_v), jax.tree_util.tree_leaves(out)):
             np.testing.assert_allclose(a[b], c, rtol=1e-6, atol=1e-7)
+
+
+def test_merge_gates_by_hand():
+    """The report's per-pair gates (Eq. 23): same-subgoal pairs only, closest first, each gate by hand."""
+    from moec_jax.core.consolidation import merge_gates
+    mem = create_memory(4, TEMPLATE, 2, 4)
+    for g, z in ((0, [1.0, 0.0]), (0, [0.8, 0.6]), (0, [0.0, 1.0]), (1, [1.0, 0.0])):
+        mem, _ = INSERT(mem, g, jnp.array(z), TEMPLATE, 0)
+    zbar = jnp.array([[1.0, 0.0], [0.96, 0.28], [0.0, 1.0], [1.0, 0.0]])  # cos 0.96, 0, 0.28 among slots 0-2
+    mem = mem.replace(z_mean=zbar, stats=mem.stats.replace(success_rate=jnp.array([0.5, 0.53, 0.5, 0.5])))
+    got = merge_gates(mem, CFG.replace(capacity=4, embed_dim=2, history_len=4))
+    assert [x["slots"] for x in got] == [[0, 1], [1, 2], [0, 2]]  # slot 3 has another subgoal
+    np.testing.assert_allclose([x["cos"] for x in got], [0.96, 0.28, 0.0], atol=1e-4)
+    assert [x["close"] for x in got] == [True, False, False]  # > 0.85
+    assert [x["reliable"] for x in got] == [True, True, True]  # |0.5 - 0.53| < 0.05
+    mem = mem.replace(stats=mem.stats.replace(success_rate=jnp.array([0.5, 0.6, 0.5, 0.5])))
+    got = merge_gates(mem, CFG.replace(capacity=4, embed_dim=2, history_len=4), limit=1)
+    assert len(got) == 1 and got[0]["close"] and not got[0]["reliable"] and got[0]["success"] == [0.5, 0.6]
