@@ -95,8 +95,8 @@ class RunConfig:
     full fine-tune and MoEC again as ``<variant>@<protocol>``.
     eval_copies: evaluation variants that differ only in their memory mask (the base controller, MoEC, the
     ``groups`` and ``memory_size`` ablations) and share a protocol are played as copies of the worlds in one
-    episode, this many at a time (:func:`moec_jax.adapt.evaluate_variants`; every copy equals its separate
-    evaluation); 1 plays each variant alone.
+    episode, this many at a time (:func:`moec_jax.adapt.evaluate_variants`; every copy plays its separate
+    evaluation's episode, up to the float rounding of a larger batch); 1 plays each variant alone.
     """
 
     name: str = "default"
@@ -235,6 +235,13 @@ def preset(name: str) -> RunConfig:
     if name not in PRESETS:
         raise content.unknown_name_error("preset", name, PRESETS)
     return PRESETS[name]
+
+
+def normalised(saved: dict) -> dict:
+    """A saved ``config.json`` dict as this version writes it: keys it lacks (fields added since, e.g.
+    ``eval_copies``) take their defaults, so configurations compare by what they mean.  ValueError if it is
+    not a valid RunConfig."""
+    return json.loads(json.dumps(config_lib.from_dict(RunConfig, saved).to_dict()))
 
 
 def load_run_config(run_dir) -> RunConfig:

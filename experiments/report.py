@@ -381,18 +381,21 @@ def adaptation_table(adaptation: dict) -> str:
 def merge_gate_table(adaptation: dict, delta_merge: float, gamma_merge: float) -> str:
     """Eq. 23's two gates for the closest same-subgoal pairs at the end of every round (``merge_gates``
     of the round history): why experts did or did not merge.  Empty when no round recorded any pair."""
-    rows = [(h["round"], x) for h in adaptation.get("rounds", []) for x in h.get("merge_gates") or []]
+    rows = [(h, x) for h in adaptation.get("rounds", []) for x in h.get("merge_gates") or []]
     if not rows:
         return ""
     yes = lambda b: "yes" if b else "no"  # noqa: E731
-    lines = [f"Same-subgoal pairs at the end of each round, closest first. A pair merges when cos(z_bar) > "
+    lines = [f"Same-subgoal pairs left at the end of each round, closest first. A pair is eligible when cos(z_bar) > "
              f"delta_merge = {delta_merge:g} **and** |s_i - s_j| < gamma = {gamma_merge:g} (Eq. 23; s = rolling success "
-             "rate over the last N episodes).", "",
-             "| round | subgoal | slots | cos(z_bar) | success s_i / s_j | close | reliable |",
-             "|---:|---|---|---:|---|---|---|"]
-    for r, x in rows:
-        lines.append(f"| {r} | {x['subgoal']} | {x['slots'][0]}, {x['slots'][1]} | {x['cos']:.3f} | "
-                     f"{x['success'][0]:.2f} / {x['success'][1]:.2f} | {yes(x['close'])} | {yes(x['reliable'])} |")
+             "rate over the last N episodes). A consolidation pass runs at an idle point of a round once T_c "
+             "environment steps have passed (\"passes\": how many ran in that round) and merges disjoint eligible "
+             "pairs, closest first; a pair eligible at the end of a round is merged at the next pass.", "",
+             "| round | passes | subgoal | slots | cos(z_bar) | success s_i / s_j | close | reliable |",
+             "|---:|---:|---|---|---:|---|---|---|"]
+    for h, x in rows:
+        lines.append(f"| {h['round']} | {h.get('consolidation_passes', '-')} | {x['subgoal']} | {x['slots'][0]}, "
+                     f"{x['slots'][1]} | {x['cos']:.3f} | {x['success'][0]:.2f} / {x['success'][1]:.2f} | "
+                     f"{yes(x['close'])} | {yes(x['reliable'])} |")
     return "\n".join(lines)
 
 

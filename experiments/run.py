@@ -139,8 +139,11 @@ def validate(cfg: cfg_lib.RunConfig, ap: argparse.ArgumentParser) -> None:
                 sp = StaticEnvParams(**manifest["config"]["static_env_params"])
     try:
         checks.world_batch(n, bytes_per_world(sp))
-        if cfg.eval_copies > 1:
-            checks.world_batch(n * cfg.eval_copies, bytes_per_world(sp), what="tasks x trials x eval_copies")
+        copies = min(cfg.eval_copies, max_batch(cfg))
+        if copies > 1:
+            checks.world_batch(n * copies, bytes_per_world(sp),
+                               what=f"tasks x trials x {copies} batched variants (eval_copies={cfg.eval_copies})",
+                               hint="use a smaller eval_copies, or fewer trials or tasks")
         checks.writable_dir(Path(cfg.out_root) / cfg.name, "out_root / name")
     except ValueError as e:
         ap.error(str(e))
@@ -292,6 +295,13 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     return out
 
 
+def max_batch(cfg) -> int:
+    """The most variants one batched evaluation episode can hold: the maskable variants of one protocol."""
+    todo = [how for _, how in variants(cfg, None) if _maskable(how)]
+    per = [sum(how.get("protocol", cfg.protocol) == p for how in todo) for p in cfg.protocols]
+    return max(per, default=1)
+
+
 def _maskable(how: dict) -> bool:
     """A variant that differs from MoEC only in which memory slots are live (batchable as a copy)."""
     return how["memory"] in ("empty", "all", "groups", "fraction") and not {"params", "judge", "plans"} & set(how)
@@ -312,7 +322,7 @@ def variant_mask(how: dict, memory, seed: int) -> np.ndarray:
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None) -> dict:
     """Every variant of ``variants``, resuming from the ``evals/*.json`` already written.  Variants that
     differ only in their memory mask and share a protocol run as copies of one episode, up to
-    ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each equals its separate evaluation)."""
+    ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each plays its separate evaluation's episode)."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -495,8 +505,8 @@ def main(argv=None, cache: dict | None = None) -> int:
     out = Path(cfg.out_root) / cfg.name
     if not resuming and (out / "config.json").exists():
         try:
-            saved = json.loads((out / "config.json").read_text())
-        except json.JSONDecodeError:
+            saved = cfg_lib.normalised(json.loads((out / "config.json").read_text()))
+        except (json.JSONDecodeError, ValueError, TypeError):
             saved = None
         if saved != json.loads(json.dumps(cfg.to_dict())):
             if has_finished_work(out):

@@ -23,7 +23,7 @@ from experiments import report
 from experiments.run import protocol_evals
 from moec_jax.infra.io import write_atomic, write_json
 
-SAME_EXCEPT = ("seed", "name", "out_root")
+SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = ("base", "full_ft", "moec")
 
 
@@ -37,8 +37,18 @@ def load(run_dir: Path) -> tuple[dict, dict]:
     return cfg, res
 
 
+def _normalised(cfg: dict) -> dict:
+    """Keys a run's config.json lacks (fields added after it was written) at their defaults."""
+    from experiments.config import normalised
+    try:
+        return normalised(cfg)
+    except (ValueError, TypeError):
+        return cfg  # compared as written; pool names any difference
+
+
 def pool(runs: list[tuple[dict, dict]]) -> dict:
     """The pooled comparison of ``runs`` (see the module docstring)."""
+    runs = [(_normalised(cfg), res) for cfg, res in runs]
     cfg0 = runs[0][0]
     for cfg, _ in runs[1:]:
         diff = sorted(k for k in set(cfg) | set(cfg0) if k not in SAME_EXCEPT and cfg.get(k) != cfg0.get(k))

@@ -48,18 +48,22 @@ def evaluate_variants(pipe: Pipeline, worlds: Worlds, trials: int, memory, masks
     (``masks`` bool ``[V, K]``, e.g. ``restrict_memory``'s masks and the base controller's empty one),
     in one episode of V copies of ``worlds`` (``Pipeline.episode(masks=...)``): every copy sees the
     resets, action noise and env keys a separate ``evaluate_frozen`` of its masked memory would, so
-    each result is that evaluation's (tested).  ``names [V]`` label each copy's judge verdicts (their
+    each result is that evaluation's, up to the float rounding of a larger batch (``ControllerSpec.copies``;
+    bitwise on XLA's CPU backend in the tests and on the default preset).  ``names [V]`` label each copy's judge verdicts (their
     ``stage``; ``world`` within the copy).  Returns one ``evaluate_frozen`` dict per variant."""
     masks = np.asarray(masks, bool)
     if len(names) != masks.shape[0]:
         raise ValueError(f"{len(names)} names for {masks.shape[0]} masks")
-    n_before = len(pipe.attribution)
+    n_before, r_before = len(pipe.attribution), len(pipe.judge.records)
     V, n = masks.shape[0], worlds.n
     res = pipe.episode(stream_key(seed, EVAL_STREAM) if key is None else key, worlds, memory, progress=progress,
                        stage="+".join(names), masks=masks)
     log = pipe.attribution
+    # Verdicts as a separate evaluation of each variant would have logged them: its stage, its world index.
     log.entries[n_before:] = [dataclasses.replace(e, stage=names[e.world // n], world=e.world % n)
                               for e in log.entries[n_before:]]
+    for rec in pipe.judge.records[r_before:]:
+        rec.stage, rec.world = names[rec.world // n], rec.world % n
     out = []
     for v in range(V):
         verdicts = log.sources(n_before, stage=names[v])

@@ -101,12 +101,13 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         st.attribution.append([e.psi, e.code, e.memory_size, r, e.source])
     memory = pipe.update_stats(st.memory, res)
     env_steps = st.env_steps + res.env_steps
-    merges = []
+    merges, passes = [], 0  # passes: consolidation passes run in this round
     # Idle point 1 (the episode is over, stats and keys updated): consolidate if T_c steps passed.
     if consolidate and env_steps - st.last_consolidation >= m.consolidate_every:
         memory, mg = _consolidate(pipe, memory, st, stream_key(seed, BC_STREAM, r, 0))
         merges += [{**x, "at": "after the episode"} for x in mg]
         st.last_consolidation = env_steps
+        passes += 1
         st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
     # Growth gates (Eq. 9-10) at every control failure (psi = 1) pair (g_i, z_i) of the episode.
     carry = res.carry
@@ -197,6 +198,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         memory, mg = _consolidate(pipe, memory, st, stream_key(seed, BC_STREAM, r))
         merges += [{**x, "at": "after growth"} for x in mg]
         st.last_consolidation = env_steps
+        passes += 1
         st.count_curve.append([env_steps, int(np.asarray(memory.valid).sum())])
     st.history.append({
         "round": r, "env_steps": env_steps, "success_rate": float(res.success.mean()),
@@ -206,7 +208,8 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "control_failures_dropped": int(carry.fail_n) - n_fail, "growth_candidates": len(cand),
         "distinct_candidates": len(chosen), "trained": trained, "mono": mono_metrics,
         "wall_s": {k: round(v, 1) for k, v in wall.items()},
-        "inserted": inserted_slots, "merges": merges, "experts": int(np.asarray(memory.valid).sum()),
+        "inserted": inserted_slots, "merges": merges, "consolidation_passes": passes,
+        "experts": int(np.asarray(memory.valid).sum()),
         # Eq. 23's two gates for the closest same-subgoal pairs at the end of the round (why merges did not happen).
         "merge_gates": [{"subgoal": content.TAG_NAMES[x["g"]], **{k: v for k, v in x.items() if k != "g"}}
                         for x in consolidation.merge_gates(memory, m)],

@@ -68,7 +68,9 @@ class ControllerSpec:
     draws that world's action noise and env keys, and each copy routes at most ``max_routes`` worlds per
     step of its own.  Copies that differ only in their memory mask (``ControllerCarry.slot_mask``: the
     ablation variants of Table 2 and Fig. 3, the base controller as the empty mask) then run in one scan,
-    and each copy plays the episode a separate run of ``N / copies`` worlds would (issue #18).
+    and each copy plays the episode a separate run of ``N / copies`` worlds would (issue #18) up to float
+    rounding: the network and encoder see a batch ``copies`` times larger, which a backend may round
+    differently (on XLA's CPU backend the tests and the default preset's evaluations are bitwise equal).
     """
 
     sp: StaticEnvParams = StaticEnvParams()

@@ -69,11 +69,13 @@ def memory_bytes() -> int:
         return 0
 
 
-def world_batch(n: int, bytes_per_world: int, what: str = "tasks x trials") -> int:
-    """Refuse a batch of ``n`` worlds whose estimated memory exceeds half of this machine's."""
+def world_batch(n: int, bytes_per_world: int, what: str = "tasks x trials",
+                hint: str = "use fewer trials or tasks") -> int:
+    """Refuse a batch of ``n`` worlds whose estimated memory exceeds half of this machine's (``hint``: what
+    to change, ending the message)."""
     total, have = n * bytes_per_world, memory_bytes()
     if have and total > have // 2:
         raise ValueError(f"{what} = {n} worlds need about {total / 2**30:.1f} GiB "
                          f"({bytes_per_world / 2**20:.2f} MiB per world); this machine has {have / 2**30:.1f} GiB: "
-                         "use fewer trials or tasks")
+                         + hint)
     return n

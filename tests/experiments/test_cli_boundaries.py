@@ -33,7 +33,6 @@ def _cases(tmp: Path):
         ("experiments.run", ["--seed", "99999999999999999999"], "seed=99999999999999999999"),
         ("experiments.run", ["--trials", "100000000"], "GiB"),
         ("experiments.run", ["--set", "eval_copies=0"], "eval_copies=0 must be >= 1"),
-        ("experiments.run", ["--set", "eval_copies=100000"], "tasks x trials x eval_copies"),
         ("experiments.run", ["--set", f"out_root={a_file}"], "is a file"),
         ("experiments.run", ["--compile-cache", f"{a_file}/cache"], "--compile-cache"),
         ("experiments.run", ["--name", ".."], "name='..'"),

@@ -96,9 +96,9 @@ def test_seeds_pool_worlds_across_seeds_and_refuse_mixed_configurations():
 
 def test_merge_gate_table_names_the_gate_that_failed():
     from experiments import report
-    ad = {"rounds": [{"round": 1, "merge_gates": [
+    ad = {"rounds": [{"round": 1, "consolidation_passes": 2, "merge_gates": [
         {"subgoal": "iron_ore", "slots": [1, 7], "cos": 0.637, "success": [0.68, 0.75], "close": True,
          "reliable": False}]}, {"round": 0, "merge_gates": []}]}
     md = report.merge_gate_table(ad, 0.611, 0.05)
-    assert "| 1 | iron_ore | 1, 7 | 0.637 | 0.68 / 0.75 | yes | no |" in md and "delta_merge = 0.611" in md
+    assert "| 1 | 2 | iron_ore | 1, 7 | 0.637 | 0.68 / 0.75 | yes | no |" in md and "delta_merge = 0.611" in md
     assert report.merge_gate_table({"rounds": [{"round": 0}]}, 0.611, 0.05) == ""  # runs before the record

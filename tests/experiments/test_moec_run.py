@@ -123,7 +123,9 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     g = np.asarray(st.memory.g)[np.asarray(st.memory.valid)]
     n_pairs = sum(int(c) * (int(c) - 1) // 2 for c in np.unique(g, return_counts=True)[1])
     assert len(h["merge_gates"]) == min(n_pairs, 10)
-    assert all(x["close"] == (x["cos"] > pipe.cfg.moec.delta_merge) for x in h["merge_gates"])
+    d = pipe.cfg.moec.delta_merge  # (cos is rounded to 4 digits in the record: skip pairs at the threshold)
+    assert all(x["close"] == (x["cos"] > d) for x in h["merge_gates"] if abs(x["cos"] - d) > 1e-3)
+    assert h["consolidation_passes"] in (0, 1, 2)
     same = jax.tree.map(lambda a, b: (a.shape, a.dtype) == (b.shape, b.dtype), mem0, st.memory)
     assert all(jax.tree.leaves(same))
     slot = h["inserted"][0]

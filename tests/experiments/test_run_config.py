@@ -65,3 +65,27 @@ def test_overrides_are_validated_together_whatever_their_order():
         cfg = C.apply_overrides(d, pairs)
         assert cfg.moec_config().delta_novel == 0.3
     assert C.apply_overrides(d, ["adapt.consolidate=false"]).adapt.consolidate is False
+
+
+def test_batched_variants_are_sized_by_what_can_share_an_episode(tmp_path):
+    """``eval_copies`` is capped by the maskable variants of one protocol (the memory check uses that), and
+    a config.json written before the field existed compares equal to today's defaults."""
+    import json
+    from experiments import config as cfg_lib, run, seeds
+    d = cfg_lib.preset("default")
+    assert run.max_batch(d) == 2  # base and moec, under each of the two protocols
+    ab = cfg_lib.apply_overrides(d, ["ablations=groups,memory_size,llm_judge"])
+    assert run.max_batch(ab) == 2 + 6 + 6  # the LLM-judge variant has its own judge, so it runs alone
+    old = json.loads(json.dumps(d.to_dict()))
+    del old["eval_copies"]
+    assert cfg_lib.normalised(old) == json.loads(json.dumps(d.to_dict()))
+    # Pooling two committed runs (written before eval_copies existed), one of them now marked eval_copies=2:
+    # neither the missing key nor the batching is a difference; another trials count still is.
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "runs"
+    a, b = (seeds.load(root / f"default_s{s}_48a62ca") for s in (0, 1))
+    assert "eval_copies" not in a[0]
+    pooled = seeds.pool([a, ({**b[0], "eval_copies": 2}, b[1])])
+    assert pooled["seeds"] == [0, 1]
+    with pytest.raises(ValueError, match="trials"):
+        seeds.pool([a, ({**b[0], "trials": 3}, b[1])])
