@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report
+from experiments.config import normalised
 from experiments.run import protocol_evals
 from moec_jax.infra.io import write_atomic, write_json
 
@@ -39,7 +40,6 @@ def load(run_dir: Path) -> tuple[dict, dict]:
 
 def _normalised(cfg: dict) -> dict:
     """Keys a run's config.json lacks (fields added after it was written) at their defaults."""
-    from experiments.config import normalised
     try:
         return normalised(cfg)
     except (ValueError, TypeError):

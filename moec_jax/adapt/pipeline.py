@@ -165,8 +165,8 @@ class Pipeline:
         # every phase needs fresh worlds: one compiled reset of RESET_CHUNK worlds serves them all.
         self._reset_chunk = jax.jit(jax.vmap(lambda k, p: env_lib.reset(k, p, sp)))
         self._init = jax.jit(lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, spec, D))
-        self._run = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, cfg.chunk, judge=self.judge))
         self._runs_copies: dict[int, Callable] = {}  # copies V -> the controller scan of V x n worlds
+        self._run = self._run_copies(1)  # every plain episode's scan
         self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
         self._init_heads = jax.jit(
             lambda mem, g, z, base: growth.initial_head_params(mem, routing.route(mem, g, z, m), base, m))
@@ -235,6 +235,7 @@ class Pipeline:
 
     # ---- one controller episode
     def _run_copies(self, copies: int) -> Callable:
+        """The jitted controller scan of ``copies`` x n worlds (``ControllerSpec.copies``), built once per count."""
         if copies not in self._runs_copies:
             spec = dataclasses.replace(self.spec, copies=copies)
             chunk, judge = self.cfg.chunk, self.judge
@@ -270,7 +271,7 @@ class Pipeline:
         carry = self._init(state, ts.observation, env_params, plans, plan_lens)
         if masks is not None:
             carry = carry.replace(slot_mask=jnp.asarray(np.repeat(masks, self.n, axis=0)))
-        run = self._run if masks is None else self._run_copies(V)
+        run = self._run_copies(V)
         n_all = V * self.n
         if self.mesh is not None:
             env_params = sharding.shard_worlds(env_params, self.mesh)

@@ -85,8 +85,7 @@ def merge_gates(memory: ExpertMemory, cfg: MoECConfig, limit: int = 10) -> list[
     Returns ``[{"slots": [i, j], "g": int, "cos": float, "success": [s_i, s_j], "close": bool,
     "reliable": bool}]`` (python scalars, for ``results.json``)."""
     import numpy as np
-    eligible, cos = merge_eligibility(memory, cfg)
-    del eligible
+    _, cos = merge_eligibility(memory, cfg)
     cos, g = np.asarray(cos), np.asarray(memory.g)
     v, s = np.asarray(memory.valid), np.asarray(memory.stats.success_rate)
     pairs = [(i, j) for i in np.nonzero(v)[0] for j in np.nonzero(v)[0] if i < j and g[i] == g[j]]
