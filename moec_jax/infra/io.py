@@ -33,7 +33,8 @@ def json_safe(obj):
 
 class Progress:
     """A progress bar on stderr with rate and ETA (``tqdm``; in a non-terminal it prints a line at
-    most every few seconds instead of redrawing): ``with Progress(total, "eval") as p: p.update(n)``.
+    most every few seconds instead of redrawing, and nested bars stay on line 0 there, so a log file
+    gets no cursor-movement escapes): ``with Progress(total, "eval") as p: p.update(n)``.
     ``disable=True`` keeps it silent; ``unit`` names what ``update`` counts (steps, updates)."""
 
     def __init__(self, total: int, desc: str = "", stream=None, disable: bool = False, unit: str = "step"):
@@ -57,7 +58,7 @@ class Progress:
             tty = hasattr(self.stream, "isatty") and self.stream.isatty()
             self._bar = tqdm(total=self.total, desc=self.desc, file=self.stream, disable=self.disable,
                              dynamic_ncols=tty, mininterval=0.2 if tty else 5.0, leave=True, unit=self.unit,
-                             unit_scale=True)
+                             unit_scale=True, position=None if tty else 0)
         return self
 
     def __exit__(self, *exc):

@@ -1,4 +1,4 @@
-"""MetricsLogger: JSONL rows and TensorBoard event files read back with their tags, steps and values."""
+"""MetricsLogger: JSONL rows and TensorBoard event files read back with their tags, steps and values; progress bars in logs."""
 from __future__ import annotations
 
 import json
@@ -46,3 +46,19 @@ def test_logger_validates_and_null_logger(tmp_path):
     assert not list((tmp_path / "j").glob("events.*"))
     with metrics.open_logger(None) as nl:
         assert nl.scalars(0, {"x": 1.0}) == {}
+
+
+def test_nested_progress_bars_write_no_cursor_escapes_to_a_log():
+    """In a non-terminal (a log file, CI) nested bars must not move the cursor (ESC [ A), which
+    would garble the log; every bar still ends at its total."""
+    import io as _io
+    from moec_jax.infra.io import Progress
+    log = _io.StringIO()
+    with Progress(2, "outer", stream=log) as outer:
+        for _ in range(2):
+            with Progress(3, "inner", stream=log) as inner:
+                inner.update(5)  # clipped at the total
+            outer.update(1)
+    text = log.getvalue()
+    assert "\x1b[" not in text
+    assert "outer: 100%" in text and text.count("inner: 100%") == 2
