@@ -8,7 +8,9 @@ everything but ``seed`` and ``name``.  For every protocol the runs evaluated: pe
 success of each variant; over seeds, mean and standard deviation; and MoEC paired with the base
 (and with the full fine-tune, where it ran) on all worlds of all seeds pooled (each world is one
 pair; the seeds' worlds are disjoint): wins, losses, the exact McNemar p-value and a bootstrap 95 %
-interval of the difference.  Writes ``DIR/results.json`` and ``DIR/report.md``.
+interval of the difference; and per task, the pooled trials, both rates and the paired counts, with
+issue #17's trial bar (every task whose base success is strictly between 0 and 100 % has at least
+``MIN_TRIALS``).  Writes ``DIR/results.json`` and ``DIR/report.md``.
 """
 from __future__ import annotations
 
@@ -20,12 +22,44 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report
-from experiments.config import normalised
+from experiments.config import RunConfig, normalised
 from experiments.run import protocol_evals
+from moec_jax.infra import config as config_lib
 from moec_jax.infra.io import write_atomic, write_json
 
 SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = ("base", "full_ft", "moec")
+MIN_TRIALS = 50  # issue #17: every task whose base success is strictly between 0 and 100 % needs at least this many
+
+
+def world_tasks(cfg: dict) -> list[str]:
+    """The task of every evaluation world of a run, in ``world_success`` order (task-major: each of
+    ``cfg.task_names()`` repeated ``trials`` times, as ``adapt.make_worlds`` lays them out)."""
+    rc = config_lib.from_dict(RunConfig, cfg)
+    return [name for name in rc.task_names() for _ in range(rc.trials)]
+
+
+def per_task(names: list[str], a: list[bool], b: list[bool]) -> dict:
+    """Per task over pooled worlds ``names`` (one name per world): trials, the success rates of ``a``
+    and ``b``, the paired wins / losses of ``a`` over ``b`` and their exact McNemar p (one test per
+    task, not corrected for the number of tasks: descriptive)."""
+    out = {}
+    for name in dict.fromkeys(names):
+        idx = [i for i, n in enumerate(names) if n == name]
+        x, y = [a[i] for i in idx], [b[i] for i in idx]
+        wins = sum(p and not q for p, q in zip(x, y))
+        losses = sum(q and not p for p, q in zip(x, y))
+        out[name] = {"trials": len(idx), "a": float(np.mean(x)), "b": float(np.mean(y)), "wins": wins,
+                     "losses": losses, "p_value": report.sign_test(wins, losses)}
+    return out
+
+
+def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
+    """Issue #17's trial count: the tasks whose base success (``b``) is strictly between 0 and 1, and
+    whether each has at least ``min_trials`` trials."""
+    mixed = {n: t["trials"] for n, t in tasks.items() if 0.0 < t["b"] < 1.0}
+    return {"min_trials": min_trials, "tasks_mixed": len(mixed), "fewest_trials": min(mixed.values(), default=None),
+            "met": all(v >= min_trials for v in mixed.values())}
 
 
 def load(run_dir: Path) -> tuple[dict, dict]:
@@ -68,6 +102,10 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                  "std": {v: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0 for v, x in means.items()},
                  "paired": {}}
         pooled = {v: [ok for e in per for ok in e[v]["world_success"]] for v in variants}
+        names = [n for cfg, _ in runs for n in world_tasks(cfg)]
+        if "moec" in pooled and "base" in pooled and len(names) == len(pooled["base"]):
+            entry["tasks_moec_vs_base"] = per_task(names, pooled["moec"], pooled["base"])
+            entry["trials_bar"] = trials_bar(entry["tasks_moec_vs_base"])
         for a, b in (("moec", "base"), ("moec", "full_ft")):
             if a in pooled and b in pooled:
                 pr = report.paired({a: {"world_success": pooled[a]}, b: {"world_success": pooled[b]}}, a, b)
@@ -100,6 +138,15 @@ def markdown(pooled: dict) -> str:
                          f"{report._p(pr['p_value'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
                          f"[{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}]; per seed "
                          + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"]) + ".")
+        if "tasks_moec_vs_base" in e:
+            tb = e["trials_bar"]
+            lines += ["", "| task | trials | base | moec | moec +/- | McNemar p |", "|---|---:|---:|---:|---|---:|"]
+            lines += [f"| {n} | {t['trials']} | {f(t['b'])} | {f(t['a'])} | +{t['wins']} / -{t['losses']} | "
+                      f"{report._p(t['p_value'])} |" for n, t in e["tasks_moec_vs_base"].items()]
+            lines += ["", f"- Per task p-values are one test per task, not corrected for the number of tasks. "
+                          f"Tasks with base success strictly between 0 and 100 %: {tb['tasks_mixed']}, the fewest "
+                          f"trials among them {tb['fewest_trials']} (issue #17 asks for at least {tb['min_trials']}: "
+                          f"{'met' if tb['met'] else 'not met'})."]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

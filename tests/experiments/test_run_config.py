@@ -1,6 +1,7 @@
 """experiments.run: config validation, overrides, and the evaluation protocol on a tiny world."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from experiments import config as C, run
@@ -89,3 +90,28 @@ def test_batched_variants_are_sized_by_what_can_share_an_episode(tmp_path):
     assert pooled["seeds"] == [0, 1]
     with pytest.raises(ValueError, match="trials"):
         seeds.pool([a, ({**b[0], "trials": 3}, b[1])])
+
+
+def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_trials_bar():
+    """The pooled per-task table maps worlds to tasks as ``make_worlds`` lays them out: each task's pooled
+    rate equals the mean of the seeds' own per-task rates (equal trials per seed); hand-made worlds check the
+    paired counts and issue #17's trial bar."""
+    from pathlib import Path
+    from experiments import seeds
+    root = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "runs" / "default_3seeds_88819d6"
+    runs = [seeds.load(root / f"seed_{s}") for s in (0, 1, 2)]
+    pooled = seeds.pool(runs)["protocols"]["held_out"]
+    table = pooled["tasks_moec_vs_base"]
+    assert list(table) == C.preset("default").task_names()
+    for name, t in table.items():
+        assert t["trials"] == 18
+        for v, key in (("base", "b"), ("moec", "a")):
+            assert t[key] == pytest.approx(np.mean([r["evaluations"][v]["tasks"][name]["success_rate"] for _, r in runs]))
+    assert sum(t["wins"] for t in table.values()) == pooled["paired"]["moec_vs_base"]["wins"]
+    assert pooled["trials_bar"] == {"min_trials": 50, "tasks_mixed": 9, "fewest_trials": 18, "met": False}
+    # By hand: task a (3 worlds) base 1/3 -> mixed; task b (2 worlds) base 2/2 -> not mixed.
+    t = seeds.per_task(["a", "a", "a", "b", "b"], [True, True, False, True, False], [True, False, False, True, True])
+    assert t["a"] == {"trials": 3, "a": 2 / 3, "b": 1 / 3, "wins": 1, "losses": 0, "p_value": 1.0}
+    assert (t["b"]["wins"], t["b"]["losses"]) == (0, 1)
+    assert seeds.trials_bar(t, min_trials=3) == {"min_trials": 3, "tasks_mixed": 1, "fewest_trials": 3, "met": True}
+    assert seeds.trials_bar(t, min_trials=4)["met"] is False
