@@ -106,6 +106,10 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
         if "moec" in pooled and "base" in pooled and len(names) == len(pooled["base"]):
             entry["tasks_moec_vs_base"] = per_task(names, pooled["moec"], pooled["base"])
             entry["trials_bar"] = trials_bar(entry["tasks_moec_vs_base"])
+            for name, t in entry["tasks_moec_vs_base"].items():  # where MoEC's steps went, pooled over seeds
+                rows = [e["moec"]["tasks"][name] for e in per]
+                steps = [sum(r.get(k, 0) for k in ("expert_steps", "base_steps", "macro_steps")) for r in rows]
+                t["expert_step_share"] = float(sum(r.get("expert_steps", 0) for r in rows) / max(1, sum(steps)))
         for a, b in (("moec", "base"), ("moec", "full_ft")):
             if a in pooled and b in pooled:
                 pr = report.paired({a: {"world_success": pooled[a]}, b: {"world_success": pooled[b]}}, a, b)
@@ -140,9 +144,11 @@ def markdown(pooled: dict) -> str:
                          + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"]) + ".")
         if "tasks_moec_vs_base" in e:
             tb = e["trials_bar"]
-            lines += ["", "| task | trials | base | moec | moec +/- | McNemar p |", "|---|---:|---:|---:|---|---:|"]
+            lines += ["", "| task | trials | base | moec | moec +/- | McNemar p | MoEC steps on experts |",
+                      "|---|---:|---:|---:|---|---:|---:|"]
             lines += [f"| {n} | {t['trials']} | {f(t['b'])} | {f(t['a'])} | +{t['wins']} / -{t['losses']} | "
-                      f"{report._p(t['p_value'])} |" for n, t in e["tasks_moec_vs_base"].items()]
+                      f"{report._p(t['p_value'])} | {100 * t['expert_step_share']:.0f} % |"
+                      for n, t in e["tasks_moec_vs_base"].items()]
             lines += ["", f"- Per task p-values are one test per task, not corrected for the number of tasks. "
                           f"Tasks with base success strictly between 0 and 100 %: {tb['tasks_mixed']}, the fewest "
                           f"trials among them {tb['fewest_trials']} (issue #17 asks for at least {tb['min_trials']}: "

@@ -108,6 +108,9 @@ def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_tria
         for v, key in (("base", "b"), ("moec", "a")):
             assert t[key] == pytest.approx(np.mean([r["evaluations"][v]["tasks"][name]["success_rate"] for _, r in runs]))
     assert sum(t["wins"] for t in table.values()) == pooled["paired"]["moec_vs_base"]["wins"]
+    rows = [r["evaluations"]["moec"]["tasks"]["iron_pickaxe"] for _, r in runs]
+    assert table["iron_pickaxe"]["expert_step_share"] == pytest.approx(
+        sum(r["expert_steps"] for r in rows) / sum(r["expert_steps"] + r["base_steps"] + r["macro_steps"] for r in rows))
     assert pooled["trials_bar"] == {"min_trials": 50, "tasks_mixed": 9, "fewest_trials": 18, "met": False}
     # By hand: task a (3 worlds) base 1/3 -> mixed; task b (2 worlds) base 2/2 -> not mixed.
     t = seeds.per_task(["a", "a", "a", "b", "b"], [True, True, False, True, False], [True, False, False, True, True])
