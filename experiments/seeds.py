@@ -8,18 +8,21 @@ everything but ``seed`` and ``name``.  For every protocol the runs evaluated: pe
 success of each variant; over seeds, mean and standard deviation; and MoEC paired with the base
 (and with the full fine-tune, where it ran) on all worlds of all seeds pooled (each world is one
 pair; the seeds' worlds are disjoint): wins, losses, the exact McNemar p-value and a bootstrap 95 %
-interval of the difference; and per task, the pooled trials, both rates and the paired counts, with
-issue #17's trial bar (every task whose base success is strictly between 0 and 100 % has at least
-``MIN_TRIALS``).  Writes ``DIR/results.json`` and ``DIR/report.md``.
+interval of the difference over worlds, and a Student-t 95 % interval of the mean per-seed difference
+(the worlds of one seed share its adapted memory, so the seed is the independent unit); and per
+task, the pooled trials, both rates and the paired counts, with issue #17's trial bar (every task
+whose base success is strictly between 0 and 100 % has at least ``MIN_TRIALS``).  Writes ``DIR/results.json`` and ``DIR/report.md``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 from experiments import report
 from experiments.config import RunConfig, normalised
@@ -32,11 +35,30 @@ MAIN = ("base", "full_ft", "moec")
 MIN_TRIALS = 50  # issue #17: every task whose base success is strictly between 0 and 100 % needs at least this many
 
 
-def world_tasks(cfg: dict) -> list[str]:
+def world_tasks(cfg: dict, evaluation: dict) -> list[str] | None:
     """The task of every evaluation world of a run, in ``world_success`` order (task-major: each of
-    ``cfg.task_names()`` repeated ``trials`` times, as ``adapt.make_worlds`` lays them out)."""
-    rc = config_lib.from_dict(RunConfig, cfg)
-    return [name for name in rc.task_names() for _ in range(rc.trials)]
+    ``cfg.task_names()`` repeated ``trials`` times, as ``adapt.make_worlds`` lays them out); None when
+    that layout cannot be rebuilt from ``cfg`` or does not match ``evaluation`` (its per-task trials and
+    ``world_success``), e.g. a config this version cannot read or a task registry that has changed since."""
+    try:
+        rc = config_lib.from_dict(RunConfig, cfg)
+        names = [name for name in rc.task_names() for _ in range(rc.trials)]
+    except (ValueError, TypeError, KeyError):
+        return None
+    if (Counter(names) != {n: t.get("trials") for n, t in evaluation.get("tasks", {}).items()}
+            or len(names) != len(evaluation.get("world_success", ()))):
+        return None
+    return names
+
+
+def seed_interval(diffs: list[float], level: float = 0.95) -> list[float] | None:
+    """Student-t interval of the mean of per-seed differences (each seed adapts its own memory, so the
+    worlds of one seed are not independent of each other; the seed is the unit here); None below 2 seeds."""
+    if len(diffs) < 2:
+        return None
+    d = np.asarray(diffs, float)
+    half = stats.t.ppf(0.5 + level / 2, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+    return [float(d.mean() - half), float(d.mean() + half)]
 
 
 def per_task(names: list[str], a: list[bool], b: list[bool]) -> dict:
@@ -59,7 +81,7 @@ def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
     whether each has at least ``min_trials`` trials."""
     mixed = {n: t["trials"] for n, t in tasks.items() if 0.0 < t["b"] < 1.0}
     return {"min_trials": min_trials, "tasks_mixed": len(mixed), "fewest_trials": min(mixed.values(), default=None),
-            "met": all(v >= min_trials for v in mixed.values())}
+            "met": bool(mixed) and all(v >= min_trials for v in mixed.values())}
 
 
 def load(run_dir: Path) -> tuple[dict, dict]:
@@ -102,8 +124,10 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                  "std": {v: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0 for v, x in means.items()},
                  "paired": {}}
         pooled = {v: [ok for e in per for ok in e[v]["world_success"]] for v in variants}
-        names = [n for cfg, _ in runs for n in world_tasks(cfg)]
-        if "moec" in pooled and "base" in pooled and len(names) == len(pooled["base"]):
+        layouts = [world_tasks(cfg, e["base"]) if "base" in e else None for (cfg, _), e in zip(runs, per)]
+        names = [n for lay in layouts for n in (lay or [])]
+        if ("moec" in pooled and "base" in pooled and all(lay is not None for lay in layouts)
+                and len(names) == len(pooled["base"]) == len(pooled["moec"])):
             entry["tasks_moec_vs_base"] = per_task(names, pooled["moec"], pooled["base"])
             entry["trials_bar"] = trials_bar(entry["tasks_moec_vs_base"])
             for name, t in entry["tasks_moec_vs_base"].items():  # where MoEC's steps went, pooled over seeds
@@ -116,7 +140,8 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                 per_seed = [float(np.mean(e[a]["world_success"]) - np.mean(e[b]["world_success"])) for e in per]
                 entry["paired"][f"{a}_vs_{b}"] = {**{k: pr[k] for k in ("wins", "losses", "both", "worlds", "p_value",
                                                                         "diff", "diff_ci95")},
-                                                  "diff_per_seed": per_seed}
+                                                  "diff_per_seed": per_seed,
+                                                  "diff_ci95_seeds": seed_interval(per_seed)}
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
@@ -140,8 +165,12 @@ def markdown(pooled: dict) -> str:
             lines.append(f"- {a} vs {b}, all {pr['worlds']} worlds of the {len(pooled['seeds'])} seeds paired: "
                          f"+{pr['wins']} / -{pr['losses']} (both solved {pr['both']}), exact McNemar p = "
                          f"{report._p(pr['p_value'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
-                         f"[{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}]; per seed "
-                         + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"]) + ".")
+                         f"over worlds [{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}]; per seed "
+                         + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"])
+                         + (f"; t interval over seeds [{100 * pr['diff_ci95_seeds'][0]:+.1f}, "
+                            f"{100 * pr['diff_ci95_seeds'][1]:+.1f}] (each seed adapts its own memory, so its worlds "
+                            f"are not independent: this is the interval that counts the seeds)"
+                            if pr.get("diff_ci95_seeds") else "") + ".")
         if "tasks_moec_vs_base" in e:
             tb = e["trials_bar"]
             lines += ["", "| task | trials | base | moec | moec +/- | McNemar p | MoEC steps on experts |",

@@ -118,3 +118,15 @@ def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_tria
     assert (t["b"]["wins"], t["b"]["losses"]) == (0, 1)
     assert seeds.trials_bar(t, min_trials=3) == {"min_trials": 3, "tasks_mixed": 1, "fewest_trials": 3, "met": True}
     assert seeds.trials_bar(t, min_trials=4)["met"] is False
+    assert seeds.trials_bar({"b": t["b"]})["met"] is False  # no task in (0, 1): nothing to meet, not met
+    # The seed-level interval by hand: diffs 0.1, -0.1, 0.3 -> mean 0.1, sd 0.2, t(0.975, 2) = 4.3027.
+    lo, hi = seeds.seed_interval([0.1, -0.1, 0.3])
+    assert (lo, hi) == pytest.approx((0.1 - 4.3027 * 0.2 / np.sqrt(3), 0.1 + 4.3027 * 0.2 / np.sqrt(3)), abs=1e-4)
+    assert seeds.seed_interval([0.1]) is None
+    assert pooled["paired"]["moec_vs_base"]["diff_ci95_seeds"] == pytest.approx(
+        seeds.seed_interval(pooled["paired"]["moec_vs_base"]["diff_per_seed"]))
+    # A config this version cannot read (or a layout that does not match the evaluation) pools without the table.
+    odd = [({**cfg, "removed_field": 1}, res) for cfg, res in runs]
+    assert "tasks_moec_vs_base" not in seeds.pool(odd)["protocols"]["held_out"]
+    short = [(cfg, res) for cfg, res in runs[:2]] + [({**runs[2][0], "trials": 5}, runs[2][1])]
+    assert seeds.world_tasks(short[2][0], runs[2][1]["evaluations"]["base"]) is None
