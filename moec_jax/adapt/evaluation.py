@@ -90,6 +90,7 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
         experts.setdefault(str(int(k)), {"episodes": 0, "successes": 0, "steps": 0})["steps"] = int(res.usage[:, k].sum())
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
+            "world_steps": [int(x) for x in res.steps],  # controller steps each world played (its row's live share)
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
             "judge": {"backend": judge_name, **verdicts}}

@@ -147,6 +147,11 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     res = adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed)
     assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, np.asarray(b)), before, st.memory)))
     assert res["episodes"] == worlds.n and sum(t["trials"] for t in res["tasks"].values()) == worlds.n
+    # Each world's steps: within its limit, and together the steps the tasks' usage counted.
+    limits = np.asarray(worlds.params.max_steps)
+    assert len(res["world_steps"]) == worlds.n and all(0 < s <= m for s, m in zip(res["world_steps"], limits))
+    assert sum(res["world_steps"]) == sum(t["expert_steps"] + t["base_steps"] + t["macro_steps"]
+                                          for t in res["tasks"].values())
     # Per expert in the evaluation: its routed episodes add up to the episode count, its steps to the tasks'.
     ex = res["experts"]
     assert sum(e["episodes"] for e in ex.values()) == res["expert_episodes"]
