@@ -11,7 +11,8 @@ pair; the seeds' worlds are disjoint): wins, losses, the exact McNemar p-value a
 interval of the difference over worlds, and a Student-t 95 % interval of the mean per-seed difference
 (the worlds of one seed share its adapted memory, so the seed is the independent unit); and per
 task, the pooled trials, both rates and the paired counts, with issue #17's trial bar (every task
-whose base success is strictly between 0 and 100 % has at least ``MIN_TRIALS``).  Writes ``DIR/results.json`` and ``DIR/report.md``.
+whose base success is strictly between 0 and 100 % has at least ``MIN_TRIALS``).
+Writes ``DIR/results.json`` and ``DIR/report.md``.
 """
 from __future__ import annotations
 

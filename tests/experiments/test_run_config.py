@@ -128,5 +128,5 @@ def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_tria
     # A config this version cannot read (or a layout that does not match the evaluation) pools without the table.
     odd = [({**cfg, "removed_field": 1}, res) for cfg, res in runs]
     assert "tasks_moec_vs_base" not in seeds.pool(odd)["protocols"]["held_out"]
-    short = [(cfg, res) for cfg, res in runs[:2]] + [({**runs[2][0], "trials": 5}, runs[2][1])]
-    assert seeds.world_tasks(short[2][0], runs[2][1]["evaluations"]["base"]) is None
+    cfg2, res2 = runs[2]
+    assert seeds.world_tasks({**cfg2, "trials": 5}, res2["evaluations"]["base"]) is None
