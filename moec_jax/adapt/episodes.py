@@ -85,7 +85,8 @@ class EpisodeResult:
     """One controller episode of ``N`` worlds (host arrays).  usage ``[N, K + 2]`` steps per
     memory slot, then base head, then macro executor; expert_episodes [(slot, success)], with
     expert_worlds the world of each; carry the final controller carry (None for one copy of a batched
-    episode, ``copy``)."""
+    episode, ``copy``); rows the batch size of each scan chunk (``V x N`` unless the episode was compacted,
+    ``Pipeline.episode``)."""
 
     success: np.ndarray
     steps: np.ndarray
@@ -98,6 +99,7 @@ class EpisodeResult:
     env_steps: int
     carry: C.ControllerCarry | None
     expert_worlds: list | None = None
+    rows: list | None = None
 
     def copy(self, v: int, copies: int) -> "EpisodeResult":
         """Copy ``v`` of an episode of ``copies`` copies of ``N / copies`` worlds
@@ -110,4 +112,5 @@ class EpisodeResult:
         return EpisodeResult(success=self.success[rows], steps=steps, ret=self.ret[rows], failures=self.failures[rows],
                              planning=self.planning[rows], control=self.control[rows], usage=self.usage[rows],
                              expert_episodes=[self.expert_episodes[i] for i in mine], env_steps=int(steps.sum()),
-                             carry=None, expert_worlds=[self.expert_worlds[i] - v * n for i in mine])
+                             carry=None, expert_worlds=[self.expert_worlds[i] - v * n for i in mine],
+                             rows=None if self.rows is None else [r // copies for r in self.rows])

@@ -16,6 +16,7 @@ import numpy as np
 
 from envs import env as env_lib, tasks as task_lib
 from envs.types import StaticEnvParams
+from moec_jax.adapt import compaction
 from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
 from moec_jax.adapt.worlds import Worlds
 from moec_jax.control import controller as C, failure as failure_lib, judge as judge_lib
@@ -55,7 +56,9 @@ class PipelineConfig:
     paper: every trained head is inserted) or ``"if_better"`` (only a head whose success on its
     own context's decision copies beats the base head's); fail_capacity: control-failure snapshots kept
     per episode (every one is a growth candidate; past this many the oldest are dropped); clip_render:
-    how the clip encoder's frames are made (``ControllerSpec.clip_render``)."""
+    how the clip encoder's frames are made (``ControllerSpec.clip_render``); compact_min: between chunks an
+    episode drops its ended worlds into a smaller batch, down to this many rows
+    (``moec_jax.adapt.compaction``; 0: never; at least ``max_routes``; plain episodes only, not copies)."""
 
     def __post_init__(self):
         if self.insert not in INSERT_POLICIES:
@@ -66,6 +69,10 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.clip_render={self.clip_render!r} must be one of {C.CLIP_RENDERS}")
         if self.own_copies < 1:
             raise ValueError(f"PipelineConfig.own_copies={self.own_copies} must be >= 1")
+        if self.compact_min and self.compact_min < self.max_routes:
+            # Below max_routes the routing step's static decision count would shrink with the batch.
+            raise ValueError(f"PipelineConfig.compact_min={self.compact_min} must be 0 (off) or >= "
+                             f"max_routes={self.max_routes}")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
             raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
@@ -92,6 +99,7 @@ class PipelineConfig:
     # README, benchmarks/results/runs/); the paper's policy is insert=always.
     insert: str = "if_better"
     fail_capacity: int = 128
+    compact_min: int = 0
     failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
 
 
@@ -166,6 +174,7 @@ class Pipeline:
         self._reset_chunk = jax.jit(jax.vmap(lambda k, p: env_lib.reset(k, p, sp)))
         self._init = jax.jit(lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, spec, D))
         self._runs_copies: dict[int, Callable] = {}  # copies V -> the controller scan of V x n worlds
+        self._run_part = None  # the scan of a compacted batch (_run_compacted)
         self._run = self._run_copies(1)  # every plain episode's scan
         self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
         self._init_heads = jax.jit(
@@ -242,8 +251,17 @@ class Pipeline:
             self._runs_copies[copies] = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
         return self._runs_copies[copies]
 
+    def _run_compacted(self) -> Callable:
+        """The jitted controller scan of a compacted batch of the ``n`` worlds (``ControllerSpec.worlds``);
+        one compile per batch size of ``compaction.batch_sizes``."""
+        if self._run_part is None:
+            spec = dataclasses.replace(self.spec, worlds=self.n)
+            chunk, judge = self.cfg.chunk, self.judge
+            self._run_part = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
+        return self._run_part
+
     def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
-                stage: str | None = None, on_trace=None, masks=None) -> EpisodeResult:
+                stage: str | None = None, on_trace=None, masks=None, compact_min: int | None = None) -> EpisodeResult:
         """Run ``worlds`` from fresh resets (keys from ``key``) until all are done or the longest
         step limit passes.  Nothing is learnt here; ``memory`` is only read.  ``on_trace(trace)``
         sees every chunk's controller trace (host arrays ``[chunk, N]``, ``controller.step``).
@@ -252,7 +270,13 @@ class Pipeline:
         live (Table 2's expert groups, Fig. 3's sizes, the base controller as the empty mask), played in
         one scan of V copies of the worlds (``ControllerSpec.copies``: the same resets, action noise and
         env keys for every copy).  The result then has ``V x n`` rows, copy v's in ``result.copy(v, V)``;
-        ``progress`` counts scan steps, up to the horizon, as without copies."""
+        ``progress`` counts scan steps, up to the horizon, as without copies.
+
+        With ``compact_min > 0`` (None: ``cfg.compact_min``; plain episodes, not copies), each chunk runs
+        only as many rows as ``compaction.batch_sizes`` needs for the worlds still playing; the result equals
+        the full batch's (every world draws its own noise and keys; tested bitwise on XLA's CPU backend), but
+        for the final ``carry.state`` of a world that left the batch: it is its state when it left, where the
+        full batch steps ended worlds on to the horizon.  ``result.rows`` lists each chunk's batch size."""
         if worlds.n != self.n:
             raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
         cp = cp or self.cp
@@ -280,32 +304,81 @@ class Pipeline:
         seg = SegmentTracker(n_all)
         usage = np.zeros((n_all, memory.capacity + 2), np.int64)
         self.judge.stage = stage
+        sizes = (n_all,)
+        compact_min = self.cfg.compact_min if compact_min is None else compact_min
+        if compact_min and masks is None and self.spec.policy == "heads":
+            if compact_min < self.cfg.max_routes:
+                raise ValueError(f"compact_min={compact_min} must be 0 (off) or >= max_routes={self.cfg.max_routes}")
+            sizes = compaction.batch_sizes(n_all, compact_min, 1 if self.mesh is None else self.mesh.size)
+        rows = []  # each chunk's batch size
+        part = {"ids": None, "full": None, "params": None, "marks": (0, 0)}  # the compacted batch, when there is one
+        succ_all, done_all = np.zeros(n_all, bool), np.zeros(n_all, bool)
+
+        def compact(c):
+            """The carry of the still-playing worlds in the smallest batch that holds them (or ``c``)."""
+            done = np.asarray(c.done)
+            size = compaction.target_size(sizes, int((~done).sum()))
+            if size >= done.shape[0]:
+                return c
+            host = jax.device_get(c)
+            if part["full"] is None:  # writable host copies of every world's rows
+                part["full"] = jax.tree.map(np.array, compaction.per_world(host))
+            else:
+                compaction.scatter(part["full"], part["ids"], compaction.per_world(host))
+            rows = compaction.keep_rows(done, size)
+            ids = rows if part["ids"] is None else part["ids"][rows]
+            part["ids"] = ids.astype(np.int32)
+            part["params"] = jax.tree.map(lambda x: np.asarray(x)[ids], worlds.params)
+            if self.mesh is not None:
+                part["params"] = sharding.shard_worlds(part["params"], self.mesh)
+            return host.replace(**compaction.gather(part["full"], ids), world=part["ids"])
 
         def step_chunk(k, c):  # the same input shardings every call: one compile
-            return run(k, self._place(c), env_params, cp, memory)
+            if len(sizes) > 1:
+                c = compact(c)
+                part["marks"] = (len(self.attribution.entries), len(self.judge.records))
+            rows.append(n_all if part["ids"] is None else len(part["ids"]))
+            if part["ids"] is None:
+                return run(k, self._place(c), env_params, cp, memory)
+            return self._run_compacted()(k, self._place(c), part["params"], cp, memory)
 
         def on_chunk(c, trace):
             nonlocal usage
             trace = jax.device_get(trace)
-            seg.feed(trace, np.asarray(c.success), np.asarray(c.done))
+            ids = part["ids"]
+            if ids is None:
+                succ_all[:], done_all[:] = np.asarray(c.success), np.asarray(c.done)
+            else:  # back to the full batch's rows: the trace, the outcomes, the judge's world indices
+                trace = compaction.widen(trace, ids, n_all)
+                succ_all[ids], done_all[ids] = np.asarray(c.success), np.asarray(c.done)
+                a0, r0 = part["marks"]
+                log = self.attribution.entries
+                log[a0:] = [dataclasses.replace(e, world=int(ids[e.world])) for e in log[a0:]]
+                for rec in self.judge.records[r0:]:
+                    rec.world = int(ids[rec.world])
+            seg.feed(trace, succ_all, done_all)
             usage += C.expert_usage(trace, memory.capacity)
             if on_trace is not None:
                 on_trace(trace)
 
         # The one evaluation loop's host driver (moec_jax.rl.rollout), with the controller scan as the chunk.
         carry = run_episodes(step_chunk, carry, k_run, horizon, self.cfg.chunk, progress=progress, on_chunk=on_chunk)
+        if part["ids"] is not None:  # every world's final rows, the episode's fields from the last batch
+            full = part["full"]
+            compaction.scatter(full, part["ids"], compaction.per_world(jax.device_get(carry)))
+            carry = carry.replace(**full, world=None)
         steps = np.asarray(carry.steps)
         return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
                              expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry,
-                             expert_worlds=seg.worlds)
+                             expert_worlds=seg.worlds, rows=rows)
 
     def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
         """Worlds split over the mesh; the per-slot context sums (leading axis K) and the failure
         buffer (leading axis C) replicated."""
         if self.mesh is None:
             return carry
-        rep = ("slot_z_sum", "slot_z_n", "fail_state", "fail_row", "fail_z", "fail_world", "fail_n")
+        rep = C.EPISODE_FIELDS
         kept = sharding.replicate({f: getattr(carry, f) for f in rep}, self.mesh)
         carry = sharding.shard_worlds(carry.replace(**{f: None for f in rep}), self.mesh)
         return carry.replace(**kept)

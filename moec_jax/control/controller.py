@@ -71,6 +71,10 @@ class ControllerSpec:
     and each copy plays the episode a separate run of ``N / copies`` worlds would (issue #18) up to float
     rounding: the network and encoder see a batch ``copies`` times larger, which a backend may round
     differently (on XLA's CPU backend the tests and the default preset's evaluations are bitwise equal).
+    worlds: the episode's whole world count when this batch holds only some of its worlds (the live ones,
+    ``Pipeline.episode``'s compaction; their indices in ``ControllerCarry.world``); 0: the batch is the whole
+    episode.  Action noise and env keys are drawn for all ``worlds`` and each row takes its world's, so a
+    world plays the same episode whichever other worlds share its batch.
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -87,6 +91,7 @@ class ControllerSpec:
     clip_render: str = "routed"
     fail_capacity: int = 128
     copies: int = 1
+    worlds: int = 0
 
     def __post_init__(self):
         if self.encoder not in enc_lib.ENCODERS:
@@ -105,6 +110,10 @@ class ControllerSpec:
             raise ValueError(f"copies={self.copies} must be >= 1")
         if self.copies > 1 and self.policy != "heads":
             raise ValueError(f"copies={self.copies} needs policy='heads' (the teacher draws its own per-world keys)")
+        if self.worlds < 0 or self.worlds % self.copies:
+            raise ValueError(f"worlds={self.worlds} must be 0 or a positive multiple of copies={self.copies}")
+        if self.worlds and self.policy != "heads":
+            raise ValueError(f"worlds={self.worlds} needs policy='heads' (the teacher draws its own per-world keys)")
 
 
 @struct.dataclass
@@ -133,7 +142,8 @@ class ControllerCarry:
     control failures so far (entries ``[0, min(fail_n, C))`` are filled); slot_z_sum ``[K, D]`` f32 / slot_z_n ``[K]`` i32 the sum and count of the
     contexts each memory slot was routed in (folded into z_bar after the episode, Eq. 23);
     teacher TeacherState when ``spec.policy == "teacher"`` (else None); slot_mask ``[N, K]`` bool the
-    memory slots each world may be routed to (on top of ``memory.valid``; None: every live slot).
+    memory slots each world may be routed to (on top of ``memory.valid``; None: every live slot); world
+    ``[N]`` i32 each row's index among the episode's ``spec.worlds`` worlds (None: row r is world r).
     """
 
     state: EnvState
@@ -163,6 +173,11 @@ class ControllerCarry:
     slot_z_n: jax.Array
     teacher: Any = None
     slot_mask: Any = None
+    world: Any = None
+
+
+# Carry fields of the whole episode (no world axis): the failure buffer and the per-slot context sums.
+EPISODE_FIELDS = ("fail_state", "fail_row", "fail_z", "fail_world", "fail_n", "slot_z_sum", "slot_z_n")
 
 
 def _routed_clips(spec: ControllerSpec) -> bool:
@@ -331,12 +346,16 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
     clip = clip_lib.clip_push(carry.clip, frames, _frame_ndim(spec))
     carry = carry.replace(clip=clip)
-    # A world still waiting from an earlier step is routed now (unless its subgoal ended).
-    cache, z, pending, z_sum, z_n = _route(carry, memory, cp, started | (carry.pending & motor), rows, spec, params)
+    # A world still waiting from an earlier step is routed now (unless its subgoal ended).  A world whose
+    # episode has ended is not routed: it would take a routing decision from a live world and add its
+    # context to the slot's z_bar sums.
+    need = (started | (carry.pending & motor)) & ~carry.done
+    cache, z, pending, z_sum, z_n = _route(carry, memory, cp, need, rows, spec, params)
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
     logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)
-    sampled = jnp.argmax(logits, -1) if spec.greedy else sample_actions(k_act, logits, spec.copies)
+    sampled = (jnp.argmax(logits, -1) if spec.greedy
+               else sample_actions(k_act, logits, spec.copies, carry.world, spec.worlds))
     teacher_state = carry.teacher
     if spec.policy == "teacher":
         synced = carry.teacher.replace(ptr=ptr, plan=carry.plan, plan_len=carry.plan_len)  # after replanning
@@ -348,7 +367,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     action = jnp.where(use_macro, m_act, sampled).astype(jnp.int32)
     macro_state = jax.tree.map(lambda a, b: jnp.where(_bcast(use_macro, a), a, b), m_state, carry.macro)
     new_state, ts = jax.vmap(lambda k, s, a, p: env_lib.step(k, s, a, p, sp))(
-        world_keys(k_env, n, spec.copies), state, action, params)
+        world_keys(k_env, n, spec.copies, carry.world, spec.worlds), state, action, params)
     # Episode outcome: the one definition of success / done shared with every evaluation loop.
     done, success, steps, live = track_outcome(carry.done, carry.success, carry.steps, ts)
     # Failure detection (App. A.3) and the judge (Sec. 3.3), only on failure steps.
@@ -372,7 +391,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # Every control failure is kept (ring buffer of C snapshots, in world order within a step).
     C = spec.fail_capacity
     pos = jnp.where(control, (carry.fail_n + jnp.cumsum(control) - 1) % C, C)  # C: not written (dropped)
-    snap = (new_state, rows, z, jnp.arange(n, dtype=jnp.int32))
+    snap = (new_state, rows, z, jnp.arange(n, dtype=jnp.int32) if carry.world is None else carry.world)
     buf = (carry.fail_state, carry.fail_row, carry.fail_z, carry.fail_world)
     fail_state, fail_row, fail_z, fail_world = jax.lax.cond(
         control.any(), lambda: jax.tree.map(lambda b, x: b.at[pos].set(x, mode="drop"), buf, snap), lambda: buf)
@@ -393,21 +412,40 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     return new, trace
 
 
-def sample_actions(key, logits: jax.Array, copies: int = 1) -> jax.Array:
-    """``[N]`` i32 actions drawn from ``logits [N, A]``, Gumbel-max as ``jax.random.categorical``; with
-    ``copies > 1`` the ``N / copies`` rows of Gumbel noise are shared by every copy (``ControllerSpec.copies``),
-    so copy ``v``'s actions are those a separate run of its rows would draw (bitwise, given its logits)."""
-    if copies == 1:
+def _noise_rows(n: int, copies: int, world, worlds: int):
+    """(rows drawn, ``[n]`` row of each world in the draw) for a batch of ``n`` rows: the draw covers
+    ``worlds / copies`` worlds (``worlds = 0``: ``n``), world ids ``world`` (None: ``arange(n)``); copies of a
+    world share its row (``ControllerSpec.copies``)."""
+    total = worlds or n
+    base = total // copies
+    ids = jnp.arange(n, dtype=jnp.int32) if world is None else world
+    return base, ids % base
+
+
+def sample_actions(key, logits: jax.Array, copies: int = 1, world=None, worlds: int = 0) -> jax.Array:
+    """``[N]`` i32 actions drawn from ``logits [N, A]``, Gumbel-max as ``jax.random.categorical``.
+
+    The noise is that of the episode's whole batch, each row taking its world's row: with ``copies > 1``
+    the ``N / copies`` rows of noise are shared by every copy (``ControllerSpec.copies``), and for a
+    compacted batch (``world [N]`` i32 ids among ``worlds`` worlds, ``ControllerSpec.worlds``) each row
+    takes its world's row of the whole batch's draw.  Either way a row's action is the one a separate run of
+    its world would draw (bitwise, given its logits)."""
+    n = logits.shape[0]
+    if copies == 1 and world is None and worlds in (0, n):
         return jax.random.categorical(key, logits)
-    n = logits.shape[0] // copies
-    noise = jax.random.gumbel(key, (n,) + logits.shape[1:], logits.dtype)
-    return jnp.argmax(jnp.tile(noise, (copies, 1)) + logits, -1)
+    base, rows = _noise_rows(n, copies, world, worlds)
+    noise = jax.random.gumbel(key, (base,) + logits.shape[1:], logits.dtype)
+    return jnp.argmax(noise[rows] + logits, -1)
 
 
-def world_keys(key, n: int, copies: int = 1) -> jax.Array:
-    """``[n, 2]`` per-world keys ``split(key, n)``; with ``copies > 1`` those of ``n / copies`` worlds,
-    repeated for every copy."""
-    return jax.random.split(key, n) if copies == 1 else jnp.tile(jax.random.split(key, n // copies), (copies, 1))
+def world_keys(key, n: int, copies: int = 1, world=None, worlds: int = 0) -> jax.Array:
+    """``[n, 2]`` per-world keys: ``split(key, n)``; with ``copies > 1`` those of ``n / copies`` worlds,
+    repeated for every copy; for a compacted batch (``world``, ``worlds``: ``sample_actions``) each row's
+    world's key of the whole batch's split."""
+    if copies == 1 and world is None and worlds in (0, n):
+        return jax.random.split(key, n)
+    base, rows = _noise_rows(n, copies, world, worlds)
+    return jax.random.split(key, base)[rows]
 
 
 def live_slots(memory: ExpertMemory, slot_mask=None):

@@ -15,30 +15,12 @@ from envs import tasks as task_lib
 from moec_jax import adapt
 from moec_jax.adapt import state as adapt_state
 from moec_jax.core import memory as mem_lib
-from moec_jax.nets.pretrained import save_pretrained
-from moec_jax.nets import encoder as enc_lib
-from moec_jax.nets import pretrained
-from moec_jax.nets.networks import Policy
 
 TASKS = ("dirt", "wheat_seeds")
 SETTINGS = ["trials=2", "adapt_rounds=2", "adapt.chunk=50", "adapt.ppo_envs=4", "adapt.ppo_updates=1",
             "adapt.max_new_experts=2", "step_limit_short=150", "step_limit_long=150", "adapt.failure.budget=60",
             "adapt.failure.window=25", "adapt.failure.per_unit=0", "thresholds=manual", "adapt.moec.delta_novel=0.05",
             "adapt.moec.delta_merge=0.877", "adapt.moec.consolidate_every=1", "adapt.insert=always"]
-
-
-@pytest.fixture(scope="module")
-def ckpts(tmp_path_factory, sp):
-    """A freshly initialised tiny base controller and encoder, saved like the shipped ones."""
-    d = tmp_path_factory.mktemp("ckpt")
-    policy = Policy(sp=sp)
-    params = policy.init(jax.random.PRNGKey(0))
-    save_pretrained(d / "backbone", params, policy, {"note": "test"}, {"note": "random init"})
-    ecfg = enc_lib.EncoderConfig()
-    enc = {"clip": enc_lib.init_clip_model(jax.random.PRNGKey(1), ecfg),
-           "symbolic": enc_lib.init_symbolic(jax.random.PRNGKey(2), ecfg.embed_dim)}
-    pretrained.save_encoder(d / "encoder", enc, ecfg)
-    return d
 
 
 @pytest.fixture(scope="module")
