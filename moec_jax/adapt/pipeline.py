@@ -325,15 +325,15 @@ class Pipeline:
                 part["full"] = jax.tree.map(np.array, compaction.per_world(host))
             else:
                 compaction.scatter(part["full"], part["ids"], compaction.per_world(host))
-            rows = compaction.keep_rows(done, size)
-            ids = rows if part["ids"] is None else part["ids"][rows]
+            keep = compaction.keep_rows(done, size)
+            ids = keep if part["ids"] is None else part["ids"][keep]
             part["ids"] = ids.astype(np.int32)
             part["params"] = jax.tree.map(lambda x: np.asarray(x)[ids], worlds.params)
             if self.mesh is not None:
                 part["params"] = sharding.shard_worlds(part["params"], self.mesh)
             return host.replace(**compaction.gather(part["full"], ids), world=part["ids"])
 
-        def step_chunk(k, c):  # the same input shardings every call: one compile
+        def step_chunk(k, c):  # the same input shardings every call: one compile per batch size
             if len(sizes) > 1:
                 c = compact(c)
                 part["marks"] = (len(self.attribution.entries), len(self.judge.records))
