@@ -10,7 +10,8 @@ PNG figures, per-variant ``evals/*.json`` and the ``adapt/`` checkpoints.
 
 ``--resume runs/<name>`` continues an interrupted run with the configuration saved in it:
 finished rounds and evaluations are loaded, not repeated; every key derives from the seed,
-so the results equal an uninterrupted run's.  Bad arguments fail before any work starts.
+so the results equal an uninterrupted run's.  ``--resume runs/<name> --set ablations=groups`` adds
+evaluations to a finished run (only ``RESUME_KEYS`` may change).  Bad arguments fail before any work starts.
 """
 from __future__ import annotations
 
@@ -37,6 +38,12 @@ from moec_jax.infra.io import Progress, cpu_model, json_safe, write_atomic, writ
 
 # Compiles are most of a short run on CPU; programs with the judge's host callback are not cached by JAX.
 DEFAULT_COMPILE_CACHE = "~/.cache/moec_jax/xla"
+
+
+# Keys a resumed run may change (``--resume RUN --set ...``): more (or fewer) evaluations and studies, and how
+# they are batched; the adaptation a run has checkpointed does not depend on them, and finished
+# evaluations are reused.
+RESUME_KEYS = ("ablations", "studies", "eval_copies", "adapt.compact_min")
 
 
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
@@ -69,12 +76,21 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
                      "directory or 'off'")
         jax.config.update("jax_compilation_cache_dir", str(d))
     if a.resume:
-        if a.preset or a.tasks or a.trials or a.seed is not None or a.name or a.set:
-            ap.error("--resume takes the run's saved configuration; do not combine it with other options")
+        if a.preset or a.tasks or a.trials or a.seed is not None or a.name:
+            ap.error("--resume takes the run's saved configuration; do not combine it with other options "
+                     f"(--set may add evaluations: {', '.join(RESUME_KEYS)})")
+        bad = [kv for kv in a.set if kv.split("=", 1)[0].strip() not in RESUME_KEYS]
+        if bad:
+            ap.error(f"--resume with --set {' '.join(bad)}: a resumed run keeps its configuration; --set may only "
+                     f"change {', '.join(RESUME_KEYS)} (what is evaluated or how fast, not what was adapted)")
         try:
             cfg = cfg_lib.load_run_config(a.resume)
         except ValueError as e:
             ap.error(f"--resume {a.resume!r}: {e}")
+        try:
+            cfg = cfg_lib.apply_overrides(cfg, a.set)
+        except (KeyError, ValueError, OverflowError) as e:
+            ap.error(str(e).strip('"'))
         validate(cfg, ap)
         from moec_jax.infra import checkpoint as ckpt
         for sub in ("adapt", "adapt_no_merge"):  # the rounds it will load, checked before any compile

@@ -50,7 +50,8 @@ def test_presets_validate_and_bad_arguments_fail_before_work(capsys, tmp_path):
         cfg_lib.apply_overrides(d, ["ablations=groups,nonsense"])
     for argv, needle in ((["--set", "adapt.encoder=mineclip"], "encoder"), (["--set", "trials=2", "--set", "trials=3"], "twice"), (["--set", "backbone=/nope"], "no checkpoint"),
                          (["--resume", str(tmp_path)], "config.json"), (["--set", "devices=64"], "devices=64"), (["--resume", str(tmp_path), "--seed", "1"],
-                                                                       "do not combine")):
+                                                                       "do not combine"),
+                         (["--resume", str(tmp_path), "--set", "ablations=groups", "trials=3"], "--set trials=3")):
         with pytest.raises(SystemExit):
             run.parse(argv)
         assert needle in capsys.readouterr().err
@@ -227,6 +228,15 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert cut["adaptation"]["count_curve"] == whole["adaptation"]["count_curve"]
     report = (tmp_path / "cut" / "report.md").read_text()
     assert "Table 1" in report and (tmp_path / "cut" / "fig_groups.png").stat().st_size > 0
+    # A finished run gains evaluations on resume (Table 2's expert groups); its adaptation and its earlier
+    # evaluations are loaded, not repeated.
+    assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups"], cache=cache) == 0
+    more = json.loads((tmp_path / "cut" / "results.json").read_text())
+    assert {f"moec_w_{g}" for g in adapt.EXPERT_GROUPS} <= set(more["evaluations"])
+    assert {k: more["evaluations"][k] for k in cut["evaluations"]} == cut["evaluations"]
+    assert more["adaptation"]["rounds"] == cut["adaptation"]["rounds"]
+    assert len(more["meta"]["wall_s_processes"]) == 3
+    assert "Table 2" in (tmp_path / "cut" / "report.md").read_text()
 
 
 def test_sign_test_and_paired_counts_by_hand():
