@@ -25,9 +25,11 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from envs import tasks as task_lib
 from experiments import report
 from experiments.config import RunConfig, normalised
 from experiments.run import protocol_evals
+from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.infra import config as config_lib
 from moec_jax.infra.io import write_atomic, write_json
 
@@ -74,6 +76,40 @@ def per_task(names: list[str], a: list[bool], b: list[bool]) -> dict:
         losses = sum(q and not p for p, q in zip(x, y))
         out[name] = {"trials": len(idx), "a": float(np.mean(x)), "b": float(np.mean(y)), "wins": wins,
                      "losses": losses, "p_value": report.sign_test(wins, losses)}
+    return out
+
+
+def table2_variants(per: list[dict]) -> list[str]:
+    """The Table 2 variants (experts of the groups up to each one enabled, ``moec_w_<group>``, cumulative
+    in ``EXPERT_GROUPS`` order) that every run evaluated under this protocol."""
+    return [v for v in (f"moec_w_{g}" for g in EXPERT_GROUPS) if all(v in e and "tasks" in e[v] for e in per)]
+
+
+def per_group(per: list[dict], variants: list[str], layouts: list[list[str]] | None) -> dict:
+    """Per task group (Table 1's rows) and variant: the per-seed group means (mean over the group's tasks of
+    each task's success rate, as the run reports do), their mean and std over seeds; with the world layouts,
+    MoEC's paired +/- over the base on the group's pooled worlds and the exact McNemar p (one test per
+    group, not corrected)."""
+    tasks0 = per[0]["base"]["tasks"] if "base" in per[0] else per[0][variants[0]]["tasks"]
+    present = {t["group"] for t in tasks0.values()}
+    groups = [g for g in task_lib.GROUPS if g in present] + sorted(present - set(task_lib.GROUPS))
+    out = {}
+    for g in groups:
+        names = [n for n, t in tasks0.items() if t["group"] == g]
+        seeds = {v: [float(np.mean([e[v]["tasks"][n]["success_rate"] for n in names])) for e in per] for v in variants}
+        row = {"tasks": len(names), "per_seed": seeds, "mean": {v: float(np.mean(x)) for v, x in seeds.items()},
+               "std": {v: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0 for v, x in seeds.items()}}
+        if layouts is not None and "moec" in variants and "base" in variants:
+            a, b = [], []
+            for e, lay in zip(per, layouts):
+                idx = [i for i, n in enumerate(lay) if n in names]
+                a += [e["moec"]["world_success"][i] for i in idx]
+                b += [e["base"]["world_success"][i] for i in idx]
+            wins = sum(x and not y for x, y in zip(a, b))
+            losses = sum(y and not x for x, y in zip(a, b))
+            row["moec_vs_base"] = {"worlds": len(a), "wins": wins, "losses": losses,
+                                   "p_value": report.sign_test(wins, losses)}
+        out[g] = row
     return out
 
 
@@ -135,6 +171,8 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                 rows = [e["moec"]["tasks"][name] for e in per]
                 steps = [sum(r.get(k, 0) for k in ("expert_steps", "base_steps", "macro_steps")) for r in rows]
                 t["expert_step_share"] = float(sum(r.get("expert_steps", 0) for r in rows) / max(1, sum(steps)))
+        ok = all(lay is not None for lay in layouts)
+        entry["groups"] = per_group(per, [*variants[:1], *table2_variants(per), *variants[1:]], layouts if ok else None)
         for a, b in (("moec", "base"), ("moec", "full_ft")):
             if a in pooled and b in pooled:
                 pr = report.paired({a: {"world_success": pooled[a]}, b: {"world_success": pooled[b]}}, a, b)
@@ -183,6 +221,19 @@ def markdown(pooled: dict) -> str:
                           f"Tasks with base success strictly between 0 and 100 %: {tb['tasks_mixed']}, the fewest "
                           f"trials among them {tb['fewest_trials']} (issue #17 asks for at least {tb['min_trials']}: "
                           f"{'met' if tb['met'] else 'not met'})."]
+        if e.get("groups"):
+            gv = list(next(iter(e["groups"].values()))["mean"])
+            label = {v: "+" + v[len("moec_w_"):] if v.startswith("moec_w_") else v for v in gv}
+            lines += ["", "Per task group: mean ± std over the seeds of each seed's group mean"
+                          + (" (Table 2's columns: the experts of each group enabled cumulatively, `moec_w_<group>`)"
+                             if any(v.startswith("moec_w_") for v in gv) else "") + ".", "",
+                      "| group | tasks | " + " | ".join(label[v] for v in gv) + " | moec +/- vs base | McNemar p |",
+                      "|---|---:|" + "---:|" * len(gv) + "---|---:|"]
+            for g, r in e["groups"].items():
+                pb = r.get("moec_vs_base")
+                lines.append(f"| {g} | {r['tasks']} | " + " | ".join(f"{f(r['mean'][v])} ± {f(r['std'][v])}" for v in gv)
+                             + (f" | +{pb['wins']} / -{pb['losses']} | {report._p(pb['p_value'])} |" if pb else " | - | - |"))
+            lines += ["", "- Per group p-values are one test per group, not corrected for the number of groups."]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

@@ -4,6 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from envs import tasks as task_lib
+
 from experiments import config as C, run
 from experiments.report import markdown_table
 from moec_jax.rl.rollout import evaluate_tasks
@@ -130,3 +132,37 @@ def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_tria
     assert "tasks_moec_vs_base" not in seeds.pool(odd)["protocols"]["held_out"]
     cfg2, res2 = runs[2]
     assert seeds.world_tasks({**cfg2, "trials": 5}, res2["evaluations"]["base"]) is None
+    # Per group: one task per group in the default preset, so a group's pooled counts are its task's.
+    groups = pooled["groups"]
+    assert list(groups) == [g for g in task_lib.GROUPS if g in groups] and len(groups) == 10
+    it = groups["Iron"]
+    assert it["mean"]["moec"] == pytest.approx(table["iron_pickaxe"]["a"])
+    assert it["std"]["base"] == pytest.approx(np.std([r["evaluations"]["base"]["tasks"]["iron_pickaxe"]["success_rate"]
+                                                      for _, r in runs], ddof=1))
+    assert (it["moec_vs_base"]["wins"], it["moec_vs_base"]["losses"]) == (table["iron_pickaxe"]["wins"],
+                                                                          table["iron_pickaxe"]["losses"])
+
+
+def test_pooled_groups_by_hand_with_table2_variants():
+    """Per group over two hand-made seeds, two tasks of one group and one of another, with a Table 2
+    variant (``moec_w_log``) between the base and MoEC."""
+    from experiments import seeds
+
+    def ev(rates, worlds):
+        tasks = {n: {"group": g, "success_rate": r} for (n, g), r in zip((("a", "G1"), ("b", "G1"), ("c", "G2")), rates)}
+        return {"tasks": tasks, "world_success": worlds}
+
+    per = [{"base": ev([1.0, 0.0, 0.5], [True, False, False, True]), "moec_w_log": ev([0.0, 0.0, 0.0], [False] * 4),
+            "moec": ev([1.0, 1.0, 0.0], [True, True, False, False])},
+           {"base": ev([0.0, 0.0, 1.0], [False, False, True, True]), "moec_w_log": ev([1.0, 1.0, 1.0], [True] * 4),
+            "moec": ev([0.0, 1.0, 1.0], [False, True, True, True])}]
+    assert seeds.table2_variants(per) == ["moec_w_log"]
+    lay = ["a", "b", "c", "c"]  # task c has two worlds in each seed
+    g = seeds.per_group(per, ["base", "moec_w_log", "moec"], [lay, lay])
+    assert list(g) == ["G1", "G2"] and g["G1"]["tasks"] == 2
+    assert g["G1"]["per_seed"] == {"base": [0.5, 0.0], "moec_w_log": [0.0, 1.0], "moec": [1.0, 0.5]}
+    assert g["G1"]["mean"]["moec"] == pytest.approx(0.75) and g["G1"]["std"]["base"] == pytest.approx(np.std([0.5, 0], ddof=1))
+    # G1's worlds (a, b in each seed): moec wins on b in seed 0 and on b in seed 1, never loses.
+    assert g["G1"]["moec_vs_base"] == {"worlds": 4, "wins": 2, "losses": 0, "p_value": 0.5}
+    assert (g["G2"]["moec_vs_base"]["wins"], g["G2"]["moec_vs_base"]["losses"]) == (0, 1)
+    assert "moec_vs_base" not in seeds.per_group(per, ["base", "moec"], None)["G1"]
