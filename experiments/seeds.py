@@ -91,11 +91,17 @@ def per_group(per: list[dict], variants: list[str], layouts: list[list[str]] | N
     MoEC's paired +/- over the base on the group's pooled worlds and the exact McNemar p (one test per
     group, not corrected)."""
     tasks0 = per[0]["base"]["tasks"] if "base" in per[0] else per[0][variants[0]]["tasks"]
-    present = {t["group"] for t in tasks0.values()}
+    group_of = {}
+    for n, t in tasks0.items():  # the row's group, else the registry's; a task of neither: no table
+        g = t.get("group") or (task_lib.TASK[n].group if n in task_lib.TASK else None)
+        if g is None:
+            return {}
+        group_of[n] = g
+    present = set(group_of.values())
     groups = [g for g in task_lib.GROUPS if g in present] + sorted(present - set(task_lib.GROUPS))
     out = {}
     for g in groups:
-        names = [n for n, t in tasks0.items() if t["group"] == g]
+        names = [n for n in tasks0 if group_of[n] == g]
         seeds = {v: [float(np.mean([e[v]["tasks"][n]["success_rate"] for n in names])) for e in per] for v in variants}
         row = {"tasks": len(names), "per_seed": seeds, "mean": {v: float(np.mean(x)) for v, x in seeds.items()},
                "std": {v: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0 for v, x in seeds.items()}}
