@@ -25,6 +25,7 @@ def main(argv=None) -> dict:
     from experiments import config as cfg_lib, run
     from moec_jax import adapt
     from moec_jax.adapt import compaction
+    from moec_jax.adapt.evaluation import summarise
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", help="a run directory with its adaptation checkpoints (adapt/round_*)")
     ap.add_argument("--compact-min", type=int, nargs="+", default=[16, 64],
@@ -57,7 +58,7 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         res = pipe.episode(key, worlds, memory, stage=name, compact_min=cm)
         wall = time.perf_counter() - t0
-        out = adapt.summarise(res, worlds, cfg.trials, pipe.attribution.sources(n_before), "rule")
+        out = summarise(res, worlds, cfg.trials, pipe.attribution.sources(n_before), "rule")
         return out, res.rows, wall
 
     rows, ref = [], {}
