@@ -16,7 +16,9 @@ Presets (``python -m experiments.run --preset NAME``):
   9 minutes more): about 10 minutes on a 2-core CPU (the caps are this preset's deviations from
   Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
-  step limits, every baseline, ablation and study.
+  step limits, every baseline, ablation and study; episodes drop their ended worlds into smaller
+  batches (``adapt.compact_min=64``: the same results, 1.7x faster evaluations at 462 worlds,
+  ``benchmarks.eval_compaction``).
 * ``smoke`` -- two subgoal tasks, tiny budgets: a plumbing check in about a minute.
 * ``random`` -- the random agent (uniform over valid actions) on all tasks.
 """
@@ -226,7 +228,7 @@ PRESETS = {
     "paper": RunConfig(name="paper", tasks=("all",), trials=10, adapt_rounds=3, step_limit_long=12000,
                        protocols=("held_out", "rerun"),
                        ablations=("groups", "memory_size", "no_merge", "llm_judge"), studies=STUDIES,
-                       adapt=_adapt(encoder="clip")),
+                       adapt=_adapt(encoder="clip", compact_min=64)),
     "random": RunConfig(name="random", agent="random", tasks=("all",), trials=2, adapt=_adapt(chunk=500)),
 }
 
