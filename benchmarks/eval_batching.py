@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import emit, machine_info
+from benchmarks.common import emit, load_adapted_run, machine_info
 
 
 def main(argv=None) -> dict:
-    from experiments import config as cfg_lib, run
+    from experiments import run
     from moec_jax import adapt
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", help="a run directory with its adaptation checkpoints (adapt/round_*)")
@@ -32,21 +31,7 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     if a.copies < 2:
         ap.error(f"--copies {a.copies} must be >= 2 (1 is the separate path)")
-    try:
-        cfg = cfg_lib.load_run_config(a.run_dir)
-    except ValueError as e:
-        ap.error(str(e))
-    if cfg.agent != "moec":
-        ap.error(f"{a.run_dir!r} is a run of the {cfg.agent!r} agent: it has no memory to evaluate")
-    last = adapt.latest_round(Path(a.run_dir) / "adapt")
-    done = 0 if last is None else int(last.name.split("_")[-1])
-    if done < cfg.adapt_rounds:
-        ap.error(f"{a.run_dir!r} has {done} of {cfg.adapt_rounds} adaptation rounds checkpointed; finish it first "
-                 f"(python -m experiments.run --resume {a.run_dir})")
-    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
-    pipe = run.build_pipeline(cfg, worlds.n, log=lambda *_: None)
-    st = run.run_adaptation(pipe, cfg, worlds, Path(a.run_dir) / "adapt", consolidate=cfg.adapt.consolidate,
-                            monolithic="full_ft" in cfg.baselines, label="adapt", log=lambda *_: None)
+    cfg, worlds, pipe, st = load_adapted_run(ap, a.run_dir)
     todo = [(n, h) for n, h in run.variants(cfg, st) if run._maskable(h)]
     protocols = list(dict.fromkeys(h.get("protocol", cfg.protocol) for _, h in todo))
     separate, batched, sep_s, bat_s = {}, {}, [], []

@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
-from benchmarks.common import emit, machine_info
+from benchmarks.common import emit, load_adapted_run, machine_info
 
 
 def main(argv=None) -> dict:
-    from experiments import config as cfg_lib, run
+    from experiments import run
     from moec_jax import adapt
     from moec_jax.adapt import compaction
     from moec_jax.adapt.evaluation import summarise
@@ -33,24 +32,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--protocol", default="held_out", choices=adapt.PROTOCOLS)
     ap.add_argument("--out", default=None, help="append the JSON line to this file")
     a = ap.parse_args(argv)
-    try:
-        cfg = cfg_lib.load_run_config(a.run_dir)
-    except ValueError as e:
-        ap.error(str(e))
-    if cfg.agent != "moec":
-        ap.error(f"{a.run_dir!r} is a run of the {cfg.agent!r} agent: it has no memory to evaluate")
-    bad = [m for m in a.compact_min if m < cfg.adapt.max_routes]
-    if bad:
-        ap.error(f"--compact-min {bad} must each be >= the run's adapt.max_routes={cfg.adapt.max_routes}")
-    last = adapt.latest_round(Path(a.run_dir) / "adapt")
-    done = 0 if last is None else int(last.name.split("_")[-1])
-    if done < cfg.adapt_rounds:
-        ap.error(f"{a.run_dir!r} has {done} of {cfg.adapt_rounds} adaptation rounds checkpointed; finish it first "
-                 f"(python -m experiments.run --resume {a.run_dir})")
-    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
-    pipe = run.build_pipeline(cfg, worlds.n, log=lambda *_: None)
-    st = run.run_adaptation(pipe, cfg, worlds, Path(a.run_dir) / "adapt", consolidate=cfg.adapt.consolidate,
-                            monolithic="full_ft" in cfg.baselines, label="adapt", log=lambda *_: None)
+
+    def check(cfg):
+        bad = [m for m in a.compact_min if m < cfg.adapt.max_routes]
+        return bad and f"--compact-min {bad} must each be >= the run's adapt.max_routes={cfg.adapt.max_routes}"
+
+    cfg, worlds, pipe, st = load_adapted_run(ap, a.run_dir, check)
     key = adapt.protocol_key(a.protocol, cfg.seed)
 
     def evaluate(memory, name, cm):  # evaluate_frozen, keeping the episode's batch sizes
