@@ -173,8 +173,7 @@ class Pipeline:
         # every phase needs fresh worlds: one compiled reset of RESET_CHUNK worlds serves them all.
         self._reset_chunk = jax.jit(jax.vmap(lambda k, p: env_lib.reset(k, p, sp)))
         self._init = jax.jit(lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, spec, D))
-        self._runs_copies: dict[int, Callable] = {}  # copies V -> the controller scan of V x n worlds
-        self._run_part = None  # the scan of a compacted batch (_run_compacted)
+        self._runs_copies: dict[tuple, Callable] = {}  # (copies V, worlds) -> the controller scan (_run_copies)
         self._run = self._run_copies(1)  # every plain episode's scan
         self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
         self._init_heads = jax.jit(
@@ -243,22 +242,16 @@ class Pipeline:
         return mem_lib.create_memory(m.capacity, self.base_params["head"], m.embed_dim, m.history_len)
 
     # ---- one controller episode
-    def _run_copies(self, copies: int) -> Callable:
-        """The jitted controller scan of ``copies`` x n worlds (``ControllerSpec.copies``), built once per count."""
-        if copies not in self._runs_copies:
-            spec = dataclasses.replace(self.spec, copies=copies)
+    def _run_copies(self, copies: int, worlds: int = 0) -> Callable:
+        """The jitted controller scan of ``copies`` x n worlds (``ControllerSpec.copies``), or with ``worlds > 0``
+        of a compacted batch of an episode's ``worlds`` worlds (``ControllerSpec.worlds``; one compile per batch
+        size); built once per (copies, worlds)."""
+        if (copies, worlds) not in self._runs_copies:
+            spec = dataclasses.replace(self.spec, copies=copies, worlds=worlds)
             chunk, judge = self.cfg.chunk, self.judge
-            self._runs_copies[copies] = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
-        return self._runs_copies[copies]
-
-    def _run_compacted(self) -> Callable:
-        """The jitted controller scan of a compacted batch of the ``n`` worlds (``ControllerSpec.worlds``);
-        one compile per batch size of ``compaction.batch_sizes``."""
-        if self._run_part is None:
-            spec = dataclasses.replace(self.spec, worlds=self.n)
-            chunk, judge = self.cfg.chunk, self.judge
-            self._run_part = jax.jit(lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
-        return self._run_part
+            self._runs_copies[copies, worlds] = jax.jit(
+                lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
+        return self._runs_copies[copies, worlds]
 
     def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
                 stage: str | None = None, on_trace=None, masks=None, compact_min: int | None = None) -> EpisodeResult:
@@ -340,7 +333,7 @@ class Pipeline:
             rows.append(n_all if part["ids"] is None else len(part["ids"]))
             if part["ids"] is None:
                 return run(k, self._place(c), env_params, cp, memory)
-            return self._run_compacted()(k, self._place(c), part["params"], cp, memory)
+            return self._run_copies(1, n_all)(k, self._place(c), part["params"], cp, memory)
 
         def on_chunk(c, trace):
             nonlocal usage
