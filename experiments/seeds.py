@@ -99,22 +99,21 @@ def per_group(per: list[dict], variants: list[str], layouts: list[list[str]] | N
         group_of[n] = g
     present = set(group_of.values())
     groups = [g for g in task_lib.GROUPS if g in present] + sorted(present - set(task_lib.GROUPS))
+    paired = {}
+    if layouts is not None and "moec" in variants and "base" in variants:  # per_task with each world's group
+        paired = per_task([group_of[n] for lay in layouts for n in lay],
+                          [ok for e in per for ok in e["moec"]["world_success"]],
+                          [ok for e in per for ok in e["base"]["world_success"]])
     out = {}
     for g in groups:
         names = [n for n in tasks0 if group_of[n] == g]
         seeds = {v: [float(np.mean([e[v]["tasks"][n]["success_rate"] for n in names])) for e in per] for v in variants}
         row = {"tasks": len(names), "per_seed": seeds, "mean": {v: float(np.mean(x)) for v, x in seeds.items()},
                "std": {v: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0 for v, x in seeds.items()}}
-        if layouts is not None and "moec" in variants and "base" in variants:
-            a, b = [], []
-            for e, lay in zip(per, layouts):
-                idx = [i for i, n in enumerate(lay) if n in names]
-                a += [e["moec"]["world_success"][i] for i in idx]
-                b += [e["base"]["world_success"][i] for i in idx]
-            wins = sum(x and not y for x, y in zip(a, b))
-            losses = sum(y and not x for x, y in zip(a, b))
-            row["moec_vs_base"] = {"worlds": len(a), "wins": wins, "losses": losses,
-                                   "p_value": report.sign_test(wins, losses)}
+        if g in paired:
+            t = paired[g]
+            row["moec_vs_base"] = {"worlds": t["trials"], "wins": t["wins"], "losses": t["losses"],
+                                   "p_value": t["p_value"]}
         out[g] = row
     return out
 
