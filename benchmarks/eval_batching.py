@@ -18,7 +18,8 @@ import time
 
 import numpy as np
 
-from benchmarks.common import emit, load_adapted_run, machine_info
+from benchmarks.common import emit, machine_info
+from experiments.rundir import load_adapted_run
 
 
 def main(argv=None) -> dict:

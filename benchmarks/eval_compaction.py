@@ -17,7 +17,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from benchmarks.common import emit, load_adapted_run, machine_info
+from benchmarks.common import emit, machine_info
+from experiments.rundir import load_adapted_run
 
 
 def main(argv=None) -> dict:

@@ -107,6 +107,37 @@ def paired(evals: dict, name: str, ref: str = "base") -> dict | None:
             "diff_ci95": bootstrap_diff_ci(a, b)}
 
 
+def _paired_counts(a, b) -> dict:
+    wins = int(sum(x and not y for x, y in zip(a, b)))
+    losses = int(sum(y and not x for x, y in zip(a, b)))
+    return {"worlds": len(a), "successes": int(sum(a)), "ref_successes": int(sum(b)), "wins": wins,
+            "losses": losses, "p_value": sign_test(wins, losses)}
+
+
+def expert_attribution(evals: dict, name: str = "moec", ref: str = "base") -> dict | None:
+    """Each memory slot against the base controller on the worlds it was routed in: ``name``'s evaluation
+    records which slots every world ran (``world_experts``) and ``ref``'s plays the same worlds with the
+    same resets and action noise, so on those worlds ``ref`` is the counterfactual "what the base head
+    would have done there".  Per slot (str): its ``worlds``, ``name``'s ``successes`` and ``ref``'s
+    (``ref_successes``) on them, wins / losses and the exact McNemar p; ``alone``: the same on the worlds
+    that ran this slot and no other (the cleanest attribution).  ``none``: the worlds that ran no slot,
+    where the two evaluations play the same episode, so wins = losses = 0 unless something other than
+    routing differs.  None when either evaluation lacks the per-world records."""
+    a, b = evals.get(name, {}), evals.get(ref, {})
+    used, ok_a, ok_b = a.get("world_experts"), a.get("world_success"), b.get("world_success")
+    if used is None or ok_a is None or ok_b is None or not len(used) == len(ok_a) == len(ok_b):
+        return None
+    slots = sorted({r[0] for rows in used for r in rows})
+    out = {}
+    for k in slots:
+        mine = [w for w, rows in enumerate(used) if any(r[0] == k for r in rows)]
+        alone = [w for w in mine if len(used[w]) == 1]
+        out[str(k)] = _paired_counts([ok_a[w] for w in mine], [ok_b[w] for w in mine]) | {
+            "alone": _paired_counts([ok_a[w] for w in alone], [ok_b[w] for w in alone])}
+    none = [w for w, rows in enumerate(used) if not rows]
+    return {"slots": out, "none": _paired_counts([ok_a[w] for w in none], [ok_b[w] for w in none])}
+
+
 def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     """The headline numbers of a run (``results.json["summary"]``): mean success over tasks per
     variant, the paired comparisons MoEC vs base and vs full fine-tuning, merges, the protocol."""
@@ -121,18 +152,21 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
     out["own_context"] = own_context_summary(adaptation)
     out["experts"] = [{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
-                                              "fresh_after", "inserted", "eval_episodes", "eval_successes")}
-                      for r in expert_rows(adaptation, evals.get("moec"))]
+                                              "fresh_after", "inserted", "eval_episodes", "eval_successes",
+                                              "eval_vs_base")}
+                      for r in expert_rows(adaptation, evals.get("moec"), expert_attribution(evals))]
     out["protocol"] = protocol
     return out
 
 
-def expert_rows(adaptation: dict, evaluation: dict | None = None) -> list[dict]:
+def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None) -> list[dict]:
     """One row per trained head (every round): subgoal, context in words, PPO's learning curve, the
     own-context check (base vs new head on held-out copies of C_fail and on fresh worlds of the
     context), whether it was inserted, and, with ``evaluation`` (MoEC's frozen evaluation), the
     subgoal episodes routed to it there, its successes and steps (for the head that holds its slot
-    at the end: the last one inserted there, if still live)."""
+    at the end: the last one inserted there, if still live); with ``attribution``
+    (:func:`expert_attribution`), that head against the base controller on the worlds it was routed in
+    (``eval_vs_base``)."""
     rows = []
     holder = {}
     for h in adaptation.get("rounds", []):
@@ -157,12 +191,14 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None) -> list[dict]:
             e = e or {"episodes": 0, "successes": 0, "steps": 0}
             rows[i].update(eval_episodes=e["episodes"], eval_successes=e["successes"], eval_steps=e["steps"],
                            merged_away=slot in freed)
+        if attribution is not None:
+            rows[i]["eval_vs_base"] = attribution["slots"].get(str(slot))
     return rows
 
 
-def expert_table(adaptation: dict, evaluation: dict | None = None) -> str:
+def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None) -> str:
     """Markdown of :func:`expert_rows`, with the mean gain over the inserted heads."""
-    rows = expert_rows(adaptation, evaluation)
+    rows = expert_rows(adaptation, evaluation, attribution)
     if not rows:
         return "No head was trained."
     f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
@@ -179,18 +215,28 @@ def expert_table(adaptation: dict, evaluation: dict | None = None) -> str:
         n = r["eval_episodes"]
         return f"{n} ({100 * r['eval_successes'] / n:.0f} %), {r['eval_steps']} steps" if n else "0"
 
+    def vs_base(r):
+        a = r.get("eval_vs_base")
+        if not a:
+            return "-"
+        return (f"{a['worlds']}: {a['successes']} vs {a['ref_successes']} (+{a['wins']}/-{a['losses']}, "
+                f"p = {_p(a['p_value'])}); alone {a['alone']['worlds']}: {a['alone']['successes']} vs "
+                f"{a['alone']['ref_successes']}")
+
     lines = ["Success % of the base head -> the new head on held-out copies of the failure state (report set) and "
              "on fresh worlds of the same context; each within the subgoal's failure budget. PPO curve: mean success "
              "of the finished PPO episodes per quarter of the updates. Routed: subgoal episodes MoEC's evaluation "
-             "routed to the head (its success, its steps).", "",
+             "routed to the head (its success, its steps). Its worlds: the evaluation worlds that ran the head, "
+             "solved by MoEC vs by the base controller on the same worlds and noise (+wins/-losses, exact McNemar p; "
+             "alone: the worlds that ran no other head).", "",
              "| round | task | subgoal | context | PPO curve | own: base -> expert | fresh: base -> expert "
-             "| inserted | routed in evaluation |", "|---:|---|---|---|---|---:|---:|---|---|"]
+             "| inserted | routed in evaluation | its worlds: MoEC vs base |", "|---:|---|---|---|---|---:|---:|---|---|---|"]
     for r in rows:
         c = r["context"] or {}
         ctx = f"{c.get('biome', '?')}, t={c.get('time', '?')}, {c.get('below_surface', '?')} below surface"
         lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {curve(r['ppo_curve'])} | "
                      f"{f(r['own_before'])} -> {f(r['own_after'])} | {f(r['fresh_before'])} -> {f(r['fresh_after'])} | "
-                     f"{'yes' if r['inserted'] else 'no'} | {routed(r)} |")
+                     f"{'yes' if r['inserted'] else 'no'} | {routed(r)} | {vs_base(r)} |")
     s = own_context_summary(adaptation)
     if "inserted" in s:
         i = s["inserted"]
@@ -198,6 +244,20 @@ def expert_table(adaptation: dict, evaluation: dict | None = None) -> str:
                   f"({i['gain_points']:+.1f} points), fresh worlds {100 * i['fresh_before']:.1f}% -> "
                   f"{100 * i['fresh_after']:.1f}%."]
     return "\n".join(lines)
+
+
+def attribution_note(evals: dict) -> list[str]:
+    """The unrouted worlds' check of :func:`expert_attribution`, as report lines ([] without the records)."""
+    at = expert_attribution(evals)
+    if at is None:
+        return []
+    n = at["none"]
+    same = n["wins"] == 0 and n["losses"] == 0
+    return [f"On the {n['worlds']} evaluation worlds that ran no expert, MoEC solved {n['successes']} and the base "
+            f"controller {n['ref_successes']} (+{n['wins']}/-{n['losses']})"
+            + (": the same episodes, as they should be, so each head's difference above is its own doing." if same
+               else ": **they differ although no expert ran**, so the per-head differences above are not only "
+                    "the heads' doing."), ""]
 
 
 def own_context_summary(adaptation: dict) -> dict:
@@ -448,7 +508,8 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           *_section("### Merge gates", merge_gate_table(ad, *_merge_thresholds(cfg))),
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
-          "![experts](fig6_experts.png)", "", "## Experts: own-context check", "", expert_table(ad, ev.get("moec")), ""]
+          "![experts](fig6_experts.png)", "", "## Experts: own-context check", "",
+          expert_table(ad, ev.get("moec"), expert_attribution(ev)), "", *attribution_note(ev)]
     log = attribution_log(ad)
     if len(log):
         staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)

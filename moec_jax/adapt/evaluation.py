@@ -92,9 +92,25 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "world_steps": [int(x) for x in res.steps],  # controller steps each world played (its row's live share)
+            "world_experts": world_experts(res),
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
             "judge": {"backend": judge_name, **verdicts}}
+
+
+def world_experts(res) -> list[list[list[int]]]:
+    """Per world (task-major, ``world_success``'s order) the memory slots it ran, as ``[slot, steps,
+    episodes, successes]`` rows in slot order: its steps on the slot's head and the subgoal episodes routed
+    to it there, with how many it completed; ``[]`` for a world that only ran the base head and the macro
+    executor.  What pairs an expert with the base controller on the very worlds it was routed in
+    (``experiments.report.expert_attribution``)."""
+    usage = np.asarray(res.usage)[:, :-2]
+    eps = np.zeros(usage.shape + (2,), np.int64)
+    for (slot, ok), w in zip(res.expert_episodes, res.expert_worlds or ()):
+        eps[int(w), int(slot)] += (1, int(bool(ok)))
+    used = (usage > 0) | (eps[..., 0] > 0)
+    return [[[int(k), int(usage[w, k]), int(eps[w, k, 0]), int(eps[w, k, 1])] for k in np.nonzero(used[w])[0]]
+            for w in range(usage.shape[0])]
 
 
 PROTOCOLS = ("held_out", "rerun")

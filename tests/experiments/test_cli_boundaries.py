@@ -90,6 +90,8 @@ def _cases(tmp: Path):
         ("benchmarks.eval_batching", [str(a_dir)], "no config.json"),
         ("benchmarks.eval_batching", [str(a_dir), "--copies", "1"], "--copies 1"),
         ("benchmarks.expert_ppo", ["--preset", "random"], "trains no experts"),
+        ("experiments.expert_attribution", [str(a_dir)], "has no results.json"),
+        ("experiments.expert_attribution", [str(a_dir), str(a_dir)], "distinct names"),
     ]
 
 

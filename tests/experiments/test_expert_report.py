@@ -62,6 +62,42 @@ def test_expert_rows_join_the_evaluation_routing_by_slot():
     assert s["merges"] == 1
 
 
+def test_world_experts_by_hand():
+    from types import SimpleNamespace
+
+    from moec_jax.adapt.evaluation import world_experts
+    # 3 worlds, memory of 2 slots (usage columns: slot 0, slot 1, base head, macro executor).
+    usage = np.array([[0, 5, 7, 1],   # world 0: 5 steps on slot 1
+                      [0, 0, 9, 2],   # world 1: base head only
+                      [3, 4, 0, 0]])  # world 2: both slots
+    res = SimpleNamespace(usage=usage, expert_episodes=[(1, True), (0, False), (1, True), (1, False)],
+                          expert_worlds=[0, 2, 2, 2])
+    assert world_experts(res) == [[[1, 5, 1, 1]], [], [[0, 3, 1, 0], [1, 4, 2, 1]]]
+
+
+def test_expert_attribution_pairs_each_slot_with_the_base_on_its_worlds():
+    # 6 worlds: slot 3 ran on worlds 0, 1, 2 (world 2 with slot 5 too), slot 5 on 2 and 3; 4, 5 ran no slot.
+    used = [[[3, 10, 1, 1]], [[3, 4, 1, 0]], [[3, 2, 1, 1], [5, 6, 1, 1]], [[5, 8, 2, 0]], [], []]
+    ev = {"moec": {"world_experts": used, "world_success": [True, False, True, False, True, False]},
+          "base": {"world_success": [False, True, False, True, True, False]}}
+    at = report.expert_attribution(ev)
+    s3, s5 = at["slots"]["3"], at["slots"]["5"]
+    assert (s3["worlds"], s3["successes"], s3["ref_successes"], s3["wins"], s3["losses"]) == (3, 2, 1, 2, 1)
+    assert s3["p_value"] == pytest.approx(1.0)  # 3 discordant, min 1: 2 * (1 + 3) / 8 = 1
+    assert (s3["alone"]["worlds"], s3["alone"]["wins"], s3["alone"]["losses"]) == (2, 1, 1)
+    assert (s5["worlds"], s5["wins"], s5["losses"], s5["alone"]["worlds"], s5["alone"]["losses"]) == (2, 1, 1, 1, 1)
+    assert at["none"] == {"worlds": 2, "successes": 1, "ref_successes": 1, "wins": 0, "losses": 0, "p_value": 1.0}
+    ad = {"rounds": [{"round": 0, "trained": [_trained("mine logs x1", True, 3, [1.0], 0.0, 1.0)], "merges": []}]}
+    ev["moec"]["experts"] = {"3": {"episodes": 3, "successes": 2, "steps": 16}}
+    assert report.expert_rows(ad, ev["moec"], at)[0]["eval_vs_base"] == s3
+    assert "| 3: 2 vs 1 (+2/-1, p = 1.00); alone 2: 1 vs 1 |" in report.expert_table(ad, ev["moec"], at)
+    assert report.summary(ev, ad)["experts"][0]["eval_vs_base"] == s3
+    assert "the same episodes" in report.attribution_note(ev)[0]
+    ev["moec"]["world_success"][5] = True  # an unrouted world that differs: the note must say so
+    assert "they differ although no expert ran" in report.attribution_note(ev)[0]
+    assert report.expert_attribution({"moec": {"world_success": [True]}, "base": {"world_success": [True]}}) is None
+
+
 def _run(seed, base, moec, rerun_moec):
     ev = lambda ws: {"tasks": {"t": {"success_rate": float(np.mean(ws))}}, "world_success": ws}  # noqa: E731
     cfg = {"seed": seed, "name": f"s{seed}", "out_root": "runs", "trials": len(base), "protocols": ["held_out", "rerun"]}

@@ -237,6 +237,17 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert more["adaptation"]["rounds"] == cut["adaptation"]["rounds"]
     assert len(more["meta"]["wall_s_processes"]) == 3
     assert "Table 2" in (tmp_path / "cut" / "report.md").read_text()
+    # Each expert against the base on its own worlds, from the run's records and re-played from its checkpoints.
+    from experiments import expert_attribution, report as report_lib
+    ev = more["evaluations"]
+    assert len(ev["moec"]["world_experts"]) == len(ev["moec"]["world_success"])
+    at = report_lib.expert_attribution(ev)
+    assert at["none"]["wins"] == at["none"]["losses"] == 0  # no expert ran: the base's episode
+    out = expert_attribution.main([str(tmp_path / "cut"), "--out", str(tmp_path / "attr"), "--compact-min", "0"])
+    r = out["runs"]["cut"]
+    assert r["reproduced"]["base"]["equal"] and r["reproduced"]["moec"]["equal"]
+    assert {str(e["slot"]): {k: e[k] for k in at["slots"][str(e["slot"])]} for e in r["experts"]} == at["slots"]
+    assert (tmp_path / "attr" / "expert_attribution.md").read_text().startswith("# Experts against the base")
 
 
 def test_sign_test_and_paired_counts_by_hand():

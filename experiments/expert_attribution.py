@@ -1,0 +1,175 @@
+"""Each expert against the base controller on the worlds it was routed in, for finished runs (issue #17).
+
+    python -m experiments.expert_attribution RUN_DIR [RUN_DIR ...] [--protocol P] [--compact-min M] [--out DIR]
+
+A run of ``python -m experiments.run`` at this version records which memory slots every evaluation world
+ran (``evaluations.moec.world_experts``) and its report pairs each head with the base controller on those
+worlds (``experiments.report.expert_attribution``).  This command gives runs made before that, and runs
+pooled over seeds, the same table: it loads each run's adapted memory from its checkpoints, plays the
+frozen evaluation of the base controller (empty memory) and of MoEC on the run's evaluation worlds under
+``--protocol`` (the same keys the run used), checks world by world that both reproduce the run's committed
+``world_success`` (``reproduced``: XLA's CPU floats can differ across processors), and pairs every live
+slot with the base on the worlds that ran it.  Pooled over the runs: per subgoal tag (``logs``,
+``iron_ore``, ...), the worlds that ran any expert of that tag.
+
+Writes ``DIR/expert_attribution.json`` and ``.md`` (atomically; default DIR: the first run's parent).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _pool(rows: list[tuple[list[bool], list[bool]]]) -> dict:
+    from experiments import report
+    a = [x for ok, _ in rows for x in ok]
+    b = [y for _, ref in rows for y in ref]
+    return report._paired_counts(a, b)
+
+
+def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
+    """One run's reproduction check and per-slot attribution (see the module docstring)."""
+    import json
+
+    from envs import content
+    from experiments import report, run
+    from experiments.rundir import load_adapted_run
+    from moec_jax import adapt
+
+    def check(cfg):
+        if compact_min and compact_min < cfg.adapt.max_routes:
+            return f"--compact-min {compact_min} must be 0 or >= the run's adapt.max_routes={cfg.adapt.max_routes}"
+        if protocol not in cfg.protocols:
+            return f"--protocol {protocol!r}: {run_dir!r} evaluated {list(cfg.protocols)}"
+        return None
+
+    results_path = Path(run_dir) / "results.json"
+    if not results_path.is_file():
+        ap.error(f"{run_dir!r} has no results.json: finish the run first")
+    saved = json.loads(results_path.read_text())
+    t0 = time.perf_counter()
+    cfg, worlds, pipe, st = load_adapted_run(ap, run_dir, check)
+    key = adapt.protocol_key(protocol, cfg.seed)
+    evals = {"base": adapt.evaluate_frozen(pipe, worlds, cfg.trials, pipe.empty_memory(), cfg.seed, key=key,
+                                           compact_min=compact_min),
+             "moec": adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed, key=key,
+                                           compact_min=compact_min)}
+    old = run.protocol_evals(saved["evaluations"], protocol, cfg.protocol)
+    reproduced = {}
+    for name, e in evals.items():
+        ref = old.get(name, {}).get("world_success")
+        differ = None if ref is None or len(ref) != len(e["world_success"]) else int(
+            sum(x != y for x, y in zip(ref, e["world_success"])))
+        reproduced[name] = {"equal": differ == 0, "worlds_differing": differ, "successes": sum(e["world_success"]),
+                            "run_successes": None if ref is None else sum(ref)}
+    at = report.expert_attribution(evals)
+    g = np.asarray(st.memory.g)
+    rows = {r["slot"]: r for r in report.expert_rows(saved["adaptation"], evals["moec"], at) if r.get("slot") is not None
+            and "eval_episodes" in r}
+    experts = []
+    for slot in sorted(int(k) for k in at["slots"]):
+        r = rows.get(slot, {})
+        experts.append({"slot": slot, "tag": content.TAG_NAMES[int(g[slot])], "subgoal": r.get("subgoal"),
+                        "round": r.get("round"), "context": r.get("context"), "own_before": r.get("own_before"),
+                        "own_after": r.get("own_after"), "eval_episodes": r.get("eval_episodes"),
+                        "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
+    # Per tag, the worlds that ran any expert of it (a world counts once per tag).
+    used, ok_m, ok_b = evals["moec"]["world_experts"], evals["moec"]["world_success"], evals["base"]["world_success"]
+    by_tag = {}
+    for w, slots in enumerate(used):
+        for tag in {content.TAG_NAMES[int(g[s])] for s, *_ in slots}:
+            by_tag.setdefault(tag, []).append(w)
+    return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),
+            "worlds": int(worlds.n), "reproduced": reproduced, "none": at["none"], "experts": experts,
+            "tag_worlds": {t: {"success": [ok_m[w] for w in ws], "ref": [ok_b[w] for w in ws]}
+                           for t, ws in by_tag.items()},
+            "none_worlds": {"success": [ok_m[w] for w, s in enumerate(used) if not s],
+                            "ref": [ok_b[w] for w, s in enumerate(used) if not s]},
+            "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def to_markdown(out: dict) -> str:
+    from experiments.report import _p
+
+    def cell(a):
+        return f"{a['worlds']} | {a['successes']} | {a['ref_successes']} | +{a['wins']} / -{a['losses']} | {_p(a['p_value'])}"
+
+    lines = [f"# Experts against the base controller on their own evaluation worlds ({out['protocol']} protocol)", "",
+             f"`{out['command']}` at commit `{out['commit'][:7] if out['commit'] else '?'}`, {out['wall_s']:.0f} s on "
+             f"{out['machine'].get('cpu', '?')}.", "",
+             "Worlds: the evaluation worlds that ran the expert (any step on its head). MoEC / base: how many of them "
+             "each solved; the base controller plays the same worlds with the same resets and action noise, so it "
+             "is what those worlds would have done without the expert. Exact McNemar p, uncorrected.", "",
+             "## Pooled over runs, by subgoal tag", "", "| tag | worlds | MoEC | base | +/- | p |", "|---|---:|---:|---:|---|---:|"]
+    for tag, a in sorted(out["pooled"]["by_tag"].items()):
+        lines.append(f"| {tag} | {cell(a)} |")
+    lines.append(f"| (no expert) | {cell(out['pooled']['none'])} |")
+    lines += ["", "## Per run and expert", "",
+              "| run | seed | reproduced (base, MoEC) | slot | tag | subgoal | own: base -> expert | worlds | MoEC | base "
+              "| +/- | p | alone: worlds, MoEC vs base |", "|---|---:|---|---:|---|---|---|---:|---:|---:|---|---:|---|"]
+    f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+    for name, r in out["runs"].items():
+        rep = ", ".join("yes" if r["reproduced"][v]["equal"] else f"{r['reproduced'][v]['worlds_differing']} differ"
+                        for v in ("base", "moec"))
+        for e in r["experts"]:
+            al = e["alone"]
+            lines.append(f"| {name} | {r['seed']} | {rep} | {e['slot']} | {e['tag']} | {e['subgoal'] or '-'} | "
+                         f"{f(e['own_before'])} -> {f(e['own_after'])} | {cell(e)} | "
+                         f"{al['worlds']}: {al['successes']} vs {al['ref_successes']} |")
+        n = r["none"]
+        lines.append(f"| {name} | {r['seed']} | {rep} | - | (no expert) | - | - | {cell(n)} | - |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    import os
+    import platform
+    import shlex
+
+    from experiments import run
+    from moec_jax import adapt
+    from moec_jax.infra.io import Progress, cpu_model, write_atomic, write_json
+    ap = argparse.ArgumentParser(prog="python -m experiments.expert_attribution", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dirs", nargs="+", help="run directories with their adaptation checkpoints (adapt/round_*)")
+    ap.add_argument("--protocol", default="held_out", choices=adapt.PROTOCOLS)
+    ap.add_argument("--compact-min", type=int, default=64,
+                    help="the evaluations' batch compaction (adapt.compact_min; 0: off; the same results)")
+    ap.add_argument("--out", default=None, help="output directory (default: the first run's parent)")
+    a = ap.parse_args(argv)
+    names = [Path(d).name for d in a.run_dirs]
+    if len(set(names)) != len(names):
+        ap.error(f"run directories need distinct names, got {names}")
+    for d in a.run_dirs:  # every path checked before the first compile
+        if not (Path(d) / "results.json").is_file():
+            ap.error(f"{d!r} has no results.json: finish the run first")
+    out_dir = Path(a.out) if a.out else Path(a.run_dirs[0]).resolve().parent
+    t0 = time.perf_counter()
+    runs = {}
+    with Progress(len(a.run_dirs), "expert attribution", unit="run") as bar:
+        for name, d in zip(names, a.run_dirs):
+            runs[name] = attribute_run(ap, d, a.protocol, a.compact_min)
+            bar.update(1)
+    tags = sorted({t for r in runs.values() for t in r["tag_worlds"]})
+    pooled = {"by_tag": {t: _pool([(r["tag_worlds"][t]["success"], r["tag_worlds"][t]["ref"])
+                                   for r in runs.values() if t in r["tag_worlds"]]) for t in tags},
+              "none": _pool([(r["none_worlds"]["success"], r["none_worlds"]["ref"]) for r in runs.values()])}
+    for r in runs.values():  # the per-world lists served the pooling; the counts stay
+        r.pop("tag_worlds"), r.pop("none_worlds")
+    out = {"command": "python -m experiments.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),
+           "protocol": a.protocol, "compact_min": a.compact_min, "commit": run.git_commit(), "runs": runs,
+           "pooled": pooled, "wall_s": round(time.perf_counter() - t0, 1),
+           "machine": {"platform": platform.platform(), "cpu": cpu_model(), "cpu_count": os.cpu_count()}}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "expert_attribution.json", out)
+    write_atomic(out_dir / "expert_attribution.md", to_markdown(out))
+    print(f"wrote {out_dir / 'expert_attribution.json'} and .md", file=sys.stderr)
+    return out
+
+
+if __name__ == "__main__":
+    main()
