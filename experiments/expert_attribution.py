@@ -24,11 +24,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _pool(rows: list[tuple[list[bool], list[bool]]]) -> dict:
-    from experiments import report
-    a = [x for ok, _ in rows for x in ok]
-    b = [y for _, ref in rows for y in ref]
-    return report._paired_counts(a, b)
 
 
 def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
@@ -77,18 +72,10 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
                         "round": r.get("round"), "context": r.get("context"), "own_before": r.get("own_before"),
                         "own_after": r.get("own_after"), "eval_episodes": r.get("eval_episodes"),
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
-    # Per tag, the worlds that ran any expert of it (a world counts once per tag).
-    used, ok_m, ok_b = evals["moec"]["world_experts"], evals["moec"]["world_success"], evals["base"]["world_success"]
-    by_tag = {}
-    for w, slots in enumerate(used):
-        for tag in {content.TAG_NAMES[int(g[s])] for s, *_ in slots}:
-            by_tag.setdefault(tag, []).append(w)
+    tw = report.tag_worlds(evals, {int(k): content.TAG_NAMES[int(g[k])] for k in np.nonzero(np.asarray(st.memory.valid))[0]})
     return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),
             "worlds": int(worlds.n), "reproduced": reproduced, "none": at["none"], "experts": experts,
-            "tag_worlds": {t: {"success": [ok_m[w] for w in ws], "ref": [ok_b[w] for w in ws]}
-                           for t, ws in by_tag.items()},
-            "none_worlds": {"success": [ok_m[w] for w, s in enumerate(used) if not s],
-                            "ref": [ok_b[w] for w, s in enumerate(used) if not s]},
+            "tag_worlds": tw["by_tag"], "none_worlds": tw["none"],
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -131,6 +118,7 @@ def main(argv=None) -> dict:
     import shlex
 
     from experiments import run
+    from experiments.seeds import pooled_counts
     from moec_jax import adapt
     from moec_jax.infra.io import Progress, cpu_model, write_atomic, write_json
     ap = argparse.ArgumentParser(prog="python -m experiments.expert_attribution", description=__doc__,
@@ -155,9 +143,9 @@ def main(argv=None) -> dict:
             runs[name] = attribute_run(ap, d, a.protocol, a.compact_min)
             bar.update(1)
     tags = sorted({t for r in runs.values() for t in r["tag_worlds"]})
-    pooled = {"by_tag": {t: _pool([(r["tag_worlds"][t]["success"], r["tag_worlds"][t]["ref"])
-                                   for r in runs.values() if t in r["tag_worlds"]]) for t in tags},
-              "none": _pool([(r["none_worlds"]["success"], r["none_worlds"]["ref"]) for r in runs.values()])}
+    pooled = {"by_tag": {t: pooled_counts([r["tag_worlds"][t] for r in runs.values() if t in r["tag_worlds"]])
+                         for t in tags},
+              "none": pooled_counts([r["none_worlds"] for r in runs.values()])}
     for r in runs.values():  # the per-world lists served the pooling; the counts stay
         r.pop("tag_worlds"), r.pop("none_worlds")
     out = {"command": "python -m experiments.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),

@@ -138,6 +138,30 @@ def expert_attribution(evals: dict, name: str = "moec", ref: str = "base") -> di
     return {"slots": out, "none": _paired_counts([ok_a[w] for w in none], [ok_b[w] for w in none])}
 
 
+def tag_worlds(evals: dict, slot_tag: dict, name: str = "moec", ref: str = "base") -> dict | None:
+    """Per subgoal tag (``slot_tag``: memory slot -> tag, e.g. ``results["adaptation"]["memory"]``'s), the
+    worlds that ran any expert of that tag (a world counts once per tag), as ``{"success": [...], "ref":
+    [...]}`` outcome lists of ``name`` and ``ref`` (to pool over seeds with :func:`_paired_counts`); ``none``
+    the worlds that ran no expert.  None without ``world_experts``."""
+    a, b = evals.get(name, {}), evals.get(ref, {})
+    used, ok_a, ok_b = a.get("world_experts"), a.get("world_success"), b.get("world_success")
+    if used is None or ok_a is None or ok_b is None or not len(used) == len(ok_a) == len(ok_b):
+        return None
+    by_tag: dict = {}
+    for w, rows in enumerate(used):
+        for tag in sorted({slot_tag.get(int(r[0]), f"slot {r[0]}") for r in rows}):
+            t = by_tag.setdefault(tag, {"success": [], "ref": []})
+            t["success"].append(ok_a[w])
+            t["ref"].append(ok_b[w])
+    none = [w for w, rows in enumerate(used) if not rows]
+    return {"by_tag": by_tag, "none": {"success": [ok_a[w] for w in none], "ref": [ok_b[w] for w in none]}}
+
+
+def slot_tags(memory_summary: dict) -> dict:
+    """slot -> subgoal tag from ``results["adaptation"]["memory"]`` (``moec_jax.adapt.memory_summary``)."""
+    return {int(e["slot"]): tag for tag, rows in (memory_summary or {}).items() for e in rows}
+
+
 def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     """The headline numbers of a run (``results.json["summary"]``): mean success over tasks per
     variant, the paired comparisons MoEC vs base and vs full fine-tuning, merges, the protocol."""

@@ -118,6 +118,12 @@ def per_group(per: list[dict], variants: list[str], layouts: list[list[str]] | N
     return out
 
 
+def pooled_counts(parts: list[dict]) -> dict:
+    """``report._paired_counts`` over the concatenated ``{"success", "ref"}`` outcome lists of ``parts``
+    (``report.tag_worlds``' entries of several runs)."""
+    return report._paired_counts([x for p in parts for x in p["success"]], [y for p in parts for y in p["ref"]])
+
+
 def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
     """Issue #17's trial count: the tasks whose base success (``b``) is strictly between 0 and 1, and
     whether each has at least ``min_trials`` trials."""
@@ -186,6 +192,11 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                                                                         "diff", "diff_ci95")},
                                                   "diff_per_seed": per_seed,
                                                   "diff_ci95_seeds": seed_interval(per_seed)}
+        tw = [report.tag_worlds(e, report.slot_tags(r.get("adaptation", {}).get("memory"))) for e, (_, r) in zip(per, runs)]
+        if all(t is not None for t in tw):  # runs that record each world's experts (world_experts)
+            tags = sorted({t for x in tw for t in x["by_tag"]})
+            entry["experts_by_tag"] = {t: pooled_counts([x["by_tag"][t] for x in tw if t in x["by_tag"]]) for t in tags}
+            entry["experts_by_tag"]["(no expert)"] = pooled_counts([x["none"] for x in tw])
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
@@ -239,6 +250,14 @@ def markdown(pooled: dict) -> str:
                 lines.append(f"| {g} | {r['tasks']} | " + " | ".join(f"{f(r['mean'][v])} ± {f(r['std'][v])}" for v in gv)
                              + (f" | +{pb['wins']} / -{pb['losses']} | {report._p(pb['p_value'])} |" if pb else " | - | - |"))
             lines += ["", "- Per group p-values are one test per group, not corrected for the number of groups."]
+        if e.get("experts_by_tag"):
+            lines += ["", "Experts against the base controller on their own worlds, pooled over seeds: per subgoal tag, "
+                          "the evaluation worlds that ran any expert of the tag, solved by MoEC and by the base "
+                          "controller (the same worlds and action noise: what those worlds did without the experts).", "",
+                      "| tag | worlds | moec | base | moec +/- | McNemar p |", "|---|---:|---:|---:|---|---:|"]
+            lines += [f"| {t} | {c['worlds']} | {c['successes']} | {c['ref_successes']} | +{c['wins']} / -{c['losses']} | "
+                      f"{report._p(c['p_value'])} |" for t, c in e["experts_by_tag"].items()]
+            lines.append("")
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

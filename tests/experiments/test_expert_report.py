@@ -122,6 +122,17 @@ def test_seeds_pool_worlds_across_seeds_and_refuse_mixed_configurations():
     assert (r["wins"], r["losses"]) == (2, 2)
     assert h["own_context_gain_points"] == [10.0, 20.0] and h["merges"] == [0, 1]
     assert "moec vs base, all 8 worlds" in seeds.markdown(out)
+    assert "experts_by_tag" not in h  # these runs do not record each world's experts
+    # With the records: seed 0's world 1 ran a logs expert (slot 2), seed 1's worlds 0 and 2 the iron_ore
+    # expert (slot 0), world 2 the logs one (slot 1) too.
+    runs[0][1]["evaluations"]["moec"]["world_experts"] = [[], [[2, 5, 1, 1]], [], []]
+    runs[0][1]["adaptation"] = {"memory": {"logs": [{"slot": 2}]}}
+    runs[1][1]["evaluations"]["moec"]["world_experts"] = [[[0, 3, 1, 0]], [], [[0, 1, 1, 0], [1, 2, 1, 1]], []]
+    runs[1][1]["adaptation"] = {"memory": {"iron_ore": [{"slot": 0}], "logs": [{"slot": 1}]}}
+    bt = seeds.pool(runs)["protocols"]["held_out"]["experts_by_tag"]
+    assert {t: (c["worlds"], c["successes"], c["ref_successes"], c["wins"], c["losses"]) for t, c in bt.items()} == {
+        "logs": (2, 2, 1, 1, 0), "iron_ore": (2, 2, 1, 1, 0), "(no expert)": (5, 3, 3, 0, 0)}
+    assert "| iron_ore | 2 | 2 | 1 | +1 / -0 |" in seeds.markdown(seeds.pool(runs))
     bad = _run(2, [True], [True], [True])
     bad[0]["trials"] = 9
     with pytest.raises(ValueError, match="trials"):
