@@ -26,6 +26,34 @@ import numpy as np
 
 
 
+def subgoal_pairs(moec, base) -> dict:
+    """The first expert subgoal of every world that ran an expert (``moec``: an ``adapt.SubgoalFrom`` that
+    found the starts; ``base``: one that followed them in the base controller's episode), paired: per
+    world ``rows`` (slot, both outcomes and steps), per slot the counts (:func:`subgoal_counts`) and how
+    many worlds agree at t0 (the base's pointer there equals MoEC's: both episodes are the same up to
+    t0)."""
+    w = np.nonzero(moec.t0 >= 0)[0]
+    rows = [{"world": int(i), "slot": int(moec.slot[i]), "ok": bool(moec.ok[i]), "ref_ok": bool(base.ok[i]),
+             "steps": int(moec.steps[i]), "ref_steps": int(base.steps[i])} for i in w]
+    by_slot = {}
+    for r in rows:
+        by_slot.setdefault(r["slot"], []).append(r)
+    return {"rows": rows, "agree": [int(np.sum(base.seen[w] == moec.p0[w])), int(w.size)],
+            "by_slot": {k: subgoal_counts({f: [x[f] for x in v] for f in v[0]}) for k, v in sorted(by_slot.items())}}
+
+
+def subgoal_counts(c: dict) -> dict:
+    """Paired counts of first expert subgoals (``c``: lists ``ok``, ``ref_ok``, ``steps``, ``ref_steps``):
+    completed with the memory / without, wins, losses, McNemar p, and the median steps of each where both
+    completed it."""
+    from experiments import report
+    out = report._paired_counts(c["ok"], c["ref_ok"])
+    both = [i for i, (a, b) in enumerate(zip(c["ok"], c["ref_ok"])) if a and b]
+    out["median_steps_both"] = ([float(np.median([c["steps"][i] for i in both])),
+                                 float(np.median([c["ref_steps"][i] for i in both]))] if both else None)
+    return out
+
+
 def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
     """One run's reproduction check and per-slot attribution (see the module docstring)."""
     import json
@@ -49,10 +77,16 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
     t0 = time.perf_counter()
     cfg, worlds, pipe, st = load_adapted_run(ap, run_dir, check)
     key = adapt.protocol_key(protocol, cfg.seed)
-    evals = {"base": adapt.evaluate_frozen(pipe, worlds, cfg.trials, pipe.empty_memory(), cfg.seed, key=key,
-                                           compact_min=compact_min),
-             "moec": adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed, key=key,
-                                           compact_min=compact_min)}
+    # MoEC first: its first expert step per world is where the base's episode of the same world is followed.
+    sub_m = adapt.SubgoalFrom(worlds.n)
+    evals = {"moec": adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed, key=key,
+                                           compact_min=compact_min, on_trace=sub_m.feed)}
+    sub_b = adapt.SubgoalFrom(worlds.n, (sub_m.t0, sub_m.p0))
+    evals["base"] = adapt.evaluate_frozen(pipe, worlds, cfg.trials, pipe.empty_memory(), cfg.seed, key=key,
+                                          compact_min=compact_min, on_trace=sub_b.feed)
+    sub_m.finish(evals["moec"]["world_success"])
+    sub_b.finish(evals["base"]["world_success"])
+    sub = subgoal_pairs(sub_m, sub_b)
     old = run.protocol_evals(saved["evaluations"], protocol, cfg.protocol)
     reproduced = {}
     for name, e in evals.items():
@@ -72,10 +106,15 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
                         "round": r.get("round"), "context": r.get("context"), "own_before": r.get("own_before"),
                         "own_after": r.get("own_after"), "eval_episodes": r.get("eval_episodes"),
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
-    tw = report.tag_worlds(evals, {int(k): content.TAG_NAMES[int(g[k])] for k in np.nonzero(np.asarray(st.memory.valid))[0]})
+    slot_tag = {int(k): content.TAG_NAMES[int(g[k])] for k in np.nonzero(np.asarray(st.memory.valid))[0]}
+    tw = report.tag_worlds(evals, slot_tag)
     return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),
             "worlds": int(worlds.n), "reproduced": reproduced, "none": at["none"], "experts": experts,
+            "first_subgoal": {str(k): v for k, v in sub["by_slot"].items()},
+            "first_subgoal_agree_at_t0": sub["agree"],
             "tag_worlds": tw["by_tag"], "none_worlds": tw["none"],
+            "tag_subgoals": {t: {k: [x[k] for x in sub["rows"] if slot_tag[x["slot"]] == t] for k in sub["rows"][0]}
+                             for t in sorted({slot_tag[x["slot"]] for x in sub["rows"]})} if sub["rows"] else {},
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -95,10 +134,30 @@ def to_markdown(out: dict) -> str:
     for tag, a in sorted(out["pooled"]["by_tag"].items()):
         lines.append(f"| {tag} | {cell(a)} |")
     lines.append(f"| (no expert) | {cell(out['pooled']['none'])} |")
+    fs = out["pooled"].get("first_subgoal_by_tag")
+    if fs:
+        agree = out["pooled"]["first_subgoal_agree_at_t0"]
+        lines += ["", "## The first expert subgoal of each world, with the expert and with the base head", "",
+                  "Each world that ran an expert, from the step its first expert took over (t0): was that subgoal "
+                  "completed (the plan pointer moved past it; at the episode's end, the task solved), with the memory "
+                  "(MoEC) and without it (the base controller's episode of the same world, followed from the same step "
+                  f"and subgoal; in {agree[0]} of {agree[1]} worlds its pointer at t0 is the same, as it should be: "
+                  "both episodes are the same up to t0). Median steps to completion where both completed it.", "",
+                  "| tag of the first expert | worlds | MoEC completed | base completed | +/- | p | median steps MoEC / base |",
+                  "|---|---:|---:|---:|---|---:|---|"]
+        for tag, a in fs.items():
+            ms = a["median_steps_both"]
+            lines.append(f"| {tag} | {cell(a)} | {'-' if ms is None else f'{ms[0]:.0f} / {ms[1]:.0f}'} |")
     lines += ["", "## Per run and expert", "",
               "| run | seed | reproduced (base, MoEC) | slot | tag | subgoal | own: base -> expert | worlds | MoEC | base "
-              "| +/- | p | alone: worlds, MoEC vs base |", "|---|---:|---|---:|---|---|---|---:|---:|---:|---|---:|---|"]
+              "| +/- | p | alone: worlds, MoEC vs base | first subgoal: worlds, MoEC vs base |",
+              "|---|---:|---|---:|---|---|---|---:|---:|---:|---|---:|---|---|"]
     f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
+
+    def first(r, slot):
+        a = r.get("first_subgoal", {}).get(str(slot))
+        return "-" if not a else f"{a['worlds']}: {a['successes']} vs {a['ref_successes']}"
+
     for name, r in out["runs"].items():
         rep = ", ".join("yes" if r["reproduced"][v]["equal"] else f"{r['reproduced'][v]['worlds_differing']} differ"
                         for v in ("base", "moec"))
@@ -106,9 +165,9 @@ def to_markdown(out: dict) -> str:
             al = e["alone"]
             lines.append(f"| {name} | {r['seed']} | {rep} | {e['slot']} | {e['tag']} | {e['subgoal'] or '-'} | "
                          f"{f(e['own_before'])} -> {f(e['own_after'])} | {cell(e)} | "
-                         f"{al['worlds']}: {al['successes']} vs {al['ref_successes']} |")
+                         f"{al['worlds']}: {al['successes']} vs {al['ref_successes']} | {first(r, e['slot'])} |")
         n = r["none"]
-        lines.append(f"| {name} | {r['seed']} | {rep} | - | (no expert) | - | - | {cell(n)} | - |")
+        lines.append(f"| {name} | {r['seed']} | {rep} | - | (no expert) | - | - | {cell(n)} | - | - |")
     return "\n".join(lines) + "\n"
 
 
@@ -146,8 +205,13 @@ def main(argv=None) -> dict:
     pooled = {"by_tag": {t: pooled_counts([r["tag_worlds"][t] for r in runs.values() if t in r["tag_worlds"]])
                          for t in tags},
               "none": pooled_counts([r["none_worlds"] for r in runs.values()])}
+    stags = sorted({t for r in runs.values() for t in r["tag_subgoals"]})
+    pooled["first_subgoal_by_tag"] = {
+        t: subgoal_counts({f: [x for r in runs.values() if t in r["tag_subgoals"] for x in r["tag_subgoals"][t][f]]
+                           for f in ("ok", "ref_ok", "steps", "ref_steps")}) for t in stags}
+    pooled["first_subgoal_agree_at_t0"] = [sum(r["first_subgoal_agree_at_t0"][i] for r in runs.values()) for i in (0, 1)]
     for r in runs.values():  # the per-world lists served the pooling; the counts stay
-        r.pop("tag_worlds"), r.pop("none_worlds")
+        r.pop("tag_worlds"), r.pop("none_worlds"), r.pop("tag_subgoals")
     out = {"command": "python -m experiments.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),
            "protocol": a.protocol, "compact_min": a.compact_min, "commit": run.git_commit(), "runs": runs,
            "pooled": pooled, "wall_s": round(time.perf_counter() - t0, 1),

@@ -13,7 +13,7 @@ Modules: :mod:`~moec_jax.adapt.worlds` (task worlds, seed streams), :mod:`~moec_
 :mod:`~moec_jax.adapt.rounds` (one adaptation round), :mod:`~moec_jax.adapt.evaluation` (the
 frozen protocol and the ablations' memory masks), :mod:`~moec_jax.adapt.state` (round checkpoints).
 """
-from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
+from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker, SubgoalFrom
 from moec_jax.adapt.evaluation import (EXPERT_GROUPS, PROTOCOLS, evaluate_frozen, evaluate_variants, group_mask,
                                        memory_summary, protocol_key, restrict_memory, size_mask)
 from moec_jax.adapt.pipeline import Pipeline, PipelineConfig, controller_spec

@@ -80,6 +80,67 @@ class SegmentTracker:
         return self.episodes
 
 
+class SubgoalFrom:
+    """Host-side: the fate of one subgoal per world from one step on, read off the controller trace
+    (``on_trace`` of ``Pipeline.episode``), to pair two evaluations of the same worlds at the step where
+    they part (issue #17's counterfactual of an expert).
+
+    With ``starts=None`` it finds each world's *first expert step* t0 (the first live step whose code is a
+    memory slot) and records that ``slot`` and the subgoal it ran, p0 = the trace's ``ptr`` there (the
+    pointer after the step's advance, i.e. the subgoal the step acted on; -1 when the judge replanned on
+    that very step).  With ``starts=(t0, p0)`` (int ``[N]`` each; t0 = -1: none) it follows those
+    subgoals instead, e.g. in the base controller's episode of the same worlds, and records the pointer
+    it found at t0 (``seen``), which equals p0 when both episodes agree up to t0.
+
+    A followed subgoal *resolves* at the first live step t > t0 whose ``ptr`` differs from p0: completed
+    when it moved past p0 (``ptr > p0``), failed otherwise (-1: replanned).  ``finish(success)`` resolves
+    the rest by the task's outcome (an episode that ended on the subgoal completed it only if it solved
+    the task).  ``ok`` bool ``[N]``, ``steps`` int ``[N]`` (t - t0; at the end, the steps played after t0);
+    both meaningful where ``t0 >= 0``."""
+
+    def __init__(self, n: int, starts: tuple | None = None):
+        self.discover = starts is None
+        self.t0 = np.full(n, -1, np.int64) if starts is None else np.asarray(starts[0], np.int64).copy()
+        self.p0 = np.full(n, -1, np.int64) if starts is None else np.asarray(starts[1], np.int64).copy()
+        self.slot = np.full(n, -1, np.int64)
+        self.seen = np.full(n, -3, np.int64)
+        self.ok = np.zeros(n, bool)
+        self.steps = np.zeros(n, np.int64)
+        self.resolved = np.zeros(n, bool)
+        self.last_live = np.full(n, -1, np.int64)  # the last step each world played
+        self.t = 0  # steps fed so far
+
+    def feed(self, trace: dict) -> None:
+        """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``live``)."""
+        e, p, live = np.asarray(trace["expert"]), np.asarray(trace["ptr"]), np.asarray(trace["live"], bool)
+        for t in range(e.shape[0]):
+            g = self.t + t
+            if self.discover:
+                first = (self.t0 < 0) & live[t] & (e[t] >= 0)
+                self.t0 = np.where(first, g, self.t0)
+                self.p0 = np.where(first, p[t], self.p0)
+                self.slot = np.where(first, e[t], self.slot)
+            at = (self.t0 == g)
+            self.seen = np.where(at, p[t], self.seen)
+            # replanned on the start step itself: failed there
+            now = at & (p[t] < 0) & ~self.resolved
+            self.resolved |= now
+            active = (self.t0 >= 0) & (g > self.t0) & live[t] & ~self.resolved
+            moved = active & (p[t] != self.p0)
+            self.ok = np.where(moved, p[t] > self.p0, self.ok)
+            self.steps = np.where(moved, g - self.t0, self.steps)
+            self.resolved |= moved
+            self.last_live = np.where(live[t], g, self.last_live)
+        self.t += e.shape[0]
+
+    def finish(self, success) -> None:
+        """Resolve the subgoals still open at the episode's end by the task's outcome ``success`` ``[N]``."""
+        rest = (self.t0 >= 0) & ~self.resolved
+        self.ok = np.where(rest, np.asarray(success, bool), self.ok)
+        self.steps = np.where(rest, np.maximum(self.last_live - self.t0 + 1, 0), self.steps)
+        self.resolved |= rest
+
+
 @dataclass
 class EpisodeResult:
     """One controller episode of ``N`` worlds (host arrays).  usage ``[N, K + 2]`` steps per

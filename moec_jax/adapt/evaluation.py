@@ -25,7 +25,7 @@ EXPERT_GROUPS = {
 
 
 def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: int, cp=None, judge=None,
-                    progress=None, desc: str = "", key=None, compact_min: int | None = None) -> dict:
+                    progress=None, desc: str = "", key=None, compact_min: int | None = None, on_trace=None) -> dict:
     """The frozen protocol (Sec. 4.1): one episode of every evaluation world with ``memory`` read
     only; per task success rate over its trials, per group mean +- std across tasks; per memory slot
     (``experts``) the subgoal episodes routed to it, its successes and its steps.
@@ -34,11 +34,12 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
     passes its own); judge: a judge for this evaluation only (None: the pipeline's); key: the episode's
     key (None: the evaluation stream of ``seed``, held-out worlds; ``rerun_key(seed)`` resets the
     first adaptation round's worlds, the paper's protocol); compact_min: the episode's batch compaction
-    (``Pipeline.episode``; None: the pipeline's ``cfg.compact_min``; the results are the same)."""
+    (``Pipeline.episode``; None: the pipeline's ``cfg.compact_min``; the results are the same); on_trace: sees
+    every chunk's controller trace (``Pipeline.episode``), e.g. an ``episodes.SubgoalFrom``."""
     n_before = len(pipe.attribution)
     with pipe.judge.using(judge):
         res = pipe.episode(stream_key(seed, EVAL_STREAM) if key is None else key, worlds, memory, cp=cp,
-                           progress=progress, stage=desc, compact_min=compact_min)
+                           progress=progress, stage=desc, compact_min=compact_min, on_trace=on_trace)
     verdicts = pipe.attribution.sources(n_before)
     return summarise(res, worlds, trials, verdicts, getattr(judge or pipe.judge.judge, "name", "rule"))
 

@@ -75,6 +75,34 @@ def test_world_experts_by_hand():
     assert world_experts(res) == [[[1, 5, 1, 1]], [], [[0, 3, 1, 0], [1, 4, 2, 1]]]
 
 
+def test_subgoal_from_follows_the_first_expert_subgoal_and_pairs_it_by_hand():
+    from moec_jax.adapt.episodes import SubgoalFrom
+    B, M = -1, -2  # base head, macro executor
+    # 4 worlds over 6 steps, fed in two chunks of 3.  Codes / pointers per step:
+    #   w0: base on subgoal 0, slot 2 takes subgoal 1 at step 2, which completes at step 4 (ptr -> 2).
+    #   w1: slot 0 at step 1 on subgoal 0; replanned (ptr -1) at step 3: failed.
+    #   w2: never an expert.
+    #   w3: slot 1 at step 0 on subgoal 0; the world ends (not live) after step 3, on the subgoal.
+    code = np.array([[B, B, B, 1], [B, 0, M, 1], [2, 0, B, 1], [2, B, B, 1], [2, 0, B, 0], [B, 0, B, 0]])
+    ptr = np.array([[0, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0], [1, -1, 0, 0], [2, 0, 0, 0], [2, 0, 1, 0]])
+    live = np.array([[1, 1, 1, 1]] * 4 + [[1, 1, 1, 0]] * 2, bool)
+    moec = SubgoalFrom(4)
+    for a, b in ((0, 3), (3, 6)):
+        moec.feed({"expert": code[a:b], "ptr": ptr[a:b], "live": live[a:b]})
+    moec.finish([True, False, False, True])
+    assert moec.t0.tolist() == [2, 1, -1, 0] and moec.p0.tolist() == [1, 0, -1, 0] and moec.slot.tolist() == [2, 0, -1, 1]
+    assert moec.ok[[0, 1, 3]].tolist() == [True, False, True] and moec.steps[[0, 1, 3]].tolist() == [2, 2, 4]
+    # The base's episode of the same worlds, followed from MoEC's starts: w0's subgoal 1 never completes
+    # (the task fails), w1's completes at step 2, w3 agrees up to t0 but its subgoal is done at step 1.
+    bcode = np.full((6, 4), B)
+    bptr = np.array([[0, 0, 0, 0], [0, 0, 0, 1], [1, 1, 0, 1], [1, 1, 0, 1], [1, 1, 0, 1], [1, 1, 1, 1]])
+    base = SubgoalFrom(4, (moec.t0, moec.p0))
+    base.feed({"expert": bcode, "ptr": bptr, "live": np.ones((6, 4), bool)})
+    base.finish([False, True, False, True])
+    assert base.seen.tolist()[:2] == [1, 0] and base.seen[3] == 0  # both episodes agree at t0
+    assert base.ok[[0, 1, 3]].tolist() == [False, True, True] and base.steps[[0, 1, 3]].tolist() == [4, 1, 1]
+
+
 def test_expert_attribution_pairs_each_slot_with_the_base_on_its_worlds():
     # 6 worlds: slot 3 ran on worlds 0, 1, 2 (world 2 with slot 5 too), slot 5 on 2 and 3; 4, 5 ran no slot.
     used = [[[3, 10, 1, 1]], [[3, 4, 1, 0]], [[3, 2, 1, 1], [5, 6, 1, 1]], [[5, 8, 2, 0]], [], []]
