@@ -19,11 +19,11 @@ import time
 import numpy as np
 
 from benchmarks.common import emit, machine_info
-from experiments.rundir import load_adapted_run
 
 
 def main(argv=None) -> dict:
     from experiments import run
+    from experiments.rundir import load_adapted_run  # imports the pipeline: only once a run is asked for
     from moec_jax import adapt
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", help="a run directory with its adaptation checkpoints (adapt/round_*)")

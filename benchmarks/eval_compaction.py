@@ -18,11 +18,11 @@ import argparse
 import time
 
 from benchmarks.common import emit, machine_info
-from experiments.rundir import load_adapted_run
 
 
 def main(argv=None) -> dict:
     from experiments import run
+    from experiments.rundir import load_adapted_run  # imports the pipeline: only once a run is asked for
     from moec_jax import adapt
     from moec_jax.adapt import compaction
     from moec_jax.adapt.evaluation import summarise

@@ -2,15 +2,23 @@
 
     python -m experiments.expert_attribution RUN_DIR [RUN_DIR ...] [--protocol P] [--compact-min M] [--out DIR]
 
-A run of ``python -m experiments.run`` at this version records which memory slots every evaluation world
-ran (``evaluations.moec.world_experts``) and its report pairs each head with the base controller on those
-worlds (``experiments.report.expert_attribution``).  This command gives runs made before that, and runs
-pooled over seeds, the same table: it loads each run's adapted memory from its checkpoints, plays the
-frozen evaluation of the base controller (empty memory) and of MoEC on the run's evaluation worlds under
-``--protocol`` (the same keys the run used), checks world by world that both reproduce the run's committed
-``world_success`` (``reproduced``: XLA's CPU floats can differ across processors), and pairs every live
-slot with the base on the worlds that ran it.  Pooled over the runs: per subgoal tag (``logs``,
-``iron_ore``, ...), the worlds that ran any expert of that tag.
+Loads each run's adapted memory from its checkpoints and plays the frozen evaluation of MoEC and of the base
+controller (the empty memory) on the run's evaluation worlds under ``--protocol`` (the keys the run used),
+checking world by world that both reproduce the run's ``world_success`` (``reproduced``: XLA's CPU floats
+can differ across processors).  The base plays the same resets and per-world action noise, so the two
+episodes of a world are the same up to the first step an expert runs there (t0), and the base is the
+counterfactual "this world without any expert" from t0 on.  Per world with an expert (``adapt.SubgoalFrom``
+over both traces; worlds whose base episode does not reach t0 on the same subgoal are left out and
+counted):
+
+* the first expert's subgoal: completed with the memory and without it, and the steps it took;
+* the task: solved with the memory and without it.
+
+Both are grouped by the world's *first* expert (slot, and its subgoal tag pooled over the runs), which is
+fixed before the episodes part; what happens after t0 includes every later routing decision, so a
+world's outcome is the memory's doing, not one head's.  Also, descriptively, per slot the worlds that ran
+it at any point (``report.expert_attribution``, what a run's own report shows) -- a set that depends on
+what earlier experts did, and worlds with several experts count in each.
 
 Writes ``DIR/expert_attribution.json`` and ``.md`` (atomically; default DIR: the first run's parent).
 """
@@ -24,34 +32,30 @@ from pathlib import Path
 import numpy as np
 
 
+def first_expert_rows(moec, base, ok, ref_ok, slot_tag: dict) -> tuple[list[dict], dict]:
+    """Per world with a first expert step whose base episode agrees there (``moec``: the
+    ``adapt.SubgoalFrom`` that found the starts, ``base``: the one that followed them; ``ok`` / ``ref_ok``:
+    the worlds' task outcomes), a row: world, slot, tag, the subgoal's outcome and steps with / without the
+    memory (``sub_ok``, ``sub_ref_ok``, ``steps``, ``ref_steps``) and the task's (``ok``, ``ref_ok``).
+    Returns (rows, ``{"started": n, "agree": n}``)."""
+    started = np.nonzero(moec.t0 >= 0)[0]
+    agree = base.agree
+    rows = [{"world": int(w), "slot": int(moec.slot[w]), "tag": slot_tag.get(int(moec.slot[w]), f"slot {moec.slot[w]}"),
+             "sub_ok": bool(moec.ok[w]), "sub_ref_ok": bool(base.ok[w]), "steps": int(moec.steps[w]),
+             "ref_steps": int(base.steps[w]), "ok": bool(ok[w]), "ref_ok": bool(ref_ok[w])}
+            for w in started if agree[w]]
+    return rows, {"started": int(started.size), "agree": int(agree[started].sum())}
 
 
-def subgoal_pairs(moec, base) -> dict:
-    """The first expert subgoal of every world that ran an expert (``moec``: an ``adapt.SubgoalFrom`` that
-    found the starts; ``base``: one that followed them in the base controller's episode), paired: per
-    world ``rows`` (slot, both outcomes and steps), per slot the counts (:func:`subgoal_counts`) and how
-    many worlds agree at t0 (the base's pointer there equals MoEC's: both episodes are the same up to
-    t0)."""
-    w = np.nonzero(moec.t0 >= 0)[0]
-    rows = [{"world": int(i), "slot": int(moec.slot[i]), "ok": bool(moec.ok[i]), "ref_ok": bool(base.ok[i]),
-             "steps": int(moec.steps[i]), "ref_steps": int(base.steps[i])} for i in w]
-    by_slot = {}
-    for r in rows:
-        by_slot.setdefault(r["slot"], []).append(r)
-    return {"rows": rows, "agree": [int(np.sum(base.seen[w] == moec.p0[w])), int(w.size)],
-            "by_slot": {k: subgoal_counts({f: [x[f] for x in v] for f in v[0]}) for k, v in sorted(by_slot.items())}}
-
-
-def subgoal_counts(c: dict) -> dict:
-    """Paired counts of first expert subgoals (``c``: lists ``ok``, ``ref_ok``, ``steps``, ``ref_steps``):
-    completed with the memory / without, wins, losses, McNemar p, and the median steps of each where both
-    completed it."""
+def first_expert_counts(rows: list[dict]) -> dict:
+    """Paired counts over :func:`first_expert_rows` rows: ``subgoal`` (completed with / without the memory,
+    ``report._paired_counts``, with the median steps of each where both completed it) and ``task``."""
     from experiments import report
-    out = report._paired_counts(c["ok"], c["ref_ok"])
-    both = [i for i, (a, b) in enumerate(zip(c["ok"], c["ref_ok"])) if a and b]
-    out["median_steps_both"] = ([float(np.median([c["steps"][i] for i in both])),
-                                 float(np.median([c["ref_steps"][i] for i in both]))] if both else None)
-    return out
+    sub = report._paired_counts([r["sub_ok"] for r in rows], [r["sub_ref_ok"] for r in rows])
+    both = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"]]
+    sub["median_steps_both"] = ([float(np.median([r["steps"] for r in both])),
+                                 float(np.median([r["ref_steps"] for r in both]))] if both else None)
+    return {"subgoal": sub, "task": report._paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])}
 
 
 def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
@@ -86,7 +90,6 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
                                           compact_min=compact_min, on_trace=sub_b.feed)
     sub_m.finish(evals["moec"]["world_success"])
     sub_b.finish(evals["base"]["world_success"])
-    sub = subgoal_pairs(sub_m, sub_b)
     old = run.protocol_evals(saved["evaluations"], protocol, cfg.protocol)
     reproduced = {}
     for name, e in evals.items():
@@ -108,13 +111,13 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
     slot_tag = {int(k): content.TAG_NAMES[int(g[k])] for k in np.nonzero(np.asarray(st.memory.valid))[0]}
     tw = report.tag_worlds(evals, slot_tag)
+    first, agree = first_expert_rows(sub_m, sub_b, evals["moec"]["world_success"], evals["base"]["world_success"],
+                                     slot_tag)
+    for e in experts:
+        e["first"] = first_expert_counts([x for x in first if x["slot"] == e["slot"]])
     return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),
             "worlds": int(worlds.n), "reproduced": reproduced, "none": at["none"], "experts": experts,
-            "first_subgoal": {str(k): v for k, v in sub["by_slot"].items()},
-            "first_subgoal_agree_at_t0": sub["agree"],
-            "tag_worlds": tw["by_tag"], "none_worlds": tw["none"],
-            "tag_subgoals": {t: {k: [x[k] for x in sub["rows"] if slot_tag[x["slot"]] == t] for k in sub["rows"][0]}
-                             for t in sorted({slot_tag[x["slot"]] for x in sub["rows"]})} if sub["rows"] else {},
+            "first_agree": agree, "first_rows": first, "tag_worlds": tw["by_tag"], "none_worlds": tw["none"],
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -124,50 +127,62 @@ def to_markdown(out: dict) -> str:
     def cell(a):
         return f"{a['worlds']} | {a['successes']} | {a['ref_successes']} | +{a['wins']} / -{a['losses']} | {_p(a['p_value'])}"
 
+    def short(a):
+        return f"{a['successes']} vs {a['ref_successes']} (+{a['wins']}/-{a['losses']}, p = {_p(a['p_value'])})"
+
+    pooled = out["pooled"]
+    ag = pooled["first_agree"]
     lines = [f"# Experts against the base controller on their own evaluation worlds ({out['protocol']} protocol)", "",
              f"`{out['command']}` at commit `{out['commit'][:7] if out['commit'] else '?'}`, {out['wall_s']:.0f} s on "
              f"{out['machine'].get('cpu', '?')}.", "",
-             "Worlds: the evaluation worlds that ran the expert (any step on its head). MoEC / base: how many of them "
-             "each solved; the base controller plays the same worlds with the same resets and action noise, so it "
-             "is what those worlds would have done without the expert. Exact McNemar p, uncorrected.", "",
-             "## Pooled over runs, by subgoal tag", "", "| tag | worlds | MoEC | base | +/- | p |", "|---|---:|---:|---:|---|---:|"]
-    for tag, a in sorted(out["pooled"]["by_tag"].items()):
+             "The base controller plays the same worlds with the same resets and action noise, so a world's two "
+             "episodes are the same until its first expert takes over (t0); from there the base's episode is that "
+             "world without any expert. Exact McNemar p, one test per row, not corrected for the number of rows.", "",
+             "## Each world's first expert (pooled over runs, by its subgoal tag)", "",
+             f"Worlds that ran an expert: {ag['started']}; the base episode reached t0 on the same subgoal in "
+             f"{ag['agree']} of them" + (" (all, as it should)" if ag["agree"] == ag["started"] else
+                                          " (**not all**: the rest are left out)") + ". First subgoal: the subgoal "
+             "the expert took over, completed (the plan moved past it, or the episode ended with the task solved) "
+             "with the memory (MoEC) and without it (base), and the median steps where both completed it. Task: the "
+             "world's task solved, with every later routing decision included (the memory's doing, not one head's).", "",
+             "| first expert's tag | worlds | subgoal: MoEC | base | +/- | p | median steps MoEC / base "
+             "| task: MoEC | base | +/- | p |", "|---|---:|---:|---:|---|---:|---|---:|---:|---|---:|"]
+    for tag, c in pooled["first_by_tag"].items():
+        ms = c["subgoal"]["median_steps_both"]
+        t = c["task"]
+        lines.append(f"| {tag} | {cell(c['subgoal'])} | {'-' if ms is None else f'{ms[0]:.0f} / {ms[1]:.0f}'} | "
+                     f"{t['successes']} | {t['ref_successes']} | +{t['wins']} / -{t['losses']} | {_p(t['p_value'])} |")
+    lines += ["", "## Worlds that ran each tag's experts at any point (descriptive)", "",
+              "A world counts under every tag it ran, and whether a later expert runs depends on what the earlier "
+              "ones did, so these rows overlap and are not a counterfactual of one tag. The last row: worlds that ran "
+              "no expert, where the two evaluations should play the same episode (+0 / -0 is consistent with that).", "",
+              "| tag | worlds | MoEC | base | +/- | p |", "|---|---:|---:|---:|---|---:|"]
+    for tag, a in sorted(pooled["by_tag"].items()):
         lines.append(f"| {tag} | {cell(a)} |")
-    lines.append(f"| (no expert) | {cell(out['pooled']['none'])} |")
-    fs = out["pooled"].get("first_subgoal_by_tag")
-    if fs:
-        agree = out["pooled"]["first_subgoal_agree_at_t0"]
-        lines += ["", "## The first expert subgoal of each world, with the expert and with the base head", "",
-                  "Each world that ran an expert, from the step its first expert took over (t0): was that subgoal "
-                  "completed (the plan pointer moved past it; at the episode's end, the task solved), with the memory "
-                  "(MoEC) and without it (the base controller's episode of the same world, followed from the same step "
-                  f"and subgoal; in {agree[0]} of {agree[1]} worlds its pointer at t0 is the same, as it should be: "
-                  "both episodes are the same up to t0). Median steps to completion where both completed it.", "",
-                  "| tag of the first expert | worlds | MoEC completed | base completed | +/- | p | median steps MoEC / base |",
-                  "|---|---:|---:|---:|---|---:|---|"]
-        for tag, a in fs.items():
-            ms = a["median_steps_both"]
-            lines.append(f"| {tag} | {cell(a)} | {'-' if ms is None else f'{ms[0]:.0f} / {ms[1]:.0f}'} |")
+    lines.append(f"| (no expert) | {cell(pooled['none'])} |")
     lines += ["", "## Per run and expert", "",
-              "| run | seed | reproduced (base, MoEC) | slot | tag | subgoal | own: base -> expert | worlds | MoEC | base "
-              "| +/- | p | alone: worlds, MoEC vs base | first subgoal: worlds, MoEC vs base |",
-              "|---|---:|---|---:|---|---|---|---:|---:|---:|---|---:|---|---|"]
+              "Any use: the worlds that ran the slot at any point, solved by MoEC vs the base. As first expert: the "
+              "worlds where it was the first expert, its subgoal completed and the task solved, MoEC vs base.", "",
+              "| run | seed | reproduced (base, MoEC) | slot | tag | subgoal | own: base -> expert | any use: worlds "
+              "| MoEC vs base | as first expert: worlds | subgoal | task |", "|---|---:|---|---:|---|---|---|---:|---|---:|---|---|"]
     f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
 
-    def first(r, slot):
-        a = r.get("first_subgoal", {}).get(str(slot))
-        return "-" if not a else f"{a['worlds']}: {a['successes']} vs {a['ref_successes']}"
+    def rep(r, v):
+        x = r["reproduced"][v]
+        if x["worlds_differing"] is None:
+            return "not in the run"
+        return "yes" if x["equal"] else f"{x['worlds_differing']} worlds differ"
 
     for name, r in out["runs"].items():
-        rep = ", ".join("yes" if r["reproduced"][v]["equal"] else f"{r['reproduced'][v]['worlds_differing']} differ"
-                        for v in ("base", "moec"))
+        rp = f"{rep(r, 'base')}, {rep(r, 'moec')}"
         for e in r["experts"]:
-            al = e["alone"]
-            lines.append(f"| {name} | {r['seed']} | {rep} | {e['slot']} | {e['tag']} | {e['subgoal'] or '-'} | "
-                         f"{f(e['own_before'])} -> {f(e['own_after'])} | {cell(e)} | "
-                         f"{al['worlds']}: {al['successes']} vs {al['ref_successes']} | {first(r, e['slot'])} |")
+            fe = e["first"]
+            lines.append(f"| {name} | {r['seed']} | {rp} | {e['slot']} | {e['tag']} | {e['subgoal'] or '-'} | "
+                         f"{f(e['own_before'])} -> {f(e['own_after'])} | {e['worlds']} | {short(e)} | "
+                         f"{fe['task']['worlds']} | {short(fe['subgoal']) if fe['task']['worlds'] else '-'} | "
+                         f"{short(fe['task']) if fe['task']['worlds'] else '-'} |")
         n = r["none"]
-        lines.append(f"| {name} | {r['seed']} | {rep} | - | (no expert) | - | - | {cell(n)} | - | - |")
+        lines.append(f"| {name} | {r['seed']} | {rp} | - | (no expert) | - | - | {n['worlds']} | {short(n)} | - | - | - |")
     return "\n".join(lines) + "\n"
 
 
@@ -205,13 +220,13 @@ def main(argv=None) -> dict:
     pooled = {"by_tag": {t: pooled_counts([r["tag_worlds"][t] for r in runs.values() if t in r["tag_worlds"]])
                          for t in tags},
               "none": pooled_counts([r["none_worlds"] for r in runs.values()])}
-    stags = sorted({t for r in runs.values() for t in r["tag_subgoals"]})
-    pooled["first_subgoal_by_tag"] = {
-        t: subgoal_counts({f: [x for r in runs.values() if t in r["tag_subgoals"] for x in r["tag_subgoals"][t][f]]
-                           for f in ("ok", "ref_ok", "steps", "ref_steps")}) for t in stags}
-    pooled["first_subgoal_agree_at_t0"] = [sum(r["first_subgoal_agree_at_t0"][i] for r in runs.values()) for i in (0, 1)]
-    for r in runs.values():  # the per-world lists served the pooling; the counts stay
-        r.pop("tag_worlds"), r.pop("none_worlds"), r.pop("tag_subgoals")
+    rows = [x for r in runs.values() for x in r["first_rows"]]
+    pooled["first_by_tag"] = {t: first_expert_counts([x for x in rows if x["tag"] == t])
+                              for t in sorted({x["tag"] for x in rows})}
+    pooled["first_all"] = first_expert_counts(rows)
+    pooled["first_agree"] = {k: sum(r["first_agree"][k] for r in runs.values()) for k in ("started", "agree")}
+    for r in runs.values():  # the per-world lists served the pooling; the counts stay (first_rows is small)
+        r.pop("tag_worlds"), r.pop("none_worlds")
     out = {"command": "python -m experiments.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),
            "protocol": a.protocol, "compact_min": a.compact_min, "commit": run.git_commit(), "runs": runs,
            "pooled": pooled, "wall_s": round(time.perf_counter() - t0, 1),

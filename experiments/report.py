@@ -117,12 +117,15 @@ def _paired_counts(a, b) -> dict:
 def expert_attribution(evals: dict, name: str = "moec", ref: str = "base") -> dict | None:
     """Each memory slot against the base controller on the worlds it was routed in: ``name``'s evaluation
     records which slots every world ran (``world_experts``) and ``ref``'s plays the same worlds with the
-    same resets and action noise, so on those worlds ``ref`` is the counterfactual "what the base head
-    would have done there".  Per slot (str): its ``worlds``, ``name``'s ``successes`` and ``ref``'s
-    (``ref_successes``) on them, wins / losses and the exact McNemar p; ``alone``: the same on the worlds
-    that ran this slot and no other (the cleanest attribution).  ``none``: the worlds that ran no slot,
-    where the two evaluations play the same episode, so wins = losses = 0 unless something other than
-    routing differs.  None when either evaluation lacks the per-world records."""
+    same resets and action noise, so the two episodes of a world are the same until its first expert runs.
+    Per slot (str): its ``worlds``, ``name``'s ``successes`` and ``ref``'s (``ref_successes``) on them, wins
+    / losses and the exact McNemar p; ``alone``: the same on the worlds that ran this slot and no other.
+    Descriptive, not one head's counterfactual: which worlds run a slot after the first expert depends on
+    what the earlier experts did, and a world's outcome includes every routing decision after the episodes
+    part (``python -m experiments.expert_attribution`` pairs each world's *first* expert, fixed before
+    they part).  ``none``: the worlds that ran no slot, where both evaluations should play the same
+    episode (wins = losses = 0 is consistent with that).  None when either evaluation lacks the per-world
+    records."""
     a, b = evals.get(name, {}), evals.get(ref, {})
     used, ok_a, ok_b = a.get("world_experts"), a.get("world_success"), b.get("world_success")
     if used is None or ok_a is None or ok_b is None or not len(used) == len(ok_a) == len(ok_b):
@@ -252,7 +255,7 @@ def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: 
              "of the finished PPO episodes per quarter of the updates. Routed: subgoal episodes MoEC's evaluation "
              "routed to the head (its success, its steps). Its worlds: the evaluation worlds that ran the head, "
              "solved by MoEC vs by the base controller on the same worlds and noise (+wins/-losses, exact McNemar p; "
-             "alone: the worlds that ran no other head).", "",
+             "alone: the worlds that ran no other head; descriptive: see the note below).", "",
              "| round | task | subgoal | context | PPO curve | own: base -> expert | fresh: base -> expert "
              "| inserted | routed in evaluation | its worlds: MoEC vs base |", "|---:|---|---|---|---|---:|---:|---|---|---|"]
     for r in rows:
@@ -279,9 +282,12 @@ def attribution_note(evals: dict) -> list[str]:
     same = n["wins"] == 0 and n["losses"] == 0
     return [f"On the {n['worlds']} evaluation worlds that ran no expert, MoEC solved {n['successes']} and the base "
             f"controller {n['ref_successes']} (+{n['wins']}/-{n['losses']})"
-            + (": the same episodes, as they should be, so each head's difference above is its own doing." if same
-               else ": **they differ although no expert ran**, so the per-head differences above are not only "
-                    "the heads' doing."), ""]
+            + (": consistent with both playing the same episode there. On a head's worlds the difference is the "
+               "memory's (every routing decision after the first expert's), not that head's alone; "
+               "`python -m experiments.expert_attribution` pairs each world's first expert." if same
+               else ": **they differ although no expert ran**, so something other than routing differs between "
+                    "the two evaluations and the per-head differences above cannot be read as the experts' doing."),
+            ""]
 
 
 def own_context_summary(adaptation: dict) -> dict:

@@ -17,7 +17,7 @@ import jax
 from moec_jax.control import controller as C
 
 # Trace fields whose rows of dropped worlds are not all zeros (``controller.step``'s trace).
-_TRACE_FILL = {"ptr": -1, "psi": -1, "expert": C.MACRO}
+_TRACE_FILL = {"ptr": -1, "ptr_acted": -1, "psi": -1, "expert": C.MACRO}
 
 
 def batch_sizes(n: int, smallest: int, multiple: int = 1) -> tuple[int, ...]:

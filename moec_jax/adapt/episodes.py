@@ -86,17 +86,19 @@ class SubgoalFrom:
     they part (issue #17's counterfactual of an expert).
 
     With ``starts=None`` it finds each world's *first expert step* t0 (the first live step whose code is a
-    memory slot) and records that ``slot`` and the subgoal it ran, p0 = the trace's ``ptr`` there (the
-    pointer after the step's advance, i.e. the subgoal the step acted on; -1 when the judge replanned on
-    that very step).  With ``starts=(t0, p0)`` (int ``[N]`` each; t0 = -1: none) it follows those
-    subgoals instead, e.g. in the base controller's episode of the same worlds, and records the pointer
-    it found at t0 (``seen``), which equals p0 when both episodes agree up to t0.
+    memory slot) and records that ``slot`` and the subgoal it acted on, p0 = the trace's ``ptr_acted``
+    there.  With ``starts=(t0, p0)`` (int ``[N]`` each; t0 = -1: none) it follows those subgoals instead,
+    e.g. in the base controller's episode of the same worlds, and records the subgoal that episode acted on
+    at t0 (``seen``; -3 where the world was not live at t0): ``agree = seen == p0`` where both episodes
+    reached t0 on the same subgoal (the base plays the same resets and action noise, so the two are the
+    same episode up to t0).
 
-    A followed subgoal *resolves* at the first live step t > t0 whose ``ptr`` differs from p0: completed
-    when it moved past p0 (``ptr > p0``), failed otherwise (-1: replanned).  ``finish(success)`` resolves
-    the rest by the task's outcome (an episode that ended on the subgoal completed it only if it solved
-    the task).  ``ok`` bool ``[N]``, ``steps`` int ``[N]`` (t - t0; at the end, the steps played after t0);
-    both meaningful where ``t0 >= 0``."""
+    A followed subgoal *resolves* at the first live step t >= t0 at which either the step acted on a later
+    subgoal (``ptr_acted > p0``, t > t0: completed by step t - 1, ``steps = t - t0``) or the judge replanned
+    while it was p0 (``ptr == -1``: failed, ``steps = t - t0 + 1``).  ``finish(success)`` resolves the rest
+    by the task's outcome (an episode that ended on the subgoal completed it only if it solved the task;
+    ``steps``: those played from t0 on).  ``ok`` bool ``[N]`` and ``steps`` int ``[N]`` are meaningful
+    where ``t0 >= 0``."""
 
     def __init__(self, n: int, starts: tuple | None = None):
         self.discover = starts is None
@@ -110,26 +112,30 @@ class SubgoalFrom:
         self.last_live = np.full(n, -1, np.int64)  # the last step each world played
         self.t = 0  # steps fed so far
 
+    @property
+    def agree(self) -> np.ndarray:
+        """bool ``[N]``: the world has a start and reached it live on subgoal p0."""
+        return (self.t0 >= 0) & (self.seen == self.p0)
+
     def feed(self, trace: dict) -> None:
-        """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``live``)."""
-        e, p, live = np.asarray(trace["expert"]), np.asarray(trace["ptr"]), np.asarray(trace["live"], bool)
+        """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``ptr_acted``, ``live``)."""
+        e, p = np.asarray(trace["expert"]), np.asarray(trace["ptr"])
+        a, live = np.asarray(trace["ptr_acted"]), np.asarray(trace["live"], bool)
         for t in range(e.shape[0]):
             g = self.t + t
             if self.discover:
                 first = (self.t0 < 0) & live[t] & (e[t] >= 0)
                 self.t0 = np.where(first, g, self.t0)
-                self.p0 = np.where(first, p[t], self.p0)
+                self.p0 = np.where(first, a[t], self.p0)
                 self.slot = np.where(first, e[t], self.slot)
-            at = (self.t0 == g)
-            self.seen = np.where(at, p[t], self.seen)
-            # replanned on the start step itself: failed there
-            now = at & (p[t] < 0) & ~self.resolved
-            self.resolved |= now
-            active = (self.t0 >= 0) & (g > self.t0) & live[t] & ~self.resolved
-            moved = active & (p[t] != self.p0)
-            self.ok = np.where(moved, p[t] > self.p0, self.ok)
-            self.steps = np.where(moved, g - self.t0, self.steps)
-            self.resolved |= moved
+            self.seen = np.where((self.t0 == g) & live[t], a[t], self.seen)
+            active = (self.t0 >= 0) & (g >= self.t0) & live[t] & ~self.resolved
+            done = active & (g > self.t0) & (a[t] > self.p0)
+            self.ok |= done
+            self.steps = np.where(done, g - self.t0, self.steps)
+            failed = active & ~done & (a[t] == self.p0) & (p[t] < 0)
+            self.steps = np.where(failed, g - self.t0 + 1, self.steps)
+            self.resolved |= done | failed
             self.last_live = np.where(live[t], g, self.last_live)
         self.t += e.shape[0]
 

@@ -106,6 +106,8 @@ def world_experts(res) -> list[list[list[int]]]:
     executor.  What pairs an expert with the base controller on the very worlds it was routed in
     (``experiments.report.expert_attribution``)."""
     usage = np.asarray(res.usage)[:, :-2]
+    if res.expert_episodes and len(res.expert_worlds or ()) != len(res.expert_episodes):
+        raise ValueError(f"{len(res.expert_episodes)} expert episodes but {len(res.expert_worlds or ())} worlds for them")
     eps = np.zeros(usage.shape + (2,), np.int64)
     for (slot, ok), w in zip(res.expert_episodes, res.expert_worlds or ()):
         eps[int(w), int(slot)] += (1, int(bool(ok)))

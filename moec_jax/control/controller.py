@@ -328,7 +328,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
          spec: ControllerSpec, judge=None):
     """One step of all worlds: (carry, trace). ``judge``: a ``moec_jax.control.judge.JudgeCallback`` or None.
 
-    trace: expert ``[N]`` i32 (memory slot, ``BASE`` or ``MACRO``), ptr ``[N]``, reward
+    trace: expert ``[N]`` i32 (memory slot, ``BASE`` or ``MACRO``), ptr ``[N]`` i32 after the step (-1:
+    the judge replanned), ptr_acted ``[N]`` i32 the subgoal the step acted on (before any replan), reward
     ``[N]`` f32, failed ``[N]`` bool, psi ``[N]`` i32 (-1 where not judged), live ``[N]`` bool,
     row ``[N, 3]`` i32 the subgoal, entropy ``[N]`` f32 the acting head's policy entropy (nats),
     day ``[N]`` bool, height ``[N]`` i32 the feet's cell above the floor, all at the state acted in.
@@ -339,6 +340,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     k_act, k_env, k_teach = jax.random.split(key, 3)
     state, obs = carry.state, carry.obs
     ptr = _advance_batch(carry, state)
+    acted = ptr  # the subgoal this step acts on (the judge may set ptr to -1 below: replanned)
     rows = jax.vmap(_row)(carry.plan, ptr, carry.plan_len)
     motor = jax.vmap(macro_lib.is_motor)(rows)
     started = (ptr != carry.ptr) & motor
@@ -407,7 +409,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # What the card and the per-context reports read: the subgoal row, the routed head's entropy
     # (nats), light and the feet's height at the state the action was chosen in.
     entropy = dagger.masked_entropy(logits)
-    trace = {"expert": code, "ptr": ptr, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
+    trace = {"expert": code, "ptr": ptr, "ptr_acted": acted, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
              "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y}
     return new, trace
 

@@ -78,29 +78,54 @@ def test_world_experts_by_hand():
 def test_subgoal_from_follows_the_first_expert_subgoal_and_pairs_it_by_hand():
     from moec_jax.adapt.episodes import SubgoalFrom
     B, M = -1, -2  # base head, macro executor
-    # 4 worlds over 6 steps, fed in two chunks of 3.  Codes / pointers per step:
-    #   w0: base on subgoal 0, slot 2 takes subgoal 1 at step 2, which completes at step 4 (ptr -> 2).
-    #   w1: slot 0 at step 1 on subgoal 0; replanned (ptr -1) at step 3: failed.
-    #   w2: never an expert.
-    #   w3: slot 1 at step 0 on subgoal 0; the world ends (not live) after step 3, on the subgoal.
-    code = np.array([[B, B, B, 1], [B, 0, M, 1], [2, 0, B, 1], [2, B, B, 1], [2, 0, B, 0], [B, 0, B, 0]])
-    ptr = np.array([[0, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0], [1, -1, 0, 0], [2, 0, 0, 0], [2, 0, 1, 0]])
-    live = np.array([[1, 1, 1, 1]] * 4 + [[1, 1, 1, 0]] * 2, bool)
-    moec = SubgoalFrom(4)
-    for a, b in ((0, 3), (3, 6)):
-        moec.feed({"expert": code[a:b], "ptr": ptr[a:b], "live": live[a:b]})
-    moec.finish([True, False, False, True])
-    assert moec.t0.tolist() == [2, 1, -1, 0] and moec.p0.tolist() == [1, 0, -1, 0] and moec.slot.tolist() == [2, 0, -1, 1]
-    assert moec.ok[[0, 1, 3]].tolist() == [True, False, True] and moec.steps[[0, 1, 3]].tolist() == [2, 2, 4]
-    # The base's episode of the same worlds, followed from MoEC's starts: w0's subgoal 1 never completes
-    # (the task fails), w1's completes at step 2, w3 agrees up to t0 but its subgoal is done at step 1.
-    bcode = np.full((6, 4), B)
-    bptr = np.array([[0, 0, 0, 0], [0, 0, 0, 1], [1, 1, 0, 1], [1, 1, 0, 1], [1, 1, 0, 1], [1, 1, 1, 1]])
-    base = SubgoalFrom(4, (moec.t0, moec.p0))
-    base.feed({"expert": bcode, "ptr": bptr, "live": np.ones((6, 4), bool)})
-    base.finish([False, True, False, True])
-    assert base.seen.tolist()[:2] == [1, 0] and base.seen[3] == 0  # both episodes agree at t0
-    assert base.ok[[0, 1, 3]].tolist() == [False, True, True] and base.steps[[0, 1, 3]].tolist() == [4, 1, 1]
+
+    def trace(cols):  # per world (codes, ptr_acted, ptr after the step, live) over 6 steps -> [T, N] arrays
+        e, a, p, lv = (np.array([c[k] for c in cols]).T for k in range(4))
+        return {"expert": e, "ptr_acted": a, "ptr": p, "live": lv.astype(bool)}
+
+    ones = [1] * 6
+    moec_cols = [
+        # w0: base on subgoal 0, slot 2 takes subgoal 1 at step 2; step 4 acts on subgoal 2: done in 2 steps.
+        ([B, B, 2, 2, 2, B], [0, 0, 1, 1, 2, 2], [0, 0, 1, 1, 2, 2], ones),
+        # w1: slot 0 at step 1 on subgoal 0; the judge replans at step 3: failed, 3 steps (1, 2, 3).
+        ([B, 0, 0, 0, B, B], [0] * 6, [0, 0, 0, -1, 0, 0], ones),
+        # w2: never an expert.
+        ([B, M, B, B, B, B], [0] * 6, [0] * 6, ones),
+        # w3: slot 1 from step 0 on subgoal 0; the world ends after step 3 still on it (task solved).
+        ([1, 1, 1, 1, 0, 0], [0] * 6, [0] * 6, [1, 1, 1, 1, 0, 0]),
+        # w4: slot 3 at step 1, replanned on that very step: failed in 1 step.
+        ([B, 3, B, B, B, B], [0] * 6, [0, -1, 0, 0, 0, 0], ones),
+        # w5: slot 0 at step 0; subgoal 0 done by step 1 and the next one replans at step 2: still done.
+        ([0, 0, B, B, B, B], [0, 0, 1, 0, 0, 0], [0, 0, -1, 0, 0, 0], ones),
+        # w6: slot 1 at step 3 on subgoal 0.
+        ([B, B, B, 1, 1, 1], [0] * 6, [0] * 6, ones),
+    ]
+    moec = SubgoalFrom(7)
+    tr = trace(moec_cols)
+    for a, b in ((0, 3), (3, 6)):  # two chunks
+        moec.feed({k: v[a:b] for k, v in tr.items()})
+    moec.finish([True, False, False, True, False, False, False])
+    assert moec.t0.tolist() == [2, 1, -1, 0, 1, 0, 3] and moec.slot.tolist() == [2, 0, -1, 1, 3, 0, 1]
+    assert moec.p0.tolist() == [1, 0, -1, 0, 0, 0, 0]
+    has = [0, 1, 3, 4, 5, 6]
+    assert moec.ok[has].tolist() == [True, False, True, False, True, False]
+    assert moec.steps[has].tolist() == [2, 3, 4, 1, 2, 3]
+    # The base's episode of the same worlds, followed from MoEC's starts.
+    base_cols = [
+        ([B] * 6, [0, 0, 1, 1, 1, 1], [0, 0, 1, 1, 1, 1], ones),  # w0: subgoal 1 never done, task failed
+        ([B] * 6, [0, 0, 1, 1, 1, 1], [0, 0, 1, 1, 1, 1], ones),  # w1: done at step 2 (1 step)
+        ([B] * 6, [0] * 6, [0] * 6, ones),
+        ([B] * 6, [0, 1, 1, 1, 1, 1], [0, 1, 1, 1, 1, 1], ones),  # w3: done in 1 step
+        ([B] * 6, [0] * 6, [0, -1, 0, 0, 0, 0], ones),  # w4: the base replans at t0 too, acting on subgoal 0
+        ([B] * 6, [0, 0, 0, 0, 0, 0], [0] * 6, ones),  # w5: never done, task failed
+        ([B] * 6, [0, 0, 0, -1, -1, -1], [0, 0, 0, -1, -1, -1], [1, 1, 1, 0, 0, 0]),  # w6: not live at t0
+    ]
+    base = SubgoalFrom(7, (moec.t0, moec.p0))
+    base.feed(trace(base_cols))
+    base.finish([False, True, False, True, False, False, False])
+    assert base.agree.tolist() == [True, True, False, True, True, True, False]  # w2: no start; w6: not live at t0
+    assert base.ok[[0, 1, 3, 4, 5]].tolist() == [False, True, True, False, False]
+    assert base.steps[[0, 1, 3, 4, 5]].tolist() == [4, 1, 1, 1, 6]
 
 
 def test_expert_attribution_pairs_each_slot_with_the_base_on_its_worlds():
@@ -120,7 +145,7 @@ def test_expert_attribution_pairs_each_slot_with_the_base_on_its_worlds():
     assert report.expert_rows(ad, ev["moec"], at)[0]["eval_vs_base"] == s3
     assert "| 3: 2 vs 1 (+2/-1, p = 1.00); alone 2: 1 vs 1 |" in report.expert_table(ad, ev["moec"], at)
     assert report.summary(ev, ad)["experts"][0]["eval_vs_base"] == s3
-    assert "the same episodes" in report.attribution_note(ev)[0]
+    assert "consistent with both playing the same episode" in report.attribution_note(ev)[0]
     ev["moec"]["world_success"][5] = True  # an unrouted world that differs: the note must say so
     assert "they differ although no expert ran" in report.attribution_note(ev)[0]
     assert report.expert_attribution({"moec": {"world_success": [True]}, "base": {"world_success": [True]}}) is None

@@ -247,6 +247,9 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     r = out["runs"]["cut"]
     assert r["reproduced"]["base"]["equal"] and r["reproduced"]["moec"]["equal"]
     assert {str(e["slot"]): {k: e[k] for k in at["slots"][str(e["slot"])]} for e in r["experts"]} == at["slots"]
+    ag = out["pooled"]["first_agree"]
+    assert ag["agree"] == ag["started"] == len(r["first_rows"])  # both episodes agree up to each first expert
+    assert sum(e["first"]["task"]["worlds"] for e in r["experts"]) == ag["started"]
     assert (tmp_path / "attr" / "expert_attribution.md").read_text().startswith("# Experts against the base")
 
 
