@@ -193,6 +193,7 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                                                   "diff_per_seed": per_seed,
                                                   "diff_ci95_seeds": seed_interval(per_seed)}
         tw = [report.tag_worlds(e, report.slot_tags(r.get("adaptation", {}).get("memory"))) for e, (_, r) in zip(per, runs)]
+        entry["runs_without_world_experts"] = sum(t is None for t in tw)
         if all(t is not None for t in tw):  # runs that record each world's experts (world_experts)
             tags = sorted({t for x in tw for t in x["by_tag"]})
             entry["experts_by_tag"] = {t: pooled_counts([x["by_tag"][t] for x in tw if t in x["by_tag"]]) for t in tags}
@@ -258,6 +259,10 @@ def markdown(pooled: dict) -> str:
             lines += [f"| {t} | {c['worlds']} | {c['successes']} | {c['ref_successes']} | +{c['wins']} / -{c['losses']} | "
                       f"{report._p(c['p_value'])} |" for t, c in e["experts_by_tag"].items()]
             lines.append("")
+        elif e.get("runs_without_world_experts"):
+            lines += ["", f"- {e['runs_without_world_experts']} of the runs do not record which experts each world ran "
+                          "(`world_experts`, added after them), so the experts are not paired with the base on their "
+                          "own worlds here; `python -m experiments.expert_attribution RUN_DIR ...` re-plays them."]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

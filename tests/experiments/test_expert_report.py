@@ -175,7 +175,8 @@ def test_seeds_pool_worlds_across_seeds_and_refuse_mixed_configurations():
     assert (r["wins"], r["losses"]) == (2, 2)
     assert h["own_context_gain_points"] == [10.0, 20.0] and h["merges"] == [0, 1]
     assert "moec vs base, all 8 worlds" in seeds.markdown(out)
-    assert "experts_by_tag" not in h  # these runs do not record each world's experts
+    assert "experts_by_tag" not in h and h["runs_without_world_experts"] == 2  # no per-world records
+    assert "do not record which experts each world ran" in seeds.markdown(out)
     # With the records: seed 0's world 1 ran a logs expert (slot 2), seed 1's worlds 0 and 2 the iron_ore
     # expert (slot 0), world 2 the logs one (slot 1) too.
     runs[0][1]["evaluations"]["moec"]["world_experts"] = [[], [[2, 5, 1, 1]], [], []]
