@@ -32,17 +32,28 @@ from pathlib import Path
 import numpy as np
 
 
-def first_expert_rows(moec, base, ok, ref_ok, slot_tag: dict) -> tuple[list[dict], dict]:
+def ending(ok: bool, steps: int, limit: int) -> str:
+    """How a world's task episode ended: ``solved``, ``died`` (done before its step limit without the task:
+    in VoxelCraft an episode ends only by success, death or the limit, ``rollout.track_outcome``) or
+    ``limit``."""
+    return "solved" if ok else ("died" if steps < limit else "limit")
+
+
+def first_expert_rows(moec, base, evals: dict, limits, slot_tag: dict) -> tuple[list[dict], dict]:
     """Per world with a first expert step whose base episode agrees there (``moec``: the
-    ``adapt.SubgoalFrom`` that found the starts, ``base``: the one that followed them; ``ok`` / ``ref_ok``:
-    the worlds' task outcomes), a row: world, slot, tag, the subgoal's outcome and steps with / without the
-    memory (``sub_ok``, ``sub_ref_ok``, ``steps``, ``ref_steps``) and the task's (``ok``, ``ref_ok``).
-    Returns (rows, ``{"started": n, "agree": n}``)."""
+    ``adapt.SubgoalFrom`` that found the starts, ``base``: the one that followed them; ``evals``: the
+    ``moec`` and ``base`` evaluations' dicts; ``limits``: each world's step limit), a row: world, slot, tag,
+    the subgoal's outcome and steps with / without the memory (``sub_ok``, ``sub_ref_ok``, ``steps``,
+    ``ref_steps``), the task's (``ok``, ``ref_ok``) and how each episode ended (``end``, ``ref_end``:
+    :func:`ending`).  Returns (rows, ``{"started": n, "agree": n}``)."""
     started = np.nonzero(moec.t0 >= 0)[0]
     agree = base.agree
+    m, b = evals["moec"], evals["base"]
     rows = [{"world": int(w), "slot": int(moec.slot[w]), "tag": slot_tag.get(int(moec.slot[w]), f"slot {moec.slot[w]}"),
              "sub_ok": bool(moec.ok[w]), "sub_ref_ok": bool(base.ok[w]), "steps": int(moec.steps[w]),
-             "ref_steps": int(base.steps[w]), "ok": bool(ok[w]), "ref_ok": bool(ref_ok[w])}
+             "ref_steps": int(base.steps[w]), "ok": bool(m["world_success"][w]), "ref_ok": bool(b["world_success"][w]),
+             "end": ending(m["world_success"][w], m["world_steps"][w], int(limits[w])),
+             "ref_end": ending(b["world_success"][w], b["world_steps"][w], int(limits[w]))}
             for w in started if agree[w]]
     return rows, {"started": int(started.size), "agree": int(agree[started].sum())}
 
@@ -55,7 +66,12 @@ def first_expert_counts(rows: list[dict]) -> dict:
     both = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"]]
     sub["median_steps_both"] = ([float(np.median([r["steps"] for r in both])),
                                  float(np.median([r["ref_steps"] for r in both]))] if both else None)
-    return {"subgoal": sub, "task": report._paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])}
+    task = report._paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])
+    # The discordant tasks, by how the losing episode ended (died / step limit).
+    task["losses_by_end"] = {e: sum(1 for r in rows if r["ref_ok"] and not r["ok"] and r["end"] == e) for e in ("died", "limit")}
+    task["wins_by_ref_end"] = {e: sum(1 for r in rows if r["ok"] and not r["ref_ok"] and r["ref_end"] == e)
+                               for e in ("died", "limit")}
+    return {"subgoal": sub, "task": task}
 
 
 def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
@@ -111,8 +127,7 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
     slot_tag = {int(k): content.TAG_NAMES[int(g[k])] for k in np.nonzero(np.asarray(st.memory.valid))[0]}
     tw = report.tag_worlds(evals, slot_tag)
-    first, agree = first_expert_rows(sub_m, sub_b, evals["moec"]["world_success"], evals["base"]["world_success"],
-                                     slot_tag)
+    first, agree = first_expert_rows(sub_m, sub_b, evals, np.asarray(worlds.params.max_steps), slot_tag)
     for e in experts:
         e["first"] = first_expert_counts([x for x in first if x["slot"] == e["slot"]])
     return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),
@@ -144,14 +159,19 @@ def to_markdown(out: dict) -> str:
                                           " (**not all**: the rest are left out)") + ". First subgoal: the subgoal "
              "the expert took over, completed (the plan moved past it, or the episode ended with the task solved) "
              "with the memory (MoEC) and without it (base), and the median steps where both completed it. Task: the "
-             "world's task solved, with every later routing decision included (the memory's doing, not one head's).", "",
+             "world's task solved, with every later routing decision included (the memory's doing, not one head's). "
+             "Losses: the worlds one solved and the other did not, by how the losing episode ended (died: before its "
+             "step limit; limit: at it).", "",
              "| first expert's tag | worlds | subgoal: MoEC | base | +/- | p | median steps MoEC / base "
-             "| task: MoEC | base | +/- | p |", "|---|---:|---:|---:|---|---:|---|---:|---:|---|---:|"]
-    for tag, c in pooled["first_by_tag"].items():
+             "| task: MoEC | base | +/- | p | MoEC's losses: died / limit | base's losses: died / limit |",
+             "|---|---:|---:|---:|---|---:|---|---:|---:|---|---:|---|---|"]
+    for tag, c in [*pooled["first_by_tag"].items(), ("all", pooled["first_all"])]:
         ms = c["subgoal"]["median_steps_both"]
         t = c["task"]
+        lb, wb = t["losses_by_end"], t["wins_by_ref_end"]
         lines.append(f"| {tag} | {cell(c['subgoal'])} | {'-' if ms is None else f'{ms[0]:.0f} / {ms[1]:.0f}'} | "
-                     f"{t['successes']} | {t['ref_successes']} | +{t['wins']} / -{t['losses']} | {_p(t['p_value'])} |")
+                     f"{t['successes']} | {t['ref_successes']} | +{t['wins']} / -{t['losses']} | {_p(t['p_value'])} | "
+                     f"{lb['died']} / {lb['limit']} | {wb['died']} / {wb['limit']} |")
     lines += ["", "## Worlds that ran each tag's experts at any point (descriptive)", "",
               "A world counts under every tag it ran, and whether a later expert runs depends on what the earlier "
               "ones did, so these rows overlap and are not a counterfactual of one tag. The last row: worlds that ran "

@@ -203,3 +203,28 @@ def test_merge_gate_table_names_the_gate_that_failed():
     md = report.merge_gate_table(ad, 0.611, 0.05)
     assert "| 1 | 2 | iron_ore | 1, 7 | 0.637 | 0.68 / 0.75 | yes | no |" in md and "delta_merge = 0.611" in md
     assert report.merge_gate_table({"rounds": [{"round": 0}]}, 0.611, 0.05) == ""  # runs before the record
+
+
+def test_first_expert_rows_and_counts_by_hand():
+    from types import SimpleNamespace
+
+    from experiments import expert_attribution as ea
+    assert [ea.ending(True, 5, 10), ea.ending(False, 5, 10), ea.ending(False, 10, 10)] == ["solved", "died", "limit"]
+    # 4 worlds: w0 and w1 ran slot 2 first, w2 slot 0; w3 no expert.  w1's base episode did not agree at t0.
+    moec = SimpleNamespace(t0=np.array([3, 4, 0, -1]), slot=np.array([2, 2, 0, -1]), ok=np.array([True, True, False, False]),
+                           steps=np.array([10, 7, 30, 0]))
+    base = SimpleNamespace(agree=np.array([True, False, True, False]), ok=np.array([True, False, True, False]),
+                           steps=np.array([20, 0, 12, 0]))
+    evals = {"moec": {"world_success": [False, True, True, False], "world_steps": [50, 9, 40, 100]},
+             "base": {"world_success": [True, False, False, False], "world_steps": [30, 100, 100, 100]}}
+    rows, agree = ea.first_expert_rows(moec, base, evals, [100] * 4, {2: "logs", 0: "iron_ore"})
+    assert agree == {"started": 3, "agree": 2} and [r["world"] for r in rows] == [0, 2]
+    assert rows[0] == {"world": 0, "slot": 2, "tag": "logs", "sub_ok": True, "sub_ref_ok": True, "steps": 10,
+                            "ref_steps": 20, "ok": False, "ref_ok": True, "end": "died", "ref_end": "solved"}
+    assert (rows[1]["end"], rows[1]["ref_end"]) == ("solved", "limit")
+    c = ea.first_expert_counts(rows)
+    assert (c["subgoal"]["successes"], c["subgoal"]["ref_successes"], c["subgoal"]["losses"]) == (1, 2, 1)
+    assert c["subgoal"]["median_steps_both"] == [10.0, 20.0]  # only w0 completed it in both
+    assert (c["task"]["wins"], c["task"]["losses"]) == (1, 1)
+    assert c["task"]["losses_by_end"] == {"died": 1, "limit": 0} and c["task"]["wins_by_ref_end"] == {"died": 0, "limit": 1}
+    assert ea.first_expert_counts([])["subgoal"]["median_steps_both"] is None
