@@ -52,6 +52,8 @@ def first_expert_rows(moec, base, evals: dict, limits, slot_tag: dict) -> tuple[
     rows = [{"world": int(w), "slot": int(moec.slot[w]), "tag": slot_tag.get(int(moec.slot[w]), f"slot {moec.slot[w]}"),
              "sub_ok": bool(moec.ok[w]), "sub_ref_ok": bool(base.ok[w]), "steps": int(moec.steps[w]),
              "ref_steps": int(base.steps[w]), "ok": bool(m["world_success"][w]), "ref_ok": bool(b["world_success"][w]),
+             "health": float(moec.health[w]), "ref_health": float(base.health[w]),
+             "height": int(moec.height[w]), "ref_height": int(base.height[w]),
              "end": ending(m["world_success"][w], m["world_steps"][w], int(limits[w])),
              "ref_end": ending(b["world_success"][w], b["world_steps"][w], int(limits[w]))}
             for w in started if agree[w]]
@@ -66,6 +68,10 @@ def first_expert_counts(rows: list[dict]) -> dict:
     both = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"]]
     sub["median_steps_both"] = ([float(np.median([r["steps"] for r in both])),
                                  float(np.median([r["ref_steps"] for r in both]))] if both else None)
+    # The state each left behind where both completed it: health (of 20) and the feet's height, MoEC vs base.
+    for f in ("health", "height"):
+        sub[f"mean_{f}_both"] = ([float(np.mean([r[f] for r in both])), float(np.mean([r[f"ref_{f}"] for r in both]))]
+                                 if both and f in both[0] else None)
     task = report._paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])
     # The discordant tasks, by how the losing episode ended (died / step limit).
     task["losses_by_end"] = {e: sum(1 for r in rows if r["ref_ok"] and not r["ok"] and r["end"] == e) for e in ("died", "limit")}
@@ -161,15 +167,21 @@ def to_markdown(out: dict) -> str:
              "with the memory (MoEC) and without it (base), and the median steps where both completed it. Task: the "
              "world's task solved, with every later routing decision included (the memory's doing, not one head's). "
              "Losses: the worlds one solved and the other did not, by how the losing episode ended (died: before its "
-             "step limit; limit: at it).", "",
+             "step limit; limit: at it). Health and height left: the mean over the worlds where both completed the "
+             "subgoal of the agent's health (of 20) and the feet's height above the world's floor at the step it "
+             "was done.", "",
              "| first expert's tag | worlds | subgoal: MoEC | base | +/- | p | median steps MoEC / base "
+             "| health left, MoEC / base | height left, MoEC / base "
              "| task: MoEC | base | +/- | p | MoEC's losses: died / limit | base's losses: died / limit |",
-             "|---|---:|---:|---:|---|---:|---|---:|---:|---|---:|---|---|"]
+             "|---|---:|---:|---:|---|---:|---|---|---|---:|---:|---|---:|---|---|"]
     for tag, c in [*pooled["first_by_tag"].items(), ("all", pooled["first_all"])]:
         ms = c["subgoal"]["median_steps_both"]
         t = c["task"]
         lb, wb = t["losses_by_end"], t["wins_by_ref_end"]
+        hh, hg = c["subgoal"].get("mean_health_both"), c["subgoal"].get("mean_height_both")
         lines.append(f"| {tag} | {cell(c['subgoal'])} | {'-' if ms is None else f'{ms[0]:.0f} / {ms[1]:.0f}'} | "
+                     f"{'-' if hh is None else f'{hh[0]:.1f} / {hh[1]:.1f}'} | "
+                     f"{'-' if hg is None else f'{hg[0]:.1f} / {hg[1]:.1f}'} | "
                      f"{t['successes']} | {t['ref_successes']} | +{t['wins']} / -{t['losses']} | {_p(t['p_value'])} | "
                      f"{lb['died']} / {lb['limit']} | {wb['died']} / {wb['limit']} |")
     lines += ["", "## Worlds that ran each tag's experts at any point (descriptive)", "",

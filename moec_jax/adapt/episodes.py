@@ -98,7 +98,8 @@ class SubgoalFrom:
     while it was p0 (``ptr == -1``: failed, ``steps = t - t0 + 1``).  ``finish(success)`` resolves the rest
     by the task's outcome (an episode that ended on the subgoal completed it only if it solved the task;
     ``steps``: those played from t0 on).  ``ok`` bool ``[N]`` and ``steps`` int ``[N]`` are meaningful
-    where ``t0 >= 0``."""
+    where ``t0 >= 0``; so are ``health`` and ``height`` ``[N]``, the trace's at the resolving step (the
+    state acted in there: after a completed subgoal, the state it left), or at the last live step."""
 
     def __init__(self, n: int, starts: tuple | None = None):
         self.discover = starts is None
@@ -110,6 +111,9 @@ class SubgoalFrom:
         self.steps = np.zeros(n, np.int64)
         self.resolved = np.zeros(n, bool)
         self.last_live = np.full(n, -1, np.int64)  # the last step each world played
+        self.health = np.zeros(n, np.float32)
+        self.height = np.zeros(n, np.int64)
+        self._last = (np.zeros(n, np.float32), np.zeros(n, np.int64))  # health, height at the last live step
         self.t = 0  # steps fed so far
 
     @property
@@ -121,6 +125,8 @@ class SubgoalFrom:
         """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``ptr_acted``, ``live``)."""
         e, p = np.asarray(trace["expert"]), np.asarray(trace["ptr"])
         a, live = np.asarray(trace["ptr_acted"]), np.asarray(trace["live"], bool)
+        hp = np.asarray(trace["health"]) if "health" in trace else np.zeros(e.shape, np.float32)
+        ht = np.asarray(trace["height"]) if "height" in trace else np.zeros(e.shape, np.int64)
         for t in range(e.shape[0]):
             g = self.t + t
             if self.discover:
@@ -136,7 +142,10 @@ class SubgoalFrom:
             failed = active & ~done & (a[t] == self.p0) & (p[t] < 0)
             self.steps = np.where(failed, g - self.t0 + 1, self.steps)
             self.resolved |= done | failed
+            self.health = np.where(done | failed, hp[t], self.health)
+            self.height = np.where(done | failed, ht[t], self.height)
             self.last_live = np.where(live[t], g, self.last_live)
+            self._last = (np.where(live[t], hp[t], self._last[0]), np.where(live[t], ht[t], self._last[1]))
         self.t += e.shape[0]
 
     def finish(self, success) -> None:
@@ -144,6 +153,8 @@ class SubgoalFrom:
         rest = (self.t0 >= 0) & ~self.resolved
         self.ok = np.where(rest, np.asarray(success, bool), self.ok)
         self.steps = np.where(rest, np.maximum(self.last_live - self.t0 + 1, 0), self.steps)
+        self.health = np.where(rest, self._last[0], self.health)
+        self.height = np.where(rest, self._last[1], self.height)
         self.resolved |= rest
 
 

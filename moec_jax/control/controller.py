@@ -332,7 +332,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     the judge replanned), ptr_acted ``[N]`` i32 the subgoal the step acted on (before any replan), reward
     ``[N]`` f32, failed ``[N]`` bool, psi ``[N]`` i32 (-1 where not judged), live ``[N]`` bool,
     row ``[N, 3]`` i32 the subgoal, entropy ``[N]`` f32 the acting head's policy entropy (nats),
-    day ``[N]`` bool, height ``[N]`` i32 the feet's cell above the floor, all at the state acted in.
+    day ``[N]`` bool, height ``[N]`` i32 the feet's cell above the floor, health ``[N]`` the agent's (of 20),
+    all at the state acted in.
     """
     sp, n = spec.sp, carry.ptr.shape[0]
     if n % spec.copies:
@@ -410,7 +411,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # (nats), light and the feet's height at the state the action was chosen in.
     entropy = dagger.masked_entropy(logits)
     trace = {"expert": code, "ptr": ptr, "ptr_acted": acted, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
-             "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y}
+             "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y,
+             "health": state.health}
     return new, trace
 
 

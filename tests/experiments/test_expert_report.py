@@ -110,6 +110,13 @@ def test_subgoal_from_follows_the_first_expert_subgoal_and_pairs_it_by_hand():
     has = [0, 1, 3, 4, 5, 6]
     assert moec.ok[has].tolist() == [True, False, True, False, True, False]
     assert moec.steps[has].tolist() == [2, 3, 4, 1, 2, 3]
+    # The state left behind: health / height at the resolving step (w0: step 4), else at the last live one (w3: 3).
+    hp = np.tile(np.arange(6, dtype=np.float32)[:, None] + 10, (1, 7))
+    hp[:, 3] += 100
+    again = SubgoalFrom(7)
+    again.feed(tr | {"health": hp, "height": -hp.astype(np.int64)})
+    again.finish([True, False, False, True, False, False, False])
+    assert again.health[[0, 3]].tolist() == [14.0, 113.0] and again.height[0] == -14
     # The base's episode of the same worlds, followed from MoEC's starts.
     base_cols = [
         ([B] * 6, [0, 0, 1, 1, 1, 1], [0, 0, 1, 1, 1, 1], ones),  # w0: subgoal 1 never done, task failed
@@ -212,19 +219,21 @@ def test_first_expert_rows_and_counts_by_hand():
     assert [ea.ending(True, 5, 10), ea.ending(False, 5, 10), ea.ending(False, 10, 10)] == ["solved", "died", "limit"]
     # 4 worlds: w0 and w1 ran slot 2 first, w2 slot 0; w3 no expert.  w1's base episode did not agree at t0.
     moec = SimpleNamespace(t0=np.array([3, 4, 0, -1]), slot=np.array([2, 2, 0, -1]), ok=np.array([True, True, False, False]),
-                           steps=np.array([10, 7, 30, 0]))
+                           steps=np.array([10, 7, 30, 0]), health=np.array([8.0, 1, 2, 3]), height=np.array([5, 1, 2, 3]))
     base = SimpleNamespace(agree=np.array([True, False, True, False]), ok=np.array([True, False, True, False]),
-                           steps=np.array([20, 0, 12, 0]))
+                           steps=np.array([20, 0, 12, 0]), health=np.array([18.0, 1, 2, 3]), height=np.array([9, 1, 2, 3]))
     evals = {"moec": {"world_success": [False, True, True, False], "world_steps": [50, 9, 40, 100]},
              "base": {"world_success": [True, False, False, False], "world_steps": [30, 100, 100, 100]}}
     rows, agree = ea.first_expert_rows(moec, base, evals, [100] * 4, {2: "logs", 0: "iron_ore"})
     assert agree == {"started": 3, "agree": 2} and [r["world"] for r in rows] == [0, 2]
     assert rows[0] == {"world": 0, "slot": 2, "tag": "logs", "sub_ok": True, "sub_ref_ok": True, "steps": 10,
-                            "ref_steps": 20, "ok": False, "ref_ok": True, "end": "died", "ref_end": "solved"}
+                            "ref_steps": 20, "ok": False, "ref_ok": True, "health": 8.0, "ref_health": 18.0,
+                            "height": 5, "ref_height": 9, "end": "died", "ref_end": "solved"}
     assert (rows[1]["end"], rows[1]["ref_end"]) == ("solved", "limit")
     c = ea.first_expert_counts(rows)
     assert (c["subgoal"]["successes"], c["subgoal"]["ref_successes"], c["subgoal"]["losses"]) == (1, 2, 1)
     assert c["subgoal"]["median_steps_both"] == [10.0, 20.0]  # only w0 completed it in both
+    assert c["subgoal"]["mean_health_both"] == [8.0, 18.0] and c["subgoal"]["mean_height_both"] == [5.0, 9.0]
     assert (c["task"]["wins"], c["task"]["losses"]) == (1, 1)
     assert c["task"]["losses_by_end"] == {"died": 1, "limit": 0} and c["task"]["wins_by_ref_end"] == {"died": 0, "limit": 1}
     assert ea.first_expert_counts([])["subgoal"]["median_steps_both"] is None
