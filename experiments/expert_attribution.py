@@ -62,17 +62,17 @@ def first_expert_rows(moec, base, evals: dict, limits, slot_tag: dict) -> tuple[
 
 def first_expert_counts(rows: list[dict]) -> dict:
     """Paired counts over :func:`first_expert_rows` rows: ``subgoal`` (completed with / without the memory,
-    ``report._paired_counts``, with the median steps of each where both completed it) and ``task``."""
+    ``report.paired_counts``, with the median steps of each where both completed it) and ``task``."""
     from experiments import report
-    sub = report._paired_counts([r["sub_ok"] for r in rows], [r["sub_ref_ok"] for r in rows])
+    sub = report.paired_counts([r["sub_ok"] for r in rows], [r["sub_ref_ok"] for r in rows])
     both = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"]]
     sub["median_steps_both"] = ([float(np.median([r["steps"] for r in both])),
                                  float(np.median([r["ref_steps"] for r in both]))] if both else None)
     # The state each left behind where both completed it: health (of 20) and the feet's height, MoEC vs base.
     for f in ("health", "height"):
         sub[f"mean_{f}_both"] = ([float(np.mean([r[f] for r in both])), float(np.mean([r[f"ref_{f}"] for r in both]))]
-                                 if both and f in both[0] else None)
-    task = report._paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])
+                                 if both else None)
+    task = report.paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])
     # The discordant tasks, by how the losing episode ended (died / step limit).
     task["losses_by_end"] = {e: sum(1 for r in rows if r["ref_ok"] and not r["ok"] and r["end"] == e) for e in ("died", "limit")}
     task["wins_by_ref_end"] = {e: sum(1 for r in rows if r["ok"] and not r["ref_ok"] and r["ref_end"] == e)
@@ -80,11 +80,26 @@ def first_expert_counts(rows: list[dict]) -> dict:
     return {"subgoal": sub, "task": task}
 
 
-def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
-    """One run's reproduction check and per-slot attribution (see the module docstring)."""
+def read_results(ap, run_dir: str) -> dict:
+    """A finished run's ``results.json`` with the parts this command reads; ``ap.error`` names what is
+    missing or broken."""
     import json
+    path = Path(run_dir) / "results.json"
+    if not path.is_file():
+        ap.error(f"{run_dir!r} has no results.json: finish the run first")
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        ap.error(f"{str(path)!r} is not readable JSON ({e})")
+    missing = [k for k in ("evaluations", "adaptation") if not isinstance(saved, dict) or k not in saved]
+    if missing:
+        ap.error(f"{str(path)!r} lacks {missing}: not a finished MoEC run's results")
+    return saved
 
-    from envs import content
+
+def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int) -> dict:
+    """One run's reproduction check and per-slot attribution (see the module docstring); ``saved``: its
+    ``results.json`` (:func:`read_results`)."""
     from experiments import report, run
     from experiments.rundir import load_adapted_run
     from moec_jax import adapt
@@ -96,10 +111,6 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
             return f"--protocol {protocol!r}: {run_dir!r} evaluated {list(cfg.protocols)}"
         return None
 
-    results_path = Path(run_dir) / "results.json"
-    if not results_path.is_file():
-        ap.error(f"{run_dir!r} has no results.json: finish the run first")
-    saved = json.loads(results_path.read_text())
     t0 = time.perf_counter()
     cfg, worlds, pipe, st = load_adapted_run(ap, run_dir, check)
     key = adapt.protocol_key(protocol, cfg.seed)
@@ -121,17 +132,16 @@ def attribute_run(ap, run_dir: str, protocol: str, compact_min: int) -> dict:
         reproduced[name] = {"equal": differ == 0, "worlds_differing": differ, "successes": sum(e["world_success"]),
                             "run_successes": None if ref is None else sum(ref)}
     at = report.expert_attribution(evals)
-    g = np.asarray(st.memory.g)
+    slot_tag = report.slot_tags(adapt.memory_summary(st.memory))
     rows = {r["slot"]: r for r in report.expert_rows(saved["adaptation"], evals["moec"], at) if r.get("slot") is not None
             and "eval_episodes" in r}
     experts = []
     for slot in sorted(int(k) for k in at["slots"]):
         r = rows.get(slot, {})
-        experts.append({"slot": slot, "tag": content.TAG_NAMES[int(g[slot])], "subgoal": r.get("subgoal"),
+        experts.append({"slot": slot, "tag": slot_tag[slot], "subgoal": r.get("subgoal"),
                         "round": r.get("round"), "context": r.get("context"), "own_before": r.get("own_before"),
                         "own_after": r.get("own_after"), "eval_episodes": r.get("eval_episodes"),
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
-    slot_tag = {int(k): content.TAG_NAMES[int(g[k])] for k in np.nonzero(np.asarray(st.memory.valid))[0]}
     tw = report.tag_worlds(evals, slot_tag)
     first, agree = first_expert_rows(sub_m, sub_b, evals, np.asarray(worlds.params.max_steps), slot_tag)
     for e in experts:
@@ -238,15 +248,13 @@ def main(argv=None) -> dict:
     names = [Path(d).name for d in a.run_dirs]
     if len(set(names)) != len(names):
         ap.error(f"run directories need distinct names, got {names}")
-    for d in a.run_dirs:  # every path checked before the first compile
-        if not (Path(d) / "results.json").is_file():
-            ap.error(f"{d!r} has no results.json: finish the run first")
+    saved = [read_results(ap, d) for d in a.run_dirs]  # every run's results checked before the first compile
     out_dir = Path(a.out) if a.out else Path(a.run_dirs[0]).resolve().parent
     t0 = time.perf_counter()
     runs = {}
     with Progress(len(a.run_dirs), "expert attribution", unit="run") as bar:
-        for name, d in zip(names, a.run_dirs):
-            runs[name] = attribute_run(ap, d, a.protocol, a.compact_min)
+        for name, d, res in zip(names, a.run_dirs, saved):
+            runs[name] = attribute_run(ap, d, res, a.protocol, a.compact_min)
             bar.update(1)
     tags = sorted({t for r in runs.values() for t in r["tag_worlds"]})
     pooled = {"by_tag": {t: pooled_counts([r["tag_worlds"][t] for r in runs.values() if t in r["tag_worlds"]])

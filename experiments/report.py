@@ -107,11 +107,23 @@ def paired(evals: dict, name: str, ref: str = "base") -> dict | None:
             "diff_ci95": bootstrap_diff_ci(a, b)}
 
 
-def _paired_counts(a, b) -> dict:
+def paired_counts(a, b) -> dict:
+    """Paired outcome counts of two lists over the same worlds: worlds, successes of each, wins (only ``a``),
+    losses (only ``b``) and the exact McNemar p."""
     wins = int(sum(x and not y for x, y in zip(a, b)))
     losses = int(sum(y and not x for x, y in zip(a, b)))
     return {"worlds": len(a), "successes": int(sum(a)), "ref_successes": int(sum(b)), "wins": wins,
             "losses": losses, "p_value": sign_test(wins, losses)}
+
+
+def _world_records(evals: dict, name: str, ref: str):
+    """(``name``'s world_experts, its world_success, ``ref``'s world_success), or None where any is missing or
+    their lengths differ."""
+    a, b = evals.get(name, {}), evals.get(ref, {})
+    used, ok_a, ok_b = a.get("world_experts"), a.get("world_success"), b.get("world_success")
+    if used is None or ok_a is None or ok_b is None or not len(used) == len(ok_a) == len(ok_b):
+        return None
+    return used, ok_a, ok_b
 
 
 def expert_attribution(evals: dict, name: str = "moec", ref: str = "base") -> dict | None:
@@ -126,30 +138,30 @@ def expert_attribution(evals: dict, name: str = "moec", ref: str = "base") -> di
     they part).  ``none``: the worlds that ran no slot, where both evaluations should play the same
     episode (wins = losses = 0 is consistent with that).  None when either evaluation lacks the per-world
     records."""
-    a, b = evals.get(name, {}), evals.get(ref, {})
-    used, ok_a, ok_b = a.get("world_experts"), a.get("world_success"), b.get("world_success")
-    if used is None or ok_a is None or ok_b is None or not len(used) == len(ok_a) == len(ok_b):
+    rec = _world_records(evals, name, ref)
+    if rec is None:
         return None
+    used, ok_a, ok_b = rec
     slots = sorted({r[0] for rows in used for r in rows})
     out = {}
     for k in slots:
         mine = [w for w, rows in enumerate(used) if any(r[0] == k for r in rows)]
         alone = [w for w in mine if len(used[w]) == 1]
-        out[str(k)] = _paired_counts([ok_a[w] for w in mine], [ok_b[w] for w in mine]) | {
-            "alone": _paired_counts([ok_a[w] for w in alone], [ok_b[w] for w in alone])}
+        out[str(k)] = paired_counts([ok_a[w] for w in mine], [ok_b[w] for w in mine]) | {
+            "alone": paired_counts([ok_a[w] for w in alone], [ok_b[w] for w in alone])}
     none = [w for w, rows in enumerate(used) if not rows]
-    return {"slots": out, "none": _paired_counts([ok_a[w] for w in none], [ok_b[w] for w in none])}
+    return {"slots": out, "none": paired_counts([ok_a[w] for w in none], [ok_b[w] for w in none])}
 
 
 def tag_worlds(evals: dict, slot_tag: dict, name: str = "moec", ref: str = "base") -> dict | None:
     """Per subgoal tag (``slot_tag``: memory slot -> tag, e.g. ``results["adaptation"]["memory"]``'s), the
     worlds that ran any expert of that tag (a world counts once per tag), as ``{"success": [...], "ref":
-    [...]}`` outcome lists of ``name`` and ``ref`` (to pool over seeds with :func:`_paired_counts`); ``none``
+    [...]}`` outcome lists of ``name`` and ``ref`` (to pool over seeds with :func:`paired_counts`); ``none``
     the worlds that ran no expert.  None without ``world_experts``."""
-    a, b = evals.get(name, {}), evals.get(ref, {})
-    used, ok_a, ok_b = a.get("world_experts"), a.get("world_success"), b.get("world_success")
-    if used is None or ok_a is None or ok_b is None or not len(used) == len(ok_a) == len(ok_b):
+    rec = _world_records(evals, name, ref)
+    if rec is None:
         return None
+    used, ok_a, ok_b = rec
     by_tag: dict = {}
     for w, rows in enumerate(used):
         for tag in sorted({slot_tag.get(int(r[0]), f"slot {r[0]}") for r in rows}):

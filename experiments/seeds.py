@@ -119,9 +119,9 @@ def per_group(per: list[dict], variants: list[str], layouts: list[list[str]] | N
 
 
 def pooled_counts(parts: list[dict]) -> dict:
-    """``report._paired_counts`` over the concatenated ``{"success", "ref"}`` outcome lists of ``parts``
+    """``report.paired_counts`` over the concatenated ``{"success", "ref"}`` outcome lists of ``parts``
     (``report.tag_worlds``' entries of several runs)."""
-    return report._paired_counts([x for p in parts for x in p["success"]], [y for p in parts for y in p["ref"]])
+    return report.paired_counts([x for p in parts for x in p["success"]], [y for p in parts for y in p["ref"]])
 
 
 def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
@@ -252,9 +252,11 @@ def markdown(pooled: dict) -> str:
                              + (f" | +{pb['wins']} / -{pb['losses']} | {report._p(pb['p_value'])} |" if pb else " | - | - |"))
             lines += ["", "- Per group p-values are one test per group, not corrected for the number of groups."]
         if e.get("experts_by_tag"):
-            lines += ["", "Experts against the base controller on their own worlds, pooled over seeds: per subgoal tag, "
+            lines += ["", "Experts and the base controller on the experts' worlds, pooled over seeds: per subgoal tag, "
                           "the evaluation worlds that ran any expert of the tag, solved by MoEC and by the base "
-                          "controller (the same worlds and action noise: what those worlds did without the experts).", "",
+                          "controller (same worlds and action noise). Descriptive: a world counts under every tag it "
+                          "ran, and which later experts run depends on the earlier ones; `python -m "
+                          "experiments.expert_attribution` pairs each world's first expert.", "",
                       "| tag | worlds | moec | base | moec +/- | McNemar p |", "|---|---:|---:|---:|---|---:|"]
             lines += [f"| {t} | {c['worlds']} | {c['successes']} | {c['ref_successes']} | +{c['wins']} / -{c['losses']} | "
                       f"{report._p(c['p_value'])} |" for t, c in e["experts_by_tag"].items()]

@@ -122,11 +122,10 @@ class SubgoalFrom:
         return (self.t0 >= 0) & (self.seen == self.p0)
 
     def feed(self, trace: dict) -> None:
-        """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``ptr_acted``, ``live``)."""
+        """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``ptr_acted``, ``live``, ``health``, ``height``)."""
         e, p = np.asarray(trace["expert"]), np.asarray(trace["ptr"])
         a, live = np.asarray(trace["ptr_acted"]), np.asarray(trace["live"], bool)
-        hp = np.asarray(trace["health"]) if "health" in trace else np.zeros(e.shape, np.float32)
-        ht = np.asarray(trace["height"]) if "height" in trace else np.zeros(e.shape, np.int64)
+        hp, ht = np.asarray(trace["health"]), np.asarray(trace["height"])
         for t in range(e.shape[0]):
             g = self.t + t
             if self.discover:

@@ -92,6 +92,7 @@ def _cases(tmp: Path):
         ("benchmarks.expert_ppo", ["--preset", "random"], "trains no experts"),
         ("experiments.expert_attribution", [str(a_dir)], "has no results.json"),
         ("experiments.expert_attribution", [str(a_dir), str(a_dir)], "distinct names"),
+        ("experiments.expert_attribution", [str(tmp / "broken_run")], "is not readable JSON"),
     ]
 
 
@@ -136,6 +137,8 @@ def test_every_cli_fails_fast_on_bad_input(tmp_path, monkeypatch, capsys):
     """All the cases in one test, in this process (a few also as subprocesses); one setup of the folder."""
     (tmp_path / "a_file").write_text("in the way\n")
     (tmp_path / "a_dir").mkdir()
+    (tmp_path / "broken_run").mkdir()
+    (tmp_path / "broken_run" / "results.json").write_text("{not json")
     monkeypatch.chdir(tmp_path)
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     bad = []

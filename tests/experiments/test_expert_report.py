@@ -81,7 +81,8 @@ def test_subgoal_from_follows_the_first_expert_subgoal_and_pairs_it_by_hand():
 
     def trace(cols):  # per world (codes, ptr_acted, ptr after the step, live) over 6 steps -> [T, N] arrays
         e, a, p, lv = (np.array([c[k] for c in cols]).T for k in range(4))
-        return {"expert": e, "ptr_acted": a, "ptr": p, "live": lv.astype(bool)}
+        return {"expert": e, "ptr_acted": a, "ptr": p, "live": lv.astype(bool),
+                "health": np.full(e.shape, 20.0, np.float32), "height": np.zeros(e.shape, np.int64)}
 
     ones = [1] * 6
     moec_cols = [
