@@ -20,7 +20,10 @@ world's outcome is the memory's doing, not one head's.  Also, descriptively, per
 it at any point (``report.expert_attribution``, what a run's own report shows) -- a set that depends on
 what earlier experts did, and worlds with several experts count in each.
 
+Also: whether MoEC's extra deaths follow the depth its experts left the agent at (:func:`deaths_by_depth`).
+
 Writes ``DIR/expert_attribution.json`` and ``.md`` (atomically; default DIR: the first run's parent).
+``--repool FILE.json --out DIR`` pools a saved attribution's per-world rows again without re-playing.
 """
 from __future__ import annotations
 
@@ -69,15 +72,56 @@ def first_expert_counts(rows: list[dict]) -> dict:
     sub["median_steps_both"] = ([float(np.median([r["steps"] for r in both])),
                                  float(np.median([r["ref_steps"] for r in both]))] if both else None)
     # The state each left behind where both completed it: health (of 20) and the feet's height, MoEC vs base.
-    for f in ("health", "height"):
+    for f in ("health", "height"):  # None also for rows of attributions made before these were recorded
         sub[f"mean_{f}_both"] = ([float(np.mean([r[f] for r in both])), float(np.mean([r[f"ref_{f}"] for r in both]))]
-                                 if both else None)
+                                 if both and f in both[0] else None)
     task = report.paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])
     # The discordant tasks, by how the losing episode ended (died / step limit).
     task["losses_by_end"] = {e: sum(1 for r in rows if r["ref_ok"] and not r["ok"] and r["end"] == e) for e in ("died", "limit")}
     task["wins_by_ref_end"] = {e: sum(1 for r in rows if r["ok"] and not r["ref_ok"] and r["ref_end"] == e)
                                for e in ("died", "limit")}
     return {"subgoal": sub, "task": task}
+
+
+def deaths_by_depth(rows: list[dict]) -> dict | None:
+    """A test of "the expert left the agent deeper, so the episode died" over :func:`first_expert_rows` rows.
+
+    Over the worlds where both episodes completed the first subgoal and exactly one of them then died before
+    its step limit (the discordant deaths), split by where the expert left the agent: ``deeper`` (the feet
+    lower than the base's at the step the subgoal was done) or ``not_deeper`` (as high or higher).  Each part
+    counts ``moec_died`` / ``base_died`` with its exact sign test (McNemar on those deaths).  If depth explains
+    MoEC's extra deaths, MoEC's share of them is larger where it left the agent deeper: ``p_value`` is Fisher's
+    exact test of that 2 x 2 table (two-sided).  Pairs within a world, so the task and the world are the same
+    on both sides; the depth is the expert's doing but so is everything else that differs from t0 on, so a
+    small p is consistent with the hypothesis, not proof of it.  None for rows without heights (attributions
+    made before they were recorded)."""
+    from scipy.stats import fisher_exact
+
+    from experiments import report
+    if rows and "height" not in rows[0]:
+        return None
+    out = {}
+    for part, deeper in (("deeper", True), ("not_deeper", False)):
+        sel = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"] and (r["height"] < r["ref_height"]) == deeper
+               and (r["end"] == "died") != (r["ref_end"] == "died")]
+        m = sum(r["end"] == "died" for r in sel)
+        out[part] = {"moec_died": m, "base_died": len(sel) - m, "p_value": report.sign_test(m, len(sel) - m)}
+    table = [[out[p]["moec_died"], out[p]["base_died"]] for p in ("deeper", "not_deeper")]
+    out["p_value"] = float(fisher_exact(table)[1]) if sum(map(sum, table)) else 1.0
+    return out
+
+
+def pool_first(runs: dict) -> dict:
+    """The pooled first-expert part of the output from every run's ``first_rows`` (``runs``: name -> the
+    :func:`attribute_run` dict): ``first_by_tag``, ``first_all``, ``first_agree`` and ``deaths_by_depth``
+    (overall and per tag, :func:`deaths_by_depth`)."""
+    rows = [x for r in runs.values() for x in r["first_rows"]]
+    tags = sorted({x["tag"] for x in rows})
+    return {"first_by_tag": {t: first_expert_counts([x for x in rows if x["tag"] == t]) for t in tags},
+            "first_all": first_expert_counts(rows),
+            "first_agree": {k: sum(r["first_agree"][k] for r in runs.values()) for k in ("started", "agree")},
+            "deaths_by_depth": {"all": deaths_by_depth(rows),
+                                "by_tag": {t: deaths_by_depth([x for x in rows if x["tag"] == t]) for t in tags}}}
 
 
 def read_results(ap, run_dir: str) -> dict:
@@ -165,7 +209,9 @@ def to_markdown(out: dict) -> str:
     ag = pooled["first_agree"]
     lines = [f"# Experts against the base controller on their own evaluation worlds ({out['protocol']} protocol)", "",
              f"`{out['command']}` at commit `{out['commit'][:7] if out['commit'] else '?'}`, {out['wall_s']:.0f} s on "
-             f"{out['machine'].get('cpu', '?')}.", "",
+             f"{out['machine'].get('cpu', '?')}." + (
+                 f" Pooled again from its per-world rows by `{out['repooled']['command']}` at "
+                 f"`{(out['repooled']['commit'] or '?')[:7]}`." if "repooled" in out else ""), "",
              "The base controller plays the same worlds with the same resets and action noise, so a world's two "
              "episodes are the same until its first expert takes over (t0); from there the base's episode is that "
              "world without any expert. Exact McNemar p, one test per row, not corrected for the number of rows.", "",
@@ -194,6 +240,22 @@ def to_markdown(out: dict) -> str:
                      f"{'-' if hg is None else f'{hg[0]:.1f} / {hg[1]:.1f}'} | "
                      f"{t['successes']} | {t['ref_successes']} | +{t['wins']} / -{t['losses']} | {_p(t['p_value'])} | "
                      f"{lb['died']} / {lb['limit']} | {wb['died']} / {wb['limit']} |")
+    dd = pooled.get("deaths_by_depth", {})
+    if dd.get("all") is not None:
+        lines += ["", "## Did the deaths follow the depth an expert left the agent at?", "",
+                  "Worlds where both completed the first subgoal and exactly one episode then died before its step "
+                  "limit, split by whether the expert left the agent deeper than the base did at the step the subgoal "
+                  "was done. If the depth explains MoEC's extra deaths, its share of them is larger in the deeper "
+                  "row (Fisher's exact test of the two rows, two-sided). Within a world the task and the world are "
+                  "the same on both sides, but everything after t0 differs, not only the depth.", "",
+                  "| first expert's tag | left deeper: MoEC died / base died | p | as high or higher: MoEC died / "
+                  "base died | p | Fisher p |", "|---|---|---:|---|---:|---:|"]
+        for tag, d in [*dd["by_tag"].items(), ("all", dd["all"])]:
+            a, b = d["deeper"], d["not_deeper"]
+            if a["moec_died"] + a["base_died"] + b["moec_died"] + b["base_died"] == 0:
+                continue
+            lines.append(f"| {tag} | {a['moec_died']} / {a['base_died']} | {_p(a['p_value'])} | {b['moec_died']} / "
+                         f"{b['base_died']} | {_p(b['p_value'])} | {_p(d['p_value'])} |")
     lines += ["", "## Worlds that ran each tag's experts at any point (descriptive)", "",
               "A world counts under every tag it ran, and whether a later expert runs depends on what the earlier "
               "ones did, so these rows overlap and are not a counterfactual of one tag. The last row: worlds that ran "
@@ -228,6 +290,34 @@ def to_markdown(out: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def repool(ap, a, argv) -> dict:
+    """``--repool``: a saved attribution's pooled first-expert part made again from its per-world rows."""
+    import json
+    import shlex
+
+    from experiments import run
+    from moec_jax.infra.io import write_atomic, write_json
+    if len(a.run_dirs) != 1 or a.out is None:
+        ap.error("--repool takes one expert_attribution.json and --out DIR")
+    path = Path(a.run_dirs[0])
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        ap.error(f"{str(path)!r} is not a readable expert_attribution.json ({e})")
+    if not isinstance(out, dict) or not all(k in out for k in ("runs", "pooled", "command")) or not all(
+            "first_rows" in r for r in out["runs"].values()):
+        ap.error(f"{str(path)!r} lacks runs / pooled / command or the runs' first_rows: not an expert_attribution.json")
+    out["pooled"] |= pool_first(out["runs"])
+    out["repooled"] = {"command": "python -m experiments.expert_attribution " + shlex.join(
+        argv if argv is not None else sys.argv[1:]), "commit": run.git_commit()}
+    out_dir = Path(a.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "expert_attribution.json", out)
+    write_atomic(out_dir / "expert_attribution.md", to_markdown(out))
+    print(f"wrote {out_dir / 'expert_attribution.json'} and .md", file=sys.stderr)
+    return out
+
+
 def main(argv=None) -> dict:
     import os
     import platform
@@ -244,7 +334,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--compact-min", type=int, default=64,
                     help="the evaluations' batch compaction (adapt.compact_min; 0: off; the same results)")
     ap.add_argument("--out", default=None, help="output directory (default: the first run's parent)")
+    ap.add_argument("--repool", action="store_true",
+                    help="RUN_DIR is an expert_attribution.json: pool its per-world rows again (e.g. after this "
+                         "command gained a table) and write the .json / .md to --out, without re-playing anything")
     a = ap.parse_args(argv)
+    if a.repool:
+        return repool(ap, a, argv)
     names = [Path(d).name for d in a.run_dirs]
     if len(set(names)) != len(names):
         ap.error(f"run directories need distinct names, got {names}")
@@ -260,11 +355,7 @@ def main(argv=None) -> dict:
     pooled = {"by_tag": {t: pooled_counts([r["tag_worlds"][t] for r in runs.values() if t in r["tag_worlds"]])
                          for t in tags},
               "none": pooled_counts([r["none_worlds"] for r in runs.values()])}
-    rows = [x for r in runs.values() for x in r["first_rows"]]
-    pooled["first_by_tag"] = {t: first_expert_counts([x for x in rows if x["tag"] == t])
-                              for t in sorted({x["tag"] for x in rows})}
-    pooled["first_all"] = first_expert_counts(rows)
-    pooled["first_agree"] = {k: sum(r["first_agree"][k] for r in runs.values()) for k in ("started", "agree")}
+    pooled |= pool_first(runs)
     for r in runs.values():  # the per-world lists served the pooling; the counts stay (first_rows is small)
         r.pop("tag_worlds"), r.pop("none_worlds")
     out = {"command": "python -m experiments.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),

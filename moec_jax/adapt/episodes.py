@@ -13,7 +13,10 @@ class SegmentTracker:
     """Host-side: cuts each world's trace into *expert episodes*, the stretches in which one
     memory expert ran one subgoal (from its routing to the subgoal's end).  An episode
     succeeds when the plan pointer moves past the subgoal (or the task succeeds on it) and
-    fails when failure detection fires, the world ends, or the horizon is reached.
+    fails when failure detection fires, the world ends, or the horizon is reached.  Whether the
+    pointer moved past it is read off ``ptr_acted`` (the subgoal a step acted on, before the judge's
+    replan), not ``ptr``: a subgoal completed on the step before the judge replans its successor is a
+    success (with ``ptr`` it read as a failure: ``ptr`` is -1 on a replanning step).
 
     Vectorised over worlds (issue #18): one pass of array operations per trace step, instead of a
     Python step per world and step; the episodes come out in the order of the per-world reading
@@ -30,8 +33,9 @@ class SegmentTracker:
         self.worlds: list[int] = []  # the world of each episode
 
     def feed(self, trace: dict, success: np.ndarray, done: np.ndarray) -> None:
-        """One chunk's trace ``[T, N]``; ``success`` / ``done`` ``[N]``: the carry after the chunk."""
-        e, p = np.asarray(trace["expert"]), np.asarray(trace["ptr"])
+        """One chunk's trace ``[T, N]`` (``expert``, ``ptr``, ``ptr_acted``, ``failed``, ``live``);
+        ``success`` / ``done`` ``[N]``: the carry after the chunk."""
+        e, p, a = np.asarray(trace["expert"]), np.asarray(trace["ptr"]), np.asarray(trace["ptr_acted"])
         f, live = np.asarray(trace["failed"]), np.asarray(trace["live"])
         T = e.shape[0]
         closed = []  # (world, step, slot, ok)
@@ -45,8 +49,9 @@ class SegmentTracker:
         for t in range(T):
             code, ptr, lv = e[t], p[t], live[t]
             is_open = self.slot >= 0
-            moved = lv & is_open & (ptr != self.ptr)  # moved on (success) or replanned (ptr = -1: failure)
-            close(moved, t, ptr > self.ptr)
+            # Moved on (success: this step acted on a later subgoal) or replanned while on it (failure).
+            moved = lv & is_open & (ptr != self.ptr)
+            close(moved, t, a[t] > self.ptr)
             is_open = self.slot >= 0
             # Same subgoal, new decision: the world had been waiting for routing (more than max_routes
             # started on one step) and ran on its previous decision until now.

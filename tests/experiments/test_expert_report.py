@@ -238,3 +238,46 @@ def test_first_expert_rows_and_counts_by_hand():
     assert (c["task"]["wins"], c["task"]["losses"]) == (1, 1)
     assert c["task"]["losses_by_end"] == {"died": 1, "limit": 0} and c["task"]["wins_by_ref_end"] == {"died": 0, "limit": 1}
     assert ea.first_expert_counts([])["subgoal"]["median_steps_both"] is None
+
+
+def test_deaths_by_depth_by_hand(tmp_path):
+    from experiments import expert_attribution as ea
+
+    def row(height, ref_height, end, ref_end, sub=(True, True), tag="iron_ore"):
+        return {"sub_ok": sub[0], "sub_ref_ok": sub[1], "height": height, "ref_height": ref_height, "end": end,
+                "ref_end": ref_end, "tag": tag}
+    rows = ([row(5, 9, "died", "solved")] * 3 + [row(5, 9, "limit", "died")]  # left deeper: MoEC 3, base 1
+            + [row(9, 9, "solved", "died")] * 2 + [row(10, 9, "died", "limit")]  # as high or higher: 1 / 2
+            + [row(5, 9, "died", "died"), row(5, 9, "solved", "limit"),  # no discordant death
+               row(5, 9, "died", "solved", sub=(True, False))])  # subgoal not completed by both: left out
+    d = ea.deaths_by_depth(rows)
+    assert d["deeper"] == {"moec_died": 3, "base_died": 1, "p_value": 0.625}  # 2 * (1 + 4) / 16
+    assert d["not_deeper"] == {"moec_died": 1, "base_died": 2, "p_value": 1.0}
+    # Fisher's exact two-sided on [[3, 1], [1, 2]]: tables with margins (4, 3; 4, 3) and P <= P(observed).
+    from math import comb
+    p = [comb(4, a) * comb(3, 4 - a) / comb(7, 4) for a in range(1, 5)]  # a = the top-left cell
+    assert abs(d["p_value"] - sum(x for x in p if x <= p[2] + 1e-12)) < 1e-9
+    assert ea.deaths_by_depth([{"sub_ok": True, "sub_ref_ok": True, "end": "died", "ref_end": "solved"}]) is None
+    assert ea.deaths_by_depth([])["p_value"] == 1.0
+    # --repool: the pooled first-expert part made again from a saved attribution's rows, nothing re-played.
+    base = {"world": 0, "slot": 1, "steps": 10, "ref_steps": 20, "ok": False, "ref_ok": True, "health": 20.0,
+            "ref_health": 20.0}
+    saved = {"command": "python -m experiments.expert_attribution runs/a", "commit": "abc", "protocol": "held_out",
+             "wall_s": 1.0, "machine": {"cpu": "x"},
+             "pooled": {"by_tag": {}, "none": {"worlds": 0, "successes": 0, "ref_successes": 0, "wins": 0, "losses": 0,
+                                               "p_value": 1.0}},
+             "runs": {"a": {"seed": 0, "experts": [], "none": {"worlds": 0, "successes": 0, "ref_successes": 0,
+                                                               "wins": 0, "losses": 0, "p_value": 1.0},
+                            "reproduced": {v: {"equal": True, "worlds_differing": 0} for v in ("base", "moec")},
+                            "first_agree": {"started": 4, "agree": 4},
+                            "first_rows": [base | r for r in rows[:4]]}}}
+    src = tmp_path / "in.json"
+    src.write_text(__import__("json").dumps(saved))
+    out = ea.main(["--repool", str(src), "--out", str(tmp_path / "out")])
+    assert out["pooled"]["deaths_by_depth"]["all"]["deeper"]["moec_died"] == 3
+    assert out["pooled"]["first_agree"] == {"started": 4, "agree": 4}
+    assert out["repooled"]["command"].endswith(f"--out {tmp_path / 'out'}")
+    md = (tmp_path / "out" / "expert_attribution.md").read_text()
+    assert "| iron_ore | 3 / 1 | 0.62 |" in md and "Pooled again" in md
+    with pytest.raises(SystemExit):
+        ea.main(["--repool", str(src)])  # no --out

@@ -62,20 +62,24 @@ def test_segment_tracker_cuts_expert_episodes():
     # world 1: base head (-1) then macro (-2): no expert episodes; world 2: expert 1 until the horizon;
     # world 3: waits on its previous decision (2) for one step, is routed to 4, and completes subgoal 0;
     # world 4: expert 6 fails and is replanned (ptr -1 on that step): one failed episode, not two;
-    # world 5: expert 7 finishes the task on the chunk's last step (done, success).
-    expert = np.array([[3, -1, 1, 2, 6, 7], [3, -1, 1, 4, 6, 7], [5, -2, 1, 4, 6, 7], [5, -2, 1, 4, 6, 7]])
-    ptr = np.array([[0, 0, 0, 0, 0, 0], [0, 0, 0, 0, -1, 0], [1, 1, 0, 0, 0, 0], [1, 1, 0, 1, 0, 0]])
-    failed = np.zeros((4, 6), bool)
-    failed[3, 0] = failed[1, 4] = True
-    live = np.ones((4, 6), bool)
-    seg = adapt.SegmentTracker(6)
-    done = np.array([False, False, False, False, False, True])
-    success = np.array([False, False, False, False, False, True])
-    seg.feed({"expert": expert, "ptr": ptr, "failed": failed, "live": live}, success, done)
+    # world 5: expert 7 finishes the task on the chunk's last step (done, success);
+    # world 6: expert 8 completes subgoal 0 and the judge replans subgoal 1 on the very next step (ptr -1,
+    # ptr_acted 1): a success, not a failure.
+    expert = np.array([[3, -1, 1, 2, 6, 7, 8], [3, -1, 1, 4, 6, 7, 8], [5, -2, 1, 4, 6, 7, -2], [5, -2, 1, 4, 6, 7, -2]])
+    ptr = np.array([[0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, -1, 0, 0], [1, 1, 0, 0, 0, 0, -1], [1, 1, 0, 1, 0, 0, 0]])
+    acted = np.where(ptr < 0, 0, ptr)  # the replanning steps acted on subgoal 0 (world 4) and 1 (world 6)
+    acted[2, 6] = 1
+    failed = np.zeros((4, 7), bool)
+    failed[3, 0] = failed[1, 4] = failed[2, 6] = True
+    live = np.ones((4, 7), bool)
+    seg = adapt.SegmentTracker(7)
+    done = np.array([False, False, False, False, False, True, False])
+    success = np.array([False, False, False, False, False, True, False])
+    seg.feed({"expert": expert, "ptr": ptr, "ptr_acted": acted, "failed": failed, "live": live}, success, done)
     eps = seg.finish()
     # world 3's expert 4 then starts subgoal 1 (still open at the end: a failure)
     assert sorted(e for e in eps if e[0] != 6) == [(1, False), (3, True), (4, False), (4, True), (5, False),
-                                                   (7, True)]
+                                                   (7, True), (8, True)]
     assert eps.count((6, False)) == 2  # the replanned failure, then the re-routed subgoal left open at the end
 
 
@@ -419,12 +423,12 @@ class _ScalarTracker:
         self.open, self.closed_key, self.episodes = [None] * n, [None] * n, []
 
     def feed(self, trace, success, done):
-        e, p, f, live = (np.asarray(trace[k]) for k in ("expert", "ptr", "failed", "live"))
+        e, p, a, f, live = (np.asarray(trace[k]) for k in ("expert", "ptr", "ptr_acted", "failed", "live"))
         for w in range(e.shape[1]):
             for t in np.nonzero(live[:, w])[0]:
                 code, ptr, cur = int(e[t, w]), int(p[t, w]), self.open[w]
                 if cur is not None and ptr != cur[1]:
-                    self._close(w, ptr > cur[1])
+                    self._close(w, int(a[t, w]) > cur[1])
                     cur = None
                 if cur is not None and code != cur[0] and code != -2:
                     self.open[w] = cur = (code, ptr) if code >= 0 else None
@@ -458,13 +462,14 @@ def test_vectorised_segment_tracker_equals_the_per_world_reading_on_random_trace
         ptr = np.zeros(n, np.int64)
         for _ in range(chunks):
             expert = rng.choice([-2, -1, 0, 1, 2, 3], size=(T, n), p=[0.2, 0.2, 0.2, 0.2, 0.1, 0.1])
-            steps = []
-            for t in range(T):
-                ptr = np.where(rng.random(n) < 0.15, ptr + 1, ptr)
-                ptr = np.where(rng.random(n) < 0.05, -1, np.where(ptr < 0, 0, ptr))
+            steps, acted = [], []
+            for t in range(T):  # advance (ptr_acted), then perhaps a replan (ptr -1)
+                ptr = np.where(ptr < 0, 0, np.where(rng.random(n) < 0.15, ptr + 1, ptr))
+                acted.append(ptr.copy())
+                ptr = np.where(rng.random(n) < 0.05, -1, ptr)
                 steps.append(ptr.copy())
-            trace = {"expert": expert, "ptr": np.stack(steps), "failed": rng.random((T, n)) < 0.1,
-                     "live": rng.random((T, n)) < 0.9}
+            trace = {"expert": expert, "ptr": np.stack(steps), "ptr_acted": np.stack(acted),
+                     "failed": rng.random((T, n)) < 0.1, "live": rng.random((T, n)) < 0.9}
             done, success = rng.random(n) < 0.3, rng.random(n) < 0.5
             ref.feed(trace, success, done)
             vec.feed(trace, success, done)
