@@ -20,7 +20,9 @@ world's outcome is the memory's doing, not one head's.  Also, descriptively, per
 it at any point (``report.expert_attribution``, what a run's own report shows) -- a set that depends on
 what earlier experts did, and worlds with several experts count in each.
 
-Also: whether MoEC's extra deaths follow the depth its experts left the agent at (:func:`deaths_by_depth`).
+Also: whether MoEC's extra deaths follow the depth its experts left the agent at
+(``first_expert.deaths_by_depth``).  A run made today has the first-expert tables in its own ``report.md``
+(``experiments.first_expert``); this command makes them for runs from before, and pools several runs.
 
 Writes ``DIR/expert_attribution.json`` and ``.md`` (atomically; default DIR: the first run's parent).
 ``--repool FILE.json --out DIR`` pools a saved attribution's per-world rows again without re-playing.
@@ -34,94 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-
-def ending(ok: bool, steps: int, limit: int) -> str:
-    """How a world's task episode ended: ``solved``, ``died`` (done before its step limit without the task:
-    in VoxelCraft an episode ends only by success, death or the limit, ``rollout.track_outcome``) or
-    ``limit``."""
-    return "solved" if ok else ("died" if steps < limit else "limit")
-
-
-def first_expert_rows(moec, base, evals: dict, limits, slot_tag: dict) -> tuple[list[dict], dict]:
-    """Per world with a first expert step whose base episode agrees there (``moec``: the
-    ``adapt.SubgoalFrom`` that found the starts, ``base``: the one that followed them; ``evals``: the
-    ``moec`` and ``base`` evaluations' dicts; ``limits``: each world's step limit), a row: world, slot, tag,
-    the subgoal's outcome and steps with / without the memory (``sub_ok``, ``sub_ref_ok``, ``steps``,
-    ``ref_steps``), the task's (``ok``, ``ref_ok``) and how each episode ended (``end``, ``ref_end``:
-    :func:`ending`).  Returns (rows, ``{"started": n, "agree": n}``)."""
-    started = np.nonzero(moec.t0 >= 0)[0]
-    agree = base.agree
-    m, b = evals["moec"], evals["base"]
-    rows = [{"world": int(w), "slot": int(moec.slot[w]), "tag": slot_tag.get(int(moec.slot[w]), f"slot {moec.slot[w]}"),
-             "sub_ok": bool(moec.ok[w]), "sub_ref_ok": bool(base.ok[w]), "steps": int(moec.steps[w]),
-             "ref_steps": int(base.steps[w]), "ok": bool(m["world_success"][w]), "ref_ok": bool(b["world_success"][w]),
-             "health": float(moec.health[w]), "ref_health": float(base.health[w]),
-             "height": int(moec.height[w]), "ref_height": int(base.height[w]),
-             "end": ending(m["world_success"][w], m["world_steps"][w], int(limits[w])),
-             "ref_end": ending(b["world_success"][w], b["world_steps"][w], int(limits[w]))}
-            for w in started if agree[w]]
-    return rows, {"started": int(started.size), "agree": int(agree[started].sum())}
-
-
-def first_expert_counts(rows: list[dict]) -> dict:
-    """Paired counts over :func:`first_expert_rows` rows: ``subgoal`` (completed with / without the memory,
-    ``report.paired_counts``, with the median steps of each where both completed it) and ``task``."""
-    from experiments import report
-    sub = report.paired_counts([r["sub_ok"] for r in rows], [r["sub_ref_ok"] for r in rows])
-    both = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"]]
-    sub["median_steps_both"] = ([float(np.median([r["steps"] for r in both])),
-                                 float(np.median([r["ref_steps"] for r in both]))] if both else None)
-    # The state each left behind where both completed it: health (of 20) and the feet's height, MoEC vs base.
-    for f in ("health", "height"):  # None also for rows of attributions made before these were recorded
-        sub[f"mean_{f}_both"] = ([float(np.mean([r[f] for r in both])), float(np.mean([r[f"ref_{f}"] for r in both]))]
-                                 if both and f in both[0] else None)
-    task = report.paired_counts([r["ok"] for r in rows], [r["ref_ok"] for r in rows])
-    # The discordant tasks, by how the losing episode ended (died / step limit).
-    task["losses_by_end"] = {e: sum(1 for r in rows if r["ref_ok"] and not r["ok"] and r["end"] == e) for e in ("died", "limit")}
-    task["wins_by_ref_end"] = {e: sum(1 for r in rows if r["ok"] and not r["ref_ok"] and r["ref_end"] == e)
-                               for e in ("died", "limit")}
-    return {"subgoal": sub, "task": task}
-
-
-def deaths_by_depth(rows: list[dict]) -> dict | None:
-    """A test of "the expert left the agent deeper, so the episode died" over :func:`first_expert_rows` rows.
-
-    Over the worlds where both episodes completed the first subgoal and exactly one of them then died before
-    its step limit (the discordant deaths), split by where the expert left the agent: ``deeper`` (the feet
-    lower than the base's at the step the subgoal was done) or ``not_deeper`` (as high or higher).  Each part
-    counts ``moec_died`` / ``base_died`` with its exact sign test (McNemar on those deaths).  If depth explains
-    MoEC's extra deaths, MoEC's share of them is larger where it left the agent deeper: ``p_value`` is Fisher's
-    exact test of that 2 x 2 table (two-sided).  Pairs within a world, so the task and the world are the same
-    on both sides; the depth is the expert's doing but so is everything else that differs from t0 on, so a
-    small p is consistent with the hypothesis, not proof of it.  None for rows without heights (attributions
-    made before they were recorded)."""
-    from scipy.stats import fisher_exact
-
-    from experiments import report
-    if rows and "height" not in rows[0]:
-        return None
-    out = {}
-    for part, deeper in (("deeper", True), ("not_deeper", False)):
-        sel = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"] and (r["height"] < r["ref_height"]) == deeper
-               and (r["end"] == "died") != (r["ref_end"] == "died")]
-        m = sum(r["end"] == "died" for r in sel)
-        out[part] = {"moec_died": m, "base_died": len(sel) - m, "p_value": report.sign_test(m, len(sel) - m)}
-    table = [[out[p]["moec_died"], out[p]["base_died"]] for p in ("deeper", "not_deeper")]
-    out["p_value"] = float(fisher_exact(table)[1]) if sum(map(sum, table)) else 1.0
-    return out
-
-
-def pool_first(runs: dict) -> dict:
-    """The pooled first-expert part of the output from every run's ``first_rows`` (``runs``: name -> the
-    :func:`attribute_run` dict): ``first_by_tag``, ``first_all``, ``first_agree`` and ``deaths_by_depth``
-    (overall and per tag, :func:`deaths_by_depth`)."""
-    rows = [x for r in runs.values() for x in r["first_rows"]]
-    tags = sorted({x["tag"] for x in rows})
-    return {"first_by_tag": {t: first_expert_counts([x for x in rows if x["tag"] == t]) for t in tags},
-            "first_all": first_expert_counts(rows),
-            "first_agree": {k: sum(r["first_agree"][k] for r in runs.values()) for k in ("started", "agree")},
-            "deaths_by_depth": {"all": deaths_by_depth(rows),
-                                "by_tag": {t: deaths_by_depth([x for x in rows if x["tag"] == t]) for t in tags}}}
+from experiments import first_expert
+from experiments.first_expert import first_expert_counts, first_expert_rows, pool_first
 
 
 def read_results(ap, run_dir: str) -> dict:
@@ -187,7 +103,7 @@ def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int
                         "own_after": r.get("own_after"), "eval_episodes": r.get("eval_episodes"),
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
     tw = report.tag_worlds(evals, slot_tag)
-    first, agree = first_expert_rows(sub_m, sub_b, evals, np.asarray(worlds.params.max_steps), slot_tag)
+    first, agree = first_expert_rows(sub_m, sub_b, evals, slot_tag, limits=np.asarray(worlds.params.max_steps))
     for e in experts:
         e["first"] = first_expert_counts([x for x in first if x["slot"] == e["slot"]])
     return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),
@@ -206,7 +122,6 @@ def to_markdown(out: dict) -> str:
         return f"{a['successes']} vs {a['ref_successes']} (+{a['wins']}/-{a['losses']}, p = {_p(a['p_value'])})"
 
     pooled = out["pooled"]
-    ag = pooled["first_agree"]
     lines = [f"# Experts against the base controller on their own evaluation worlds ({out['protocol']} protocol)", "",
              f"`{out['command']}` at commit `{out['commit'][:7] if out['commit'] else '?'}`, {out['wall_s']:.0f} s on "
              f"{out['machine'].get('cpu', '?')}." + (
@@ -214,48 +129,8 @@ def to_markdown(out: dict) -> str:
                  f"`{(out['repooled']['commit'] or '?')[:7]}`." if "repooled" in out else ""), "",
              "The base controller plays the same worlds with the same resets and action noise, so a world's two "
              "episodes are the same until its first expert takes over (t0); from there the base's episode is that "
-             "world without any expert. Exact McNemar p, one test per row, not corrected for the number of rows.", "",
-             "## Each world's first expert (pooled over runs, by its subgoal tag)", "",
-             f"Worlds that ran an expert: {ag['started']}; the base episode reached t0 on the same subgoal in "
-             f"{ag['agree']} of them" + (" (all, as it should)" if ag["agree"] == ag["started"] else
-                                          " (**not all**: the rest are left out)") + ". First subgoal: the subgoal "
-             "the expert took over, completed (the plan moved past it, or the episode ended with the task solved) "
-             "with the memory (MoEC) and without it (base), and the median steps where both completed it. Task: the "
-             "world's task solved, with every later routing decision included (the memory's doing, not one head's). "
-             "Losses: the worlds one solved and the other did not, by how the losing episode ended (died: before its "
-             "step limit; limit: at it). Health and height left: the mean over the worlds where both completed the "
-             "subgoal of the agent's health (of 20) and the feet's height above the world's floor at the step it "
-             "was done.", "",
-             "| first expert's tag | worlds | subgoal: MoEC | base | +/- | p | median steps MoEC / base "
-             "| health left, MoEC / base | height left, MoEC / base "
-             "| task: MoEC | base | +/- | p | MoEC's losses: died / limit | base's losses: died / limit |",
-             "|---|---:|---:|---:|---|---:|---|---|---|---:|---:|---|---:|---|---|"]
-    for tag, c in [*pooled["first_by_tag"].items(), ("all", pooled["first_all"])]:
-        ms = c["subgoal"]["median_steps_both"]
-        t = c["task"]
-        lb, wb = t["losses_by_end"], t["wins_by_ref_end"]
-        hh, hg = c["subgoal"].get("mean_health_both"), c["subgoal"].get("mean_height_both")
-        lines.append(f"| {tag} | {cell(c['subgoal'])} | {'-' if ms is None else f'{ms[0]:.0f} / {ms[1]:.0f}'} | "
-                     f"{'-' if hh is None else f'{hh[0]:.1f} / {hh[1]:.1f}'} | "
-                     f"{'-' if hg is None else f'{hg[0]:.1f} / {hg[1]:.1f}'} | "
-                     f"{t['successes']} | {t['ref_successes']} | +{t['wins']} / -{t['losses']} | {_p(t['p_value'])} | "
-                     f"{lb['died']} / {lb['limit']} | {wb['died']} / {wb['limit']} |")
-    dd = pooled.get("deaths_by_depth", {})
-    if dd.get("all") is not None:
-        lines += ["", "## Did the deaths follow the depth an expert left the agent at?", "",
-                  "Worlds where both completed the first subgoal and exactly one episode then died before its step "
-                  "limit, split by whether the expert left the agent deeper than the base did at the step the subgoal "
-                  "was done. If the depth explains MoEC's extra deaths, its share of them is larger in the deeper "
-                  "row (Fisher's exact test of the two rows, two-sided). Within a world the task and the world are "
-                  "the same on both sides, but everything after t0 differs, not only the depth.", "",
-                  "| first expert's tag | left deeper: MoEC died / base died | p | as high or higher: MoEC died / "
-                  "base died | p | Fisher p |", "|---|---|---:|---|---:|---:|"]
-        for tag, d in [*dd["by_tag"].items(), ("all", dd["all"])]:
-            a, b = d["deeper"], d["not_deeper"]
-            if a["moec_died"] + a["base_died"] + b["moec_died"] + b["base_died"] == 0:
-                continue
-            lines.append(f"| {tag} | {a['moec_died']} / {a['base_died']} | {_p(a['p_value'])} | {b['moec_died']} / "
-                         f"{b['base_died']} | {_p(b['p_value'])} | {_p(d['p_value'])} |")
+             "world without any expert.", "",
+             *first_expert.markdown(pooled, "## Each world's first expert (pooled over runs, by its subgoal tag)")]
     lines += ["", "## Worlds that ran each tag's experts at any point (descriptive)", "",
               "A world counts under every tag it ran, and whether a later expert runs depends on what the earlier "
               "ones did, so these rows overlap and are not a counterfactual of one tag. The last row: worlds that ran "

@@ -8,7 +8,6 @@ adaptation steps, with and without merging), and the adaptation log.
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import sys
@@ -18,6 +17,7 @@ import numpy as np
 
 from envs import tasks as task_lib
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
+from experiments.stats import bootstrap_diff_ci, fmt_p as _p, paired_counts, sign_test  # noqa: F401 (re-exported)
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}
@@ -25,10 +25,6 @@ LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (mon
 
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
-
-
-def _p(p: float) -> str:
-    return "< 0.001" if p < 0.001 else f"{p:.3f}" if p < 0.01 else f"{p:.2f}"
 
 
 def _groups_in(evals: dict) -> list[str]:
@@ -70,28 +66,6 @@ def per_task(evals: dict, names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def sign_test(wins: int, losses: int) -> float:
-    """Two-sided exact McNemar test: the binomial sign test (p = 1/2) on the discordant pairs."""
-    n = wins + losses
-    if n == 0:
-        return 1.0
-    k = min(wins, losses)
-    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
-
-
-def bootstrap_diff_ci(a, b, n_boot: int = 10000, seed: int = 0, level: float = 0.95) -> list[float]:
-    """Percentile bootstrap interval of the paired difference mean(a) - mean(b) (success rates, worlds
-    resampled with replacement, the same resample for both: the pairing is kept); seeded."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if a.size == 0:
-        return [0.0, 0.0]
-    d = a - b
-    idx = np.random.default_rng(seed).integers(0, d.size, (n_boot, d.size))
-    means = d[idx].mean(1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
-    return [float(lo), float(hi)]
-
-
 def paired(evals: dict, name: str, ref: str = "base") -> dict | None:
     """Paired comparison of ``name`` against ``ref`` on the same evaluation worlds (same seeds): worlds
     only ``name`` solved (wins), only ``ref`` solved (losses), the exact McNemar p-value and a bootstrap
@@ -105,15 +79,6 @@ def paired(evals: dict, name: str, ref: str = "base") -> dict | None:
     return {"wins": wins, "losses": losses, "both": sum(x and y for x, y in zip(a, b)), "worlds": len(a),
             "p": p, "p_value": p, "diff": float(np.mean(a) - np.mean(b)) if a else 0.0,
             "diff_ci95": bootstrap_diff_ci(a, b)}
-
-
-def paired_counts(a, b) -> dict:
-    """Paired outcome counts of two lists over the same worlds: worlds, successes of each, wins (only ``a``),
-    losses (only ``b``) and the exact McNemar p."""
-    wins = int(sum(x and not y for x, y in zip(a, b)))
-    losses = int(sum(y and not x for x, y in zip(a, b)))
-    return {"worlds": len(a), "successes": int(sum(a)), "ref_successes": int(sum(b)), "wins": wins,
-            "losses": losses, "p_value": sign_test(wins, losses)}
 
 
 def _world_records(evals: dict, name: str, ref: str):
@@ -190,22 +155,41 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     out["paired"] = pairs
     out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
     out["own_context"] = own_context_summary(adaptation)
+    first = first_expert_pooled(evals, adaptation)
     out["experts"] = [{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
                                               "fresh_after", "inserted", "eval_episodes", "eval_successes",
-                                              "eval_vs_base")}
-                      for r in expert_rows(adaptation, evals.get("moec"), expert_attribution(evals))]
+                                              "eval_vs_base", "first_vs_base")}
+                      for r in expert_rows(adaptation, evals.get("moec"), expert_attribution(evals), first)]
+    if first is not None:
+        out["first_expert"] = {k: first[k] for k in ("first_all", "first_agree")} | {
+            "deaths_by_depth": first["deaths_by_depth"]["all"]}
     out["protocol"] = protocol
     return out
 
 
-def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None) -> list[dict]:
+def first_expert_pooled(evals: dict, adaptation: dict) -> dict | None:
+    """Each world's first expert against the base from the same step (``experiments.first_expert.pool`` of the
+    ``moec`` and ``base`` evaluations' ``first_expert`` records), with ``by_slot`` (the same counts per
+    memory slot); None for runs without the records."""
+    from experiments import first_expert
+    got = first_expert.from_evals(evals, slot_tags(adaptation.get("memory")))
+    if got is None:
+        return None
+    rows, agree = got
+    return first_expert.pool(rows, agree) | {"by_slot": {
+        str(k): first_expert.first_expert_counts([r for r in rows if r["slot"] == k]) for k in sorted({r["slot"] for r in rows})}}
+
+
+def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None,
+                first: dict | None = None) -> list[dict]:
     """One row per trained head (every round): subgoal, context in words, PPO's learning curve, the
     own-context check (base vs new head on held-out copies of C_fail and on fresh worlds of the
     context), whether it was inserted, and, with ``evaluation`` (MoEC's frozen evaluation), the
     subgoal episodes routed to it there, its successes and steps (for the head that holds its slot
     at the end: the last one inserted there, if still live); with ``attribution``
     (:func:`expert_attribution`), that head against the base controller on the worlds it was routed in
-    (``eval_vs_base``)."""
+    (``eval_vs_base``); with ``first`` (:func:`first_expert_pooled`), on the worlds where it was the first
+    expert, from that step on (``first_vs_base``: subgoal and task counts)."""
     rows = []
     holder = {}
     for h in adaptation.get("rounds", []):
@@ -232,12 +216,15 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: d
                            merged_away=slot in freed)
         if attribution is not None:
             rows[i]["eval_vs_base"] = attribution["slots"].get(str(slot))
+        if first is not None:
+            rows[i]["first_vs_base"] = first["by_slot"].get(str(slot))
     return rows
 
 
-def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None) -> str:
+def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None,
+                 first: dict | None = None) -> str:
     """Markdown of :func:`expert_rows`, with the mean gain over the inserted heads."""
-    rows = expert_rows(adaptation, evaluation, attribution)
+    rows = expert_rows(adaptation, evaluation, attribution, first)
     if not rows:
         return "No head was trained."
     f = lambda x: "-" if x is None else f"{100 * x:.0f}"  # noqa: E731
@@ -262,20 +249,32 @@ def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: 
                 f"p = {_p(a['p_value'])}); alone {a['alone']['worlds']}: {a['alone']['successes']} vs "
                 f"{a['alone']['ref_successes']}")
 
+    def as_first(r):
+        a = r.get("first_vs_base")
+        if not a or not a["task"]["worlds"]:
+            return "-"
+        sub, t = a["subgoal"], a["task"]
+        return (f"{t['worlds']}: subgoal {sub['successes']} vs {sub['ref_successes']}, task {t['successes']} vs "
+                f"{t['ref_successes']} (+{t['wins']}/-{t['losses']}, p = {_p(t['p_value'])})")
+
+    cols = first is not None
     lines = ["Success % of the base head -> the new head on held-out copies of the failure state (report set) and "
              "on fresh worlds of the same context; each within the subgoal's failure budget. PPO curve: mean success "
              "of the finished PPO episodes per quarter of the updates. Routed: subgoal episodes MoEC's evaluation "
              "routed to the head (its success, its steps). Its worlds: the evaluation worlds that ran the head, "
              "solved by MoEC vs by the base controller on the same worlds and noise (+wins/-losses, exact McNemar p; "
-             "alone: the worlds that ran no other head; descriptive: see the note below).", "",
+             "alone: the worlds that ran no other head; descriptive: see the note below)."
+             + (" As first expert: the worlds where it was the first expert to run, its subgoal completed and the "
+                "task solved by MoEC vs by the base from that step on (the counterfactual below)." if cols else ""), "",
              "| round | task | subgoal | context | PPO curve | own: base -> expert | fresh: base -> expert "
-             "| inserted | routed in evaluation | its worlds: MoEC vs base |", "|---:|---|---|---|---|---:|---:|---|---|---|"]
+             "| inserted | routed in evaluation | its worlds: MoEC vs base |" + (" as first expert: MoEC vs base |" if cols else ""),
+             "|---:|---|---|---|---|---:|---:|---|---|---|" + ("---|" if cols else "")]
     for r in rows:
         c = r["context"] or {}
         ctx = f"{c.get('biome', '?')}, t={c.get('time', '?')}, {c.get('below_surface', '?')} below surface"
         lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {curve(r['ppo_curve'])} | "
                      f"{f(r['own_before'])} -> {f(r['own_after'])} | {f(r['fresh_before'])} -> {f(r['fresh_after'])} | "
-                     f"{'yes' if r['inserted'] else 'no'} | {routed(r)} | {vs_base(r)} |")
+                     f"{'yes' if r['inserted'] else 'no'} | {routed(r)} | {vs_base(r)} |" + (f" {as_first(r)} |" if cols else ""))
     s = own_context_summary(adaptation)
     if "inserted" in s:
         i = s["inserted"]
@@ -295,8 +294,9 @@ def attribution_note(evals: dict) -> list[str]:
     return [f"On the {n['worlds']} evaluation worlds that ran no expert, MoEC solved {n['successes']} and the base "
             f"controller {n['ref_successes']} (+{n['wins']}/-{n['losses']})"
             + (": consistent with both playing the same episode there. On a head's worlds the difference is the "
-               "memory's (every routing decision after the first expert's), not that head's alone; "
-               "`python -m experiments.expert_attribution` pairs each world's first expert." if same
+               "memory's (every routing decision after the first expert's), not that head's alone; the "
+               "first-expert pairing (below where the run recorded it, else `python -m experiments.expert_attribution`) "
+               "is the counterfactual." if same
                else ": **they differ although no expert ran**, so something other than routing differs between "
                     "the two evaluations and the per-head differences above cannot be read as the experts' doing."),
             ""]
@@ -527,6 +527,7 @@ def _merge_thresholds(cfg) -> tuple[float, float]:
 def moec_report(results: dict, cfg, out: Path) -> str:
     ev, ad, meta = results["evaluations"], results["adaptation"], results["meta"]
     main = [n for n in ("base", "full_ft", "moec") if n in ev]
+    first = first_expert_pooled(ev, ad)
     figs = []
     fig_groups(ev, main, out / "fig_groups.png")
     figs.append("fig_groups.png")
@@ -551,7 +552,13 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
           "![experts](fig6_experts.png)", "", "## Experts: own-context check", "",
-          expert_table(ad, ev.get("moec"), expert_attribution(ev)), "", *attribution_note(ev)]
+          expert_table(ad, ev.get("moec"), expert_attribution(ev), first), "", *attribution_note(ev)]
+    if first is not None:
+        from experiments import first_expert
+        md += [*first_expert.markdown(first, "## Each world's first expert against the base from the same step"),
+               "", "MoEC's and the base's evaluations play the same resets and per-world action noise, so a world's "
+               "two episodes are the same until its first expert runs (t0); from there the base's episode is that "
+               "world without any expert. Per world: `first_expert` in `evals/moec.json` and `evals/base.json`.", ""]
     log = attribution_log(ad)
     if len(log):
         staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)

@@ -30,7 +30,7 @@ import numpy as np
 
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
-from experiments import config as cfg_lib, report
+from experiments import config as cfg_lib, first_expert, report
 from moec_jax import adapt
 from moec_jax.infra import checks
 from moec_jax.infra.io import Progress, cpu_model, json_safe, write_atomic, write_json
@@ -318,9 +318,48 @@ def max_batch(cfg) -> int:
     return max(per, default=1)
 
 
+class _FirstExpertCopies:
+    """``adapt.SubgoalFrom`` for the MoEC copy and the base copy (if any) of a batched evaluation episode: each
+    chunk feeds MoEC's rows first, then the base's, which follow the starts MoEC found so far (the copies play
+    in lockstep, so a start is known before the base's rows of its step are read)."""
+
+    def __init__(self, moec: int, base: int | None, n: int):
+        self.n, self.moec = n, adapt.SubgoalFrom(n)
+        self.subs = {moec: self.moec}
+        if base is not None:
+            self.subs[base] = adapt.SubgoalFrom(n, (self.moec.t0, self.moec.p0))
+        self.order = [moec] + ([] if base is None else [base])
+
+    def feed(self, trace: dict) -> None:
+        for v in self.order:
+            sub = self.subs[v]
+            if sub is not self.moec:
+                sub.t0, sub.p0 = self.moec.t0.copy(), self.moec.p0.copy()
+            sub.feed({k: np.asarray(trace[k])[:, v * self.n:(v + 1) * self.n] for k in adapt.SubgoalFrom.KEYS})
+
+
+def _first_expert_copies(hows: list[dict], n: int) -> _FirstExpertCopies | None:
+    """The first-expert readers of a batch of maskable variants, or None without a plain MoEC copy."""
+    plain = [i for i, h in enumerate(hows) if _plain(h, "all")]
+    if not plain:
+        return None
+    base = [i for i, h in enumerate(hows) if _plain(h, "empty")]
+    return _FirstExpertCopies(plain[0], base[0] if base else None, n)
+
+
+def _shipped(how: dict) -> bool:
+    """The variant runs the shipped controller, judge and plans."""
+    return not {"params", "judge", "plans"} & set(how)
+
+
+def _plain(how: dict, memory: str) -> bool:
+    """The plain variant of ``memory`` (``all``: MoEC, ``empty``: the base controller)."""
+    return how["memory"] == memory and _shipped(how)
+
+
 def _maskable(how: dict) -> bool:
     """A variant that differs from MoEC only in which memory slots are live (batchable as a copy)."""
-    return how["memory"] in ("empty", "all", "groups", "fraction") and not {"params", "judge", "plans"} & set(how)
+    return how["memory"] in ("empty", "all", "groups", "fraction") and _shipped(how)
 
 
 def variant_mask(how: dict, memory, seed: int) -> np.ndarray:
@@ -343,7 +382,9 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
     evals = {}
-    todo = variants(cfg, st)
+    # MoEC's plain evaluation of each protocol first: the base's follows its first experts (first_expert).
+    todo = sorted(variants(cfg, st), key=lambda nh: not _plain(nh[1], "all"))
+    starts = {}  # protocol -> MoEC's first-expert starts (t0, p0) per world
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
     path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
     proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
@@ -364,6 +405,9 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 continue
             if path(name).exists():
                 evals[name] = json.loads(path(name).read_text())
+                fx = evals[name].get("first_expert")
+                if _plain(how, "all") and fx is not None:
+                    starts[proto(how)] = (np.asarray(fx["t0"]), np.asarray(fx["p0"]))
                 bar.update(horizon)
                 continue
             if cfg.eval_copies > 1 and _maskable(how):
@@ -373,13 +417,20 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     t0 = time.time()
                     names = [n2 for n2, _ in batch]
                     masks = np.stack([variant_mask(h2, st.memory, cfg.seed) for _, h2 in batch])
+                    subs = _first_expert_copies([h2 for _, h2 in batch], worlds.n)
                     results = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names,
                                                       progress=lambda k, v=len(batch): bar.update(k * v),
-                                                      key=adapt.protocol_key(proto(how), cfg.seed))
+                                                      key=adapt.protocol_key(proto(how), cfg.seed),
+                                                      on_trace=None if subs is None else subs.feed)
                     wall = time.time() - t0
-                    for n2, res in zip(names, results):  # the batch's wall time, shared evenly
+                    for v, (n2, res) in enumerate(zip(names, results)):  # the batch's wall time, shared evenly
+                        if subs is not None and v in subs.subs:
+                            subs.subs[v].finish(res["world_success"])
+                            res["first_expert"] = first_expert.record(subs.subs[v])
                         res["batch"] = {"variants": names, "wall_s": wall}
                         record(n2, res, wall / len(batch))
+                    if subs is not None:
+                        starts[proto(how)] = (subs.moec.t0, subs.moec.p0)
                     continue
             memory, cp = st.memory, pipe.cp
             if how["memory"] == "empty":
@@ -404,9 +455,21 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 plan_fn = adapt.injected_plans(cfg.plan_errors)
                 w = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
                                       plan_fn=plan_fn)
+            # Each world's first expert (MoEC) and the base's episode of it from the same step (first_expert).
+            sub = None
+            if _plain(how, "all"):
+                sub = adapt.SubgoalFrom(w.n)
+            elif _plain(how, "empty") and proto(how) in starts:
+                sub = adapt.SubgoalFrom(w.n, starts[proto(how)])
             res = adapt.evaluate_frozen(pipe, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
                                         progress=lambda k: bar.update(k), desc=name,
-                                        key=adapt.protocol_key(proto(how), cfg.seed))
+                                        key=adapt.protocol_key(proto(how), cfg.seed),
+                                        on_trace=None if sub is None else sub.feed)
+            if sub is not None:
+                sub.finish(res["world_success"])
+                res["first_expert"] = first_expert.record(sub)
+                if sub.discover:
+                    starts[proto(how)] = (sub.t0, sub.p0)
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["experts_live"] = int(jnp.sum(memory.valid))

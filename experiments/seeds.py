@@ -26,7 +26,7 @@ import numpy as np
 from scipy import stats
 
 from envs import tasks as task_lib
-from experiments import report
+from experiments import first_expert, report
 from experiments.config import RunConfig, normalised
 from experiments.run import protocol_evals
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
@@ -198,6 +198,12 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
             tags = sorted({t for x in tw for t in x["by_tag"]})
             entry["experts_by_tag"] = {t: pooled_counts([x["by_tag"][t] for x in tw if t in x["by_tag"]]) for t in tags}
             entry["experts_by_tag"]["(no expert)"] = pooled_counts([x["none"] for x in tw])
+        firsts = [first_expert.from_evals(e, report.slot_tags(r.get("adaptation", {}).get("memory")))
+                  for e, (_, r) in zip(per, runs)]
+        if all(x is not None for x in firsts):  # runs that record each world's first expert (first_expert)
+            entry["first_expert"] = first_expert.pool(
+                [row for rows, _ in firsts for row in rows],
+                {k: sum(a[k] for _, a in firsts) for k in ("started", "agree")})
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
@@ -265,6 +271,9 @@ def markdown(pooled: dict) -> str:
             lines += ["", f"- {e['runs_without_world_experts']} of the runs do not record which experts each world ran "
                           "(`world_experts`, added after them), so the experts are not paired with the base on their "
                           "own worlds here; `python -m experiments.expert_attribution RUN_DIR ...` re-plays them."]
+        if e.get("first_expert"):
+            lines += ["", *first_expert.markdown(e["first_expert"], "### Each world's first expert against the base "
+                                                                    "from the same step, pooled over seeds"), ""]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

@@ -106,6 +106,8 @@ class SubgoalFrom:
     where ``t0 >= 0``; so are ``health`` and ``height`` ``[N]``, the trace's at the resolving step (the
     state acted in there: after a completed subgoal, the state it left), or at the last live step."""
 
+    KEYS = ("expert", "ptr", "ptr_acted", "live", "health", "height")  # the trace fields it reads
+
     def __init__(self, n: int, starts: tuple | None = None):
         self.discover = starts is None
         self.t0 = np.full(n, -1, np.int64) if starts is None else np.asarray(starts[0], np.int64).copy()

@@ -45,21 +45,22 @@ def evaluate_frozen(pipe: Pipeline, worlds: Worlds, trials: int, memory, seed: i
 
 
 def evaluate_variants(pipe: Pipeline, worlds: Worlds, trials: int, memory, masks, seed: int, names, progress=None,
-                      key=None) -> list[dict]:
+                      key=None, on_trace=None) -> list[dict]:
     """The frozen protocol for V variants of ``memory`` that differ only in their live slots
     (``masks`` bool ``[V, K]``, e.g. ``restrict_memory``'s masks and the base controller's empty one),
     in one episode of V copies of ``worlds`` (``Pipeline.episode(masks=...)``): every copy sees the
     resets, action noise and env keys a separate ``evaluate_frozen`` of its masked memory would, so
     each result is that evaluation's, up to the float rounding of a larger batch (``ControllerSpec.copies``;
     bitwise on XLA's CPU backend in the tests and on the default preset).  ``names [V]`` label each copy's judge verdicts (their
-    ``stage``; ``world`` within the copy).  Returns one ``evaluate_frozen`` dict per variant."""
+    ``stage``; ``world`` within the copy).  ``on_trace``: sees every chunk's trace of all ``V x N`` rows, copy
+    ``v``'s worlds in rows ``v N .. (v + 1) N - 1``.  Returns one ``evaluate_frozen`` dict per variant."""
     masks = np.asarray(masks, bool)
     if len(names) != masks.shape[0]:
         raise ValueError(f"{len(names)} names for {masks.shape[0]} masks")
     n_before, r_before = len(pipe.attribution), len(pipe.judge.records)
     V, n = masks.shape[0], worlds.n
     res = pipe.episode(stream_key(seed, EVAL_STREAM) if key is None else key, worlds, memory, progress=progress,
-                       stage="+".join(names), masks=masks)
+                       stage="+".join(names), masks=masks, on_trace=on_trace)
     log = pipe.attribution
     # Verdicts as a separate evaluation of each variant would have logged them: its stage, its world index.
     log.entries[n_before:] = [dataclasses.replace(e, stage=names[e.world // n], world=e.world % n)
@@ -93,10 +94,18 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "world_steps": [int(x) for x in res.steps],  # controller steps each world played (its row's live share)
+            "world_end": world_ends(res.success, res.steps, worlds.params.max_steps),
             "world_experts": world_experts(res),
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
             "judge": {"backend": judge_name, **verdicts}}
+
+
+def world_ends(success, steps, limits) -> list[str]:
+    """How each world's episode ended: ``solved``; ``died`` (ended before its step limit without the task: in
+    VoxelCraft an episode ends only by success, death or the limit, ``rollout.track_outcome``); or ``limit``."""
+    return ["solved" if ok else "died" if s < lim else "limit"
+            for ok, s, lim in zip(np.asarray(success, bool), np.asarray(steps), np.asarray(limits))]
 
 
 def world_experts(res) -> list[list[list[int]]]:

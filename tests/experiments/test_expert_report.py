@@ -216,8 +216,11 @@ def test_merge_gate_table_names_the_gate_that_failed():
 def test_first_expert_rows_and_counts_by_hand():
     from types import SimpleNamespace
 
-    from experiments import expert_attribution as ea
-    assert [ea.ending(True, 5, 10), ea.ending(False, 5, 10), ea.ending(False, 10, 10)] == ["solved", "died", "limit"]
+    from experiments import expert_attribution as ea, first_expert as fe
+    assert adapt.world_ends([True, False, False], [5, 5, 10], [10, 10, 10]) == ["solved", "died", "limit"]
+    assert fe.world_ends({"world_end": ["limit"]}) == ["limit"]
+    with pytest.raises(ValueError, match="no world_end"):
+        fe.world_ends({"world_success": [True], "world_steps": [3]})
     # 4 worlds: w0 and w1 ran slot 2 first, w2 slot 0; w3 no expert.  w1's base episode did not agree at t0.
     moec = SimpleNamespace(t0=np.array([3, 4, 0, -1]), slot=np.array([2, 2, 0, -1]), ok=np.array([True, True, False, False]),
                            steps=np.array([10, 7, 30, 0]), health=np.array([8.0, 1, 2, 3]), height=np.array([5, 1, 2, 3]))
@@ -225,23 +228,23 @@ def test_first_expert_rows_and_counts_by_hand():
                            steps=np.array([20, 0, 12, 0]), health=np.array([18.0, 1, 2, 3]), height=np.array([9, 1, 2, 3]))
     evals = {"moec": {"world_success": [False, True, True, False], "world_steps": [50, 9, 40, 100]},
              "base": {"world_success": [True, False, False, False], "world_steps": [30, 100, 100, 100]}}
-    rows, agree = ea.first_expert_rows(moec, base, evals, [100] * 4, {2: "logs", 0: "iron_ore"})
+    rows, agree = fe.first_expert_rows(moec, base, evals, {2: "logs", 0: "iron_ore"}, limits=[100] * 4)
     assert agree == {"started": 3, "agree": 2} and [r["world"] for r in rows] == [0, 2]
     assert rows[0] == {"world": 0, "slot": 2, "tag": "logs", "sub_ok": True, "sub_ref_ok": True, "steps": 10,
                             "ref_steps": 20, "ok": False, "ref_ok": True, "health": 8.0, "ref_health": 18.0,
                             "height": 5, "ref_height": 9, "end": "died", "ref_end": "solved"}
     assert (rows[1]["end"], rows[1]["ref_end"]) == ("solved", "limit")
-    c = ea.first_expert_counts(rows)
+    c = fe.first_expert_counts(rows)
     assert (c["subgoal"]["successes"], c["subgoal"]["ref_successes"], c["subgoal"]["losses"]) == (1, 2, 1)
     assert c["subgoal"]["median_steps_both"] == [10.0, 20.0]  # only w0 completed it in both
     assert c["subgoal"]["mean_health_both"] == [8.0, 18.0] and c["subgoal"]["mean_height_both"] == [5.0, 9.0]
     assert (c["task"]["wins"], c["task"]["losses"]) == (1, 1)
     assert c["task"]["losses_by_end"] == {"died": 1, "limit": 0} and c["task"]["wins_by_ref_end"] == {"died": 0, "limit": 1}
-    assert ea.first_expert_counts([])["subgoal"]["median_steps_both"] is None
+    assert fe.first_expert_counts([])["subgoal"]["median_steps_both"] is None
 
 
 def test_deaths_by_depth_by_hand(tmp_path):
-    from experiments import expert_attribution as ea
+    from experiments import expert_attribution as ea, first_expert as fe
 
     def row(height, ref_height, end, ref_end, sub=(True, True), tag="iron_ore"):
         return {"sub_ok": sub[0], "sub_ref_ok": sub[1], "height": height, "ref_height": ref_height, "end": end,
@@ -250,15 +253,15 @@ def test_deaths_by_depth_by_hand(tmp_path):
             + [row(9, 9, "solved", "died")] * 2 + [row(10, 9, "died", "limit")]  # as high or higher: 1 / 2
             + [row(5, 9, "died", "died"), row(5, 9, "solved", "limit"),  # no discordant death
                row(5, 9, "died", "solved", sub=(True, False))])  # subgoal not completed by both: left out
-    d = ea.deaths_by_depth(rows)
+    d = fe.deaths_by_depth(rows)
     assert d["deeper"] == {"moec_died": 3, "base_died": 1, "p_value": 0.625}  # 2 * (1 + 4) / 16
     assert d["not_deeper"] == {"moec_died": 1, "base_died": 2, "p_value": 1.0}
     # Fisher's exact two-sided on [[3, 1], [1, 2]]: tables with margins (4, 3; 4, 3) and P <= P(observed).
     from math import comb
     p = [comb(4, a) * comb(3, 4 - a) / comb(7, 4) for a in range(1, 5)]  # a = the top-left cell
     assert abs(d["p_value"] - sum(x for x in p if x <= p[2] + 1e-12)) < 1e-9
-    assert ea.deaths_by_depth([{"sub_ok": True, "sub_ref_ok": True, "end": "died", "ref_end": "solved"}]) is None
-    assert ea.deaths_by_depth([])["p_value"] == 1.0
+    assert fe.deaths_by_depth([{"sub_ok": True, "sub_ref_ok": True, "end": "died", "ref_end": "solved"}]) is None
+    assert fe.deaths_by_depth([])["p_value"] == 1.0
     # --repool: the pooled first-expert part made again from a saved attribution's rows, nothing re-played.
     base = {"world": 0, "slot": 1, "steps": 10, "ref_steps": 20, "ok": False, "ref_ok": True, "health": 20.0,
             "ref_health": 20.0}
@@ -281,3 +284,87 @@ def test_deaths_by_depth_by_hand(tmp_path):
     assert "| iron_ore | 3 / 1 | 0.62 |" in md and "Pooled again" in md
     with pytest.raises(SystemExit):
         ea.main(["--repool", str(src)])  # no --out
+
+
+def _hand_first_expert_evals():
+    """MoEC's and the base's evaluations of 3 worlds with their first_expert records, read by real
+    ``SubgoalFrom``s off hand traces.  w0: slot 2 takes subgoal 0 at t=1 and completes it by t=2 (the base by
+    t=1); w1: no expert; w2: slot 0 takes subgoal 0 at t=0 and is replanned at t=2 (the base never resolves it
+    and solves the task)."""
+    from experiments import first_expert as fe
+
+    def trace(expert, acted, ptr):
+        T = len(expert)
+        return {"expert": np.array(expert), "ptr": np.array(ptr), "ptr_acted": np.array(acted),
+                "live": np.ones((T, 3), bool), "health": np.full((T, 3), 20.0), "height": np.tile([5, 9, 7], (T, 1))}
+    m = adapt.SubgoalFrom(3)
+    m.feed(trace([[-1, -1, 0], [2, -1, 0], [2, -1, 0], [-2, -1, 0]],
+                 [[0, 0, 0], [0, 0, 0], [0, 0, 0], [1, 0, 0]], [[0, 0, 0], [0, 0, 0], [0, 0, -1], [1, 0, 0]]))
+    m.finish([True, False, False])
+    b = adapt.SubgoalFrom(3, (m.t0, m.p0))
+    b.feed(trace([[-1, -1, -1]] * 4, [[0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 0, 0]], [[0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 0, 0]]))
+    b.finish([True, False, True])
+    evals = {"moec": {"world_success": [True, False, False], "world_end": ["solved", "limit", "died"],
+                      "first_expert": fe.record(m)},
+             "base": {"world_success": [True, False, True], "world_end": ["solved", "limit", "solved"],
+                      "first_expert": fe.record(b)}}
+    return evals
+
+
+def test_first_expert_records_pair_each_world_from_the_saved_evaluations():
+    import json
+
+    from experiments import first_expert as fe
+    evals = json.loads(json.dumps(_hand_first_expert_evals()))  # through JSON, as a run saves them
+    rows, agree = fe.from_evals(evals, {2: "logs", 0: "iron_ore"})
+    assert agree == {"started": 2, "agree": 2}
+    assert [(r["world"], r["slot"], r["tag"], r["sub_ok"], r["sub_ref_ok"], r["steps"], r["ref_steps"], r["end"],
+             r["ref_end"]) for r in rows] == [(0, 2, "logs", True, True, 2, 1, "solved", "solved"),
+                                              (2, 0, "iron_ore", False, True, 3, 4, "died", "solved")]
+    pooled = fe.pool(rows, agree)
+    assert pooled["first_all"]["task"]["losses"] == 1 and pooled["first_all"]["subgoal"]["losses"] == 1
+    assert pooled["first_all"]["task"]["losses_by_end"] == {"died": 1, "limit": 0}
+    md = "\n".join(fe.markdown(pooled, "## heading"))
+    assert md.startswith("## heading") and "| iron_ore | 1 | 0 | 1 | +0 / -1 | 1.00 |" in md
+    # A base evaluation that followed other starts is left out there; records missing: no pairing at all.
+    bad = json.loads(json.dumps(evals))
+    bad["base"]["first_expert"]["t0"][2] = 1
+    assert fe.from_evals(bad, {})[1] == {"started": 2, "agree": 1}
+    del bad["base"]["first_expert"]
+    assert fe.from_evals(bad, {}) is None
+    with pytest.raises(ValueError, match="lacks"):
+        fe.from_record({"t0": [0]})
+
+
+def test_report_carries_the_first_expert_pairing_per_slot():
+    evals = _hand_first_expert_evals()
+    for e in evals.values():
+        e["tasks"] = {"wooden_pickaxe": {"success_rate": 0.5, "group": "Wooden"}}
+    ad = {"rounds": [{"round": 0, "trained": [{"subgoal": "mine logs x1", "slot": 2, "inserted": True, "own_before": 0.0,
+                                               "own_after": 0.5, "own": {"fresh": {"base": 0.0, "expert": 0.5}}}]}],
+          "memory": {"logs": [{"slot": 2}], "iron_ore": [{"slot": 0}]}}
+    first = report.first_expert_pooled(evals, ad)
+    assert set(first["by_slot"]) == {"0", "2"} and first["by_slot"]["2"]["task"]["worlds"] == 1
+    s = report.summary(evals, ad)
+    assert s["first_expert"]["first_agree"] == {"started": 2, "agree": 2}
+    assert s["experts"][0]["first_vs_base"]["subgoal"]["successes"] == 1
+    md = report.expert_table(ad, None, None, first)
+    assert "as first expert: MoEC vs base" in md and "1: subgoal 1 vs 1, task 1 vs 1 (+0/-0, p = 1.00)" in md
+    assert report.first_expert_pooled({"moec": {}, "base": {}}, ad) is None
+    assert "as first expert" not in report.expert_table(ad)
+
+
+def test_seeds_pool_the_first_expert_pairing_over_runs():
+    from experiments import seeds
+    hand = _hand_first_expert_evals()
+    runs = [_run(s, hand["base"]["world_success"], hand["moec"]["world_success"], [True] * 3) for s in (0, 1)]
+    assert "first_expert" not in seeds.pool(runs)["protocols"]["held_out"]  # runs without the records
+    for _, res in runs:
+        for v in ("moec", "base"):
+            res["evaluations"][v] |= {k: hand[v][k] for k in ("first_expert", "world_end")}
+        res["adaptation"] = {"memory": {"logs": [{"slot": 2}], "iron_ore": [{"slot": 0}]}}
+    out = seeds.pool(runs)
+    fx = out["protocols"]["held_out"]["first_expert"]
+    assert fx["first_agree"] == {"started": 4, "agree": 4} and fx["first_all"]["task"]["losses"] == 2
+    assert fx["first_by_tag"]["logs"]["subgoal"]["worlds"] == 2
+    assert "### Each world's first expert against the base from the same step, pooled over seeds" in seeds.markdown(out)

@@ -139,6 +139,9 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     assert len(res["world_steps"]) == worlds.n and all(0 < s <= m for s, m in zip(res["world_steps"], limits))
     assert sum(res["world_steps"]) == sum(t["expert_steps"] + t["base_steps"] + t["macro_steps"]
                                           for t in res["tasks"].values())
+    # How each ended: solved, or not and before its limit (died), or at it.
+    assert res["world_end"] == ["solved" if ok else "died" if s < m else "limit"
+                                for ok, s, m in zip(res["world_success"], res["world_steps"], limits)]
     # Per expert in the evaluation: its routed episodes add up to the episode count, its steps to the tasks'.
     ex = res["experts"]
     assert sum(e["episodes"] for e in ex.values()) == res["expert_episodes"]
@@ -224,8 +227,8 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     no_wall = lambda ev: {k: {f: x for f, x in v.items() if f not in ("wall_s", "batch")} for k, v in ev.items()}  # noqa: E731
     assert no_wall(cut["evaluations"]) == no_wall(whole["evaluations"])
     # The batched path ran, one episode per protocol (the default preset has two).
-    assert cut["evaluations"]["moec"]["batch"]["variants"] == ["base", "moec"]
-    assert cut["evaluations"]["base@rerun"]["batch"]["variants"] == ["base@rerun", "moec@rerun"]
+    assert cut["evaluations"]["moec"]["batch"]["variants"] == ["moec", "base"]  # MoEC first: the base follows it
+    assert cut["evaluations"]["base@rerun"]["batch"]["variants"] == ["moec@rerun", "base@rerun"]
     assert "batch" not in whole["evaluations"]["moec"]
     no_round_wall = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
     assert no_round_wall(cut["adaptation"]["rounds"]) == no_round_wall(whole["adaptation"]["rounds"])
@@ -255,6 +258,12 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert ag["agree"] == ag["started"] == len(r["first_rows"])  # both episodes agree up to each first expert
     assert sum(e["first"]["task"]["worlds"] for e in r["experts"]) == ag["started"]
     assert (tmp_path / "attr" / "expert_attribution.md").read_text().startswith("# Experts against the base")
+    # The run's own first-expert records (read while it evaluated, batched here) give the re-play's rows.
+    from experiments import first_expert
+    rows, agree = first_expert.from_evals(ev, report_lib.slot_tags(more["adaptation"]["memory"]))
+    assert rows == r["first_rows"] and agree == r["first_agree"]
+    assert more["summary"]["first_expert"]["first_agree"] == agree
+    assert "## Each world's first expert against the base" in (tmp_path / "cut" / "report.md").read_text()
 
 
 def test_sign_test_and_paired_counts_by_hand():
