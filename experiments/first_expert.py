@@ -150,16 +150,16 @@ def pool_first(runs: dict) -> dict:
     return pool(rows, {k: sum(r["first_agree"][k] for r in runs.values()) for k in ("started", "agree")})
 
 
-def markdown(pooled: dict, heading: str) -> list[str]:
-    """Report lines of :func:`pool`'s output: the per-tag table under ``heading``, then the deaths-by-depth
-    table (where the rows have heights)."""
+def markdown(pooled: dict, heading: str, intro: str = "") -> list[str]:
+    """Report lines of :func:`pool`'s output: the per-tag table under ``heading`` (and ``intro``, a paragraph),
+    then the deaths-by-depth table (where the rows have heights)."""
     _p = fmt_p
 
     def cell(a):
         return f"{a['worlds']} | {a['successes']} | {a['ref_successes']} | +{a['wins']} / -{a['losses']} | {_p(a['p_value'])}"
 
     ag = pooled["first_agree"]
-    lines = [heading, "",
+    lines = [heading, "", *([intro, ""] if intro else []),
              f"Worlds that ran an expert: {ag['started']}; the base episode reached t0 on the same subgoal in "
              f"{ag['agree']} of them" + (" (all, as it should)" if ag["agree"] == ag["started"] else
                                           " (**not all**: the rest are left out)") + ". First subgoal: the subgoal "

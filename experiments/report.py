@@ -555,10 +555,11 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           expert_table(ad, ev.get("moec"), expert_attribution(ev), first), "", *attribution_note(ev)]
     if first is not None:
         from experiments import first_expert
-        md += [*first_expert.markdown(first, "## Each world's first expert against the base from the same step"),
-               "", "MoEC's and the base's evaluations play the same resets and per-world action noise, so a world's "
-               "two episodes are the same until its first expert runs (t0); from there the base's episode is that "
-               "world without any expert. Per world: `first_expert` in `evals/moec.json` and `evals/base.json`.", ""]
+        md += [*first_expert.markdown(
+            first, "## Each world's first expert against the base from the same step",
+            "MoEC's and the base's evaluations play the same resets and per-world action noise, so a world's two "
+            "episodes are the same until its first expert runs (t0); from there the base's episode is that world "
+            "without any expert. Per world: `first_expert` in `evals/moec.json` and `evals/base.json`."), ""]
     log = attribution_log(ad)
     if len(log):
         staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)
