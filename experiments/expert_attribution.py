@@ -179,9 +179,11 @@ def repool(ap, a, argv) -> dict:
         out = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         ap.error(f"{str(path)!r} is not a readable expert_attribution.json ({e})")
-    if not isinstance(out, dict) or not all(k in out for k in ("runs", "pooled", "command")) or not all(
-            "first_rows" in r for r in out["runs"].values()):
-        ap.error(f"{str(path)!r} lacks runs / pooled / command or the runs' first_rows: not an expert_attribution.json")
+    top = ("runs", "pooled", "command", "commit", "protocol", "machine", "wall_s")
+    per_run = ("first_rows", "first_agree", "experts", "none", "reproduced", "seed")
+    if (not isinstance(out, dict) or not all(k in out for k in top) or not isinstance(out["runs"], dict)
+            or not all(isinstance(r, dict) and all(k in r for k in per_run) for r in out["runs"].values())):
+        ap.error(f"{str(path)!r} is not an expert_attribution.json: it needs {list(top)} and, per run, {list(per_run)}")
     out["pooled"] |= pool_first(out["runs"])
     out["repooled"] = {"command": "python -m experiments.expert_attribution " + shlex.join(
         argv if argv is not None else sys.argv[1:]), "commit": run.git_commit()}
@@ -205,16 +207,20 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m experiments.expert_attribution", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dirs", nargs="+", help="run directories with their adaptation checkpoints (adapt/round_*)")
-    ap.add_argument("--protocol", default="held_out", choices=adapt.PROTOCOLS)
-    ap.add_argument("--compact-min", type=int, default=64,
-                    help="the evaluations' batch compaction (adapt.compact_min; 0: off; the same results)")
+    ap.add_argument("--protocol", default=None, choices=adapt.PROTOCOLS, help="default: held_out")
+    ap.add_argument("--compact-min", type=int, default=None,
+                    help="the evaluations' batch compaction (adapt.compact_min; 0: off; the same results; default 64)")
     ap.add_argument("--out", default=None, help="output directory (default: the first run's parent)")
     ap.add_argument("--repool", action="store_true",
                     help="RUN_DIR is an expert_attribution.json: pool its per-world rows again (e.g. after this "
                          "command gained a table) and write the .json / .md to --out, without re-playing anything")
     a = ap.parse_args(argv)
     if a.repool:
+        if a.protocol is not None or a.compact_min is not None:
+            ap.error("--repool re-pools saved rows: --protocol and --compact-min do not apply")
         return repool(ap, a, argv)
+    a.protocol = a.protocol or "held_out"
+    a.compact_min = 64 if a.compact_min is None else a.compact_min
     names = [Path(d).name for d in a.run_dirs]
     if len(set(names)) != len(names):
         ap.error(f"run directories need distinct names, got {names}")

@@ -23,8 +23,9 @@ FIELDS = ("t0", "p0", "slot", "agree", "ok", "steps", "health", "height")
 
 def record(sub) -> dict:
     """An evaluation's ``first_expert`` record from its finished ``adapt.SubgoalFrom`` (per world, lists,
-    ``world_success``'s order): ``t0`` / ``p0`` / ``slot`` (the starts: MoEC's own, or the ones a base
-    evaluation followed), ``agree``, ``ok``, ``steps``, ``health``, ``height``."""
+    ``world_success``'s order): ``t0`` / ``p0`` (the starts: MoEC's own, or the ones a base evaluation
+    followed), ``slot`` (MoEC's first expert; -1 in a base evaluation's record), ``agree``, ``ok``, ``steps``,
+    ``health``, ``height``."""
     agree = sub.agree
     return {"t0": [int(x) for x in sub.t0], "p0": [int(x) for x in sub.p0], "slot": [int(x) for x in sub.slot],
             "agree": [bool(x) for x in agree], "ok": [bool(x) for x in sub.ok], "steps": [int(x) for x in sub.steps],
@@ -75,13 +76,16 @@ def first_expert_rows(moec, base, evals: dict, slot_tag: dict, limits=None) -> t
 
 def from_evals(evals: dict, slot_tag: dict) -> tuple[list[dict], dict] | None:
     """:func:`first_expert_rows` from a run's saved ``moec`` and ``base`` evaluations (their ``first_expert``
-    records and ``world_end``); None where either lacks them (runs before the record, batched copies)."""
+    records and ``world_end``); None where either lacks them (runs made before the records).  Records of
+    another length than the evaluations' worlds raise ``ValueError`` (both evaluations play the same worlds)."""
     m, b = evals.get("moec", {}), evals.get("base", {})
     if not all("first_expert" in e and "world_end" in e for e in (m, b)):
         return None
     fm, fb = from_record(m["first_expert"]), from_record(b["first_expert"])
-    if fm.t0.shape != fb.t0.shape:
-        return None
+    n = {len(m["world_success"]), len(b["world_success"]), len(m["world_end"]), len(b["world_end"])}
+    if len(n) != 1 or any(len(getattr(f, k)) not in n for f in (fm, fb) for k in FIELDS):
+        raise ValueError(f"first_expert records and world lists of the moec and base evaluations differ in length "
+                         f"(worlds: {sorted(n)}, records: {len(fm.t0)} / {len(fb.t0)}): not one run's evaluations")
     # A base evaluation that followed other starts (e.g. MoEC's re-made on resume on another machine) does not
     # pair there: those worlds are left out and counted as not agreeing.
     fb.agree = fb.agree & (fb.t0 == fm.t0) & (fb.p0 == fm.p0)

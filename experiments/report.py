@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from envs import tasks as task_lib
-from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from experiments.stats import bootstrap_diff_ci, fmt_p as _p, paired_counts, sign_test  # noqa: F401 (re-exported)
+from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}

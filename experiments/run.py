@@ -319,32 +319,35 @@ def max_batch(cfg) -> int:
 
 
 class _FirstExpertCopies:
-    """``adapt.SubgoalFrom`` for the MoEC copy and the base copy (if any) of a batched evaluation episode: each
-    chunk feeds MoEC's rows first, then the base's, which follow the starts MoEC found so far (the copies play
-    in lockstep, so a start is known before the base's rows of its step are read)."""
+    """``adapt.SubgoalFrom`` readers of a batched evaluation episode's copies: the MoEC copy's (finds the
+    starts) and the base copy's (follows them).  Each chunk feeds MoEC's rows first; the copies play in
+    lockstep, so a start is known before the base's rows of its step are read.  Without a MoEC copy in the
+    batch, the base copy follows ``starts`` (MoEC's, from its saved evaluation)."""
 
-    def __init__(self, moec: int, base: int | None, n: int):
-        self.n, self.moec = n, adapt.SubgoalFrom(n)
-        self.subs = {moec: self.moec}
+    def __init__(self, moec: int | None, base: int | None, n: int, starts=None):
+        self.n, self.subs, self.moec = n, {}, None
+        if moec is not None:
+            self.moec = self.subs[moec] = adapt.SubgoalFrom(n)
         if base is not None:
-            self.subs[base] = adapt.SubgoalFrom(n, (self.moec.t0, self.moec.p0))
-        self.order = [moec] + ([] if base is None else [base])
+            self.subs[base] = adapt.SubgoalFrom(n, starts if moec is None else (np.full(n, -1), np.full(n, -1)))
+        self.order = ([] if moec is None else [moec]) + ([] if base is None else [base])
 
     def feed(self, trace: dict) -> None:
         for v in self.order:
             sub = self.subs[v]
-            if sub is not self.moec:
-                sub.t0, sub.p0 = self.moec.t0.copy(), self.moec.p0.copy()
+            if self.moec is not None and sub is not self.moec:
+                sub.add_starts(self.moec.t0, self.moec.p0)
             sub.feed({k: np.asarray(trace[k])[:, v * self.n:(v + 1) * self.n] for k in adapt.SubgoalFrom.KEYS})
 
 
-def _first_expert_copies(hows: list[dict], n: int) -> _FirstExpertCopies | None:
-    """The first-expert readers of a batch of maskable variants, or None without a plain MoEC copy."""
-    plain = [i for i, h in enumerate(hows) if _plain(h, "all")]
-    if not plain:
+def _first_expert_copies(hows: list[dict], n: int, starts=None) -> _FirstExpertCopies | None:
+    """The first-expert readers of a batch of maskable variants (``starts``: MoEC's of this protocol, where
+    its evaluation is already done), or None when there is nothing to read."""
+    moec = next((i for i, h in enumerate(hows) if _plain(h, "all")), None)
+    base = next((i for i, h in enumerate(hows) if _plain(h, "empty")), None)
+    if moec is None and (base is None or starts is None):
         return None
-    base = [i for i, h in enumerate(hows) if _plain(h, "empty")]
-    return _FirstExpertCopies(plain[0], base[0] if base else None, n)
+    return _FirstExpertCopies(moec, base, n, starts)
 
 
 def _shipped(how: dict) -> bool:
@@ -408,6 +411,9 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 fx = evals[name].get("first_expert")
                 if _plain(how, "all") and fx is not None:
                     starts[proto(how)] = (np.asarray(fx["t0"]), np.asarray(fx["p0"]))
+                elif _plain(how, "all"):
+                    log(f"[run] {name}: loaded without first_expert records (made before them), so the base "
+                        "evaluation is not paired with its first experts; python -m experiments.expert_attribution does it")
                 bar.update(horizon)
                 continue
             if cfg.eval_copies > 1 and _maskable(how):
@@ -417,7 +423,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     t0 = time.time()
                     names = [n2 for n2, _ in batch]
                     masks = np.stack([variant_mask(h2, st.memory, cfg.seed) for _, h2 in batch])
-                    subs = _first_expert_copies([h2 for _, h2 in batch], worlds.n)
+                    subs = _first_expert_copies([h2 for _, h2 in batch], worlds.n, starts.get(proto(how)))
                     results = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names,
                                                       progress=lambda k, v=len(batch): bar.update(k * v),
                                                       key=adapt.protocol_key(proto(how), cfg.seed),
@@ -429,7 +435,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                             res["first_expert"] = first_expert.record(subs.subs[v])
                         res["batch"] = {"variants": names, "wall_s": wall}
                         record(n2, res, wall / len(batch))
-                    if subs is not None:
+                    if subs is not None and subs.moec is not None:
                         starts[proto(how)] = (subs.moec.t0, subs.moec.p0)
                     continue
             memory, cp = st.memory, pipe.cp

@@ -200,6 +200,7 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
             entry["experts_by_tag"]["(no expert)"] = pooled_counts([x["none"] for x in tw])
         firsts = [first_expert.from_evals(e, report.slot_tags(r.get("adaptation", {}).get("memory")))
                   for e, (_, r) in zip(per, runs)]
+        entry["runs_without_first_expert"] = sum(x is None for x in firsts)
         if all(x is not None for x in firsts):  # runs that record each world's first expert (first_expert)
             entry["first_expert"] = first_expert.pool(
                 [row for rows, _ in firsts for row in rows],
@@ -274,6 +275,10 @@ def markdown(pooled: dict) -> str:
         if e.get("first_expert"):
             lines += ["", *first_expert.markdown(e["first_expert"], "### Each world's first expert against the base "
                                                                     "from the same step, pooled over seeds"), ""]
+        elif e.get("runs_without_first_expert"):
+            lines += ["", f"- {e['runs_without_first_expert']} of the runs do not record each world's first expert "
+                          "(`first_expert`, added after them); `python -m experiments.expert_attribution RUN_DIR ...` "
+                          "pairs them by re-playing."]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

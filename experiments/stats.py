@@ -8,7 +8,7 @@ import numpy as np
 
 
 def fmt_p(p: float) -> str:
-    """A p-value as the tables print it (two significant digits, ``< 0.001`` below that)."""
+    """A p-value as the tables print it: two decimals, three below 0.01, ``< 0.001`` below that."""
     return "< 0.001" if p < 0.001 else f"{p:.3f}" if p < 0.01 else f"{p:.2f}"
 
 

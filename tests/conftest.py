@@ -1,7 +1,16 @@
 """Shared fixtures: a tiny world and its compiled reset/step, compiled once per session."""
 from __future__ import annotations
 
-import jax
+import os
+
+# Most of this suite's time is XLA compiling small programs on 2 cores.  LLVM's -O0 backend compiles them
+# faster and the tiny worlds still run quickly unoptimised (the README's test section: 742 s vs 1,086 s for the
+# suite on the 2-core CI machine).  Tests only, set before JAX starts its backend (and inherited by the CLI subprocesses);
+# the library, runs and benchmarks keep XLA's defaults.  MOEC_TEST_XLA_OPT=1 keeps the default level.
+if os.environ.get("MOEC_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 import pytest

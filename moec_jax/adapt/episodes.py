@@ -123,6 +123,20 @@ class SubgoalFrom:
         self._last = (np.zeros(n, np.float32), np.zeros(n, np.int64))  # health, height at the last live step
         self.t = 0  # steps fed so far
 
+    def add_starts(self, t0, p0) -> None:
+        """Follow mode, fed in lockstep with the episode that finds the starts (batched copies): take the starts
+        found so far.  A world's start may be added (before its step is fed), never changed."""
+        if self.discover:
+            raise ValueError("add_starts is for a SubgoalFrom that follows starts, not one that finds them")
+        t0, p0 = np.asarray(t0, np.int64), np.asarray(p0, np.int64)
+        had = self.t0 >= 0
+        changed = had & ((t0 != self.t0) | (p0 != self.p0))
+        late = ~had & (t0 >= 0) & (t0 < self.t)
+        if changed.any() or late.any():
+            raise ValueError(f"starts changed in worlds {np.nonzero(changed)[0].tolist()} or were added for steps "
+                             f"already fed in worlds {np.nonzero(late)[0].tolist()}")
+        self.t0, self.p0 = t0.copy(), p0.copy()
+
     @property
     def agree(self) -> np.ndarray:
         """bool ``[N]``: the world has a start and reached it live on subgoal p0."""

@@ -51,7 +51,7 @@ def evaluate_variants(pipe: Pipeline, worlds: Worlds, trials: int, memory, masks
     in one episode of V copies of ``worlds`` (``Pipeline.episode(masks=...)``): every copy sees the
     resets, action noise and env keys a separate ``evaluate_frozen`` of its masked memory would, so
     each result is that evaluation's, up to the float rounding of a larger batch (``ControllerSpec.copies``;
-    bitwise on XLA's CPU backend in the tests and on the default preset).  ``names [V]`` label each copy's judge verdicts (their
+    bitwise on XLA's CPU backend in the tests, at the default and at -O0 optimisation, and on the default preset).  ``names [V]`` label each copy's judge verdicts (their
     ``stage``; ``world`` within the copy).  ``on_trace``: sees every chunk's trace of all ``V x N`` rows, copy
     ``v``'s worlds in rows ``v N .. (v + 1) N - 1``.  Returns one ``evaluate_frozen`` dict per variant."""
     masks = np.asarray(masks, bool)
@@ -103,7 +103,8 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
 
 def world_ends(success, steps, limits) -> list[str]:
     """How each world's episode ended: ``solved``; ``died`` (ended before its step limit without the task: in
-    VoxelCraft an episode ends only by success, death or the limit, ``rollout.track_outcome``); or ``limit``."""
+    VoxelCraft an episode ends only by success, death or the limit, ``rollout.track_outcome``); or ``limit``
+    (a death on the very last allowed step is counted here too: the steps alone cannot tell it apart)."""
     return ["solved" if ok else "died" if s < lim else "limit"
             for ok, s, lim in zip(np.asarray(success, bool), np.asarray(steps), np.asarray(limits))]
 

@@ -368,3 +368,70 @@ def test_seeds_pool_the_first_expert_pairing_over_runs():
     assert fx["first_agree"] == {"started": 4, "agree": 4} and fx["first_all"]["task"]["losses"] == 2
     assert fx["first_by_tag"]["logs"]["subgoal"]["worlds"] == 2
     assert "### Each world's first expert against the base from the same step, pooled over seeds" in seeds.markdown(out)
+
+
+def test_batched_copies_read_first_experts_as_separate_evaluations_would():
+    """Two copies (MoEC rows 0-2, base rows 3-5) of one random trace, fed in chunks: the lockstep readers give
+    the records of a MoEC reader and a base reader fed their own rows; a lone base copy follows saved starts."""
+    import json
+
+    from experiments import first_expert as fe, run
+    rng = np.random.default_rng(3)
+    n, T = 3, 12
+    trace = {"expert": rng.choice([-2, -1, 0, 1], size=(T, 2 * n)), "ptr": rng.integers(-1, 3, (T, 2 * n)),
+             "ptr_acted": rng.integers(0, 3, (T, 2 * n)), "live": rng.random((T, 2 * n)) < 0.9,
+             "health": rng.uniform(0, 20, (T, 2 * n)).astype(np.float32), "height": rng.integers(0, 20, (T, 2 * n)),
+             "entropy": np.zeros((T, 2 * n))}
+    chunks = [slice(0, 5), slice(5, 12)]
+    hows = [{"memory": "all"}, {"memory": "empty"}]
+    subs = run._first_expert_copies(hows, n)
+    for c in chunks:
+        subs.feed({k: v[c] for k, v in trace.items()})
+    m, b = adapt.SubgoalFrom(n), None
+    for c in chunks:
+        m.feed({k: v[c, :n] for k, v in trace.items()})
+    b = adapt.SubgoalFrom(n, (m.t0, m.p0))
+    for c in chunks:
+        b.feed({k: v[c, n:] for k, v in trace.items()})
+    for sub in (m, b, *subs.subs.values()):
+        sub.finish(np.zeros(n, bool))
+    assert m.discover and (m.t0 >= 0).any()  # the trace has first experts to follow
+    assert json.dumps(fe.record(subs.subs[0])) == json.dumps(fe.record(m))
+    assert json.dumps(fe.record(subs.subs[1])) == json.dumps(fe.record(b))
+    # MoEC already evaluated (resumed): the base copy alone follows its saved starts.
+    lone = run._first_expert_copies([{"memory": "empty"}, {"memory": "groups"}], n, (m.t0, m.p0))
+    for c in chunks:
+        lone.feed({k: np.concatenate([v[c, n:], v[c, :n]], 1) for k, v in trace.items()})
+    lone.subs[0].finish(np.zeros(n, bool))
+    assert json.dumps(fe.record(lone.subs[0])) == json.dumps(fe.record(b))
+    assert run._first_expert_copies([{"memory": "empty"}], n) is None  # nothing to follow
+    # A follower's starts may be added before their step, never changed.
+    f = adapt.SubgoalFrom(n, (np.full(n, -1), np.full(n, -1)))
+    f.add_starts([2, -1, -1], [0, -1, -1])
+    with pytest.raises(ValueError, match="changed"):
+        f.add_starts([3, -1, -1], [0, -1, -1])
+    f.feed({k: v[:5, :n] for k, v in trace.items()})
+    with pytest.raises(ValueError, match="already fed"):
+        f.add_starts([2, 4, -1], [0, 0, -1])
+    with pytest.raises(ValueError, match="follows starts"):
+        adapt.SubgoalFrom(n).add_starts([0] * n, [0] * n)
+
+
+def test_first_expert_records_of_the_wrong_length_and_repool_arguments_are_refused(tmp_path):
+    from experiments import expert_attribution as ea, first_expert as fe, seeds
+    evals = _hand_first_expert_evals()
+    evals["base"]["world_success"] = evals["base"]["world_success"][:2]
+    with pytest.raises(ValueError, match="differ in length"):
+        fe.from_evals(evals, {})
+    src = tmp_path / "a.json"
+    src.write_text("{}")
+    for extra in (["--protocol", "rerun"], ["--compact-min", "0"]):
+        with pytest.raises(SystemExit):
+            ea.main(["--repool", str(src), "--out", str(tmp_path / "o"), *extra])
+    with pytest.raises(SystemExit):  # not an attribution
+        ea.main(["--repool", str(src), "--out", str(tmp_path / "o")])
+    hand = _hand_first_expert_evals()
+    runs = [_run(s, hand["base"]["world_success"], hand["moec"]["world_success"], [True] * 3) for s in (0, 1)]
+    out = seeds.pool(runs)
+    assert out["protocols"]["held_out"]["runs_without_first_expert"] == 2
+    assert "do not record each world's first expert" in seeds.markdown(out)

@@ -1,6 +1,7 @@
 """Two-stage routing (Eq. 3-7, 18) against a NumPy reference; edge cases; jit/vmap."""
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -205,8 +206,12 @@ def test_per_world_slot_mask_matches_a_restricted_memory(route_jit):
     got = jax.jit(route, static_argnums=3)(mem, g, z, CFG, jnp.asarray(live))
     for b in range(B):
         want = route_jit(mem.replace(valid=mem.valid & jnp.asarray(live[b])), g[b:b + 1], z[b:b + 1], CFG)
-        for f in ("index", "used_base", "best_score", "confidence"):
+        for f in ("index", "used_base"):  # the decision: exactly the restricted memory's
             np.testing.assert_array_equal(np.asarray(getattr(got, f))[b], np.asarray(getattr(want, f))[0])
+        for f in ("best_score", "confidence"):  # floats of a batch-B and a batch-1 program: bitwise at XLA's
+            # default optimisation level, within an ulp at the tests' -O0 (tests/conftest.py)
+            np.testing.assert_allclose(np.asarray(getattr(got, f))[b], np.asarray(getattr(want, f))[0],
+                                       rtol=1e-6 if "optimization_level=0" in os.environ.get("XLA_FLAGS", "") else 0)
     assert (np.asarray(got.index) != np.asarray(route_jit(mem, g, z, CFG).index)).any()  # the mask mattered
 
 
