@@ -52,11 +52,15 @@ def table1(evals: dict, names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def per_task(evals: dict, names: list[str]) -> str:
+def per_task(evals: dict, names: list[str], order: list[str] | None = None) -> str:
+    """Per-task success % of each of ``names``, rows in ``order`` (the run's task order; results.json sorts
+    its keys) or the evaluation's own."""
     names = [n for n in names if n in evals and "tasks" in evals[n]]
     lines = ["| task | group | trials | " + " | ".join(LABELS.get(n, n) for n in names) + " | MoEC steps on experts |",
              "|---|---|---:|" + "---:|" * len(names) + "---:|"]
-    for t, r in evals[names[0]]["tasks"].items():
+    tasks = evals[names[0]]["tasks"]
+    for t in [t for t in order if t in tasks] + [t for t in tasks if t not in order] if order else tasks:
+        r = tasks[t]
         cells = [_pct(evals[n]["tasks"][t]["success_rate"]) for n in names]
         m = evals.get("moec", {}).get("tasks", {}).get(t, {})
         exp = m.get("expert_steps", 0)
@@ -546,7 +550,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           *protocol_notes(results),
           "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
           + " ".join(judge_note(n, ev[n]) for n in main if "judge" in ev[n]), "",
-          "## Per task (success %)", "", per_task(ev, main), "",
+          "## Per task (success %)", "", per_task(ev, main, cfg.task_names()), "",
           "## Adaptation", "", adaptation_table(ad), "", adaptation_judge_note(ad), "",
           *_section("### Merge gates", merge_gate_table(ad, *_merge_thresholds(cfg))),
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "

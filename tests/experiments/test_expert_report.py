@@ -435,3 +435,11 @@ def test_first_expert_records_of_the_wrong_length_and_repool_arguments_are_refus
     out = seeds.pool(runs)
     assert out["protocols"]["held_out"]["runs_without_first_expert"] == 2
     assert "do not record each world's first expert" in seeds.markdown(out)
+
+
+def test_per_task_rows_follow_the_run_task_order():
+    ev = {"base": {"tasks": {"a": {"success_rate": 0.5, "group": "G", "trials": 2},
+                             "b": {"success_rate": 1.0, "group": "G", "trials": 2}}}}
+    rows = lambda md: [line.split(" | ")[0] for line in md.splitlines()[2:]]  # noqa: E731
+    assert rows(report.per_task(ev, ["base"], ["b", "a"])) == ["| b", "| a"]
+    assert rows(report.per_task(ev, ["base"])) == ["| a", "| b"]  # the evaluation's own order
