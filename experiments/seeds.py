@@ -276,7 +276,7 @@ def markdown(pooled: dict) -> str:
             lines += ["", *first_expert.markdown(e["first_expert"], "### Each world's first expert against the base "
                                                                     "from the same step, pooled over seeds"), ""]
         elif e.get("runs_without_first_expert"):
-            lines += ["", f"- {e['runs_without_first_expert']} of the runs do not record each world's first expert "
+            lines += [f"- {e['runs_without_first_expert']} of the runs do not record each world's first expert "
                           "(`first_expert`, added after them); `python -m experiments.expert_attribution RUN_DIR ...` "
                           "pairs them by re-playing."]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
