@@ -34,10 +34,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from experiments import first_expert
-from experiments.first_expert import first_expert_counts, first_expert_rows, pool_first
+from experiments.first_expert import first_expert_counts, pool_first
 
 
 def read_results(ap, run_dir: str) -> dict:
@@ -103,7 +101,9 @@ def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int
                         "own_after": r.get("own_after"), "eval_episodes": r.get("eval_episodes"),
                         "eval_successes": r.get("eval_successes"), **at["slots"][str(slot)]})
     tw = report.tag_worlds(evals, slot_tag)
-    first, agree = first_expert_rows(sub_m, sub_b, evals, slot_tag, limits=np.asarray(worlds.params.max_steps))
+    for name, sub in (("moec", sub_m), ("base", sub_b)):  # the records a run made today keeps, read the same way
+        evals[name]["first_expert"] = first_expert.record(sub)
+    first, agree = first_expert.from_evals(evals, slot_tag)
     for e in experts:
         e["first"] = first_expert_counts([x for x in first if x["slot"] == e["slot"]])
     return {"run_dir": str(run_dir), "seed": cfg.seed, "run_commit": saved.get("meta", {}).get("commit"),

@@ -40,30 +40,18 @@ def from_record(rec: dict) -> SimpleNamespace:
     return SimpleNamespace(**{k: np.asarray(rec[k]) for k in FIELDS})
 
 
-def world_ends(evaluation: dict, limits=None) -> list[str]:
-    """How each world of an evaluation dict ended (``solved`` / ``died`` / ``limit``, ``adapt.world_ends``):
-    its ``world_end`` where recorded, else from ``world_success`` / ``world_steps`` and ``limits`` (each
-    world's step limit; evaluations made before ``world_end`` was recorded)."""
-    if "world_end" in evaluation:
-        return evaluation["world_end"]
-    if limits is None:
-        raise ValueError("the evaluation has no world_end and no step limits were given")
-    from moec_jax.adapt.evaluation import world_ends as ends
-    return ends(evaluation["world_success"], evaluation["world_steps"], limits)
-
-
-def first_expert_rows(moec, base, evals: dict, slot_tag: dict, limits=None) -> tuple[list[dict], dict]:
+def first_expert_rows(moec, base, evals: dict, slot_tag: dict) -> tuple[list[dict], dict]:
     """Per world with a first expert step whose base episode agrees there (``moec``: the
     ``adapt.SubgoalFrom`` that found the starts, or :func:`from_record`; ``base``: the one that followed them;
-    ``evals``: the ``moec`` and ``base`` evaluations' dicts; ``limits``: each world's step limit, where they
-    have no ``world_end``), a row: world, slot, tag, the subgoal's outcome and steps with / without the memory
-    (``sub_ok``, ``sub_ref_ok``, ``steps``, ``ref_steps``), the task's (``ok``, ``ref_ok``), health and height
-    at the step the subgoal resolved, and how each episode ended (``end``, ``ref_end``: :func:`world_ends`).
+    ``evals``: the ``moec`` and ``base`` evaluations' dicts), a row: world, slot, tag, the subgoal's outcome
+    and steps with / without the memory (``sub_ok``, ``sub_ref_ok``, ``steps``, ``ref_steps``), the task's
+    (``ok``, ``ref_ok``), health and height at the step the subgoal resolved, and how each episode ended
+    (``end``, ``ref_end``: the evaluations' ``world_end``, ``adapt.world_ends``).
     Returns (rows, ``{"started": n, "agree": n}``)."""
     started = np.nonzero(np.asarray(moec.t0) >= 0)[0]
     agree = np.asarray(base.agree)
     m, b = evals["moec"], evals["base"]
-    end_m, end_b = world_ends(m, limits), world_ends(b, limits)
+    end_m, end_b = m["world_end"], b["world_end"]
     rows = [{"world": int(w), "slot": int(moec.slot[w]), "tag": slot_tag.get(int(moec.slot[w]), f"slot {moec.slot[w]}"),
              "sub_ok": bool(moec.ok[w]), "sub_ref_ok": bool(base.ok[w]), "steps": int(moec.steps[w]),
              "ref_steps": int(base.steps[w]), "ok": bool(m["world_success"][w]), "ref_ok": bool(b["world_success"][w]),

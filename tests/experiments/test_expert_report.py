@@ -218,17 +218,16 @@ def test_first_expert_rows_and_counts_by_hand():
 
     from experiments import expert_attribution as ea, first_expert as fe
     assert adapt.world_ends([True, False, False], [5, 5, 10], [10, 10, 10]) == ["solved", "died", "limit"]
-    assert fe.world_ends({"world_end": ["limit"]}) == ["limit"]
-    with pytest.raises(ValueError, match="no world_end"):
-        fe.world_ends({"world_success": [True], "world_steps": [3]})
     # 4 worlds: w0 and w1 ran slot 2 first, w2 slot 0; w3 no expert.  w1's base episode did not agree at t0.
     moec = SimpleNamespace(t0=np.array([3, 4, 0, -1]), slot=np.array([2, 2, 0, -1]), ok=np.array([True, True, False, False]),
                            steps=np.array([10, 7, 30, 0]), health=np.array([8.0, 1, 2, 3]), height=np.array([5, 1, 2, 3]))
     base = SimpleNamespace(agree=np.array([True, False, True, False]), ok=np.array([True, False, True, False]),
                            steps=np.array([20, 0, 12, 0]), health=np.array([18.0, 1, 2, 3]), height=np.array([9, 1, 2, 3]))
-    evals = {"moec": {"world_success": [False, True, True, False], "world_steps": [50, 9, 40, 100]},
-             "base": {"world_success": [True, False, False, False], "world_steps": [30, 100, 100, 100]}}
-    rows, agree = fe.first_expert_rows(moec, base, evals, {2: "logs", 0: "iron_ore"}, limits=[100] * 4)
+    evals = {"moec": {"world_success": [False, True, True, False],
+                      "world_end": adapt.world_ends([False, True, True, False], [50, 9, 40, 100], [100] * 4)},
+             "base": {"world_success": [True, False, False, False],
+                      "world_end": adapt.world_ends([True, False, False, False], [30, 100, 100, 100], [100] * 4)}}
+    rows, agree = fe.first_expert_rows(moec, base, evals, {2: "logs", 0: "iron_ore"})
     assert agree == {"started": 3, "agree": 2} and [r["world"] for r in rows] == [0, 2]
     assert rows[0] == {"world": 0, "slot": 2, "tag": "logs", "sub_ok": True, "sub_ref_ok": True, "steps": 10,
                             "ref_steps": 20, "ok": False, "ref_ok": True, "health": 8.0, "ref_health": 18.0,
