@@ -37,6 +37,7 @@ REPLACEABLE = np.isin(np.arange(content.NUM_BLOCKS),
 LAVA_DAMAGE = 4.0
 REGEN_EVERY = 40
 SAFE_FALL = 3
+DAMAGE_SOURCES = ("fall", "lava", "mob")  # step_with_damage's order
 
 
 def block_at(blocks, p):
@@ -224,8 +225,8 @@ def _craft(state: EnvState, action, sp: StaticEnvParams) -> EnvState:
     return state.replace(inventory=inv, fuel_credit=credit)
 
 
-def _physics(state: EnvState) -> tuple[EnvState, jax.Array]:
-    """Gravity (one cell per step), fall damage on landing, lava. Returns (state, damage)."""
+def _physics(state: EnvState) -> tuple[EnvState, jax.Array, jax.Array]:
+    """Gravity (one cell per step), fall damage on landing, lava. Returns (state, fall damage, lava damage)."""
     blocks, pos = state.blocks, state.pos
     in_water = block_at(blocks, pos) == B["water"]
     grounded = solid(blocks, pos - UP)
@@ -233,11 +234,11 @@ def _physics(state: EnvState) -> tuple[EnvState, jax.Array]:
     pos = jnp.where(falls, pos - UP, pos)
     fall_dist = jnp.where(falls & ~in_water, state.fall_dist + 1, jnp.where(in_water, 0, state.fall_dist))
     landed = solid(blocks, pos - UP)
-    damage = jnp.where(landed, jnp.maximum(fall_dist - SAFE_FALL, 0), 0).astype(jnp.float32)
+    fall = jnp.where(landed, jnp.maximum(fall_dist - SAFE_FALL, 0), 0).astype(jnp.float32)
     fall_dist = jnp.where(landed, 0, fall_dist)
     lava = (block_at(blocks, pos) == B["lava"]) | (block_at(blocks, pos + UP) == B["lava"])
-    damage = damage + jnp.where(lava, LAVA_DAMAGE, 0.0)
-    return state.replace(pos=pos, fall_dist=fall_dist, airborne=jnp.maximum(state.airborne - 1, 0)), damage
+    burn = jnp.where(lava, LAVA_DAMAGE, 0.0)
+    return state.replace(pos=pos, fall_dist=fall_dist, airborne=jnp.maximum(state.airborne - 1, 0)), fall, burn
 
 
 def task_success(state: EnvState, params: EnvParams) -> jax.Array:
@@ -293,6 +294,15 @@ def reset(key: jax.Array, params: EnvParams, sp: StaticEnvParams) -> tuple[EnvSt
 def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
          sp: StaticEnvParams) -> tuple[EnvState, TimeStep]:
     """Advance one world by one step. ``action`` i32 scalar; invalid actions are no-ops."""
+    new_state, ts, _ = step_with_damage(key, state, action, params, sp)
+    return new_state, ts
+
+
+def step_with_damage(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
+                     sp: StaticEnvParams) -> tuple[EnvState, TimeStep, jax.Array]:
+    """``step``, and the damage the agent took on it by source: f32 ``[3]`` in ``DAMAGE_SOURCES``'
+    order (fall, lava, mob after armour), before regeneration.  What tells one death from another
+    (``moec_jax.adapt.deaths``); the state and time step are ``step``'s."""
     k_att, k_use, k_mob = jax.random.split(key, 3)
     action = jnp.asarray(action, jnp.int32)
     state = _move(state, action)
@@ -301,10 +311,11 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
     state = _use(k_use, state, action)
     state = _equip(state, action)
     state = _craft(state, action, sp)
-    state, damage = _physics(state)
+    state, fall, burn = _physics(state)
     day = observation.is_day(state, params)
     mobs, mob_damage = mob_lib.update(k_mob, state, day, params, sp)
-    damage = damage + mob_damage * armour_factor(state.equipped)
+    melee = mob_damage * armour_factor(state.equipped)
+    damage = fall + burn + melee
     regen = (state.step % REGEN_EVERY == REGEN_EVERY - 1) & (state.health < 20)
     health = jnp.clip(state.health - damage + regen.astype(jnp.float32), 0.0, 20.0)
     state = state.replace(mobs=mobs, health=health, time=(state.time + 1) % params.day_length,
@@ -315,4 +326,4 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
     terminated = (health <= 0) | state.success
     truncated = (state.step >= params.max_steps) & ~terminated
     obs = observation.observe(state, params, sp, place_cell(state)[1])
-    return state, TimeStep(obs, reward, terminated, truncated, state.success)
+    return state, TimeStep(obs, reward, terminated, truncated, state.success), jnp.stack([fall, burn, melee])

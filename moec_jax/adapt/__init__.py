@@ -11,8 +11,10 @@ evaluation (Sec. 4.1), callable from research code without the CLI::
 Modules: :mod:`~moec_jax.adapt.worlds` (task worlds, seed streams), :mod:`~moec_jax.adapt.episodes`
 (expert-episode bookkeeping), :mod:`~moec_jax.adapt.pipeline` (the compiled pieces),
 :mod:`~moec_jax.adapt.rounds` (one adaptation round), :mod:`~moec_jax.adapt.evaluation` (the
-frozen protocol and the ablations' memory masks), :mod:`~moec_jax.adapt.state` (round checkpoints).
+frozen protocol and the ablations' memory masks), :mod:`~moec_jax.adapt.deaths` (what hurt a world's agent and
+who was acting when it died), :mod:`~moec_jax.adapt.state` (round checkpoints).
 """
+from moec_jax.adapt.deaths import LastSteps, death_counts, world_deaths
 from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker, SubgoalFrom
 from moec_jax.adapt.evaluation import (EXPERT_GROUPS, PROTOCOLS, evaluate_frozen, evaluate_variants, group_mask,
                                        memory_summary, protocol_key, restrict_memory, size_mask, world_ends)

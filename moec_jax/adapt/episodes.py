@@ -184,7 +184,8 @@ class EpisodeResult:
     memory slot, then base head, then macro executor; expert_episodes [(slot, success)], with
     expert_worlds the world of each; carry the final controller carry (None for one copy of a batched
     episode, ``copy``); rows the batch size of each scan chunk (``V x N`` unless the episode was compacted,
-    ``Pipeline.episode``)."""
+    ``Pipeline.episode``); last the damage by source and the acting head over each world's last live steps
+    (``deaths.LastSteps.rows``, what ``deaths.world_deaths`` reads)."""
 
     success: np.ndarray
     steps: np.ndarray
@@ -198,6 +199,7 @@ class EpisodeResult:
     carry: C.ControllerCarry | None
     expert_worlds: list | None = None
     rows: list | None = None
+    last: dict | None = None  # each world's final stretch (``deaths.LastSteps.rows``)
 
     def copy(self, v: int, copies: int) -> "EpisodeResult":
         """Copy ``v`` of an episode of ``copies`` copies of ``N / copies`` worlds
@@ -211,4 +213,5 @@ class EpisodeResult:
                              planning=self.planning[rows], control=self.control[rows], usage=self.usage[rows],
                              expert_episodes=[self.expert_episodes[i] for i in mine], env_steps=int(steps.sum()),
                              carry=None, expert_worlds=[self.expert_worlds[i] - v * n for i in mine],
-                             rows=None if self.rows is None else [r // copies for r in self.rows])
+                             rows=None if self.rows is None else [r // copies for r in self.rows],
+                             last=None if self.last is None else {k: x[rows] for k, x in self.last.items()})

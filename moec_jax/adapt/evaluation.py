@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import content
+from moec_jax.adapt import deaths
 from moec_jax.adapt.pipeline import Pipeline
 from moec_jax.adapt.worlds import ADAPT_STREAM, EVAL_STREAM, Worlds, stream_key
 from moec_jax.core import memory as mem_lib
@@ -91,10 +92,12 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
         e["successes"] += int(bool(ok))
     for k in np.nonzero(res.usage[:, :-2].sum(0))[0]:
         experts.setdefault(str(int(k)), {"episodes": 0, "successes": 0, "steps": 0})["steps"] = int(res.usage[:, k].sum())
+    ends = world_ends(res.success, res.steps, worlds.params.max_steps)
     return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "world_steps": [int(x) for x in res.steps],  # controller steps each world played (its row's live share)
-            "world_end": world_ends(res.success, res.steps, worlds.params.max_steps),
+            "world_end": ends,
+            "world_death": deaths.world_deaths(res.last, ends) if res.last is not None else [None] * len(ends),
             "world_experts": world_experts(res),
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),

@@ -16,7 +16,7 @@ import numpy as np
 
 from envs import env as env_lib, tasks as task_lib
 from envs.types import StaticEnvParams
-from moec_jax.adapt import compaction
+from moec_jax.adapt import compaction, deaths
 from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
 from moec_jax.adapt.worlds import Worlds
 from moec_jax.control import controller as C, failure as failure_lib, judge as judge_lib
@@ -295,6 +295,7 @@ class Pipeline:
             memory, cp = sharding.replicate((memory, cp), self.mesh)
         horizon = int(np.max(np.asarray(worlds.params.max_steps)))
         seg = SegmentTracker(n_all)
+        tail = deaths.LastSteps(n_all)
         usage = np.zeros((n_all, memory.capacity + 2), np.int64)
         self.judge.stage = stage
         sizes = (n_all,)
@@ -350,6 +351,7 @@ class Pipeline:
                 for rec in self.judge.records[r0:]:
                     rec.world = int(ids[rec.world])
             seg.feed(trace, succ_all, done_all)
+            tail.feed(trace)
             usage += C.expert_usage(trace, memory.capacity)
             if on_trace is not None:
                 on_trace(trace)
@@ -364,7 +366,7 @@ class Pipeline:
         return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
                              expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry,
-                             expert_worlds=seg.worlds, rows=rows)
+                             expert_worlds=seg.worlds, rows=rows, last=tail.rows())
 
     def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
         """Worlds split over the mesh; the per-slot context sums (leading axis K) and the failure

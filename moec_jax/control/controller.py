@@ -333,7 +333,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     ``[N]`` f32, failed ``[N]`` bool, psi ``[N]`` i32 (-1 where not judged), live ``[N]`` bool,
     row ``[N, 3]`` i32 the subgoal, entropy ``[N]`` f32 the acting head's policy entropy (nats),
     day ``[N]`` bool, height ``[N]`` i32 the feet's cell above the floor, health ``[N]`` the agent's (of 20),
-    all at the state acted in.
+    all at the state acted in; hurt ``[N, 3]`` f32 the damage the step dealt, by source
+    (``envs.env.DAMAGE_SOURCES``: fall, lava, mob).
     """
     sp, n = spec.sp, carry.ptr.shape[0]
     if n % spec.copies:
@@ -369,7 +370,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     use_macro = ~motor | jax.vmap(macro_lib.busy)(carry.macro)
     action = jnp.where(use_macro, m_act, sampled).astype(jnp.int32)
     macro_state = jax.tree.map(lambda a, b: jnp.where(_bcast(use_macro, a), a, b), m_state, carry.macro)
-    new_state, ts = jax.vmap(lambda k, s, a, p: env_lib.step(k, s, a, p, sp))(
+    new_state, ts, hurt = jax.vmap(lambda k, s, a, p: env_lib.step_with_damage(k, s, a, p, sp))(
         world_keys(k_env, n, spec.copies, carry.world, spec.worlds), state, action, params)
     # Episode outcome: the one definition of success / done shared with every evaluation loop.
     done, success, steps, live = track_outcome(carry.done, carry.success, carry.steps, ts)
@@ -412,7 +413,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     entropy = dagger.masked_entropy(logits)
     trace = {"expert": code, "ptr": ptr, "ptr_acted": acted, "reward": ts.reward, "failed": failed, "psi": psi, "live": live,
              "row": rows, "entropy": entropy, "day": obs.agent[:, _IS_DAY] > 0.5, "height": state.pos[:, 1] - sp.pad_y,
-             "health": state.health}
+             "health": state.health, "hurt": hurt}
     return new, trace
 
 

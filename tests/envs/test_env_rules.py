@@ -184,6 +184,40 @@ def test_lava_hurts_and_kills(jit_step, params, base):
     assert bool(ts.terminated) and float(st.health) == 0.0
 
 
+def test_step_with_damage_names_each_source(sp, params, base):
+    """``step_with_damage``: lava 4, a landing from 6 cells 6 - 3, a zombie's hit 3 (no armour), each in its own
+    column of DAMAGE_SOURCES; the state is ``step``'s."""
+    from envs import env as env_lib
+    run = jax.jit(lambda k, s, p: env_lib.step_with_damage(k, s, jnp.int32(A.NOOP), p, sp))
+    noop = jax.jit(lambda k, s, p: env_lib.step(k, s, jnp.int32(A.NOOP), p, sp))
+    src = env_lib.DAMAGE_SOURCES
+    assert src == ("fall", "lava", "mob")
+    # Lava at the feet.
+    st, ts, hurt = run(KEY, set_block(base, np.asarray(base.pos), "lava"), params)
+    np.testing.assert_array_equal(np.asarray(hurt), [0.0, 4.0, 0.0])
+    plain, _ = noop(KEY, set_block(base, np.asarray(base.pos), "lava"), params)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), st, plain))
+    # A fall of 6 cells: damage on the landing step only.
+    st = base.replace(pos=base.pos + jnp.array([0, 6, 0], jnp.int32))
+    got = []
+    for i in range(7):
+        st, ts, hurt = run(jax.random.PRNGKey(i), st, params)
+        got.append(np.asarray(hurt))
+    got = np.stack(got)
+    assert int(st.pos[1]) == int(base.pos[1])
+    np.testing.assert_array_equal(got[:, 1:], 0.0)
+    assert got[:, 0].sum() == 3.0 and (got[:, 0] > 0).sum() == 1
+    # A zombie next to the agent at night hits for 3.
+    m = base.mobs
+    cell = np.asarray(base.pos) + np.array([1, 0, 0])
+    night = base.replace(time=jnp.int32(int(params.day_length) - 1),
+                         mobs=m.replace(kind=m.kind.at[0].set(content.MOB["zombie"]), pos=m.pos.at[0].set(jnp.asarray(cell)),
+                                        health=m.health.at[0].set(20.0), cooldown=m.cooldown.at[0].set(0)))
+    st, ts, hurt = run(KEY, night, params)
+    np.testing.assert_array_equal(np.asarray(hurt), [0.0, 0.0, 3.0])
+    assert float(st.health) == float(night.health) - 3.0
+
+
 def test_killing_a_sheep_drops_wool_and_mutton(jit_step, params, base):
     st = give(base, iron_sword=1)
     m = st.mobs
