@@ -16,7 +16,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from envs.env import DAMAGE_SOURCES
 from experiments.stats import fmt_p, paired_counts, sign_test
+from moec_jax.adapt.deaths import ACTORS
 
 FIELDS = ("t0", "p0", "slot", "agree", "ok", "steps", "health", "height")
 
@@ -46,18 +48,22 @@ def first_expert_rows(moec, base, evals: dict, slot_tag: dict) -> tuple[list[dic
     ``evals``: the ``moec`` and ``base`` evaluations' dicts), a row: world, slot, tag, the subgoal's outcome
     and steps with / without the memory (``sub_ok``, ``sub_ref_ok``, ``steps``, ``ref_steps``), the task's
     (``ok``, ``ref_ok``), health and height at the step the subgoal resolved, and how each episode ended
-    (``end``, ``ref_end``: the evaluations' ``world_end``, ``adapt.world_ends``).
+    (``end``, ``ref_end``: the evaluations' ``world_end``, ``adapt.world_ends``) with, for a death, its
+    ``world_death`` entry (``death``, ``ref_death``: cause and the head acting, ``adapt.deaths``).
     Returns (rows, ``{"started": n, "agree": n}``)."""
     started = np.nonzero(np.asarray(moec.t0) >= 0)[0]
     agree = np.asarray(base.agree)
     m, b = evals["moec"], evals["base"]
     end_m, end_b = m["world_end"], b["world_end"]
+    # What hurt the agent and who acted on the dying step (``adapt.deaths``; None: not a death, or an
+    # evaluation made before these were recorded).
+    die_m, die_b = (e.get("world_death") or [None] * len(e["world_end"]) for e in (m, b))
     rows = [{"world": int(w), "slot": int(moec.slot[w]), "tag": slot_tag.get(int(moec.slot[w]), f"slot {moec.slot[w]}"),
              "sub_ok": bool(moec.ok[w]), "sub_ref_ok": bool(base.ok[w]), "steps": int(moec.steps[w]),
              "ref_steps": int(base.steps[w]), "ok": bool(m["world_success"][w]), "ref_ok": bool(b["world_success"][w]),
              "health": float(moec.health[w]), "ref_health": float(base.health[w]),
              "height": int(moec.height[w]), "ref_height": int(base.height[w]),
-             "end": end_m[w], "ref_end": end_b[w]}
+             "end": end_m[w], "ref_end": end_b[w], "death": die_m[w], "ref_death": die_b[w]}
             for w in started if agree[w]]
     return rows, {"started": int(started.size), "agree": int(agree[started].sum())}
 
@@ -125,15 +131,44 @@ def deaths_by_depth(rows: list[dict]) -> dict | None:
     return out
 
 
+def deaths_by_cause(rows: list[dict]) -> dict | None:
+    """What killed the agent where the two episodes part by a death, over :func:`first_expert_rows` rows.
+
+    The same population as :func:`deaths_by_depth`: both episodes completed the first subgoal and exactly one
+    then died before its step limit.  Per damage source (``adapt.deaths``' cause: the source that dealt the most
+    damage over the last 30 live steps) ``moec_died`` / ``base_died`` with the exact sign test: each such world
+    has one death, MoEC's or the base's, so under "the memory does not change the risk of dying of this cause"
+    the two are equally likely.  ``moec_by`` counts who chose the action on MoEC's dying step (expert / base /
+    macro) and ``moec_expert_in_window`` the MoEC deaths with an expert acting in the last 30 steps; ``base_by``
+    the same for the base's deaths (its experts are none).  None where the rows lack the death records (runs and
+    attributions made before them)."""
+    sel = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"] and (r["end"] == "died") != (r["ref_end"] == "died")]
+    if any(r.get("death" if r["end"] == "died" else "ref_death") is None for r in sel) or (rows and "death" not in rows[0]):
+        return None
+    mine = [r["death"] for r in sel if r["end"] == "died"]
+    theirs = [r["ref_death"] for r in sel if r["ref_end"] == "died"]
+    out = {"worlds": len(sel), "moec_died": len(mine), "base_died": len(theirs),
+           "p_value": sign_test(len(mine), len(theirs)), "cause": {}}
+    for c in DAMAGE_SOURCES:
+        a, b = sum(d["cause"] == c for d in mine), sum(d["cause"] == c for d in theirs)
+        out["cause"][c] = {"moec_died": a, "base_died": b, "p_value": sign_test(a, b)}
+    out["moec_by"] = {a: sum(d["by"] == a for d in mine) for a in ACTORS}
+    out["base_by"] = {a: sum(d["by"] == a for d in theirs) for a in ACTORS}
+    out["moec_expert_in_window"] = sum(d["expert_in_window"] >= 0 for d in mine)
+    return out
+
+
 def pool(rows: list[dict], agree: dict) -> dict:
     """The pooled first-expert counts of ``rows`` (one run's or several runs'): ``first_by_tag``,
-    ``first_all``, ``first_agree`` (``agree``: the summed ``{"started", "agree"}``) and ``deaths_by_depth``
-    (overall and per tag, :func:`deaths_by_depth`)."""
+    ``first_all``, ``first_agree`` (``agree``: the summed ``{"started", "agree"}``), ``deaths_by_depth`` and
+    ``deaths_by_cause`` (overall and per tag, :func:`deaths_by_depth`, :func:`deaths_by_cause`)."""
     tags = sorted({x["tag"] for x in rows})
     return {"first_by_tag": {t: first_expert_counts([x for x in rows if x["tag"] == t]) for t in tags},
             "first_all": first_expert_counts(rows), "first_agree": dict(agree),
             "deaths_by_depth": {"all": deaths_by_depth(rows),
-                                "by_tag": {t: deaths_by_depth([x for x in rows if x["tag"] == t]) for t in tags}}}
+                                "by_tag": {t: deaths_by_depth([x for x in rows if x["tag"] == t]) for t in tags}},
+            "deaths_by_cause": {"all": deaths_by_cause(rows),
+                                "by_tag": {t: deaths_by_cause([x for x in rows if x["tag"] == t]) for t in tags}}}
 
 
 def pool_first(runs: dict) -> dict:
@@ -192,4 +227,22 @@ def markdown(pooled: dict, heading: str, intro: str = "") -> list[str]:
                 continue
             lines.append(f"| {tag} | {a['moec_died']} / {a['base_died']} | {_p(a['p_value'])} | {b['moec_died']} / "
                          f"{b['base_died']} | {_p(b['p_value'])} | {_p(d['p_value'])} |")
+    dc = pooled.get("deaths_by_cause", {})
+    if dc.get("all") is not None:
+        lines += ["", "What killed the agent in those worlds: the damage source that dealt the most over its last 30 "
+                  "live steps (`adapt.deaths`), MoEC's deaths against the base's with an exact sign test per source, "
+                  "and who chose the action on MoEC's dying step (a memory expert, the base head or the macro "
+                  "executor; in brackets: MoEC deaths with an expert acting in the last 30 steps).", "",
+                  "| first expert's tag | worlds | MoEC died / base died | p | "
+                  + " | ".join(f"{c}: MoEC / base | p" for c in DAMAGE_SOURCES)
+                  + " | MoEC's dying step: expert / base / macro (expert in last 30) |",
+                  "|---|---:|---|---:|" + "---|---:|" * len(DAMAGE_SOURCES) + "---|"]
+        for tag, d in [*dc["by_tag"].items(), ("all", dc["all"])]:
+            if d is None or d["worlds"] == 0:
+                continue
+            by = d["moec_by"]
+            lines.append(f"| {tag} | {d['worlds']} | {d['moec_died']} / {d['base_died']} | {_p(d['p_value'])} | "
+                         + " | ".join(f"{d['cause'][c]['moec_died']} / {d['cause'][c]['base_died']} | "
+                                      f"{_p(d['cause'][c]['p_value'])}" for c in DAMAGE_SOURCES)
+                         + f" | {by['expert']} / {by['base']} / {by['macro']} ({d['moec_expert_in_window']}) |")
     return lines

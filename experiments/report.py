@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from envs import tasks as task_lib
+from envs.env import DAMAGE_SOURCES
 from experiments.stats import bootstrap_diff_ci, fmt_p as _p, paired_counts, sign_test  # noqa: F401 (re-exported)
+from moec_jax.adapt.deaths import death_counts
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
@@ -166,9 +168,27 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
                       for r in expert_rows(adaptation, evals.get("moec"), expert_attribution(evals), first)]
     if first is not None:
         out["first_expert"] = {k: first[k] for k in ("first_all", "first_agree")} | {
-            "deaths_by_depth": first["deaths_by_depth"]["all"]}
+            "deaths_by_depth": first["deaths_by_depth"]["all"], "deaths_by_cause": first["deaths_by_cause"]["all"]}
+    dead = death_table_counts(evals)
+    if dead:
+        out["deaths"] = dead
     out["protocol"] = protocol
     return out
+
+
+def death_table_counts(evals: dict, names=("base", "full_ft", "moec")) -> dict:
+    """Per evaluation in ``names`` that records ``world_death``: ``adapt.deaths.death_counts`` of its worlds."""
+    return {n: death_counts(evals[n]["world_death"]) for n in names if n in evals and "world_death" in evals[n]}
+
+
+def death_table(counts: dict) -> str:
+    """Markdown of :func:`death_table_counts`: per evaluation the deaths, by cause and by the head acting."""
+    lines = ["| evaluation | died | " + " | ".join(DAMAGE_SOURCES) + " | dying step: expert | base head | macro "
+             "| expert in last 30 steps |", "|---|---:|" + "---:|" * (len(DAMAGE_SOURCES) + 4)]
+    for n, c in counts.items():
+        lines.append(f"| {n} | {c['died']} | " + " | ".join(str(c["cause"][s]) for s in DAMAGE_SOURCES)
+                     + f" | {c['by']['expert']} | {c['by']['base']} | {c['by']['macro']} | {c['expert_in_window']} |")
+    return "\n".join(lines)
 
 
 def first_expert_pooled(evals: dict, adaptation: dict) -> dict | None:
@@ -564,6 +584,13 @@ def moec_report(results: dict, cfg, out: Path) -> str:
             "MoEC's and the base's evaluations play the same resets and per-world action noise, so a world's two "
             "episodes are the same until its first expert runs (t0); from there the base's episode is that world "
             "without any expert. Per world: `first_expert` in `evals/moec.json` and `evals/base.json`."), ""]
+    dead = death_table_counts(ev)
+    if dead:
+        md += ["## How episodes died", "",
+               "Every evaluation world whose episode ended before its step limit without the task, by what hurt the "
+               "agent most over its last 30 live steps (falls, lava, hostile mobs; `envs.env.step_with_damage`) and "
+               "by who chose the action on the dying step. Per world: `world_death` in `evals/*.json`.", "",
+               death_table(dead), ""]
     log = attribution_log(ad)
     if len(log):
         staged = log.stage_by_memory(PAPER_STAGE_EDGES, PAPER_STAGE_LABELS)

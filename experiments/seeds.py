@@ -150,6 +150,13 @@ def _normalised(cfg: dict) -> dict:
         return cfg  # compared as written; pool names any difference
 
 
+def _sum_counts(parts: list[dict]):
+    """Nested dicts of counts (``adapt.deaths.death_counts``) summed key by key."""
+    if isinstance(parts[0], dict):
+        return {k: _sum_counts([p[k] for p in parts]) for k in parts[0]}
+    return sum(parts)
+
+
 def pool(runs: list[tuple[dict, dict]]) -> dict:
     """The pooled comparison of ``runs`` (see the module docstring)."""
     runs = [(_normalised(cfg), res) for cfg, res in runs]
@@ -205,6 +212,9 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
             entry["first_expert"] = first_expert.pool(
                 [row for rows, _ in firsts for row in rows],
                 {k: sum(a[k] for _, a in firsts) for k in ("started", "agree")})
+        dead = [report.death_table_counts(e) for e in per]
+        if dead and all(dead):  # runs that record what each death was (world_death): the counts summed over runs
+            entry["deaths"] = {v: _sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
@@ -279,6 +289,10 @@ def markdown(pooled: dict) -> str:
             lines += [f"- {e['runs_without_first_expert']} of the runs do not record each world's first expert "
                           "(`first_expert`, added after them); `python -m experiments.expert_attribution RUN_DIR ...` "
                           "pairs them by re-playing."]
+        if e.get("deaths"):
+            lines += ["", "How the evaluation episodes died, summed over seeds (cause: what hurt the agent most over its "
+                          "last 30 live steps; the head that chose the action on the dying step):", "",
+                      report.death_table(e["deaths"]), ""]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

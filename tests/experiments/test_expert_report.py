@@ -231,7 +231,8 @@ def test_first_expert_rows_and_counts_by_hand():
     assert agree == {"started": 3, "agree": 2} and [r["world"] for r in rows] == [0, 2]
     assert rows[0] == {"world": 0, "slot": 2, "tag": "logs", "sub_ok": True, "sub_ref_ok": True, "steps": 10,
                             "ref_steps": 20, "ok": False, "ref_ok": True, "health": 8.0, "ref_health": 18.0,
-                            "height": 5, "ref_height": 9, "end": "died", "ref_end": "solved"}
+                            "height": 5, "ref_height": 9, "end": "died", "ref_end": "solved", "death": None,
+                            "ref_death": None}
     assert (rows[1]["end"], rows[1]["ref_end"]) == ("solved", "limit")
     c = fe.first_expert_counts(rows)
     assert (c["subgoal"]["successes"], c["subgoal"]["ref_successes"], c["subgoal"]["losses"]) == (1, 2, 1)
@@ -283,6 +284,43 @@ def test_deaths_by_depth_by_hand(tmp_path):
     assert "| iron_ore | 3 / 1 | 0.62 |" in md and "Pooled again" in md
     with pytest.raises(SystemExit):
         ea.main(["--repool", str(src)])  # no --out
+
+
+def test_deaths_by_cause_and_the_report_death_table_by_hand():
+    from experiments import first_expert as fe
+
+    def death(cause, by="base", window=-1):
+        return {"cause": cause, "by": by, "slot": 0 if by == "expert" else -1, "subgoal": "iron_ore",
+                "expert_in_window": window, "damage": [0.0, 0.0, 0.0]}
+
+    def row(end, ref_end, d=None, rd=None, sub=(True, True), tag="iron_ore"):
+        return {"sub_ok": sub[0], "sub_ref_ok": sub[1], "end": end, "ref_end": ref_end, "death": d, "ref_death": rd,
+                "tag": tag, "height": 0, "ref_height": 0, "steps": 1, "ref_steps": 1, "ok": False, "ref_ok": False,
+                "health": 20.0, "ref_health": 20.0}
+    rows = ([row("died", "solved", death("lava", "expert", 0))] * 5 + [row("died", "limit", death("mob", "base", 3))]
+            + [row("solved", "died", rd=death("mob"))] * 2 + [row("limit", "died", rd=death("fall", "macro"))]
+            + [row("died", "died", death("lava"), death("lava")),  # both died: not where they part
+               row("died", "solved", death("lava"), sub=(False, True))])  # first subgoal not completed by both
+    d = fe.deaths_by_cause(rows)
+    assert (d["worlds"], d["moec_died"], d["base_died"]) == (9, 6, 3)
+    assert d["p_value"] == pytest.approx(2 * sum(__import__("math").comb(9, k) for k in range(4)) / 2 ** 9)
+    assert d["cause"]["lava"] == {"moec_died": 5, "base_died": 0, "p_value": 0.0625}  # 2 / 2^5
+    assert d["cause"]["mob"]["moec_died"] == 1 and d["cause"]["mob"]["base_died"] == 2
+    assert d["cause"]["fall"] == {"moec_died": 0, "base_died": 1, "p_value": 1.0}
+    assert d["moec_by"] == {"expert": 5, "base": 1, "macro": 0} and d["moec_expert_in_window"] == 6
+    assert d["base_by"] == {"expert": 0, "base": 2, "macro": 1}
+    # Without the death records (made before them): no table.
+    assert fe.deaths_by_cause([row("died", "solved")]) is None
+    md = "\n".join(fe.markdown(fe.pool(rows, {"started": 11, "agree": 11}), "## h"))
+    assert "| iron_ore | 9 | 6 / 3 | 0.51 | 0 / 1 | 1.00 | 5 / 0 | 0.06 | 1 / 2 | 1.00 | 5 / 1 / 0 (6) |" in md
+    # Per evaluation: every death by cause and by the head on the dying step.
+    evals = {"base": {"world_death": [None, death("mob"), death("fall", "macro")]},
+             "moec": {"world_death": [death("lava", "expert", 1), None, None]}}
+    counts = report.death_table_counts(evals)
+    assert counts["base"]["cause"] == {"fall": 1, "lava": 0, "mob": 1} and counts["moec"]["by"]["expert"] == 1
+    table = report.death_table(counts)
+    assert "| base | 2 | 1 | 0 | 1 | 0 | 1 | 1 | 0 |" in table and "| moec | 1 | 0 | 1 | 0 | 1 | 0 | 0 | 1 |" in table
+    assert report.death_table_counts({"base": {}}) == {}
 
 
 def _hand_first_expert_evals():
@@ -367,6 +405,16 @@ def test_seeds_pool_the_first_expert_pairing_over_runs():
     assert fx["first_agree"] == {"started": 4, "agree": 4} and fx["first_all"]["task"]["losses"] == 2
     assert fx["first_by_tag"]["logs"]["subgoal"]["worlds"] == 2
     assert "### Each world's first expert against the base from the same step, pooled over seeds" in seeds.markdown(out)
+    assert "deaths" not in out["protocols"]["held_out"]  # runs without world_death
+    lava = {"cause": "lava", "by": "expert", "slot": 0, "subgoal": "iron_ore", "expert_in_window": 0, "damage": [0, 9, 0]}
+    for _, res in runs:
+        res["evaluations"]["moec"]["world_death"] = [None, None, lava]
+        res["evaluations"]["base"]["world_death"] = [None, None, None]
+    out = seeds.pool(runs)
+    d = out["protocols"]["held_out"]["deaths"]
+    assert d["moec"]["died"] == 2 and d["moec"]["cause"]["lava"] == 2 and d["moec"]["by"]["expert"] == 2
+    assert d["base"]["died"] == 0
+    assert "| moec | 2 | 0 | 2 | 0 | 2 | 0 | 0 | 2 |" in seeds.markdown(out)
 
 
 def test_batched_copies_read_first_experts_as_separate_evaluations_would():

@@ -142,6 +142,10 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     # How each ended: solved, or not and before its limit (died), or at it.
     assert res["world_end"] == ["solved" if ok else "died" if s < m else "limit"
                                 for ok, s, m in zip(res["world_success"], res["world_steps"], limits)]
+    # A death record exactly where the episode died; the dying step itself took the last health, so its window
+    # holds some damage.
+    assert [d is not None for d in res["world_death"]] == [e == "died" for e in res["world_end"]]
+    assert all(sum(d["damage"]) > 0 and d["cause"] in ("fall", "lava", "mob") for d in res["world_death"] if d)
     # Per expert in the evaluation: its routed episodes add up to the episode count, its steps to the tasks'.
     ex = res["experts"]
     assert sum(e["episodes"] for e in ex.values()) == res["expert_episodes"]
