@@ -300,9 +300,10 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
 
 def step_with_damage(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams,
                      sp: StaticEnvParams) -> tuple[EnvState, TimeStep, jax.Array]:
-    """``step``, and the damage the agent took on it by source: f32 ``[3]`` in ``DAMAGE_SOURCES``'
-    order (fall, lava, mob after armour), before regeneration.  What tells one death from another
-    (``moec_jax.adapt.deaths``); the state and time step are ``step``'s."""
+    """``step``, and the damage dealt to the agent on it by source: f32 ``[3]`` in ``DAMAGE_SOURCES``'
+    order (fall, lava, mob after armour), before regeneration and before health is clipped at 0 (so it may
+    exceed the health left).  What tells one death from another (``moec_jax.adapt.deaths``); the state and
+    time step are ``step``'s."""
     k_att, k_use, k_mob = jax.random.split(key, 3)
     action = jnp.asarray(action, jnp.int32)
     state = _move(state, action)

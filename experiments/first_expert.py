@@ -132,25 +132,32 @@ def deaths_by_depth(rows: list[dict]) -> dict | None:
 
 
 def deaths_by_cause(rows: list[dict]) -> dict | None:
-    """What killed the agent where the two episodes part by a death, over :func:`first_expert_rows` rows.
+    """What killed the agent after the first subgoal, MoEC against the base, over :func:`first_expert_rows` rows.
 
-    The same population as :func:`deaths_by_depth`: both episodes completed the first subgoal and exactly one
-    then died before its step limit.  Per damage source (``adapt.deaths``' cause: the source that dealt the most
-    damage over the last 30 live steps) ``moec_died`` / ``base_died`` with the exact sign test: each such world
-    has one death, MoEC's or the base's, so under "the memory does not change the risk of dying of this cause"
-    the two are equally likely.  ``moec_by`` counts who chose the action on MoEC's dying step (expert / base /
-    macro) and ``moec_expert_in_window`` the MoEC deaths with an expert acting in the last 30 steps; ``base_by``
-    the same for the base's deaths (its experts are none).  None where the rows lack the death records (runs and
-    attributions made before them)."""
-    sel = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"] and (r["end"] == "died") != (r["ref_end"] == "died")]
-    if any(r.get("death" if r["end"] == "died" else "ref_death") is None for r in sel) or (rows and "death" not in rows[0]):
+    Population: the worlds where both episodes completed the first subgoal (``worlds``), as for
+    :func:`deaths_by_depth`; completing it is itself partly the expert's doing, so every test here is
+    conditional on it.  ``moec_died`` / ``base_died``: the worlds where exactly one episode died before its step
+    limit, by whose (exact McNemar on "died").  Per damage source c (``adapt.deaths``' cause, the source that
+    dealt the most over the last 30 live steps), exact McNemar on "died of c": ``moec_died`` the worlds where MoEC's
+    episode died of c and the base's did not (it lived, or died of something else), ``base_died`` the reverse.
+    ``moec_by`` counts who chose the action on MoEC's dying step (expert / base / macro) in the worlds only MoEC
+    died in, with ``moec_expert_in_window`` those of them with an expert acting in the last 30 steps;
+    ``base_by`` the same for the worlds only the base died in.  Exploratory: one test per source and tag, not
+    corrected for their number.  None where a death lacks its record (runs and attributions made before them)."""
+    pop = [r for r in rows if r["sub_ok"] and r["sub_ref_ok"]]
+    if any((r["end"] == "died" and r.get("death") is None) or (r["ref_end"] == "died" and r.get("ref_death") is None)
+           for r in pop):
         return None
-    mine = [r["death"] for r in sel if r["end"] == "died"]
-    theirs = [r["ref_death"] for r in sel if r["ref_end"] == "died"]
-    out = {"worlds": len(sel), "moec_died": len(mine), "base_died": len(theirs),
+
+    def of(end, d):
+        return d["cause"] if end == "died" and d is not None else None
+    mine = [r["death"] for r in pop if r["end"] == "died" and r["ref_end"] != "died"]
+    theirs = [r["ref_death"] for r in pop if r["ref_end"] == "died" and r["end"] != "died"]
+    out = {"worlds": len(pop), "moec_died": len(mine), "base_died": len(theirs),
            "p_value": sign_test(len(mine), len(theirs)), "cause": {}}
     for c in DAMAGE_SOURCES:
-        a, b = sum(d["cause"] == c for d in mine), sum(d["cause"] == c for d in theirs)
+        a = sum(of(r["end"], r.get("death")) == c and of(r["ref_end"], r.get("ref_death")) != c for r in pop)
+        b = sum(of(r["ref_end"], r.get("ref_death")) == c and of(r["end"], r.get("death")) != c for r in pop)
         out["cause"][c] = {"moec_died": a, "base_died": b, "p_value": sign_test(a, b)}
     out["moec_by"] = {a: sum(d["by"] == a for d in mine) for a in ACTORS}
     out["base_by"] = {a: sum(d["by"] == a for d in theirs) for a in ACTORS}
@@ -229,16 +236,18 @@ def markdown(pooled: dict, heading: str, intro: str = "") -> list[str]:
                          f"{b['base_died']} | {_p(b['p_value'])} | {_p(d['p_value'])} |")
     dc = pooled.get("deaths_by_cause", {})
     if dc.get("all") is not None:
-        lines += ["", "What killed the agent in those worlds: the damage source that dealt the most over its last 30 "
-                  "live steps (`adapt.deaths`), MoEC's deaths against the base's with an exact sign test per source, "
-                  "and who chose the action on MoEC's dying step (a memory expert, the base head or the macro "
-                  "executor; in brackets: MoEC deaths with an expert acting in the last 30 steps).", "",
+        lines += ["", "What killed the agent after the first subgoal: over the worlds where both completed it, the "
+                  "worlds only MoEC's / only the base's episode died in, then per damage source (the one that dealt "
+                  "the most over the last 30 live steps, `adapt.deaths`) the worlds only MoEC's / only the base's "
+                  "episode died of it (exact McNemar each, uncorrected, exploratory), and who chose the action on "
+                  "MoEC's dying step where only MoEC died (a memory expert, the base head or the macro executor; in "
+                  "brackets: those with an expert acting in the last 30 steps).", "",
                   "| first expert's tag | worlds | MoEC died / base died | p | "
                   + " | ".join(f"{c}: MoEC / base | p" for c in DAMAGE_SOURCES)
                   + " | MoEC's dying step: expert / base / macro (expert in last 30) |",
                   "|---|---:|---|---:|" + "---|---:|" * len(DAMAGE_SOURCES) + "---|"]
         for tag, d in [*dc["by_tag"].items(), ("all", dc["all"])]:
-            if d is None or d["worlds"] == 0:
+            if d is None or d["moec_died"] + d["base_died"] + sum(c["moec_died"] + c["base_died"] for c in d["cause"].values()) == 0:
                 continue
             by = d["moec_by"]
             lines.append(f"| {tag} | {d['worlds']} | {d['moec_died']} / {d['base_died']} | {_p(d['p_value'])} | "

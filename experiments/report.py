@@ -589,7 +589,8 @@ def moec_report(results: dict, cfg, out: Path) -> str:
         md += ["## How episodes died", "",
                "Every evaluation world whose episode ended before its step limit without the task, by what hurt the "
                "agent most over its last 30 live steps (falls, lava, hostile mobs; `envs.env.step_with_damage`) and "
-               "by who chose the action on the dying step. Per world: `world_death` in `evals/*.json`.", "",
+               "by who chose the action on the dying step (a death on the very last allowed step counts as the step "
+               "limit and is not here). Per world: `world_death` in `evals/*.json`.", "",
                death_table(dead), ""]
     log = attribution_log(ad)
     if len(log):

@@ -213,6 +213,7 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                 [row for rows, _ in firsts for row in rows],
                 {k: sum(a[k] for _, a in firsts) for k in ("started", "agree")})
         dead = [report.death_table_counts(e) for e in per]
+        entry["runs_without_world_death"] = sum(not d for d in dead)
         if dead and all(dead):  # runs that record what each death was (world_death): the counts summed over runs
             entry["deaths"] = {v: _sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
@@ -293,6 +294,9 @@ def markdown(pooled: dict) -> str:
             lines += ["", "How the evaluation episodes died, summed over seeds (cause: what hurt the agent most over its "
                           "last 30 live steps; the head that chose the action on the dying step):", "",
                       report.death_table(e["deaths"]), ""]
+        elif e.get("runs_without_world_death"):
+            lines += [f"- {e['runs_without_world_death']} of the runs do not record what each death was "
+                      "(`world_death`, added after them), so no death table here."]
         gains = [g for g in e["own_context_gain_points"] if g is not None]
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "

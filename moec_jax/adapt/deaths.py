@@ -8,9 +8,11 @@ keeps each world's last ``window`` live steps across chunks, so when an episode 
 can be read: the damage by source over it, the head acting on the last live step (the dying step of a world
 that died) and the last memory expert that acted in it.
 
-A death's *cause* is the source that dealt the most damage over the window (30 steps by default, as
-``experiments.base_deaths``' lookback; regeneration heals one point every 40 steps, so the window holds the
-damage that took the last of the agent's health).  Ties go to the earlier source in ``DAMAGE_SOURCES``.
+A death's *cause* is the source that dealt the most damage over the window (the last 30 live steps, the dying
+one included; ``experiments.base_deaths`` looks at 31): the stretch that took the agent's last health, not
+every point it lost in the episode (damage before the window is not counted).  ``killed_by`` is the source that
+dealt the most on the dying step itself.  Ties go to the earlier source in ``DAMAGE_SOURCES``.  A death on
+the very last allowed step is counted as ``limit`` by ``evaluation.world_ends`` and gets no record.
 """
 from __future__ import annotations
 
@@ -25,15 +27,15 @@ ACTORS = ("expert", "base", "macro")  # who chose the action on the last live st
 
 
 class LastSteps:
-    """Each world's last ``window`` live steps of a controller trace, fed chunk by chunk (``[T, N]`` host
-    arrays: ``live``, ``expert``, ``row``, ``hurt``; ``Pipeline.episode`` feeds it the full batch's rows).
+    """Each world's last ``window`` live steps of a controller trace, fed chunk by chunk (host arrays: ``live``
+    bool ``[T, N]``, ``expert`` i32 ``[T, N]``, ``row`` i32 ``[T, N, 3]``, ``hurt`` f32 ``[T, N, 3]``;
+    ``Pipeline.episode`` feeds it the full batch's rows, ended worlds not live).
 
-    After the episode, per world ``[N]``: ``damage`` f32 ``[N, 3]`` summed over the window by source, ``code``
-    i64 the head code on the last live step (``controller.step``'s ``expert``; ``MACRO`` for a world that never
-    played), ``tag`` i64 the subgoal tag acted on there, ``last_expert`` i64 the last memory slot that acted in
-    the window (-1: none), ``seen`` i64 the live steps in the window (< ``window`` for short episodes)."""
-
-    KEYS = ("live", "expert", "row", "hurt")  # the trace fields it reads
+    After the episode, per world: ``damage`` f32 ``[N, 3]`` summed over the window by source, ``final`` f32
+    ``[N, 3]`` the last live step's damage (a death's killing step), ``code`` i64 ``[N]`` the head code on the last
+    live step (``controller.step``'s ``expert``; ``MACRO`` for a world that never played), ``tag`` i64 ``[N]`` the
+    subgoal tag acted on there, ``last_expert`` i64 ``[N]`` the last memory slot that acted in the window (-1:
+    none), ``seen`` i64 ``[N]`` the live steps in the window (< ``window`` for short episodes)."""
 
     def __init__(self, n: int, window: int = WINDOW):
         if window < 1:
@@ -44,6 +46,7 @@ class LastSteps:
         self.tag = np.zeros((window, n), np.int64)
         self.hurt = np.zeros((window, n, len(DAMAGE_SOURCES)), np.float32)
         self.damage = np.zeros((n, len(DAMAGE_SOURCES)), np.float32)
+        self.final = np.zeros((n, len(DAMAGE_SOURCES)), np.float32)
         self.last_code = np.full(n, C.MACRO, np.int64)
         self.last_tag = np.zeros(n, np.int64)
         self.last_expert = np.full(n, -1, np.int64)
@@ -68,6 +71,7 @@ class LastSteps:
             ok = (idx >= 0) & lv[np.clip(idx, 0, None), w[None, :]]
             rows = np.clip(idx, 0, None)
             self.damage[w] = np.where(ok[..., None], ht[rows, w[None, :]], 0).sum(0)
+            self.final[w] = ht[last, w]
             self.last_code[w] = cd[last, w]
             self.last_tag[w] = tg[last, w]
             slots = np.where(ok & (cd[rows, w[None, :]] >= 0), cd[rows, w[None, :]], -1)
@@ -78,9 +82,10 @@ class LastSteps:
         self.live, self.code, self.tag, self.hurt = lv[-W:], cd[-W:], tg[-W:], ht[-W:]
 
     def rows(self, sl: slice | None = None) -> dict:
-        """The per-world arrays (all, or the rows ``sl``): ``damage``, ``code``, ``tag``, ``last_expert``, ``seen``."""
+        """The per-world arrays (all, or the rows ``sl``): ``damage``, ``final``, ``code``, ``tag``, ``last_expert``,
+        ``seen``."""
         sl = slice(None) if sl is None else sl
-        return {"damage": self.damage[sl].copy(), "code": self.last_code[sl].copy(), "tag": self.last_tag[sl].copy(),
+        return {"damage": self.damage[sl].copy(), "final": self.final[sl].copy(), "code": self.last_code[sl].copy(), "tag": self.last_tag[sl].copy(),
                 "last_expert": self.last_expert[sl].copy(), "seen": self.seen[sl].copy()}
 
 
@@ -89,16 +94,20 @@ def actor(code: int) -> str:
     return "macro" if code == C.MACRO else "base" if code == C.BASE else "expert"
 
 
-def cause(damage) -> str:
-    """The source (``DAMAGE_SOURCES``) that dealt the most of ``damage`` f32 ``[3]``; ties to the earlier one."""
-    return DAMAGE_SOURCES[int(np.argmax(np.asarray(damage)))]
+def cause(damage) -> str | None:
+    """The source (``DAMAGE_SOURCES``) that dealt the most of ``damage`` f32 ``[3]``; ties to the earlier one;
+    None where there was no damage."""
+    damage = np.asarray(damage)
+    return DAMAGE_SOURCES[int(np.argmax(damage))] if (damage > 0).any() else None
 
 
 def world_deaths(last: dict, ends: list[str]) -> list[dict | None]:
-    """Per world, for the worlds whose episode ``ends`` says ``died``: ``cause``, ``by`` (``ACTORS``, on the dying
-    step), ``slot`` (the memory slot acting then, else -1), ``subgoal`` (the tag acted on), ``expert_in_window``
-    (the last memory slot that acted in the final window, -1: none) and ``damage`` (by source over the window,
-    ``DAMAGE_SOURCES``' order); None for the other worlds."""
+    """Per world, for the worlds whose episode ``ends`` says ``died``: ``cause`` (most damage over the window),
+    ``killed_by`` (most damage on the dying step; either None where there was none, which a death cannot have),
+    ``by`` (``ACTORS``, on the dying step), ``slot`` (the memory slot acting then, else -1), ``subgoal`` (the tag
+    acted on), ``expert_in_window`` (the last memory slot that acted in the final window, -1: none) and
+    ``damage`` (by source over the window, ``DAMAGE_SOURCES``' order); None for the other worlds.  ``last``:
+    ``LastSteps.rows`` (a record made before ``final`` was kept has ``killed_by`` None)."""
     if len(ends) != len(last["code"]):
         raise ValueError(f"{len(ends)} world ends for {len(last['code'])} worlds")
     out: list[dict | None] = []
@@ -107,7 +116,8 @@ def world_deaths(last: dict, ends: list[str]) -> list[dict | None]:
             out.append(None)
             continue
         code, dmg = int(last["code"][w]), np.asarray(last["damage"][w], float)
-        out.append({"cause": cause(dmg), "by": actor(code), "slot": code if code >= 0 else -1,
+        final = last.get("final")
+        out.append({"cause": cause(dmg), "killed_by": None if final is None else cause(final[w]), "by": actor(code), "slot": code if code >= 0 else -1,
                     "subgoal": content.TAG_NAMES[int(last["tag"][w])],
                     "expert_in_window": int(last["last_expert"][w]),
                     "damage": [round(float(x), 3) for x in dmg]})

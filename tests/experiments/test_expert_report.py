@@ -299,20 +299,21 @@ def test_deaths_by_cause_and_the_report_death_table_by_hand():
                 "health": 20.0, "ref_health": 20.0}
     rows = ([row("died", "solved", death("lava", "expert", 0))] * 5 + [row("died", "limit", death("mob", "base", 3))]
             + [row("solved", "died", rd=death("mob"))] * 2 + [row("limit", "died", rd=death("fall", "macro"))]
-            + [row("died", "died", death("lava"), death("lava")),  # both died: not where they part
+            + [row("died", "died", death("lava"), death("lava")),  # both died of lava: no source differs
+               row("died", "died", death("lava"), death("mob")),  # both died: MoEC of lava, the base of a mob
                row("died", "solved", death("lava"), sub=(False, True))])  # first subgoal not completed by both
     d = fe.deaths_by_cause(rows)
-    assert (d["worlds"], d["moec_died"], d["base_died"]) == (9, 6, 3)
+    assert (d["worlds"], d["moec_died"], d["base_died"]) == (11, 6, 3)  # only one died: 6 MoEC, 3 base
     assert d["p_value"] == pytest.approx(2 * sum(__import__("math").comb(9, k) for k in range(4)) / 2 ** 9)
-    assert d["cause"]["lava"] == {"moec_died": 5, "base_died": 0, "p_value": 0.0625}  # 2 / 2^5
-    assert d["cause"]["mob"]["moec_died"] == 1 and d["cause"]["mob"]["base_died"] == 2
+    assert d["cause"]["lava"] == {"moec_died": 6, "base_died": 0, "p_value": 0.03125}  # 2 / 2^6
+    assert d["cause"]["mob"] == {"moec_died": 1, "base_died": 3, "p_value": 0.625}  # 2 (1 + 4) / 2^4
     assert d["cause"]["fall"] == {"moec_died": 0, "base_died": 1, "p_value": 1.0}
     assert d["moec_by"] == {"expert": 5, "base": 1, "macro": 0} and d["moec_expert_in_window"] == 6
     assert d["base_by"] == {"expert": 0, "base": 2, "macro": 1}
     # Without the death records (made before them): no table.
     assert fe.deaths_by_cause([row("died", "solved")]) is None
-    md = "\n".join(fe.markdown(fe.pool(rows, {"started": 11, "agree": 11}), "## h"))
-    assert "| iron_ore | 9 | 6 / 3 | 0.51 | 0 / 1 | 1.00 | 5 / 0 | 0.06 | 1 / 2 | 1.00 | 5 / 1 / 0 (6) |" in md
+    md = "\n".join(fe.markdown(fe.pool(rows, {"started": 12, "agree": 12}), "## h"))
+    assert "| iron_ore | 11 | 6 / 3 | 0.51 | 0 / 1 | 1.00 | 6 / 0 | 0.03 | 1 / 3 | 0.62 | 5 / 1 / 0 (6) |" in md
     # Per evaluation: every death by cause and by the head on the dying step.
     evals = {"base": {"world_death": [None, death("mob"), death("fall", "macro")]},
              "moec": {"world_death": [death("lava", "expert", 1), None, None]}}
@@ -406,6 +407,7 @@ def test_seeds_pool_the_first_expert_pairing_over_runs():
     assert fx["first_by_tag"]["logs"]["subgoal"]["worlds"] == 2
     assert "### Each world's first expert against the base from the same step, pooled over seeds" in seeds.markdown(out)
     assert "deaths" not in out["protocols"]["held_out"]  # runs without world_death
+    assert out["protocols"]["held_out"]["runs_without_world_death"] == 2 and "no death table" in seeds.markdown(out)
     lava = {"cause": "lava", "by": "expert", "slot": 0, "subgoal": "iron_ore", "expert_in_window": 0, "damage": [0, 9, 0]}
     for _, res in runs:
         res["evaluations"]["moec"]["world_death"] = [None, None, lava]

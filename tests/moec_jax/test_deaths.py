@@ -24,13 +24,14 @@ def random_trace(rng, T, n):
 def reference(trace, length, W):
     """Per world, by a Python loop over its live steps."""
     n = length.size
-    out = {"damage": np.zeros((n, 3), np.float32), "code": np.full(n, C.MACRO), "tag": np.zeros(n, np.int64),
+    out = {"damage": np.zeros((n, 3), np.float32), "final": np.zeros((n, 3), np.float32), "code": np.full(n, C.MACRO), "tag": np.zeros(n, np.int64),
            "last_expert": np.full(n, -1), "seen": np.zeros(n, np.int64)}
     for w in range(n):
         steps = [t for t in range(trace["live"].shape[0]) if trace["live"][t, w]][-W:]
         if not steps:
             continue
         out["damage"][w] = sum(trace["hurt"][t, w] for t in steps)
+        out["final"][w] = trace["hurt"][steps[-1], w]
         out["code"][w] = trace["expert"][steps[-1], w]
         out["tag"][w] = trace["row"][steps[-1], w, 1]
         ex = [trace["expert"][t, w] for t in steps if trace["expert"][t, w] >= 0]
@@ -58,14 +59,17 @@ def test_last_steps_match_a_per_world_reading(chunk, W):
 def test_world_deaths_and_counts_by_hand():
     tag = content.TAG_NAMES.index("iron_ore")
     last = {"damage": np.array([[0, 8, 3], [2, 0, 9], [0, 0, 0], [5, 5, 0]], np.float32),
+            "final": np.array([[0, 0, 3], [0, 0, 3], [0, 0, 0], [0, 4, 0]], np.float32),
             "code": np.array([2, C.BASE, C.MACRO, C.MACRO]), "tag": np.array([tag, tag, 0, tag]),
             "last_expert": np.array([2, 1, -1, -1]), "seen": np.array([30, 30, 4, 30])}
     rows = deaths.world_deaths(last, ["died", "died", "solved", "died"])
     assert rows[2] is None
-    assert rows[0] == {"cause": "lava", "by": "expert", "slot": 2, "subgoal": "iron_ore", "expert_in_window": 2,
+    assert rows[0] == {"cause": "lava", "killed_by": "mob", "by": "expert", "slot": 2, "subgoal": "iron_ore", "expert_in_window": 2,
                        "damage": [0.0, 8.0, 3.0]}
     assert rows[1]["cause"] == "mob" and rows[1]["by"] == "base" and rows[1]["slot"] == -1
-    assert rows[3]["cause"] == "fall"  # a tie goes to the earlier source
+    assert rows[3]["cause"] == "fall" and rows[3]["killed_by"] == "lava"  # a tie goes to the earlier source
+    assert deaths.cause([0, 0, 0]) is None  # no damage: no cause (a death always has some)
+    assert deaths.world_deaths({k: v for k, v in last.items() if k != "final"}, ["died"] * 4)[0]["killed_by"] is None
     assert rows[3]["by"] == "macro"
     c = deaths.death_counts(rows)
     assert c == {"died": 3, "cause": {"fall": 1, "lava": 1, "mob": 1}, "by": {"expert": 1, "base": 1, "macro": 1},
