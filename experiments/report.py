@@ -8,6 +8,7 @@ adaptation steps, with and without merging), and the adaptation log.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import sys
@@ -151,7 +152,8 @@ def slot_tags(memory_summary: dict) -> dict:
 def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     """The headline numbers of a run (``results.json["summary"]``): mean success over tasks per
     variant, the paired comparisons MoEC vs base and vs full fine-tuning, merges, the protocol."""
-    out = {n: float(np.mean([t["success_rate"] for t in evals[n]["tasks"].values()]))
+    # fsum: the same mean whatever the tasks' order (a run's order, or results.json's sorted keys).
+    out = {n: math.fsum(t["success_rate"] for t in evals[n]["tasks"].values()) / len(evals[n]["tasks"])
            for n in ("base", "full_ft", "moec") if n in evals and "tasks" in evals[n]}
     pairs = {}
     for name, ref in (("moec", "base"), ("moec", "full_ft")):
@@ -650,13 +652,16 @@ def random_report(res: dict, cfg) -> str:
 
 
 def main(argv=None) -> int:
-    """``python -m experiments.report runs/NAME``: rewrite ``report.md`` and the figures of a finished
-    run from its ``results.json`` (nothing is re-run)."""
+    """``python -m experiments.report runs/NAME [--summaries]``: rewrite ``report.md`` and the figures of a
+    finished run from its ``results.json`` (nothing is re-run).  ``--summaries`` first recomputes
+    ``results.json``'s ``summary`` and ``summaries`` from its saved evaluations and adaptation rounds (numbers
+    derived from them only, e.g. after this module gained a field), written atomically."""
     import argparse
     from experiments.config import load_run_config
-    from moec_jax.infra.io import write_atomic
+    from moec_jax.infra.io import write_atomic, write_json
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("run_dir")
+    ap.add_argument("--summaries", action="store_true", help="recompute results.json's summary and summaries first")
     a = ap.parse_args(argv)
     out = Path(a.run_dir)
     try:
@@ -664,6 +669,12 @@ def main(argv=None) -> int:
         results = json.loads((out / "results.json").read_text())
     except (ValueError, OSError) as e:
         ap.error(f"{a.run_dir!r}: {e}")
+    if a.summaries and cfg.agent == "moec":
+        from experiments.run import protocol_evals
+        ev, rounds = results["evaluations"], {"rounds": results["adaptation"]["rounds"]}
+        results["summary"] = summary(ev, rounds, protocol=cfg.protocol)
+        results["summaries"] = {p: summary(protocol_evals(ev, p, cfg.protocol), rounds, protocol=p) for p in cfg.protocols}
+        write_json(out / "results.json", results)
     write_atomic(out / "report.md", moec_report(results, cfg, out) if cfg.agent == "moec" else random_report(results, cfg))
     print(out / "report.md")
     return 0

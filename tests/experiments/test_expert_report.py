@@ -492,3 +492,25 @@ def test_per_task_rows_follow_the_run_task_order():
     rows = lambda md: [line.split(" | ")[0] for line in md.splitlines()[2:]]  # noqa: E731
     assert rows(report.per_task(ev, ["base"], ["b", "a"])) == ["| b", "| a"]
     assert rows(report.per_task(ev, ["base"])) == ["| a", "| b"]  # the evaluation's own order
+
+
+def test_report_summaries_recomputed_from_a_committed_run(tmp_path):
+    """``python -m experiments.report RUN --summaries`` makes the saved summaries again from the evaluations: a
+    committed run's come back equal but for the fields added since (``deaths_by_cause``: None without the
+    records) and the task means' last bit (now an order-free ``math.fsum``; the run summed in its task order)."""
+    import json
+    import shutil
+    from pathlib import Path
+    src = Path(__file__).parents[2] / "benchmarks/results/runs/default_s0_51cfab9"
+    run = tmp_path / "run"
+    shutil.copytree(src, run)
+    assert report.main([str(run), "--summaries"]) == 0
+    old, new = (json.loads((d / "results.json").read_text()) for d in (src, run))
+    assert new["summary"]["first_expert"].pop("deaths_by_cause") is None
+    for p in new["summaries"].values():
+        p["first_expert"].pop("deaths_by_cause")
+    for a, b in [(new["summary"], old["summary"]), *zip(new["summaries"].values(), old["summaries"].values())]:
+        for v in ("base", "moec"):
+            assert a.pop(v) == pytest.approx(b.pop(v), rel=1e-15, abs=0)
+    assert new == old
+    assert (run / "report.md").read_text().splitlines()[1:] == (src / "report.md").read_text().splitlines()[1:]
