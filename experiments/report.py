@@ -185,11 +185,17 @@ def death_table_counts(evals: dict, names=("base", "full_ft", "moec")) -> dict:
 
 def death_table(counts: dict) -> str:
     """Markdown of :func:`death_table_counts`: per evaluation the deaths, by cause and by the head acting."""
+    def on_expert(c):
+        sub = c.get("expert_subgoal") or {}
+        return ", ".join(f"{t} {sum(k.values())} ({', '.join(f'{s} {n}' for s, n in k.items() if n)})"
+                         for t, k in sub.items()) or "-"
     lines = ["| evaluation | died | " + " | ".join(DAMAGE_SOURCES) + " | dying step: expert | base head | macro "
-             "| expert in last 30 steps |", "|---|---:|" + "---:|" * (len(DAMAGE_SOURCES) + 4)]
+             "| expert in last 30 steps | experts' subgoals on the dying step (causes) |",
+             "|---|---:|" + "---:|" * (len(DAMAGE_SOURCES) + 4) + "---|"]
     for n, c in counts.items():
         lines.append(f"| {n} | {c['died']} | " + " | ".join(str(c["cause"][s]) for s in DAMAGE_SOURCES)
-                     + f" | {c['by']['expert']} | {c['by']['base']} | {c['by']['macro']} | {c['expert_in_window']} |")
+                     + f" | {c['by']['expert']} | {c['by']['base']} | {c['by']['macro']} | {c['expert_in_window']} | "
+                     f"{on_expert(c)} |")
     return "\n".join(lines)
 
 

@@ -151,9 +151,11 @@ def _normalised(cfg: dict) -> dict:
 
 
 def _sum_counts(parts: list[dict]):
-    """Nested dicts of counts (``adapt.deaths.death_counts``) summed key by key."""
+    """Nested dicts of counts (``adapt.deaths.death_counts``) summed key by key; a key some parts lack (e.g. an
+    expert subgoal one seed never grew) sums over the parts that have it."""
     if isinstance(parts[0], dict):
-        return {k: _sum_counts([p[k] for p in parts]) for k in parts[0]}
+        keys = list(dict.fromkeys(k for p in parts for k in p))
+        return {k: _sum_counts([p[k] for p in parts if k in p]) for k in keys}
     return sum(parts)
 
 

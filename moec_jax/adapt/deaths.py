@@ -126,9 +126,17 @@ def world_deaths(last: dict, ends: list[str]) -> list[dict | None]:
 
 def death_counts(deaths: list, keep=None) -> dict:
     """Counts over ``deaths`` (``world_deaths``' list; ``keep`` bool per world: only those): ``died``, ``cause``
-    by source, ``by`` actor, and ``expert_in_window`` (deaths with a memory expert acting in the final window)."""
+    by source, ``by`` actor, ``expert_in_window`` (deaths with a memory expert acting in the final window) and
+    ``expert_subgoal`` (deaths on an expert's step, by the subgoal tag it served, with their causes)."""
     rows = [d for i, d in enumerate(deaths) if d is not None and (keep is None or keep[i])]
+    on_expert = {}
+    for d in rows:
+        if d["by"] == "expert":
+            c = on_expert.setdefault(d["subgoal"], {s: 0 for s in DAMAGE_SOURCES})
+            if d["cause"] is not None:
+                c[d["cause"]] += 1
     return {"died": len(rows),
             "cause": {s: sum(d["cause"] == s for d in rows) for s in DAMAGE_SOURCES},
             "by": {a: sum(d["by"] == a for d in rows) for a in ACTORS},
-            "expert_in_window": sum(d["expert_in_window"] >= 0 for d in rows)}
+            "expert_in_window": sum(d["expert_in_window"] >= 0 for d in rows),
+            "expert_subgoal": dict(sorted(on_expert.items()))}

@@ -320,7 +320,8 @@ def test_deaths_by_cause_and_the_report_death_table_by_hand():
     counts = report.death_table_counts(evals)
     assert counts["base"]["cause"] == {"fall": 1, "lava": 0, "mob": 1} and counts["moec"]["by"]["expert"] == 1
     table = report.death_table(counts)
-    assert "| base | 2 | 1 | 0 | 1 | 0 | 1 | 1 | 0 |" in table and "| moec | 1 | 0 | 1 | 0 | 1 | 0 | 0 | 1 |" in table
+    assert "| base | 2 | 1 | 0 | 1 | 0 | 1 | 1 | 0 | - |" in table
+    assert "| moec | 1 | 0 | 1 | 0 | 1 | 0 | 0 | 1 | iron_ore 1 (lava 1) |" in table
     assert report.death_table_counts({"base": {}}) == {}
 
 
@@ -416,7 +417,11 @@ def test_seeds_pool_the_first_expert_pairing_over_runs():
     d = out["protocols"]["held_out"]["deaths"]
     assert d["moec"]["died"] == 2 and d["moec"]["cause"]["lava"] == 2 and d["moec"]["by"]["expert"] == 2
     assert d["base"]["died"] == 0
-    assert "| moec | 2 | 0 | 2 | 0 | 2 | 0 | 0 | 2 |" in seeds.markdown(out)
+    assert "| moec | 2 | 0 | 2 | 0 | 2 | 0 | 0 | 2 | iron_ore 2 (lava 2) |" in seeds.markdown(out)
+    # An expert subgoal only one seed has is summed over that seed.
+    runs[1][1]["evaluations"]["moec"]["world_death"] = [None, lava | {"subgoal": "logs", "cause": "mob"}, lava]
+    d = seeds.pool(runs)["protocols"]["held_out"]["deaths"]["moec"]["expert_subgoal"]
+    assert d == {"iron_ore": {"fall": 0, "lava": 2, "mob": 0}, "logs": {"fall": 0, "lava": 0, "mob": 1}}
 
 
 def test_batched_copies_read_first_experts_as_separate_evaluations_would():

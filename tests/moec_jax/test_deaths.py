@@ -73,7 +73,7 @@ def test_world_deaths_and_counts_by_hand():
     assert rows[3]["by"] == "macro"
     c = deaths.death_counts(rows)
     assert c == {"died": 3, "cause": {"fall": 1, "lava": 1, "mob": 1}, "by": {"expert": 1, "base": 1, "macro": 1},
-                 "expert_in_window": 2}
+                 "expert_in_window": 2, "expert_subgoal": {"iron_ore": {"fall": 0, "lava": 1, "mob": 0}}}
     assert deaths.death_counts(rows, keep=[True, False, True, False])["died"] == 1
     with pytest.raises(ValueError, match="3 world ends for 4 worlds"):
         deaths.world_deaths(last, ["died"] * 3)
