@@ -58,7 +58,9 @@ class PipelineConfig:
     per episode (every one is a growth candidate; past this many the oldest are dropped); clip_render:
     how the clip encoder's frames are made (``ControllerSpec.clip_render``); compact_min: between chunks an
     episode drops its ended worlds into a smaller batch, down to this many rows
-    (``moec_jax.adapt.compaction``; 0: never; at least ``max_routes``; plain episodes only, not copies)."""
+    (``moec_jax.adapt.compaction``; 0: never; at least ``max_routes``; plain episodes only, not copies);
+    ppo_death_penalty: not in the paper, 0 (Eq. 13's reward alone) by default: subtracted from the experts' and
+    the monolithic baseline's PPO reward on a step the agent dies (``subgoal_env.SubgoalEnv.death_penalty``)."""
 
     def __post_init__(self):
         if self.insert not in INSERT_POLICIES:
@@ -73,6 +75,8 @@ class PipelineConfig:
             # Below max_routes the routing step's static decision count would shrink with the batch.
             raise ValueError(f"PipelineConfig.compact_min={self.compact_min} must be 0 (off) or >= "
                              f"max_routes={self.max_routes}")
+        if not (self.ppo_death_penalty >= 0 and np.isfinite(self.ppo_death_penalty)):
+            raise ValueError(f"PipelineConfig.ppo_death_penalty={self.ppo_death_penalty!r} must be finite and >= 0")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
             raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
@@ -83,6 +87,7 @@ class PipelineConfig:
     ppo_updates: int = 8
     ppo_episode_steps: int = 0
     ppo_fresh_fraction: float = 0.5
+    ppo_death_penalty: float = 0.0
 
     @property
     def ppo_fresh_starts(self) -> int:
@@ -413,7 +418,7 @@ class Pipeline:
             pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
                                      updates_per_chunk=ppo_chunk(c.ppo_updates), total_updates=c.ppo_updates,
                                      sample_size=c.bc_samples if mode == "head_only" else 0,
-                                     episode_steps=c.ppo_episode_steps or 1500)
+                                     episode_steps=c.ppo_episode_steps or 1500, death_penalty=c.ppo_death_penalty)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None]
         return self._trainers[mode]
@@ -477,7 +482,8 @@ class Pipeline:
         if "mono" not in self._trainers:
             pc = PPOConfig.from_moec(self.cfg.moec, num_envs=B * E, mode="full", reset_to="initial",
                                      updates_per_chunk=1, total_updates=1,
-                                     episode_steps=self.cfg.ppo_episode_steps or 1500)
+                                     episode_steps=self.cfg.ppo_episode_steps or 1500,
+                                     death_penalty=self.cfg.ppo_death_penalty)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers["mono"] = [ppo, jax.jit(ppo.init), None]
         trainer = self._trainers["mono"]

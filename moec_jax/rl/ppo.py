@@ -75,6 +75,7 @@ class PPOConfig:
     reset_mode: str = "optimistic"  # VecEnv fresh-world policy: 'optimistic' | 'full'
     shaping: str = "none"  # 'none' (Eq. 13 only) | 'progress' (heuristic, off by default)
     shaping_coef: float = 0.0
+    death_penalty: float = 0.0  # not in paper (Eq. 13 has none): subtracted on a dying step (SubgoalEnv)
     updates_per_chunk: int = 1
     total_updates: int = 10
     # not in paper: transitions (obs, cond, action) of the latest update's rollout kept in
@@ -100,7 +101,7 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
         if self.sample_size < 0:
             raise ValueError(f"PPOConfig.sample_size={self.sample_size!r} must be >= 0")
-        for name in ("vf_coef", "ent_coef", "shaping_coef"):
+        for name in ("vf_coef", "ent_coef", "shaping_coef", "death_penalty"):
             if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be finite and >= 0")
         for name, allowed in (("mode", MODES), ("reset_to", RESET_TO), ("shaping", SHAPING),
@@ -446,7 +447,8 @@ def make_train(cfg: PPOConfig, sp, net: NetworkConfig | None = None, policy: Pol
     """
     policy = policy or Policy(net or NetworkConfig(), sp)
     env = SubgoalEnv(cfg.num_envs, sp, reset_to=cfg.reset_to, reset_mode=cfg.reset_mode,
-                     episode_steps=cfg.episode_steps, shaping=cfg.shaping, shaping_coef=cfg.shaping_coef)
+                     episode_steps=cfg.episode_steps, shaping=cfg.shaping, shaping_coef=cfg.shaping_coef,
+                     death_penalty=cfg.death_penalty)
     return PPO(cfg, policy, env)
 
 

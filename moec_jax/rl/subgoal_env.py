@@ -5,6 +5,8 @@
 * Reward (Eq. 13): ``r_t = 1`` on the step where ``tasks.subgoal_done`` holds in the new state
   (sparse completion).  Optional shaping, off by default: ``shaping="progress"`` adds
   ``shaping_coef * subgoal_progress(before, after) / count`` (a heuristic, named as such).
+  Optional, off by default and not in the paper: ``death_penalty`` subtracts that much on the step the
+  agent dies (under Eq. 13 alone a death costs nothing more than running out of budget, ``adapt.deaths``).
 * Termination: the subgoal is complete (the executor moves on to the next subgoal), or the
   world's own termination (death, or the EnvParams task succeeding; pick params whose task
   does not end the episode early if that matters).
@@ -23,6 +25,7 @@ with V(final observation) (see ``ppo.compute_gae``).  Nothing here is jitted.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -85,8 +88,11 @@ class SubgoalEnv:
     episode_steps: int = 1500
     shaping: str = "none"
     shaping_coef: float = 0.0
+    death_penalty: float = 0.0
 
     def __post_init__(self):
+        if not (self.death_penalty >= 0 and math.isfinite(self.death_penalty)):
+            raise ValueError(f"SubgoalEnv.death_penalty={self.death_penalty!r} must be finite and >= 0")
         if self.reset_to not in RESET_TO:
             raise ValueError(f"SubgoalEnv.reset_to={self.reset_to!r} must be one of {RESET_TO}")
         if self.shaping not in SHAPING:
@@ -137,6 +143,8 @@ class SubgoalEnv:
         if self.shaping == "progress":
             prog = jax.vmap(tasks.subgoal_progress)(before, state, carry.subgoal)
             reward = reward + self.shaping_coef * prog / jnp.maximum(carry.subgoal[:, 2], 1)
+        if self.death_penalty:  # only then: the default program is Eq. 13's alone
+            reward = reward - self.death_penalty * (ts.terminated & (state.health <= 0) & ~done_sub)
         ep_len = carry.ep_len + 1
         terminated = done_sub | ts.terminated
         cap = self.episode_steps if carry.limit is None else carry.limit

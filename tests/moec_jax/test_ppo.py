@@ -26,7 +26,8 @@ def test_defaults_are_table5():
 
 
 @pytest.mark.parametrize("kw, match", [({"mode": "both"}, "mode"), ({"num_minibatches": 3}, "divisible"),
-                                       ({"discount": 1.5}, "discount"), ({"lr": 0.0}, "lr")])
+                                       ({"discount": 1.5}, "discount"), ({"lr": 0.0}, "lr"),
+                                       ({"death_penalty": -1.0}, "death_penalty")])
 def test_bad_config_names_field(kw, match):
     with pytest.raises(ValueError, match=match):
         PPOConfig(**kw)
@@ -227,3 +228,29 @@ def test_subgoal_env_caps_each_world_at_its_own_limit(sp, jit_reset, params):
     np.testing.assert_array_equal(np.flatnonzero(truncs[:, 0]), [2, 5])  # every third step
     np.testing.assert_array_equal(np.flatnonzero(truncs[:, 1]), [4])
     np.testing.assert_array_equal(np.asarray(carry.ep_len), [0, 1])
+
+
+def test_subgoal_env_death_penalty_only_on_the_dying_step(sp, jit_reset, params):
+    """``death_penalty`` (not in the paper, off by default): world 0 stands in lava with 4 health and dies on the
+    first step (reward -0.5 there, terminated); world 1 with full health takes lava damage and lives (reward 0);
+    the default env gives the dying world 0, as Eq. 13 does."""
+    from envs import actions as A, env as env_lib
+    from moec_jax.rl.subgoal_env import SubgoalEnv
+    state = jit_reset(jax.random.PRNGKey(0), params)[0]
+    lava = state.replace(blocks=state.blocks.at[tuple(np.asarray(state.pos))].set(env_lib.B["lava"]))
+    states = jax.tree.map(lambda x: jnp.stack([x, x]), lava)
+    states = states.replace(health=jnp.array([4.0, 20.0], jnp.float32))
+    p2 = jax.tree.map(lambda x: jnp.stack([x, x]), params)
+    row = tasks.subgoal_row("mine", "diamond", 1)
+    noop = jnp.full((2,), A.NOOP, jnp.int32)
+    got = {}
+    for pen in (0.0, 0.5):
+        env = SubgoalEnv(2, sp, reset_to="initial", episode_steps=100, death_penalty=pen)
+        carry, _ = env.init(jax.random.PRNGKey(1), p2, row, initial_states=states)
+        _, _, out = jax.jit(env.step)(jax.random.PRNGKey(2), carry, noop)
+        got[pen] = out
+    np.testing.assert_array_equal(np.asarray(got[0.5].reward), [-0.5, 0.0])
+    np.testing.assert_array_equal(np.asarray(got[0.0].reward), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(got[0.5].terminated), [True, False])
+    with pytest.raises(ValueError, match="death_penalty"):
+        SubgoalEnv(2, sp, death_penalty=float("nan"))
