@@ -1,0 +1,157 @@
+"""Two arms of one experiment compared on the same worlds: runs that differ in a setting (e.g. ``--set
+adapt.ppo_death_penalty=1.0`` against the default), one run per adaptation seed in each arm.
+
+``python -m experiments.arms --a RUN_DIR [RUN_DIR ...] --b RUN_DIR [RUN_DIR ...] --out DIR [--variant moec]``
+
+The runs of each arm are matched by seed (every seed must be in both arms, once).  A seed's two runs play the
+same evaluation worlds only if their configs agree on everything that lays the worlds out (tasks, trials,
+seed, protocols); this is checked, and their base evaluations, which the setting does not touch, must have the
+same ``world_success`` in every world (on this CPU they do; a mismatch means the runs are not comparable and
+is refused).  For each protocol: ``variant`` of arm B against ``variant`` of arm A over all worlds of all seeds
+(each world one pair): wins, losses, the exact McNemar p, a bootstrap 95 % interval of the difference over
+worlds, the per-seed differences and a Student-t interval over seeds (the seed is the independent unit: its
+worlds share one adapted memory); each arm against the base the same way; and each arm's deaths by cause
+where its runs record them (``world_death``).  Writes ``DIR/results.json`` and ``DIR/report.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import report, stats
+from experiments.run import protocol_evals
+from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, seed_interval
+from moec_jax.infra.io import write_atomic, write_json
+
+WORLD_KEYS = ("tasks", "trials", "protocols", "world_size", "world_height", "step_limit_long",
+              "step_limit_short")  # what lays out (and bounds) a seed's evaluation worlds
+
+
+def config_diff(a: dict, b: dict) -> list[str]:
+    """Top-level and dotted keys where two (normalised) run configs differ, ``SAME_EXCEPT`` left out."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if k in SAME_EXCEPT:
+            continue
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += [f"{k}.{d}" for d in config_diff(x, y)]
+        elif x != y:
+            out.append(k)
+    return out
+
+
+def _by_seed(runs: list[tuple[dict, dict]], arm: str) -> dict[int, tuple[dict, dict]]:
+    out = {}
+    for cfg, res in runs:
+        s = cfg["seed"]
+        if s in out:
+            raise ValueError(f"arm {arm} has seed {s} twice; give one run per seed")
+        out[s] = (cfg, res)
+    return out
+
+
+def _paired(a: list, b: list, per_seed: list[float]) -> dict:
+    """``a`` against ``b`` over the pooled worlds, with the per-seed differences and their t interval."""
+    c = stats.paired_counts(a, b)
+    return {**c, "diff": float(np.mean(a) - np.mean(b)), "diff_ci95": stats.bootstrap_diff_ci(a, b),
+            "diff_per_seed": per_seed, "diff_ci95_seeds": seed_interval(per_seed)}
+
+
+def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], variant: str = "moec") -> dict:
+    """The comparison of the module docstring; ValueError naming what does not match."""
+    a, b = _by_seed([(_normalised(c), r) for c, r in arm_a], "A"), _by_seed([(_normalised(c), r) for c, r in arm_b], "B")
+    if set(a) != set(b):
+        raise ValueError(f"the arms' seeds differ: A has {sorted(a)}, B has {sorted(b)}; each seed must be in both")
+    seeds = sorted(a)
+    diffs = {s: config_diff(a[s][0], b[s][0]) for s in seeds}
+    for s, d in diffs.items():
+        bad = [k for k in d if k.split(".")[0] in WORLD_KEYS]
+        if bad:
+            raise ValueError(f"seed {s}: the arms' runs differ in {bad}, which lay out the evaluation worlds")
+    protocols = a[seeds[0]][0].get("protocols") or [a[seeds[0]][1]["summary"].get("protocol", "held_out")]
+    out = {"seeds": seeds, "variant": variant, "runs_a": [a[s][0]["name"] for s in seeds],
+           "runs_b": [b[s][0]["name"] for s in seeds], "config_diff": sorted({k for d in diffs.values() for k in d}),
+           "protocols": {}}
+    for p in protocols:
+        ea = {s: protocol_evals(a[s][1]["evaluations"], p, protocols[0]) for s in seeds}
+        eb = {s: protocol_evals(b[s][1]["evaluations"], p, protocols[0]) for s in seeds}
+        for s in seeds:
+            for arm, e in (("A", ea[s]), ("B", eb[s])):
+                if "base" not in e or variant not in e:
+                    raise ValueError(f"seed {s}, protocol {p}: arm {arm} lacks the 'base' or {variant!r} evaluation "
+                                     f"(it has {sorted(e)})")
+            if ea[s]["base"]["world_success"] != eb[s]["base"]["world_success"]:
+                raise ValueError(f"seed {s}, protocol {p}: the arms' base evaluations differ world by world, so their "
+                                 "runs did not play the same worlds")
+        pool = lambda e, v: [ok for s in seeds for ok in e[s][v]["world_success"]]  # noqa: E731
+        rate = lambda e, v, s: float(np.mean(e[s][v]["world_success"]))  # noqa: E731
+        base, va, vb = pool(ea, "base"), pool(ea, variant), pool(eb, variant)
+        entry = {"worlds": len(base), "rates": {"base": float(np.mean(base)), "a": float(np.mean(va)),
+                                                 "b": float(np.mean(vb))},
+                 "per_seed": {"base": [rate(ea, "base", s) for s in seeds], "a": [rate(ea, variant, s) for s in seeds],
+                              "b": [rate(eb, variant, s) for s in seeds]}}
+        ps = entry["per_seed"]
+        entry["b_vs_a"] = _paired(vb, va, [y - x for x, y in zip(ps["a"], ps["b"])])
+        entry["a_vs_base"] = _paired(va, base, [y - x for x, y in zip(ps["base"], ps["a"])])
+        entry["b_vs_base"] = _paired(vb, base, [y - x for x, y in zip(ps["base"], ps["b"])])
+        for arm, e in (("a", ea), ("b", eb)):
+            dead = [report.death_table_counts(e[s], ("base", variant)) for s in seeds]
+            if all(variant in d for d in dead):
+                entry[f"deaths_{arm}"] = {v: _sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
+        out["protocols"][p] = entry
+    return out
+
+
+def markdown(res: dict) -> str:
+    """``report.md`` of :func:`compare`."""
+    f = lambda x: f"{100 * x:+.1f}"  # noqa: E731
+    ci = lambda c: "-" if c is None else f"[{f(c[0])}, {f(c[1])}]"  # noqa: E731
+    v = res["variant"]
+    lines = [f"# Arm B against arm A: `{v}` on the same worlds", "",
+             f"- Seeds: {res['seeds']}; arm A: {', '.join(res['runs_a'])}; arm B: {', '.join(res['runs_b'])}",
+             f"- The arms' configs differ in: {', '.join(res['config_diff']) or 'nothing'}",
+             "- Each arm's base evaluation equals the other's in every world (checked), so every world is one pair.",
+             "- p: exact McNemar over the pooled worlds (uncorrected); CI: bootstrap over worlds; seeds CI: Student-t "
+             "over the per-seed differences.", ""]
+    for p, e in res["protocols"].items():
+        r = e["rates"]
+        lines += [f"## Protocol `{p}` ({e['worlds']} worlds)", "",
+                  f"Success: base {100 * r['base']:.1f} %, A {100 * r['a']:.1f} %, B {100 * r['b']:.1f} %.", "",
+                  "| comparison | diff (points) | +/- | p | 95 % CI (worlds) | per seed | 95 % CI (seeds) |",
+                  "|---|---:|---|---:|---|---|---|"]
+        for k, name in (("b_vs_a", f"B {v} vs A {v}"), ("a_vs_base", f"A {v} vs base"), ("b_vs_base", f"B {v} vs base")):
+            c = e[k]
+            lines.append(f"| {name} | {f(c['diff'])} | +{c['wins']} / -{c['losses']} | {stats.fmt_p(c['p_value'])} | "
+                         f"{ci(c['diff_ci95'])} | {', '.join(f(d) for d in c['diff_per_seed'])} | "
+                         f"{ci(c['diff_ci95_seeds'])} |")
+        for arm in ("a", "b"):
+            if f"deaths_{arm}" in e:
+                lines += ["", f"Deaths, arm {arm.upper()} (all seeds):", "", report.death_table(e[f"deaths_{arm}"])]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--a", nargs="+", type=Path, required=True, help="arm A: finished run directories, one per seed")
+    ap.add_argument("--b", nargs="+", type=Path, required=True, help="arm B: the same seeds, the other setting")
+    ap.add_argument("--out", type=Path, required=True, help="directory for results.json and report.md")
+    ap.add_argument("--variant", default="moec", help="the evaluation compared across the arms (default: moec)")
+    args = ap.parse_args(argv)
+    try:
+        res = compare([load(r) for r in args.a], [load(r) for r in args.b], args.variant)
+    except ValueError as e:
+        ap.error(str(e))
+    res["command"] = "python -m experiments.arms " + " ".join(argv if argv is not None else sys.argv[1:])
+    write_json(args.out / "results.json", res)
+    write_atomic(args.out / "report.md", markdown(res))
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,61 @@
+"""experiments.arms: two settings compared on the same worlds, by hand (no JAX work)."""
+import json
+
+import numpy as np
+import pytest
+
+from experiments import arms
+
+
+def _run(seed, base, moec, penalty=0.0, trials=None):
+    ev = lambda ws: {"tasks": {"t": {"success_rate": float(np.mean(ws))}}, "world_success": ws}  # noqa: E731
+    cfg = {"seed": seed, "name": f"p{penalty}_s{seed}", "out_root": "runs", "trials": trials or len(base),
+           "protocols": ["held_out"], "adapt": {"ppo_death_penalty": penalty}}
+    return cfg, {"evaluations": {"base": ev(base), "moec": ev(moec)}, "summary": {}, "meta": {"wall_s": 1.0}}
+
+
+def test_arms_pair_the_same_worlds_across_settings_by_hand():
+    base0, base1 = [True, False, False, True], [False, False, True, True]
+    a = [_run(0, base0, [True, False, False, False]), _run(1, base1, [False, False, True, True])]
+    b = [_run(1, base1, [True, False, True, True], 1.0), _run(0, base0, [True, True, False, True], 1.0)]  # any order
+    out = arms.compare(a, b)
+    assert out["seeds"] == [0, 1] and out["config_diff"] == ["adapt.ppo_death_penalty"]
+    e = out["protocols"]["held_out"]
+    assert e["worlds"] == 8 and e["rates"] == {"base": 0.5, "a": 0.375, "b": 0.75}
+    ba = e["b_vs_a"]  # B wins seed 0's worlds 1 and 3 and seed 1's world 0, loses none
+    assert (ba["wins"], ba["losses"], ba["p_value"]) == (3, 0, pytest.approx(0.25))
+    assert ba["diff"] == pytest.approx(0.375) and ba["diff_per_seed"] == pytest.approx([0.5, 0.25])
+    lo, hi = ba["diff_ci95_seeds"]  # t interval of [0.5, 0.25]: mean 0.375, sd 0.1768, t_0.975(1) = 12.706
+    assert lo == pytest.approx(0.375 - 12.706 * 0.1768 / np.sqrt(2), abs=1e-3) and hi == pytest.approx(0.375 + 1.5885, abs=1e-3)
+    assert (e["a_vs_base"]["wins"], e["a_vs_base"]["losses"]) == (0, 1)
+    assert (e["b_vs_base"]["wins"], e["b_vs_base"]["losses"]) == (2, 0)
+    md = arms.markdown(out)
+    assert "| B moec vs A moec | +37.5 | +3 / -0 | 0.25 |" in md and "adapt.ppo_death_penalty" in md
+
+
+def test_arms_refuse_runs_that_did_not_play_the_same_worlds():
+    a = [_run(0, [True, False], [True, True])]
+    with pytest.raises(ValueError, match=r"seeds differ: A has \[0\], B has \[1\]"):
+        arms.compare(a, [_run(1, [True, False], [True, True], 1.0)])
+    with pytest.raises(ValueError, match="base evaluations differ"):
+        arms.compare(a, [_run(0, [False, False], [True, True], 1.0)])
+    with pytest.raises(ValueError, match=r"differ in \['trials'\]"):
+        arms.compare(a, [_run(0, [True, False], [True, True], 1.0, trials=3)])
+    with pytest.raises(ValueError, match="seed 0 twice"):
+        arms.compare(a, [_run(0, [True, False], [True, True]), _run(0, [True, False], [True, True])])
+    with pytest.raises(ValueError, match="lacks the 'base' or 'full_ft'"):
+        arms.compare(a, [_run(0, [True, False], [True, True], 1.0)], variant="full_ft")
+
+
+def test_arms_cli_writes_results_and_refuses_bad_input(tmp_path, capsys):
+    for name, run in (("a0", _run(0, [True, False], [False, False])), ("b0", _run(0, [True, False], [True, True], 1.0))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(run[0]))
+        (tmp_path / name / "results.json").write_text(json.dumps(run[1]))
+    assert arms.main(["--a", str(tmp_path / "a0"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "out")]) == 0
+    res = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert res["protocols"]["held_out"]["b_vs_a"]["wins"] == 2 and res["command"].startswith("python -m experiments.arms")
+    assert "B moec vs A moec" in (tmp_path / "out" / "report.md").read_text()
+    with pytest.raises(SystemExit):
+        arms.main(["--a", str(tmp_path / "nope"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "o2")])
+    assert "is not a finished run directory" in capsys.readouterr().err
