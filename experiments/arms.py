@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report, stats
-from experiments.run import protocol_evals
 from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, seed_interval
 from moec_jax.infra.io import write_atomic, write_json
 
@@ -77,8 +76,8 @@ def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], vari
            "runs_b": [b[s][0]["name"] for s in seeds], "config_diff": sorted({k for d in diffs.values() for k in d}),
            "protocols": {}}
     for p in protocols:
-        ea = {s: protocol_evals(a[s][1]["evaluations"], p, protocols[0]) for s in seeds}
-        eb = {s: protocol_evals(b[s][1]["evaluations"], p, protocols[0]) for s in seeds}
+        ea = {s: report.protocol_evals(a[s][1]["evaluations"], p, protocols[0]) for s in seeds}
+        eb = {s: report.protocol_evals(b[s][1]["evaluations"], p, protocols[0]) for s in seeds}
         for s in seeds:
             for arm, e in (("A", ea[s]), ("B", eb[s])):
                 if "base" not in e or variant not in e:

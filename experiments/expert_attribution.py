@@ -81,7 +81,7 @@ def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int
                                           compact_min=compact_min, on_trace=sub_b.feed)
     sub_m.finish(evals["moec"]["world_success"])
     sub_b.finish(evals["base"]["world_success"])
-    old = run.protocol_evals(saved["evaluations"], protocol, cfg.protocol)
+    old = report.protocol_evals(saved["evaluations"], protocol, cfg.protocol)
     reproduced = {}
     for name, e in evals.items():
         ref = old.get(name, {}).get("world_success")

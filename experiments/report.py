@@ -26,6 +26,14 @@ from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}
 
 
+def protocol_evals(evals: dict, protocol: str, headline: str) -> dict:
+    """The evaluations of one protocol under the plain variant names (``moec@rerun`` -> ``moec``)."""
+    if protocol == headline:
+        return {n: e for n, e in evals.items() if "@" not in n}
+    tail = f"@{protocol}"
+    return {n[: -len(tail)]: e for n, e in evals.items() if n.endswith(tail)}
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
@@ -676,7 +684,6 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as e:
         ap.error(f"{a.run_dir!r}: {e}")
     if a.summaries and cfg.agent == "moec":
-        from experiments.run import protocol_evals
         ev, rounds = results["evaluations"], {"rounds": results["adaptation"]["rounds"]}
         results["summary"] = summary(ev, rounds, protocol=cfg.protocol)
         results["summaries"] = {p: summary(protocol_evals(ev, p, cfg.protocol), rounds, protocol=p) for p in cfg.protocols}

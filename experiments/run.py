@@ -281,14 +281,6 @@ def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
         metrics.scalars(st.env_steps, {k: v for k, v in h["mono"].items() if k != "curve"}, prefix=f"{prefix}/mono")
 
 
-def protocol_evals(evals: dict, protocol: str, headline: str) -> dict:
-    """The evaluations of one protocol under the plain variant names (``moec@rerun`` -> ``moec``)."""
-    if protocol == headline:
-        return {n: e for n, e in evals.items() if "@" not in n}
-    tail = f"@{protocol}"
-    return {n[: -len(tail)]: e for n, e in evals.items() if n.endswith(tail)}
-
-
 def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     """(name, how) of every evaluation the config asks for, in report order."""
     out = [("base", {"memory": "empty"})]
@@ -533,7 +525,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
     studies = run_studies(cfg, out, log=log)
     results = {
         "summary": report.summary(evals, {"rounds": json_safe(st.history)}, protocol=cfg.protocol),
-        "summaries": {p: report.summary(protocol_evals(evals, p, cfg.protocol), {"rounds": json_safe(st.history)},
+        "summaries": {p: report.summary(report.protocol_evals(evals, p, cfg.protocol), {"rounds": json_safe(st.history)},
                                         protocol=p) for p in cfg.protocols},
         "evaluations": evals,
         "adaptation": {"rounds": json_safe(st.history), "count_curve": st.count_curve,

@@ -28,7 +28,7 @@ from scipy import stats
 from envs import tasks as task_lib
 from experiments import first_expert, report
 from experiments.config import RunConfig, normalised
-from experiments.run import protocol_evals
+from experiments.report import protocol_evals
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.infra import config as config_lib
 from moec_jax.infra.io import write_atomic, write_json

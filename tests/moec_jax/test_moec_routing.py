@@ -209,9 +209,11 @@ def test_per_world_slot_mask_matches_a_restricted_memory(route_jit):
         for f in ("index", "used_base"):  # the decision: exactly the restricted memory's
             np.testing.assert_array_equal(np.asarray(getattr(got, f))[b], np.asarray(getattr(want, f))[0])
         for f in ("best_score", "confidence"):  # floats of a batch-B and a batch-1 program: bitwise at XLA's
-            # default optimisation level, within an ulp at the tests' -O0 (tests/conftest.py)
+            # default optimisation level; at the tests' -O0 (tests/conftest.py) within a few ulps of the O(1)
+            # scores they come from (a fresh clone saw 2.98e-8 = one ulp at 0.25-0.5 on a confidence of 0.0245)
+            o0 = "optimization_level=0" in os.environ.get("XLA_FLAGS", "")
             np.testing.assert_allclose(np.asarray(getattr(got, f))[b], np.asarray(getattr(want, f))[0],
-                                       rtol=1e-6 if "optimization_level=0" in os.environ.get("XLA_FLAGS", "") else 0)
+                                       rtol=1e-6 if o0 else 0, atol=1e-7 if o0 else 0)
     assert (np.asarray(got.index) != np.asarray(route_jit(mem, g, z, CFG).index)).any()  # the mask mattered
 
 
