@@ -196,7 +196,7 @@ def death_table(counts: dict) -> str:
     def on_expert(c):
         sub = c.get("expert_subgoal") or {}
         return ", ".join(f"{t} {sum(k.values())} ({', '.join(f'{s} {n}' for s, n in k.items() if n)})"
-                         for t, k in sub.items()) or "-"
+                         for t, k in sorted(sub.items(), key=lambda tk: -sum(tk[1].values()))) or "-"  # most first
     lines = ["| evaluation | died | " + " | ".join(DAMAGE_SOURCES) + " | dying step: expert | base head | macro "
              "| expert in last 30 steps | experts' subgoals on the dying step (causes) |",
              "|---|---:|" + "---:|" * (len(DAMAGE_SOURCES) + 4) + "---|"]
