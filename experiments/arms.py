@@ -10,8 +10,8 @@ same ``world_success`` in every world (on this CPU they do; a mismatch means the
 is refused).  For each protocol: ``variant`` of arm B against ``variant`` of arm A over all worlds of all seeds
 (each world one pair): wins, losses, the exact McNemar p, a bootstrap 95 % interval of the difference over
 worlds, the per-seed differences and a Student-t interval over seeds (the seed is the independent unit: its
-worlds share one adapted memory); each arm against the base the same way; and each arm's deaths by cause
-where its runs record them (``world_death``).  Writes ``DIR/results.json`` and ``DIR/report.md``.
+worlds share one adapted memory); each arm against the base the same way; and, where the runs record them
+(``world_death``), each arm's deaths by cause and the two arms' deaths paired world by world per cause.  Writes ``DIR/results.json`` and ``DIR/report.md``.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.env import DAMAGE_SOURCES
 from experiments import report, stats
 from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, seed_interval
 from moec_jax.infra.io import write_atomic, write_json
@@ -60,6 +61,19 @@ def _paired(a: list, b: list, per_seed: list[float]) -> dict:
             "diff_per_seed": per_seed, "diff_ci95_seeds": seed_interval(per_seed)}
 
 
+def _deaths_paired(da: list, db: list) -> dict:
+    """Per world of both arms (``world_death`` rows, None where the episode did not die): for any death and
+    for each cause, in how many worlds only B's episode died of it (``only_b``), only A's (``only_a``), both,
+    and the exact McNemar p of only_b against only_a."""
+    out = {}
+    for c in ("died",) + tuple(DAMAGE_SOURCES):
+        hit = lambda d: d is not None and (c == "died" or d["cause"] == c)  # noqa: E731
+        k = stats.paired_counts([hit(d) for d in db], [hit(d) for d in da])
+        out[c] = {"only_b": k["wins"], "only_a": k["losses"], "both": int(sum(hit(x) and hit(y) for x, y in zip(da, db))),
+                  "p_value": k["p_value"]}
+    return out
+
+
 def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], variant: str = "moec") -> dict:
     """The comparison of the module docstring; ValueError naming what does not match."""
     a, b = _by_seed([(_normalised(c), r) for c, r in arm_a], "A"), _by_seed([(_normalised(c), r) for c, r in arm_b], "B")
@@ -97,6 +111,9 @@ def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], vari
         entry["b_vs_a"] = _paired(vb, va, [y - x for x, y in zip(ps["a"], ps["b"])])
         entry["a_vs_base"] = _paired(va, base, [y - x for x, y in zip(ps["base"], ps["a"])])
         entry["b_vs_base"] = _paired(vb, base, [y - x for x, y in zip(ps["base"], ps["b"])])
+        if all("world_death" in e[s][variant] for e in (ea, eb) for s in seeds):
+            entry["deaths_paired"] = _deaths_paired([d for s in seeds for d in ea[s][variant]["world_death"]],
+                                                    [d for s in seeds for d in eb[s][variant]["world_death"]])
         for arm, e in (("a", ea), ("b", eb)):
             dead = [report.death_table_counts(e[s], ("base", variant)) for s in seeds]
             if all(variant in d for d in dead):
@@ -127,6 +144,11 @@ def markdown(res: dict) -> str:
             lines.append(f"| {name} | {f(c['diff'])} | +{c['wins']} / -{c['losses']} | {stats.fmt_p(c['p_value'])} | "
                          f"{ci(c['diff_ci95'])} | {', '.join(f(d) for d in c['diff_per_seed'])} | "
                          f"{ci(c['diff_ci95_seeds'])} |")
+        if "deaths_paired" in e:
+            lines += ["", f"Deaths of `{v}` paired world by world (a world where the arms died of different causes "
+                      "counts as only A under one cause and only B under the other):", "", "| died of | only A | only B | both | p |", "|---|---:|---:|---:|---:|"]
+            lines += [f"| {c} | {k['only_a']} | {k['only_b']} | {k['both']} | {stats.fmt_p(k['p_value'])} |"
+                      for c, k in e["deaths_paired"].items()]
         for arm in ("a", "b"):
             if f"deaths_{arm}" in e:
                 lines += ["", f"Deaths, arm {arm.upper()} (all seeds):", "", report.death_table(e[f"deaths_{arm}"])]

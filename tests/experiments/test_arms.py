@@ -59,3 +59,14 @@ def test_arms_cli_writes_results_and_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         arms.main(["--a", str(tmp_path / "nope"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "o2")])
     assert "is not a finished run directory" in capsys.readouterr().err
+
+
+def test_arms_pair_deaths_world_by_world_by_hand():
+    lava, mob = {"cause": "lava"}, {"cause": "mob"}
+    da = [None, lava, mob, None, lava]  # arm A's episodes: died in worlds 1, 2, 4
+    db = [mob, lava, lava, None, None]  # arm B's: 0, 1, 2
+    got = arms._deaths_paired(da, db)
+    assert got["died"] == {"only_a": 1, "only_b": 1, "both": 2, "p_value": 1.0}
+    assert got["lava"] == {"only_a": 1, "only_b": 1, "both": 1, "p_value": 1.0}  # world 2: mob in A, lava in B
+    assert got["mob"] == {"only_a": 1, "only_b": 1, "both": 0, "p_value": 1.0}
+    assert got["fall"] == {"only_a": 0, "only_b": 0, "both": 0, "p_value": 1.0}
