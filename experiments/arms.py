@@ -44,9 +44,18 @@ def config_diff(a: dict, b: dict) -> list[str]:
     return out
 
 
+def _dig(cfg: dict, dotted: str):
+    for part in dotted.split("."):
+        cfg = cfg.get(part) if isinstance(cfg, dict) else None
+    return cfg
+
+
 def _by_seed(runs: list[tuple[dict, dict]], arm: str) -> dict[int, tuple[dict, dict]]:
     out = {}
     for cfg, res in runs:
+        if not isinstance(cfg.get("seed"), int):
+            raise ValueError(f"arm {arm}: run {cfg.get('name')!r} has no integer 'seed' in its config "
+                             f"(got {cfg.get('seed')!r})")
         s = cfg["seed"]
         if s in out:
             raise ValueError(f"arm {arm} has seed {s} twice; give one run per seed")
@@ -86,8 +95,11 @@ def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], vari
         if bad:
             raise ValueError(f"seed {s}: the arms' runs differ in {bad}, which lay out the evaluation worlds")
     protocols = a[seeds[0]][0].get("protocols") or [a[seeds[0]][1]["summary"].get("protocol", "held_out")]
+    keys = sorted({k for d in diffs.values() for k in d})
     out = {"seeds": seeds, "variant": variant, "runs_a": [a[s][0]["name"] for s in seeds],
-           "runs_b": [b[s][0]["name"] for s in seeds], "config_diff": sorted({k for d in diffs.values() for k in d}),
+           "runs_b": [b[s][0]["name"] for s in seeds], "config_diff": keys,
+           "config_values": {k: {"a": sorted({repr(_dig(a[s][0], k)) for s in seeds}),
+                                 "b": sorted({repr(_dig(b[s][0], k)) for s in seeds})} for k in keys},
            "protocols": {}}
     for p in protocols:
         ea = {s: report.protocol_evals(a[s][1]["evaluations"], p, protocols[0]) for s in seeds}
@@ -100,6 +112,12 @@ def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], vari
             if ea[s]["base"]["world_success"] != eb[s]["base"]["world_success"]:
                 raise ValueError(f"seed {s}, protocol {p}: the arms' base evaluations differ world by world, so their "
                                  "runs did not play the same worlds")
+            n = len(ea[s]["base"]["world_success"])
+            for arm, e in (("A", ea[s]), ("B", eb[s])):
+                for field in ("world_success", "world_death"):
+                    if field in e[variant] and len(e[variant][field]) != n:
+                        raise ValueError(f"seed {s}, protocol {p}: arm {arm}'s {variant!r} {field} has "
+                                         f"{len(e[variant][field])} worlds, its base {n}")
         pool = lambda e, v: [ok for s in seeds for ok in e[s][v]["world_success"]]  # noqa: E731
         rate = lambda e, v, s: float(np.mean(e[s][v]["world_success"]))  # noqa: E731
         base, va, vb = pool(ea, "base"), pool(ea, variant), pool(eb, variant)
@@ -129,14 +147,17 @@ def markdown(res: dict) -> str:
     v = res["variant"]
     lines = [f"# Arm B against arm A: `{v}` on the same worlds", "",
              f"- Seeds: {res['seeds']}; arm A: {', '.join(res['runs_a'])}; arm B: {', '.join(res['runs_b'])}",
-             f"- The arms' configs differ in: {', '.join(res['config_diff']) or 'nothing'}",
+             "- The arms' configs differ in: " + (", ".join(
+                 f"`{k}` (A {' / '.join(res['config_values'][k]['a'])}, B {' / '.join(res['config_values'][k]['b'])})"
+                 if k in res.get("config_values", {}) else f"`{k}`" for k in res["config_diff"]) or "nothing"),
              "- Each arm's base evaluation equals the other's in every world (checked), so every world is one pair.",
              "- p: exact McNemar over the pooled worlds (uncorrected); CI: bootstrap over worlds; seeds CI: Student-t "
-             "over the per-seed differences.", ""]
+             "over the per-seed differences. The p and the worlds CI treat worlds as independent, but the worlds of "
+             "one seed share its adapted memory: the seeds CI is the one that treats the seed as the unit.", ""]
     for p, e in res["protocols"].items():
         r = e["rates"]
         lines += [f"## Protocol `{p}` ({e['worlds']} worlds)", "",
-                  f"Success: base {100 * r['base']:.1f} %, A {100 * r['a']:.1f} %, B {100 * r['b']:.1f} %.", "",
+                  f"Success: base {100 * r['base']:.1f} %, A {v} {100 * r['a']:.1f} %, B {v} {100 * r['b']:.1f} %.", "",
                   "| comparison | diff (points) | +/- | p | 95 % CI (worlds) | per seed | 95 % CI (seeds) |",
                   "|---|---:|---|---:|---|---|---|"]
         for k, name in (("b_vs_a", f"B {v} vs A {v}"), ("a_vs_base", f"A {v} vs base"), ("b_vs_base", f"B {v} vs base")):

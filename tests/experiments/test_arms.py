@@ -30,7 +30,8 @@ def test_arms_pair_the_same_worlds_across_settings_by_hand():
     assert (e["a_vs_base"]["wins"], e["a_vs_base"]["losses"]) == (0, 1)
     assert (e["b_vs_base"]["wins"], e["b_vs_base"]["losses"]) == (2, 0)
     md = arms.markdown(out)
-    assert "| B moec vs A moec | +37.5 | +3 / -0 | 0.25 |" in md and "adapt.ppo_death_penalty" in md
+    assert "| B moec vs A moec | +37.5 | +3 / -0 | 0.25 |" in md
+    assert "`adapt.ppo_death_penalty` (A 0.0, B 1.0)" in md and "A moec 37.5 %, B moec 75.0 %" in md
 
 
 def test_arms_refuse_runs_that_did_not_play_the_same_worlds():
@@ -63,10 +64,47 @@ def test_arms_cli_writes_results_and_refuses_bad_input(tmp_path, capsys):
 
 def test_arms_pair_deaths_world_by_world_by_hand():
     lava, mob = {"cause": "lava"}, {"cause": "mob"}
-    da = [None, lava, mob, None, lava]  # arm A's episodes: died in worlds 1, 2, 4
-    db = [mob, lava, lava, None, None]  # arm B's: 0, 1, 2
+    da = [None, lava, mob, None, lava, None]  # arm A's episodes: died in worlds 1, 2, 4
+    db = [mob, lava, lava, None, None, lava]  # arm B's: 0, 1, 2, 5
     got = arms._deaths_paired(da, db)
-    assert got["died"] == {"only_a": 1, "only_b": 1, "both": 2, "p_value": 1.0}
-    assert got["lava"] == {"only_a": 1, "only_b": 1, "both": 1, "p_value": 1.0}  # world 2: mob in A, lava in B
+    assert got["died"] == {"only_a": 1, "only_b": 2, "both": 2, "p_value": 1.0}
+    assert got["lava"] == {"only_a": 1, "only_b": 2, "both": 1, "p_value": 1.0}  # world 2: mob in A, lava in B
     assert got["mob"] == {"only_a": 1, "only_b": 1, "both": 0, "p_value": 1.0}
     assert got["fall"] == {"only_a": 0, "only_b": 0, "both": 0, "p_value": 1.0}
+
+
+def test_arms_with_deaths_and_a_second_protocol_by_hand():
+    def dead(cause, by, subgoal, slot):  # a world_death row as moec_jax.adapt.deaths.world_deaths writes it
+        return {"cause": cause, "killed_by": cause, "by": by, "slot": slot, "subgoal": subgoal,
+                "expert_in_window": slot, "damage": [0.0, 20.0 * (cause == "lava"), 20.0 * (cause == "mob")]}
+
+    def run(penalty, moec, moec_rr, deaths):
+        cfg, res = _run(0, [True, False, True], moec, penalty)
+        cfg["protocols"] = ["held_out", "rerun"]
+        ev = res["evaluations"]
+        ev["base@rerun"] = {"world_success": [False, False, True], "world_death": [None, dead("mob", "base", "logs", -1), None]}
+        ev["moec@rerun"] = {"world_success": moec_rr, "world_death": deaths}
+        ev["base"]["world_death"] = [None] * 3
+        ev["moec"]["world_death"] = [None] * 3
+        return cfg, res
+    lava = dead("lava", "expert", "iron_ore", 2)
+    a = run(0.0, [True, False, True], [False, False, True], [lava, None, None])
+    b = run(1.0, [True, True, True], [True, True, True], [None, None, None])
+    out = arms.compare([a], [b])
+    rr = out["protocols"]["rerun"]  # the @rerun evaluations, paired the same way
+    assert rr["rates"] == {"base": pytest.approx(1 / 3), "a": pytest.approx(1 / 3), "b": 1.0}
+    assert (rr["b_vs_a"]["wins"], rr["b_vs_a"]["losses"]) == (2, 0) and rr["b_vs_a"]["diff"] == pytest.approx(2 / 3)
+    lo, hi = rr["b_vs_a"]["diff_ci95"]
+    # a resample of the 3 worlds draws k of the 2 won worlds: diff k / 3, P(k = 0) = 1/27 > 2.5 %, P(k = 3) = 8/27
+    assert (lo, hi) == (pytest.approx(0.0), pytest.approx(1.0))
+    assert rr["deaths_paired"]["died"] == {"only_a": 1, "only_b": 0, "both": 0, "p_value": 1.0}
+    assert rr["deaths_paired"]["lava"]["only_a"] == 1 and rr["deaths_paired"]["mob"]["only_a"] == 0
+    assert rr["deaths_a"]["moec"]["died"] == 1 and rr["deaths_b"]["moec"]["died"] == 0
+    assert rr["deaths_a"]["moec"]["expert_subgoal"] == {"iron_ore": {"fall": 0, "lava": 1, "mob": 0}}
+    assert rr["deaths_a"]["base"]["cause"]["mob"] == 1
+    assert out["protocols"]["held_out"]["deaths_paired"]["died"]["both"] == 0
+    md = arms.markdown(out)
+    assert "## Protocol `rerun` (3 worlds)" in md and "| lava | 1 | 0 | 0 | 1.00 |" in md
+    short = run(1.0, [True, True], [True, True, True], [None] * 3)  # a moec list one world short
+    with pytest.raises(ValueError, match=r"arm B's 'moec' world_success has 2 worlds, its base 3"):
+        arms.compare([a], [short])
