@@ -24,6 +24,7 @@ import numpy as np
 from envs.env import DAMAGE_SOURCES
 from experiments import report, stats
 from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, seed_interval
+from moec_jax.infra import checks
 from moec_jax.infra.io import write_atomic, write_json
 
 WORLD_KEYS = ("tasks", "trials", "protocols", "world_size", "world_height", "step_limit_long",
@@ -185,6 +186,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", default="moec", help="the evaluation compared across the arms (default: moec)")
     args = ap.parse_args(argv)
     try:
+        checks.writable_dir(args.out)
         res = compare([load(r) for r in args.a], [load(r) for r in args.b], args.variant)
     except ValueError as e:
         ap.error(str(e))

@@ -60,6 +60,10 @@ def test_arms_cli_writes_results_and_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         arms.main(["--a", str(tmp_path / "nope"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "o2")])
     assert "is not a finished run directory" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(SystemExit):
+        arms.main(["--a", str(tmp_path / "a0"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "afile")])
+    assert "is a file, not a directory" in capsys.readouterr().err
 
 
 def test_arms_pair_deaths_world_by_world_by_hand():
