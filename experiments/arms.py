@@ -23,9 +23,8 @@ import numpy as np
 
 from envs.env import DAMAGE_SOURCES
 from experiments import report, stats
-from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, seed_interval
+from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, save, seed_interval
 from moec_jax.infra import checks
-from moec_jax.infra.io import write_atomic, write_json
 
 WORLD_KEYS = ("tasks", "trials", "protocols", "world_size", "world_height", "step_limit_long",
               "step_limit_short")  # what lays out (and bounds) a seed's evaluation worlds
@@ -190,10 +189,7 @@ def main(argv=None) -> int:
         res = compare([load(r) for r in args.a], [load(r) for r in args.b], args.variant)
     except ValueError as e:
         ap.error(str(e))
-    res["command"] = "python -m experiments.arms " + " ".join(argv if argv is not None else sys.argv[1:])
-    write_json(args.out / "results.json", res)
-    write_atomic(args.out / "report.md", markdown(res))
-    print(markdown(res))
+    save(args.out, res, markdown(res), "experiments.arms", argv)
     return 0
 
 

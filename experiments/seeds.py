@@ -319,11 +319,17 @@ def main(argv=None) -> int:
         pooled = pool([load(r) for r in a.runs])
     except ValueError as e:
         ap.error(str(e))
-    pooled["command"] = "python -m experiments.seeds " + " ".join(argv if argv is not None else sys.argv[1:])
-    write_json(a.out / "results.json", pooled)
-    write_atomic(a.out / "report.md", markdown(pooled))
-    print(markdown(pooled))
+    save(a.out, pooled, markdown(pooled), "experiments.seeds", argv)
     return 0
+
+
+def save(out: Path, res: dict, md: str, module: str, argv) -> None:
+    """Write a pooled comparison: ``res`` (with the command that made it) as ``out/results.json`` and ``md`` as
+    ``out/report.md``, both atomically, and print ``md``."""
+    res["command"] = f"python -m {module} " + " ".join(argv if argv is not None else sys.argv[1:])
+    write_json(out / "results.json", res)
+    write_atomic(out / "report.md", md)
+    print(md)
 
 
 if __name__ == "__main__":
