@@ -30,7 +30,7 @@ from experiments import first_expert, report
 from experiments.config import RunConfig, normalised
 from experiments.report import protocol_evals
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
-from moec_jax.infra import config as config_lib
+from moec_jax.infra import checks, config as config_lib
 from moec_jax.infra.io import write_atomic, write_json
 
 SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
@@ -316,6 +316,7 @@ def main(argv=None) -> int:
     if len(a.runs) < 2:
         ap.error("give at least two runs (one per seed)")
     try:
+        checks.writable_dir(a.out)
         pooled = pool([load(r) for r in a.runs])
     except ValueError as e:
         ap.error(str(e))

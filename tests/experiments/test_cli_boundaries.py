@@ -189,7 +189,8 @@ def test_expert_curves_and_seeds_refuse_bad_arguments_before_work(capsys, tmp_pa
             expert_curves.parse(argv)
         assert needle in capsys.readouterr().err, argv
     for argv, needle in (([str(tmp_path), "--out", str(tmp_path / "o")], "at least two"),
-                         ([str(tmp_path), str(tmp_path / "b"), "--out", str(tmp_path / "o")], "not a finished run")):
+                         ([str(tmp_path), str(tmp_path / "b"), "--out", str(tmp_path / "o")], "not a finished run"),
+                         ([str(tmp_path), str(tmp_path / "b"), "--out", __file__], "is a file, not a directory")):
         with pytest.raises(SystemExit):
             seeds.main(argv)
         assert needle in capsys.readouterr().err, argv
