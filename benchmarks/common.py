@@ -43,6 +43,28 @@ def timed(fn, *args, repeats: int = 3):
     return first, float(np.median(times)), out
 
 
+def timed_side_by_side(calls: dict, repeats: int = 3) -> dict:
+    """Several calls timed in turn, for ratios that a drifting machine moves less.
+
+    calls: ``{name: (fn, args)}``.  Each is called once (compile), then ``repeats`` rounds call every one
+    once, the order reversed every other round (A B, B A, ...), so a machine that slows down or speeds up
+    during the run touches all of them within a round.  -> ``{name: (first-call seconds incl. compile,
+    [steady seconds of each round], last output)}``."""
+    out, times, first = {}, {k: [] for k in calls}, {}
+    for k, (fn, args) in calls.items():
+        t0 = time.perf_counter()
+        out[k] = jax.block_until_ready(fn(*args))
+        first[k] = time.perf_counter() - t0
+    names = list(calls)
+    for r in range(repeats):
+        for k in (names if r % 2 == 0 else names[::-1]):
+            fn, args = calls[k]
+            t0 = time.perf_counter()
+            out[k] = jax.block_until_ready(fn(*args))
+            times[k].append(time.perf_counter() - t0)
+    return {k: (first[k], times[k], out[k]) for k in names}
+
+
 def emit(row: dict, path: str | None = None) -> None:
     line = json.dumps(row, sort_keys=True)
     print(line, flush=True)

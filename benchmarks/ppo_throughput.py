@@ -3,8 +3,10 @@
     python -m benchmarks.ppo_throughput [--num-envs 64] [--modes head_only full] [--compare craftax] [--breakdown] [--devices N]
 
 One jitted ``PPO.update_chunk`` (``--updates`` updates of ``num_envs x rollout_len`` steps) from
-``moec_jax.rl.ppo``, timed with ``benchmarks.common.timed`` (first call = compile, then the median of
-``--repeats``).  VoxelCraft: ``networks.Policy`` (default NetworkConfig) on the subgoal ``log`` in
+``moec_jax.rl.ppo``; the first call compiles, then ``--repeats`` calls are timed and the median kept.  With
+``--compare craftax`` the two envs' calls alternate (``benchmarks.common.timed_side_by_side``: A B, then
+B A, ...) and ``ratio_vs_craftax`` is the median of the per-round ratios (``ratio_rounds``), so a machine
+whose speed drifts during the run moves the ratio less than it moves either SPS.  VoxelCraft: ``networks.Policy`` (default NetworkConfig) on the subgoal ``log`` in
 plains/forest worlds of the default StaticEnvParams, fresh optimistic resets.  With ``--compare craftax``
 the *same* PPO code, config and head run Craftax-Classic-Symbolic-v1 in the same process: the backbone
 is an MLP of the same widths on Craftax's flat symbolic observation (Dense(torso) -> relu ->
@@ -26,9 +28,10 @@ from pathlib import Path
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from benchmarks.common import emit, machine_info, timed
+from benchmarks.common import emit, machine_info, timed, timed_side_by_side
 from moec_jax.infra import sharding
 from moec_jax.nets.networks import Head, NetworkConfig, param_report
 from moec_jax.rl.ppo import PPO, PPOConfig, make_train
@@ -150,23 +153,52 @@ def breakdown(ppo, runner, params, repeats) -> dict:
     return {"rollout_s": rollout_s, "minibatch_grad_s": grad_s, "grads_s": grad_s * c.epochs * c.num_minibatches}
 
 
-def run_one(name, ppo, runner, params, repeats, mesh=None, parts: bool = False):
+def prepare(name, ppo, runner, params, mesh=None):
+    """(jitted update chunk, its sharded runner, the row's fixed fields) of one (env, mode)."""
     mesh = mesh or sharding.make_mesh(1)
-    plain = runner
-    runner = sharding.shard_runner(runner, mesh)
-    chunk = sharding.jit_update_chunk(ppo, runner, mesh)
-    first, med, (_, m) = timed(chunk, runner, repeats=repeats)
-    steps = ppo.cfg.updates_per_chunk * ppo.cfg.batch_size
+    sharded = sharding.shard_runner(runner, mesh)
+    chunk = sharding.jit_update_chunk(ppo, sharded, mesh)
     rep = param_report(params)
     row = {"env": name, "mode": ppo.cfg.mode, "num_envs": ppo.cfg.num_envs, "rollout_len": ppo.cfg.rollout_len,
-           "updates_per_call": ppo.cfg.updates_per_chunk, "env_steps_per_call": steps, "sps": steps / med,
-           "seconds_per_update": med / ppo.cfg.updates_per_chunk, "compile_s": first - med,
+           "updates_per_call": ppo.cfg.updates_per_chunk, "env_steps_per_call": ppo.cfg.updates_per_chunk * ppo.cfg.batch_size,
            "params": rep["total"]["params"], "head_params": rep["head"]["params"],
-           "devices": sharding.num_world_shards(mesh),
-           "finite": bool(jnp.all(m.finite == 1.0))}
+           "devices": sharding.num_world_shards(mesh)}
+    return chunk, sharded, row
+
+
+def finish(row: dict, ppo, first: float, times: list, metrics) -> dict:
+    """The row with its timings: ``sps`` and ``seconds_per_update`` from the median of ``times``."""
+    med = float(np.median(times))
+    return row | {"sps": row["env_steps_per_call"] / med, "seconds_per_update": med / ppo.cfg.updates_per_chunk,
+                  "compile_s": first - med, "call_s": [round(t, 4) for t in times],
+                  "finite": bool(jnp.all(metrics.finite == 1.0))}
+
+
+def run_one(name, ppo, runner, params, repeats, mesh=None, parts: bool = False):
+    """One (env, mode) row timed alone (compile, then the median of ``repeats`` calls)."""
+    chunk, sharded, row = prepare(name, ppo, runner, params, mesh)
+    (first, times, (_, m)), = timed_side_by_side({name: (chunk, (sharded,))}, repeats).values()
+    row = finish(row, ppo, first, times, m)
     if parts:
-        row.update(breakdown(ppo, plain, params, repeats))
+        row.update(breakdown(ppo, runner, params, repeats))
     return row
+
+
+def run_pair(built: dict, repeats, mesh=None, parts: bool = False) -> dict:
+    """VoxelCraft and Craftax rows of one mode timed side by side (``common.timed_side_by_side``: their calls
+    alternate, A B then B A), so ``ratio_vs_craftax`` is the median of the per-round ratios and
+    ``ratio_rounds`` keeps each round's.  built: ``{name: (ppo, runner, params)}``, VoxelCraft first."""
+    prep = {k: prepare(k, *v, mesh) for k, v in built.items()}
+    res = timed_side_by_side({k: (c, (r,)) for k, (c, r, _) in prep.items()}, repeats)
+    rows = {}
+    for k, (first, times, (_, m)) in res.items():
+        rows[k] = finish(prep[k][2], built[k][0], first, times, m)
+        if parts:
+            rows[k].update(breakdown(built[k][0], built[k][1], built[k][2], repeats))
+    vox, cra = list(built)
+    ratios = [tc / tv for tv, tc in zip(res[vox][1], res[cra][1])]  # equal steps per call: time ratio = SPS ratio
+    rows[vox].update(ratio_vs_craftax=float(np.median(ratios)), ratio_rounds=[round(x, 3) for x in ratios])
+    return rows
 
 
 def main(argv=None):
@@ -207,15 +239,17 @@ def main(argv=None):
     rows = []
     for mode in a.modes:
         cfg = cfgs[mode]
-        row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown)
         if a.compare == "craftax":
             R = max(1, a.num_envs // 64)
-            crow = run_one("craftax-classic-symbolic", *_craftax(cfg, net, key, R), a.repeats, mesh, a.breakdown)
-            emit(crow)
-            rows.append(crow)
-            row["ratio_vs_craftax"] = row["sps"] / crow["sps"]
-        emit(row)
-        rows.append(row)
+            pair = run_pair({"voxelcraft": _voxelcraft(cfg, net, key),
+                             "craftax-classic-symbolic": _craftax(cfg, net, key, R)}, a.repeats, mesh, a.breakdown)
+            for row in (pair["craftax-classic-symbolic"], pair["voxelcraft"]):
+                emit(row)
+                rows.append(row)
+        else:
+            row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown)
+            emit(row)
+            rows.append(row)
     if a.out:
         result = {"command": "python -m benchmarks.ppo_throughput " + " ".join(argv or __import__("sys").argv[1:]),
                   "network": asdict(net), "ppo": asdict(PPOConfig(num_envs=a.num_envs, rollout_len=a.rollout_len)),
