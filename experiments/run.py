@@ -369,10 +369,30 @@ def variant_mask(how: dict, memory, seed: int) -> np.ndarray:
     return adapt.size_mask(memory, how["fraction"], seed)
 
 
+def same_episodes(todo: list[tuple[str, dict]], memory, seed: int, proto) -> dict[str, str]:
+    """``{name: earlier name}`` for every maskable variant whose live slots and protocol equal an earlier
+    variant's in ``todo`` (e.g. Fig. 3's 0 % memory and the base controller, its 100 % and MoEC, or two
+    cumulative expert groups when a group has no experts): frozen routing reads only the live slots, so
+    both play one episode, world for world (``test_batched_variants_equal_separate_evaluations``: the
+    empty mask of the adapted memory equals the base controller's empty memory).  proto: how -> protocol."""
+    first, out = {}, {}
+    for name, how in todo:
+        if not _maskable(how):
+            continue
+        sig = (proto(how), variant_mask(how, memory, seed).tobytes())
+        if sig in first:
+            out[name] = first[sig]
+        else:
+            first[sig] = name
+    return out
+
+
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None) -> dict:
     """Every variant of ``variants``, resuming from the ``evals/*.json`` already written.  Variants that
     differ only in their memory mask and share a protocol run as copies of one episode, up to
-    ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each plays its separate evaluation's episode)."""
+    ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each plays its separate evaluation's episode).
+    A variant with the live slots and protocol of an earlier one (``same_episodes``) gets that evaluation's
+    result, marked ``same_episode_as``, with ``wall_s`` 0 and without its first-expert records."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -383,6 +403,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
     path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
     proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
+    same_as = same_episodes(todo, st.memory, cfg.seed, proto)
 
     def record(name, res, wall):
         res["wall_s"] = wall
@@ -408,9 +429,17 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                         "evaluation is not paired with its first experts; python -m experiments.expert_attribution does it")
                 bar.update(horizon)
                 continue
+            if name in same_as and same_as[name] in evals and "skipped" not in evals[same_as[name]]:
+                # The same live slots under the same protocol: the same episode, world for world (the
+                # frozen memory's routing reads only live slots), so its result is copied, not re-played.
+                src = same_as[name]
+                res = {k: v for k, v in evals[src].items() if k not in ("first_expert", "batch", "wall_s")}
+                record(name, res | {"same_episode_as": src}, 0.0)
+                bar.update(horizon)
+                continue
             if cfg.eval_copies > 1 and _maskable(how):
                 batch = [(n2, h2) for n2, h2 in todo[i:] if n2 not in evals and not path(n2).exists()
-                         and _maskable(h2) and proto(h2) == proto(how)][:cfg.eval_copies]
+                         and n2 not in same_as and _maskable(h2) and proto(h2) == proto(how)][:cfg.eval_copies]
                 if len(batch) > 1:
                     t0 = time.time()
                     names = [n2 for n2, _ in batch]

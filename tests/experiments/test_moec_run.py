@@ -244,6 +244,13 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups"], cache=cache) == 0
     more = json.loads((tmp_path / "cut" / "results.json").read_text())
     assert {f"moec_w_{g}" for g in adapt.EXPERT_GROUPS} <= set(more["evaluations"])
+    # Groups whose live slots equal an earlier variant's are that variant's episode, copied (run.same_episodes).
+    copied = {g: more["evaluations"][f"moec_w_{g}"].get("same_episode_as") for g in adapt.EXPERT_GROUPS}
+    for g, src in copied.items():
+        if src is not None:
+            ev_g, ev_src = more["evaluations"][f"moec_w_{g}"], more["evaluations"][src]
+            assert ev_g["world_success"] == ev_src["world_success"] and ev_g["wall_s"] == 0.0
+    assert any(src is not None for src in copied.values())  # six cumulative groups over this tiny run's experts
     assert {k: more["evaluations"][k] for k in cut["evaluations"]} == cut["evaluations"]
     assert more["adaptation"]["rounds"] == cut["adaptation"]["rounds"]
     assert len(more["meta"]["wall_s_processes"]) == 3
@@ -551,6 +558,10 @@ def test_batched_variants_equal_separate_evaluations(pipeline_and_worlds):
     for b, s, m in zip(batched, separate, masks):
         assert b.pop("experts_live") == int(m.sum())
         assert b == s
+    # The adapted memory with no live slot plays the base controller's episode (why run.same_episodes may copy
+    # Fig. 3's 0 % point and empty expert groups from the base evaluation instead of re-playing them).
+    none_live = adapt.evaluate_frozen(pipe, worlds, cfg.trials, adapt.restrict_memory(mem, masks[0]), cfg.seed, desc="base")
+    assert none_live == separate[0]
     # Not vacuous: the full memory's experts ran, and the variants did not all play the same episode.
     assert sum(t["expert_steps"] for t in batched[2]["tasks"].values()) > 0
     assert sum(t["expert_steps"] for t in batched[0]["tasks"].values()) == 0
