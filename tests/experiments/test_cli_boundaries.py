@@ -90,6 +90,8 @@ def _cases(tmp: Path):
         ("benchmarks.eval_batching", [str(a_dir)], "no config.json"),
         ("benchmarks.eval_batching", [str(a_dir), "--copies", "1"], "--copies 1"),
         ("benchmarks.expert_ppo", ["--preset", "random"], "trains no experts"),
+        ("benchmarks.eval_sharing", [str(a_dir)], "no results.json"),
+        ("benchmarks.eval_sharing", [str(tmp / "broken_run")], "is not readable JSON"),
         ("experiments.expert_attribution", [str(a_dir)], "has no results.json"),
         ("experiments.expert_attribution", [str(a_dir), str(a_dir)], "distinct names"),
         ("experiments.expert_attribution", [str(tmp / "broken_run")], "is not readable JSON"),
