@@ -32,7 +32,7 @@ from envs import tasks as task_lib
 from envs.types import StaticEnvParams
 from experiments import config as cfg_lib, first_expert, report
 from moec_jax import adapt
-from moec_jax.infra import checks
+from moec_jax.infra import checks, checkpoint as ckpt_lib
 from moec_jax.infra.io import Progress, cpu_model, json_safe, write_atomic, write_json
 
 
@@ -230,9 +230,22 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     return pipe
 
 
+def merge_free_rounds(history: list[dict]) -> int:
+    """How many rounds from the first had no merge (``len(history)`` if none merged)."""
+    return next((i for i, h in enumerate(history) if h["merges"]), len(history))
+
+
+def growth_curve(history: list[dict]) -> list[list[int]]:
+    """The count curve (Fig. 6) a run without consolidation records for these rounds: one point per round
+    after growth, (env steps, live experts).  Equal to the merging run's rounds only while nothing merged."""
+    return [[h["env_steps"], h["experts"]] for h in history]
+
+
 def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithic: bool, label: str,
-                   log=print, metrics=None, clock=None) -> adapt.AdaptState:
-    """Rounds ``0 .. adapt_rounds - 1``, resuming after the last checkpointed one in ``out``."""
+                   log=print, metrics=None, clock=None, pin_merge_free: bool = False) -> adapt.AdaptState:
+    """Rounds ``0 .. adapt_rounds - 1``, resuming after the last checkpointed one in ``out``.
+    pin_merge_free: keep the checkpoint after the last round before the first merge (``run_no_merge``
+    starts there) besides the newest two."""
     mono = dict(pipe.base_params) if monolithic else None
     st = adapt.AdaptState(memory=pipe.empty_memory(), mono=mono)
     for junk in adapt.clean_partial_rounds(out):  # a kill during a checkpoint write leaves these
@@ -250,7 +263,7 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
             st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic, consolidate=consolidate,
                                    progress=lambda k: bar.update(k),
                                    bars=lambda desc, total, unit: Progress(total, f"{label} {desc}", unit=unit))
-            adapt.save_round(out, st, keep=2)
+            adapt.save_round(out, st, keep=2, pin=merge_free_rounds(st.history) if pin_merge_free else None)
             if clock is not None:
                 clock.tick()
             h = st.history[-1]
@@ -260,6 +273,34 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
                 f"{h['control']}, trained {len(h['trained'])}, inserted {len(h['inserted'])}, merges "
                 f"{len(h['merges'])}, experts {h['experts']}, env steps {h['env_steps']}")
     return st
+
+
+def run_no_merge(pipe, cfg, worlds, main: adapt.AdaptState, out: Path, *, monolithic: bool, log=print,
+                 metrics=None, clock=None) -> adapt.AdaptState:
+    """Fig. 6's arm without consolidation, sharing the rounds of the main adaptation (``main``, checkpointed
+    in ``out / "adapt"``) that came before its first merge.  Until a pass merges something, the two arms are
+    one adaptation: a pass without a merge leaves the memory as it was, and every round draws its keys from
+    the seed and the round alone.  So the arm continues from the main arm's checkpoint after its last
+    merge-free round (kept by ``run_adaptation(pin_merge_free=True)``) with that prefix's count curve as a run
+    without consolidation records it (``growth_curve``), and when nothing merged at all it is the main
+    adaptation with that curve, and nothing more runs.  monolithic: whether the main arm carries the full
+    fine-tuning baseline (the checkpoint's layout).  Resumes its own ``out / "adapt_no_merge"`` as before."""
+    own = out / "adapt_no_merge"
+    label = "adapt (no merging)"
+    f = merge_free_rounds(main.history)
+    if adapt.latest_round(own) is None and f >= cfg.adapt_rounds:
+        log(f"[run] {label}: no merge in the main adaptation's {f} rounds, so it is this arm's adaptation too")
+        return dataclasses.replace(main, mono=None, count_curve=growth_curve(main.history))
+    src = adapt.round_path(out / "adapt", f)
+    if adapt.latest_round(own) is None and f > 0 and (src / ckpt_lib.MANIFEST).exists():
+        template = adapt.AdaptState(memory=pipe.empty_memory(), mono=dict(pipe.base_params) if monolithic else None)
+        st = adapt.load_state(src, template, adapt.sample_template(pipe))
+        st = dataclasses.replace(st, mono=None, count_curve=growth_curve(st.history))
+        adapt.save_round(own, st)
+        log(f"[run] {label}: rounds 0-{f - 1} are the main adaptation's (no merge before round {f}); "
+            f"continuing from {src}")
+    return run_adaptation(pipe, cfg, worlds, own, consolidate=False, monolithic=False, label=label, log=log,
+                          metrics=metrics, clock=clock)
 
 
 def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
@@ -545,11 +586,12 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
     from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
         st = run_adaptation(pipe, cfg, worlds, out / "adapt", consolidate=cfg.adapt.consolidate,
-                            monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics, clock=clock)
+                            monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics, clock=clock,
+                            pin_merge_free="no_merge" in cfg.ablations)
         no_merge = None
         if "no_merge" in cfg.ablations:
-            no_merge = run_adaptation(pipe, cfg, worlds, out / "adapt_no_merge", consolidate=False, monolithic=False,
-                                      label="adapt (no merging)", log=log, metrics=metrics, clock=clock)
+            no_merge = run_no_merge(pipe, cfg, worlds, st, out, monolithic="full_ft" in cfg.baselines, log=log,
+                                    metrics=metrics, clock=clock)
         evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock)
     studies = run_studies(cfg, out, log=log)
     results = {

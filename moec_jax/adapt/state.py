@@ -97,14 +97,16 @@ def clean_partial_rounds(adapt_dir: str | Path) -> list[Path]:
     return junk
 
 
-def save_round(adapt_dir: str | Path, st: AdaptState, keep: int = 2) -> Path:
+def save_round(adapt_dir: str | Path, st: AdaptState, keep: int = 2, pin: int | None = None) -> Path:
     """Checkpoint ``st`` as ``round_NNN`` (NNN = rounds done) and delete all but the newest ``keep``
-    rounds (with their BC stores)."""
+    rounds (with their BC stores), except ``round_path(adapt_dir, pin)`` when ``pin`` is given."""
     path = round_path(adapt_dir, st.round)
     save_state(path, st)
+    kept = None if pin is None else round_path(adapt_dir, pin)
     for old in _rounds(Path(adapt_dir))[:-keep]:
-        shutil.rmtree(old, ignore_errors=True)
-        _bc_path(old).unlink(missing_ok=True)
+        if old != kept:
+            shutil.rmtree(old, ignore_errors=True)
+            _bc_path(old).unlink(missing_ok=True)
     return path
 
 

@@ -571,3 +571,34 @@ def test_batched_variants_equal_separate_evaluations(pipeline_and_worlds):
     assert set(names) <= staged and all(0 <= e.world < worlds.n for e in pipe.attribution.entries)
     with pytest.raises(ValueError, match="masks must be bool"):
         pipe.episode(adapt.stream_key(0, adapt.EVAL_STREAM), worlds, mem, masks=np.ones((2, 3), bool))
+
+
+def test_no_merge_arm_shares_the_main_rounds_before_the_first_merge(pipeline_and_worlds, tmp_path):
+    """Fig. 6's arm without consolidation (run.run_no_merge) equals that arm adapted from scratch, both when it
+    is the main adaptation outright (no merge) and when it continues from the main arm's checkpoint."""
+    import dataclasses
+    cfg, pipe, worlds = pipeline_and_worlds
+    quiet = lambda *a, **k: None  # noqa: E731
+    main = run.run_adaptation(pipe, cfg, worlds, tmp_path / "a" / "adapt", consolidate=True, monolithic=False,
+                              label="adapt", log=quiet, pin_merge_free=True)
+    scratch = run.run_adaptation(pipe, cfg, worlds, tmp_path / "b" / "adapt_no_merge", consolidate=False,
+                                 monolithic=False, label="no merge", log=quiet)
+    f = run.merge_free_rounds(main.history)
+    # The main arm keeps the checkpoint its no-merge arm would start from.
+    assert f == 0 or (tmp_path / "a" / "adapt" / f"round_{f:03d}").exists()
+    # Whatever merged in the main arm, pretend a merge in its last round: the no-merge arm then loads the main
+    # arm's checkpoint before it and plays that round itself (the "continue" path) ...
+    logs = []
+    fake = dataclasses.replace(main, history=[*main.history[:-1], {**main.history[-1], "merges": [{"kept": 0}]}])
+    cont = run.run_no_merge(pipe, cfg, worlds, fake, tmp_path / "a", monolithic=False, log=logs.append) if f else None
+    same = lambda x, y: all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)))  # noqa: E731
+    for st in [s for s in (cont,) if s is not None]:
+        assert any("continuing from" in m for m in logs)
+        assert st.count_curve == scratch.count_curve and st.env_steps == scratch.env_steps
+        assert same(st.memory, scratch.memory)
+    # ... and with no merge at all it is the main adaptation, with the curve a run without merging records.
+    if f == len(main.history):
+        outright = run.run_no_merge(pipe, cfg, worlds, main, tmp_path / "c", monolithic=False, log=logs.append)
+        assert outright.count_curve == scratch.count_curve and same(outright.memory, scratch.memory)
+        assert not (tmp_path / "c" / "adapt_no_merge").exists()  # nothing was re-played
+    assert cont is not None  # the continue path ran: nothing merges in this tiny run's first round
