@@ -20,10 +20,10 @@ def machine_info() -> dict:
         except md.PackageNotFoundError:
             return None
 
-    from moec_jax.infra.io import cpu_model
+    from moec_jax.infra.io import cpu_kind, cpu_model
     cpu = cpu_model()
     return {
-        "platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
+        "platform": platform.platform(), "cpu": cpu, "cpu_kind": cpu_kind(), "cpu_count": os.cpu_count(),
         "jax_backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
         "python": sys.version.split()[0],
         "versions": {p: ver(p) for p in ("jax", "jaxlib", "flax", "optax", "brax", "numpy", "craftax")},

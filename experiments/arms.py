@@ -83,6 +83,15 @@ def _deaths_paired(da: list, db: list) -> dict:
     return out
 
 
+def machine_kind(res: dict) -> str:
+    """A run's CPU in one line: model name plus ``meta.cpu_kind`` (family, model, vector extensions), or
+    "cpu kind not recorded" for runs made before it was."""
+    m = res.get("meta", {})
+    k = m.get("cpu_kind")
+    kind = ("family {family} model {model}, " + "/".join(k.get("simd", []))).format(**k) if k else "cpu kind not recorded"
+    return f"{m.get('processor', '?')} ({kind})"
+
+
 def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], variant: str = "moec") -> dict:
     """The comparison of the module docstring; ValueError naming what does not match."""
     a, b = _by_seed([(_normalised(c), r) for c, r in arm_a], "A"), _by_seed([(_normalised(c), r) for c, r in arm_b], "B")
@@ -101,6 +110,7 @@ def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], vari
            "config_values": {k: {"a": sorted({repr(_dig(a[s][0], k)) for s in seeds}),
                                  "b": sorted({repr(_dig(b[s][0], k)) for s in seeds})} for k in keys},
            "protocols": {}}
+    out["machines"] = {arm: sorted({machine_kind(d[s][1]) for s in seeds}) for arm, d in (("a", a), ("b", b))}
     for p in protocols:
         ea = {s: report.protocol_evals(a[s][1]["evaluations"], p, protocols[0]) for s in seeds}
         eb = {s: report.protocol_evals(b[s][1]["evaluations"], p, protocols[0]) for s in seeds}
@@ -151,6 +161,9 @@ def markdown(res: dict) -> str:
                  f"`{k}` (A {' / '.join(res['config_values'][k]['a'])}, B {' / '.join(res['config_values'][k]['b'])})"
                  if k in res.get("config_values", {}) else f"`{k}`" for k in res["config_diff"]) or "nothing"),
              "- Each arm's base evaluation equals the other's in every world (checked), so every world is one pair.",
+             f"- Machines: A {'; '.join(res['machines']['a'])}; B {'; '.join(res['machines']['b'])}. "
+             "MoEC's episodes differ between machines whose XLA code differs, with no change of code or config; "
+             "compare arms made on one kind.",
              "- p: exact McNemar over the pooled worlds (uncorrected); CI: bootstrap over worlds; seeds CI: Student-t "
              "over the per-seed differences. The p and the worlds CI treat worlds as independent, but the worlds of "
              "one seed share its adapted memory: the seeds CI is the one that treats the seed as the unit.", ""]

@@ -33,7 +33,7 @@ from envs.types import StaticEnvParams
 from experiments import config as cfg_lib, first_expert, report
 from moec_jax import adapt
 from moec_jax.infra import checks, checkpoint as ckpt_lib
-from moec_jax.infra.io import Progress, cpu_model, json_safe, write_atomic, write_json
+from moec_jax.infra.io import Progress, cpu_kind, cpu_model, json_safe, write_atomic, write_json
 
 
 # Compiles are most of a short run on CPU; programs with the judge's host callback are not cached by JAX.
@@ -184,7 +184,7 @@ def git_commit() -> str | None:
 
 def meta(cfg, wall: float) -> dict:
     return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
-            "machine": platform.platform(), "processor": cpu_model(),
+            "machine": platform.platform(), "processor": cpu_model(), "cpu_kind": cpu_kind(),
             "cpus": os.cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__,
             "compile_cache": jax.config.jax_compilation_cache_dir or None}
 

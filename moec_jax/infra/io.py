@@ -78,3 +78,24 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16", "avx512_fp16",
+              "amx_tile", "asimd", "sve")
+
+
+def cpu_kind(cpuinfo: str | None = None) -> dict:
+    """What sets XLA's CPU code beyond the model name (``/proc/cpuinfo``): ``family``, ``model`` (ints, or None)
+    and the vector extensions among ``SIMD_FLAGS`` it has (``simd``, sorted).  Two machines that both call
+    themselves "AMD EPYC" gave different MoEC episodes from the same code; XLA compiles for the host's vector
+    width, so these say which runs can be expected to agree bit for bit.  ``{}`` where there is no cpuinfo.
+    cpuinfo: the text to read instead of ``/proc/cpuinfo`` (its first processor's block is used)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text() if cpuinfo is None else cpuinfo
+    except OSError:
+        return {}
+    first = text.split("\n\n", 1)[0]
+    fields = dict((k.strip(), v.strip()) for k, _, v in (ln.partition(":") for ln in first.splitlines()) if _)
+    flags = set((fields.get("flags") or fields.get("Features") or "").split())
+    num = lambda k: int(fields[k]) if fields.get(k, "").isdigit() else None  # noqa: E731
+    return {"family": num("cpu family"), "model": num("model"), "simd": sorted(flags & set(SIMD_FLAGS))}
