@@ -241,8 +241,12 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert "Table 1" in report and (tmp_path / "cut" / "fig_groups.png").stat().st_size > 0
     # A finished run gains evaluations on resume (Table 2's expert groups); its adaptation and its earlier
     # evaluations are loaded, not repeated.
-    assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups"], cache=cache) == 0
+    assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups,no_merge"], cache=cache) == 0
     more = json.loads((tmp_path / "cut" / "results.json").read_text())
+    # Fig. 6's arm without merging: nothing merged in this run, so it is the main adaptation (run.run_no_merge).
+    assert not any(h["merges"] for h in more["adaptation"]["rounds"])
+    assert more["adaptation"]["count_curve_no_merge"] == run.growth_curve(more["adaptation"]["rounds"])
+    assert not (tmp_path / "cut" / "adapt_no_merge").exists()
     assert {f"moec_w_{g}" for g in adapt.EXPERT_GROUPS} <= set(more["evaluations"])
     # Groups whose live slots equal an earlier variant's are that variant's episode, copied (run.same_episodes).
     copied = {g: more["evaluations"][f"moec_w_{g}"].get("same_episode_as") for g in adapt.EXPERT_GROUPS}
