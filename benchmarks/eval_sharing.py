@@ -43,9 +43,9 @@ def shared(cfg, memory) -> dict[str, str]:
     return run.same_episodes(todo, memory, cfg.seed, lambda how: how.get("protocol", cfg.protocol))
 
 
-def one_run(run_dir: Path, preset: str | None) -> dict:
+def one_run(run_dir: Path, res: dict, preset: str | None) -> dict:
+    """The row of one finished run (``res``: its ``results.json``)."""
     from experiments import config as cfg_lib
-    res = json.loads((run_dir / "results.json").read_text())
     cfg = cfg_lib.load_run_config(run_dir)
     memory = live_slots(res["adaptation"]["memory"])
     ev = res["evaluations"]
@@ -70,25 +70,22 @@ def main(argv=None) -> list[dict]:
     a = ap.parse_args(argv)
     from experiments import config as cfg_lib
     from moec_jax.infra import checks
+    from experiments.seeds import load
     try:
+        results = []
         for r in a.runs:
-            path = Path(r) / "results.json"
-            if not path.is_file():
-                raise ValueError(f"{r!r} is not a finished run (no results.json)")
-            try:
-                res = json.loads(path.read_text())
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{str(path)!r} is not readable JSON ({e})") from e
+            _, res = load(Path(r))
             if not isinstance(res, dict) or "evaluations" not in res or "memory" not in res.get("adaptation", {}):
-                raise ValueError(f"{str(path)!r} has no evaluations or adaptation.memory (not a MoEC run)")
+                raise ValueError(f"{r!r} has no evaluations or adaptation.memory in its results.json (not a MoEC run)")
             cfg_lib.load_run_config(r)
+            results.append(res)
         if a.preset:
             cfg_lib.preset(a.preset)
         if a.out:
             checks.writable_file(a.out, "--out")
     except (KeyError, ValueError) as e:
         ap.error(str(e).strip('"'))
-    rows = [one_run(Path(r), a.preset) for r in a.runs]
+    rows = [one_run(Path(r), res, a.preset) for r, res in zip(a.runs, results)]
     for row in rows:
         emit(row)
     if a.out:
