@@ -400,13 +400,17 @@ class Pipeline:
         """Every expert's stats from its episodes, its z_bar from the contexts it was routed in, and
         its usage (eviction's tie-break) from the routing decisions counted inside the scan.
 
-        Approximation: the contexts an expert was routed in during one episode are averaged and
-        folded into z_bar as one observation (``observe_context``), not one fold per routing."""
+        The n contexts an expert was routed in during one episode are folded into z_bar as n
+        observations of their mean (``observe_context`` with ``count=n``): exact while z_bar is still
+        the cumulative mean of its first K_o contexts, and their order within the episode lost after
+        that.  (Until this was fixed they were folded as one observation, so after one round z_bar was
+        half the creation key, whatever the expert had been routed in: no two experts' z_bar could
+        come close enough to merge, issue #17.)"""
         memory = self.push_outcomes(memory, result.expert_episodes)
         n = np.asarray(result.carry.slot_z_n)
         z = np.asarray(result.carry.slot_z_sum) / np.maximum(n, 1)[:, None]
         memory = self._observe(memory, jnp.arange(memory.capacity, dtype=jnp.int32), jnp.asarray(z),
-                               mask=jnp.asarray(n > 0))
+                               mask=jnp.asarray(n > 0), counts=jnp.asarray(n, jnp.int32))
         return self._usage(memory, jnp.arange(memory.capacity, dtype=jnp.int32), result.carry.slot_z_n)
 
     # ---- PPO trainers (head-only for experts, full for the monolithic baseline)

@@ -306,40 +306,59 @@ def record_usage(memory: ExpertMemory, index, mask) -> ExpertMemory:
     return memory.replace(stats=memory.stats.replace(usage=usage))
 
 
-def observe_context(memory: ExpertMemory, slot, z, window: int, enabled=True) -> ExpertMemory:
-    """Fold a context embedding seen while expert ``slot`` ran into z_mean (Eq. 23).
+def observe_context(memory: ExpertMemory, slot, z, window: int, enabled=True, count=1) -> ExpertMemory:
+    """Fold ``count`` context embeddings seen while expert ``slot`` ran into z_mean (Eq. 23).
 
-    z_bar <- z_bar + (z_hat - z_bar) / min(n + 1, K_o), with z_hat = z / ||z||
-    and n = z_count: an exact cumulative mean over the first K_o contexts,
-    then an exponential moving average with rate 1/K_o. This approximates
-    "the averaged embedding over the most recent K_o frames" (Eq. 23) without
-    storing K_o embeddings per expert. ``insert`` seeds z_bar = z_k, n = 1.
+    One context (``count`` = 1): z_bar <- z_bar + (z_hat - z_bar) / min(n + 1, K_o), with
+    z_hat = z / ||z|| and n = z_count: an exact cumulative mean over the first K_o contexts, then an
+    exponential moving average with rate 1/K_o. This approximates "the averaged embedding over the
+    most recent K_o frames" (Eq. 23) without storing K_o embeddings per expert. ``insert`` seeds
+    z_bar = z_k, n = 1.
+
+    ``count`` = k > 1 folds k contexts whose mean is ``z`` (the mean of k unit embeddings, used as it
+    is) as k observations, in closed form: the first k1 = clip(K_o - n, 0, k) are the cumulative mean,
+    z_bar <- (n z_bar + k1 z) / (n + k1), exact whatever their order; the other k2 = k - k1 are the
+    moving average, z_bar <- z_bar + (z - z_bar) (1 - (1 - 1/K_o)^k2), which equals folding them one
+    at a time if they are equal (otherwise their order within the batch is lost).  Folding an
+    episode's routed contexts this way gives each of them its weight; folding their mean as one
+    observation gave the creation key z_k half of z_bar after any number of routings.
 
     Args:
       slot: int32[]; z: float32[D]; window: K_o (MoECConfig.context_window).
-      enabled: bool[]; also a no-op for an invalid slot.
+      enabled: bool[]; also a no-op for an invalid slot.  count: int32[] >= 0 (0: a no-op).
     """
-    enabled = jnp.asarray(enabled) & memory.valid[slot]
+    count = jnp.asarray(count, jnp.int32)
+    enabled = jnp.asarray(enabled) & memory.valid[slot] & (count > 0)
     n = memory.z_count[slot]
-    rate = 1.0 / jnp.minimum(n + 1, window).astype(jnp.float32)
+    z = jnp.asarray(z, jnp.float32)
+    obs = jnp.where(count > 1, z, l2_normalize(z))
+    k1 = jnp.clip(window - n, 0, count)
+    k2 = (count - k1).astype(jnp.float32)
     old = memory.z_mean[slot]
-    new = old + (l2_normalize(jnp.asarray(z, jnp.float32)) - old) * rate
+    # cumulative part: rate k1 / (n + k1), i.e. 1 / min(n + 1, K_o) for one context
+    rate = jnp.where(k1 > 0, k1.astype(jnp.float32) / jnp.maximum(n + k1, 1).astype(jnp.float32), 0.0)
+    mid = old + (obs - old) * rate
+    ema = 1.0 - (1.0 - 1.0 / window) ** k2
+    new = mid + (obs - mid) * ema
     return memory.replace(
         z_mean=_set_row(memory.z_mean, slot, new, enabled),
-        z_count=memory.z_count.at[slot].add(enabled.astype(jnp.int32)),
+        z_count=memory.z_count.at[slot].add(jnp.where(enabled, count, 0)),
     )
 
 
-def observe_contexts(memory: ExpertMemory, slots, z, window: int, mask=None) -> ExpertMemory:
-    """Batched ``observe_context`` (lax.scan, in order). slots int32[B], z float32[B, D]."""
+def observe_contexts(memory: ExpertMemory, slots, z, window: int, mask=None, counts=None) -> ExpertMemory:
+    """Batched ``observe_context`` (lax.scan, in order). slots int32[B], z float32[B, D]; ``counts``
+    int32[B] (None: one context each): row b folds ``counts[b]`` contexts whose mean is ``z[b]``."""
     if mask is None:
         mask = jnp.ones(jnp.shape(slots), bool)
+    if counts is None:
+        counts = jnp.ones(jnp.shape(slots), jnp.int32)
 
     def body(mem, x):
-        s, zz, m = x
-        return observe_context(mem, s, zz, window, m), None
+        s, zz, m, c = x
+        return observe_context(mem, s, zz, window, m, c), None
 
-    memory, _ = jax.lax.scan(body, memory, (slots, z, mask))
+    memory, _ = jax.lax.scan(body, memory, (slots, z, mask, jnp.asarray(counts, jnp.int32)))
     return memory
 
 

@@ -165,6 +165,39 @@ def test_observe_context_running_mean(template, fns):
     np.testing.assert_allclose(mem2.z_mean[0], unit.mean(0), rtol=1e-5, atol=1e-6)
 
 
+def test_observe_context_counts_each_routed_context(template):
+    """count=k folds k contexts with mean z as k observations (Eq. 23's z_bar over the last K_o):
+    the cumulative part is exact for any contexts, the moving-average part equals k single folds of
+    equal contexts, and k = 0 is a no-op."""
+    window = 4
+    fold = jax.jit(observe_contexts, static_argnums=3)
+    rng = np.random.default_rng(7)
+    unit = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+    z0 = unit(rng.normal(size=D))
+    base, _ = jax.jit(insert)(create_memory(K, template, D, N), 0, jnp.asarray(z0), head_like(template, 0.0), 0)
+    # 3 distinct contexts while n + 3 <= K_o: the exact mean of the key and the 3 contexts
+    ctx = unit(rng.normal(size=(3, D)))
+    mem = fold(base, jnp.array([0]), jnp.asarray(ctx.mean(0))[None], window, None, jnp.array([3]))
+    np.testing.assert_allclose(mem.z_mean[0], (z0 + ctx.sum(0)) / 4, rtol=1e-5, atol=1e-6)
+    assert int(mem.z_count[0]) == 4
+    # 9 equal contexts across the switch to the moving average: the same as 9 single folds
+    c = unit(rng.normal(size=D))
+    many = fold(base, jnp.array([0]), jnp.asarray(c)[None], window, None, jnp.array([9]))
+    ref = z0.copy()
+    for n in range(1, 10):
+        ref = ref + (c - ref) / min(n + 1, window)
+    np.testing.assert_allclose(many.z_mean[0], ref, rtol=1e-5, atol=1e-6)
+    assert int(many.z_count[0]) == 10
+    # the key's weight after 9 contexts is (1 - 1/K_o)^6 / K_o, not one half
+    w_key = float(np.dot(ref - c, z0 - c) / np.dot(z0 - c, z0 - c))
+    assert abs(w_key - (0.75 ** 6) / 4) < 1e-5
+    # count 0 changes nothing; the routing key is never touched
+    same = fold(base, jnp.array([0]), jnp.asarray(c)[None], window, None, jnp.array([0]))
+    np.testing.assert_array_equal(np.asarray(same.z_mean), np.asarray(base.z_mean))
+    assert int(same.z_count[0]) == 1
+    np.testing.assert_array_equal(np.asarray(many.z), np.asarray(base.z))
+
+
 def test_set_head_roundtrip(template):
     mem = create_memory(K, template, D, N)
     mem = jax.jit(set_head)(mem, 2, head_like(template, 3.0))
