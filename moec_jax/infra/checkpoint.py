@@ -217,6 +217,28 @@ def _quiet_finalisation() -> None:
     atexit.register(quiet)
 
 
+def _read_tree(ckptr, path: Path, name: str, expected: list[dict]) -> list[np.ndarray]:
+    """The leaves of tree ``name`` under ``path`` in manifest order, checked against ``expected``."""
+    abstract = {_key(i): jax.ShapeDtypeStruct(tuple(d["shape"]), np.dtype(d["dtype"]))
+                for i, d in enumerate(expected)}
+    try:
+        with _ClosedLoopFilter():
+            got = ckptr.restore(path / name, abstract)
+    except Exception as e:  # noqa: BLE001 - orbax raises many types for unreadable data
+        _quiet_finalisation()
+        raise CheckpointError(f"checkpoint {str(path)!r}, tree {name!r} could not be read "
+                              f"(corrupt or incomplete): {type(e).__name__}: {e}") from e
+    restored = []
+    for i, d in enumerate(expected):
+        x = got.get(_key(i)) if isinstance(got, dict) else None
+        if x is None or list(np.shape(x)) != d["shape"] or str(np.dtype(x.dtype)) != d["dtype"]:
+            found = None if x is None else (tuple(np.shape(x)), str(x.dtype))
+            raise CheckpointError(f"checkpoint {str(path)!r}, tree {name!r}: stored leaf {d['path']} is "
+                                  f"{found}, manifest says {(tuple(d['shape']), d['dtype'])} (corrupt)")
+        restored.append(np.asarray(x))
+    return restored
+
+
 def restore_checkpoint(path: str | os.PathLike, templates: Mapping[str, PyTree]) -> tuple[dict, dict]:
     """Restore the named trees of ``templates`` (arrays or ``jax.ShapeDtypeStruct`` leaves) from ``path``.
 
@@ -242,24 +264,25 @@ def restore_checkpoint(path: str | os.PathLike, templates: Mapping[str, PyTree])
             if not leaves:
                 out[name] = template
                 continue
-            abstract = {_key(i): jax.ShapeDtypeStruct(tuple(d["shape"]), np.dtype(d["dtype"]))
-                        for i, d in enumerate(expected)}
-            try:
-                with _ClosedLoopFilter():
-                    got = ckptr.restore(path / name, abstract)
-            except Exception as e:  # noqa: BLE001 - orbax raises many types for unreadable data
-                _quiet_finalisation()
-                raise CheckpointError(f"checkpoint {str(path)!r}, tree {name!r} could not be read "
-                                      f"(corrupt or incomplete): {type(e).__name__}: {e}") from e
-            restored = []
-            for i, d in enumerate(expected):
-                x = got.get(_key(i)) if isinstance(got, dict) else None
-                if x is None or list(np.shape(x)) != d["shape"] or str(np.dtype(x.dtype)) != d["dtype"]:
-                    found = None if x is None else (tuple(np.shape(x)), str(x.dtype))
-                    raise CheckpointError(f"checkpoint {str(path)!r}, tree {name!r}: stored leaf {d['path']} is "
-                                          f"{found}, manifest says {(tuple(d['shape']), d['dtype'])} (corrupt)")
-                restored.append(jax.numpy.asarray(x))
+            restored = [jax.numpy.asarray(x) for x in _read_tree(ckptr, path, name, expected)]
             out[name] = jax.tree_util.tree_unflatten(treedef, restored)
     finally:
         ckptr.close()
     return out, manifest
+
+
+def restore_leaves(path: str | os.PathLike, name: str) -> dict[str, np.ndarray]:
+    """Tree ``name`` of a checkpoint as ``{leaf path: array}`` (the manifest's paths, e.g. ``'.z'`` or
+    ``".heads['pi_out']['bias']"``), read without a template: for tools that inspect a finished run.
+    Errors (a missing tree, corrupt data) are :class:`CheckpointError`s naming the path."""
+    path = Path(path).absolute()
+    manifest = load_manifest(path)
+    if name not in manifest["trees"]:
+        raise CheckpointError(f"checkpoint {str(path)!r} has no tree {name!r} (it has {sorted(manifest['trees'])})")
+    specs = manifest["trees"][name]
+    ckptr = ocp.StandardCheckpointer()
+    try:
+        leaves = _read_tree(ckptr, path, name, specs) if specs else []
+    finally:
+        ckptr.close()
+    return {d["path"]: x for d, x in zip(specs, leaves)}
