@@ -76,6 +76,7 @@ def read_run(run_dir: Path, rnd: int | None = None) -> dict:
     live = np.asarray(leaves[".valid"], bool)
     return {"run": str(run_dir), "checkpoint": ck.name, "delta_merge": m.delta_merge, "gamma_merge": m.gamma_merge,
             "live_experts": int(live.sum()), "z_count": [int(c) for c in np.asarray(leaves[".z_count"])[live]],
+            "usage": [int(c) for c in np.asarray(leaves[".stats.usage"])[live]],
             "pairs": pairs}
 
 
@@ -85,7 +86,7 @@ def markdown(runs: list[dict]) -> str:
              "each z_bar (1: the creation key only); usage: routing decisions in adaptation.", ""]
     for r in runs:
         lines += [f"## {r['run']} ({r['checkpoint']}; delta_merge {r['delta_merge']:.3f}, gamma {r['gamma_merge']})", "",
-                  f"Live experts: {r['live_experts']}; z_count per expert: {r['z_count']}.", "",
+                  f"Live experts: {r['live_experts']}; z_count per expert: {r['z_count']}; usage: {r['usage']}.", "",
                   "| subgoal | slots | cos_key | cos_zbar | z_count | usage | success | close | reliable |",
                   "|---|---|---:|---:|---|---|---|---|---|"]
         for p in r["pairs"]:
