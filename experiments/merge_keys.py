@@ -19,46 +19,45 @@ Writes ``DIR/merge_keys.json`` and ``DIR/merge_keys.md`` with ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
+import jax.numpy as jnp
 import numpy as np
 
+from envs import content
 from experiments.config import load_run_config
 from moec_jax.adapt.state import latest_round, round_path
+from moec_jax.core import consolidation
+from moec_jax.core.memory import l2_normalize
 from moec_jax.infra.checkpoint import CheckpointError, restore_leaves
-from envs import content
 from moec_jax.infra.io import write_atomic, write_json
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
-
-
 def pairs_of(leaves: dict, delta_merge: float, gamma_merge: float) -> list[dict]:
-    """Same-subgoal pairs of live slots (lower slot first), closest z_bar first.
+    """Same-subgoal pairs of live slots (lower slot first), closest z_bar first: the run's own
+    ``consolidation.merge_gates`` (the cosines and both tests as the consolidation pass computes them),
+    with the key cosine, ``z_count`` and ``usage`` of each pair added.
 
     Args: ``leaves``: the memory tree as ``restore_leaves`` returns it (``.g`` int32[K], ``.z`` /
     ``.z_mean`` float32[K, D], ``.z_count`` / ``.stats.usage`` int32[K], ``.stats.success_rate``
     float32[K], ``.valid`` bool[K]).  Returns one dict per pair (see the module docstring)."""
-    valid, g = np.asarray(leaves[".valid"], bool), np.asarray(leaves[".g"])
-    z, zbar = _unit(np.asarray(leaves[".z"], np.float64)), _unit(np.asarray(leaves[".z_mean"], np.float64))
+    g = np.asarray(leaves[".g"])
+    mem = SimpleNamespace(z_mean=jnp.asarray(leaves[".z_mean"]), g=jnp.asarray(g), valid=jnp.asarray(leaves[".valid"]),
+                          capacity=int(g.shape[0]),
+                          stats=SimpleNamespace(success_rate=jnp.asarray(leaves[".stats.success_rate"])))
+    gates = consolidation.merge_gates(mem, SimpleNamespace(delta_merge=delta_merge, gamma_merge=gamma_merge),
+                                      limit=g.shape[0] ** 2)
+    z = np.asarray(l2_normalize(jnp.asarray(leaves[".z"])))
     n, use = np.asarray(leaves[".z_count"]), np.asarray(leaves[".stats.usage"])
-    s = np.asarray(leaves[".stats.success_rate"], np.float64)
-    live = np.flatnonzero(valid)
     out = []
-    for a, i in enumerate(live):
-        for j in live[a + 1:]:
-            if g[i] != g[j]:
-                continue
-            cz = float(zbar[i] @ zbar[j])
-            out.append({"subgoal": content.TAG_NAMES[int(g[i])],
-                        "slots": [int(i), int(j)], "cos_key": round(float(z[i] @ z[j]), 4), "cos_zbar": round(cz, 4),
-                        "z_count": [int(n[i]), int(n[j])], "usage": [int(use[i]), int(use[j])],
-                        "success": [round(float(s[i]), 4), round(float(s[j]), 4)],
-                        "close": cz > delta_merge, "reliable": bool(abs(s[i] - s[j]) < gamma_merge)})
-    return sorted(out, key=lambda p: -p["cos_zbar"])
+    for x in gates:
+        i, j = x["slots"]
+        out.append({"subgoal": content.TAG_NAMES[x["g"]], "slots": [i, j], "cos_key": round(float(z[i] @ z[j]), 4),
+                    "cos_zbar": x["cos"], "z_count": [int(n[i]), int(n[j])], "usage": [int(use[i]), int(use[j])],
+                    "success": x["success"], "close": x["close"], "reliable": x["reliable"]})
+    return out
 
 
 def read_run(run_dir: Path, rnd: int | None = None) -> dict:
