@@ -35,6 +35,9 @@ from moec_jax.infra.io import write_atomic, write_json
 
 SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = ("base", "full_ft", "moec")
+# Run configs store checkpoints as absolute paths; the shipped ones (package data) then differ by the checkout
+# a run was made from (``/work/a/moec_jax/checkpoints/backbone`` and ``/work/b/...``) though they are one file.
+SHIPPED_CHECKPOINTS = ("backbone", "encoder_ckpt")
 MIN_TRIALS = 50  # issue #17: every task whose base success is strictly between 0 and 100 % needs at least this many
 
 
@@ -142,12 +145,25 @@ def load(run_dir: Path) -> tuple[dict, dict]:
     return cfg, res
 
 
+def shipped_checkpoint(path) -> str | None:
+    """``moec_jax/checkpoints/NAME`` if ``path`` is a shipped checkpoint of some checkout or install (its last
+    three parts), else None.  Two runs that name the shipped checkpoint of different checkouts load the same
+    file only if those checkouts ship the same one: arms checks that through the base evaluations, which are
+    equal world for world only for equal backbones; a run's commit is in ``meta.commit``."""
+    parts = Path(str(path)).parts
+    if len(parts) >= 3 and parts[-3:-1] == ("moec_jax", "checkpoints"):
+        return "/".join(parts[-3:])
+    return None
+
+
 def _normalised(cfg: dict) -> dict:
-    """Keys a run's config.json lacks (fields added after it was written) at their defaults."""
+    """Keys a run's config.json lacks (fields added after it was written) at their defaults, and shipped
+    checkpoint paths as ``moec_jax/checkpoints/NAME`` whatever checkout they were read from."""
     try:
-        return normalised(cfg)
+        cfg = normalised(cfg)
     except (ValueError, TypeError):
-        return cfg  # compared as written; pool names any difference
+        pass  # compared as written; pool names any difference
+    return {k: (shipped_checkpoint(v) or v) if k in SHIPPED_CHECKPOINTS else v for k, v in cfg.items()}
 
 
 def _sum_counts(parts: list[dict]):

@@ -203,6 +203,22 @@ def test_seeds_pool_worlds_across_seeds_and_refuse_mixed_configurations():
         seeds.pool([runs[0], runs[0]])
 
 
+def test_seeds_pool_runs_that_read_the_shipped_checkpoints_from_different_checkouts():
+    from experiments import seeds
+    runs = [_run(0, [True, False], [True, True], [True, True]), _run(1, [False, True], [True, True], [False, True])]
+    runs[0][0].update(backbone="/work/a/moec_jax/checkpoints/backbone", encoder_ckpt="/work/a/moec_jax/checkpoints/encoder")
+    runs[1][0].update(backbone="/srv/b/moec_jax/checkpoints/backbone", encoder_ckpt="/srv/b/moec_jax/checkpoints/encoder")
+    assert seeds.pool(runs)["protocols"]["held_out"]["paired"]["moec_vs_base"]["worlds"] == 4
+    assert seeds.shipped_checkpoint("/work/a/moec_jax/checkpoints/backbone") == "moec_jax/checkpoints/backbone"
+    assert seeds.shipped_checkpoint("/work/a/my_ckpts/backbone") is None
+    runs[1][0]["backbone"] = "/srv/b/my_ckpts/backbone"  # a checkpoint of one's own is another configuration
+    with pytest.raises(ValueError, match="backbone"):
+        seeds.pool(runs)
+    runs[1][0]["backbone"] = "/srv/b/moec_jax/checkpoints/encoder"  # the shipped encoder is not the backbone
+    with pytest.raises(ValueError, match="backbone"):
+        seeds.pool(runs)
+
+
 def test_merge_gate_table_names_the_gate_that_failed():
     from experiments import report
     ad = {"rounds": [{"round": 1, "consolidation_passes": 2, "merge_gates": [
