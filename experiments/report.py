@@ -428,11 +428,14 @@ def fig_groups(evals: dict, names: list[str], path: Path) -> None:
 
 def fig_counts(adaptation: dict, path: Path) -> None:
     fig, ax = _axes(5, 3.2)
-    for key, label in (("count_curve", "with merging (MoEC)"), ("count_curve_no_merge", "without merging")):
+    # The arm without merging first, dashed and below: the two curves are one until the first merge, and a
+    # merge at the last pass only shows as a point, so each label carries its arm's final count.
+    for key, label, style in (("count_curve_no_merge", "without merging", dict(ls="--", lw=2.5, zorder=1)),
+                              ("count_curve", "with merging (MoEC)", dict(lw=1.2, zorder=2, marker=".", ms=5))):
         c = adaptation.get(key)
         if c:
             c = np.asarray([[0, 0]] + list(c))
-            ax.step(c[:, 0], c[:, 1], where="post", label=label)
+            ax.step(c[:, 0], c[:, 1], where="post", label=f"{label}: {int(c[-1, 1])} at the end", **style)
     ax.set_xlabel("adaptation environment steps")
     ax.set_ylabel("live experts")
     ax.set_title("Fig. 6: expert count during adaptation")
