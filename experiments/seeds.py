@@ -163,6 +163,8 @@ def _normalised(cfg: dict) -> dict:
         cfg = normalised(cfg)
     except (ValueError, TypeError):
         pass  # compared as written; pool names any difference
+    if not isinstance(cfg, dict):
+        return cfg
     return {k: (shipped_checkpoint(v) or v) if k in SHIPPED_CHECKPOINTS else v for k, v in cfg.items()}
 
 
