@@ -32,6 +32,7 @@ from experiments.report import protocol_evals
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.infra import checks, config as config_lib
 from moec_jax.infra.io import write_atomic, write_json
+from moec_jax.nets.pretrained import SHIPPED
 
 SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = ("base", "full_ft", "moec")
@@ -149,9 +150,9 @@ def shipped_checkpoint(path) -> str | None:
     """``moec_jax/checkpoints/NAME`` if ``path`` is a shipped checkpoint of some checkout or install (its last
     three parts), else None.  Two runs that name the shipped checkpoint of different checkouts load the same
     file only if those checkouts ship the same one: arms checks that through the base evaluations, which are
-    equal world for world only for equal backbones; a run's commit is in ``meta.commit``."""
-    parts = Path(str(path)).parts
-    if len(parts) >= 3 and parts[-3:-1] == ("moec_jax", "checkpoints"):
+    equal world for world only for equal backbones (pool does not check it); a run's commit is in ``meta.commit``."""
+    parts, home = Path(str(path)).parts, SHIPPED.parts[-2:]  # ("moec_jax", "checkpoints")
+    if len(parts) >= 3 and parts[-3:-1] == home:
         return "/".join(parts[-3:])
     return None
 
