@@ -23,7 +23,11 @@ from moec_jax.adapt.deaths import death_counts
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
-LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC"}
+LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC",
+          "moec_no_merge": "MoEC without merging"}
+# summary()'s variants and paired comparisons (name, reference): the headline pairs, then merging's effect (Fig. 6)
+SUMMARY_VARIANTS = ("base", "full_ft", "moec", "moec_no_merge")
+SUMMARY_PAIRS = (("moec", "base"), ("moec", "full_ft"), ("moec", "moec_no_merge"))
 
 
 def protocol_evals(evals: dict, protocol: str, headline: str) -> dict:
@@ -162,9 +166,9 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     variant, the paired comparisons MoEC vs base and vs full fine-tuning, merges, the protocol."""
     # fsum: the same mean whatever the tasks' order (a run's order, or results.json's sorted keys).
     out = {n: math.fsum(t["success_rate"] for t in evals[n]["tasks"].values()) / len(evals[n]["tasks"])
-           for n in ("base", "full_ft", "moec") if n in evals and "tasks" in evals[n]}
+           for n in SUMMARY_VARIANTS if n in evals and "tasks" in evals[n]}
     pairs = {}
-    for name, ref in (("moec", "base"), ("moec", "full_ft")):
+    for name, ref in SUMMARY_PAIRS:
         pr = paired(evals, name, ref)
         if pr is not None:
             pairs[f"{name}_vs_{ref}"] = {k: pr[k] for k in ("wins", "losses", "p_value", "diff", "diff_ci95")}
@@ -550,12 +554,42 @@ def protocol_notes(results: dict) -> list[str]:
     for p, sm in (results.get("summaries") or {}).items():
         if p == results.get("summary", {}).get("protocol"):
             continue
-        means = ", ".join(f"{n} {100 * sm[n]:.1f}%" for n in ("base", "full_ft", "moec") if n in sm)
+        means = ", ".join(f"{n} {100 * sm[n]:.1f}%" for n in SUMMARY_VARIANTS if n in sm)
         pairs = "; ".join(f"{k.replace('_vs_', ' vs ')}: +{v['wins']} / -{v['losses']}, p = {_p(v['p_value'])}, "
                           f"interval [{100 * v['diff_ci95'][0]:+.1f}, {100 * v['diff_ci95'][1]:+.1f}]"
                           for k, v in sm.get("paired", {}).items())
         lines += [f"- Protocol `{p}`: {means}; {pairs}.", ""]
     return lines
+
+
+def merge_effect(results: dict, cfg) -> list[str]:
+    """Report lines for merging's effect on the tasks (App. B.4 / Fig. 6: merging constrains memory growth "with
+    no noticeable impact on task performance"): MoEC against its arm without merging (``moec_no_merge``, the
+    ``no_merge`` ablation) on the same worlds, per protocol; [] when the run did not evaluate that arm."""
+    ev = results["evaluations"]
+    lines = []
+    for p in cfg.protocols:
+        sub = protocol_evals(ev, p, cfg.protocol)
+        if "moec_no_merge" not in sub or "moec" not in sub:
+            continue
+        a, b = sub["moec"], sub["moec_no_merge"]
+        if "same_episode_as" in b:
+            lines.append(f"- Protocol `{p}`: nothing merged, so the arm without merging is MoEC's adaptation and "
+                         f"its evaluation is MoEC's ({a.get('experts_live', '?')} live experts).")
+            continue
+        pr = paired(sub, "moec", "moec_no_merge")
+        lines.append(f"- Protocol `{p}`: MoEC {100 * np.mean(a['world_success']):.1f} % with "
+                     f"{a.get('experts_live', '?')} live experts, without merging "
+                     f"{100 * np.mean(b['world_success']):.1f} % with {b.get('experts_live', '?')}; paired on the "
+                     f"same {pr['worlds']} worlds +{pr['wins']} / -{pr['losses']} for MoEC, exact McNemar p = "
+                     f"{_p(pr['p'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
+                     f"[{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}].")
+    if not lines:
+        return []
+    return ["### Merging and task performance", "",
+            "The paper (App. B.4) says merging shrinks the memory \"with no noticeable impact on task performance\". "
+            "Here MoEC's memory and the memory adapted without merging (Fig. 6's other arm) play the same worlds, "
+            "frozen.", "", *lines, ""]
 
 
 def _section(title: str, body: str) -> list[str]:
@@ -594,7 +628,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           *_section("### Merge gates", merge_gate_table(ad, *_merge_thresholds(cfg))),
           f"Live experts at the end: {sum(len(v) for v in ad['memory'].values())} "
           f"({', '.join(f'{k}: {len(v)}' for k, v in ad['memory'].items()) or 'none'}).", "",
-          "![experts](fig6_experts.png)", "", "## Experts: own-context check", "",
+          "![experts](fig6_experts.png)", "", *merge_effect(results, cfg), "## Experts: own-context check", "",
           expert_table(ad, ev.get("moec"), expert_attribution(ev), first), "", *attribution_note(ev)]
     if first is not None:
         from experiments import first_expert

@@ -330,6 +330,9 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     out.append(("moec", {"memory": "all"}))
     for p in cfg.protocols[1:]:  # the main variants again under each further protocol
         out += [(f"{n}@{p}", {**how, "protocol": p}) for n, how in list(out) if n in ("base", "full_ft", "moec")]
+    if "no_merge" in cfg.ablations:  # Fig. 6's arm without merging, evaluated (App. B.4: "no noticeable impact")
+        out += [("moec_no_merge" if p == cfg.protocol else f"moec_no_merge@{p}",
+                 {"memory": "no_merge", **({} if p == cfg.protocol else {"protocol": p})}) for p in cfg.protocols]
     if "groups" in cfg.ablations:
         for i, g in enumerate(adapt.EXPERT_GROUPS):
             out.append((f"moec_w_{g}", {"memory": "groups", "groups": tuple(list(adapt.EXPERT_GROUPS)[:i + 1])}))
@@ -428,12 +431,15 @@ def same_episodes(todo: list[tuple[str, dict]], memory, seed: int, proto) -> dic
     return out
 
 
-def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None) -> dict:
+def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None,
+                    no_merge: adapt.AdaptState | None = None) -> dict:
     """Every variant of ``variants``, resuming from the ``evals/*.json`` already written.  Variants that
     differ only in their memory mask and share a protocol run as copies of one episode, up to
     ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each plays its separate evaluation's episode).
     A variant with the live slots and protocol of an earlier one (``same_episodes``) gets that evaluation's
-    result, marked ``same_episode_as``, with ``wall_s`` 0 and without its first-expert records."""
+    result, marked ``same_episode_as``, with ``wall_s`` 0 and without its first-expert records.
+    no_merge: the adaptation without merging (``run_no_merge``), whose memory the ``moec_no_merge`` variants
+    play; where the main adaptation merged nothing it is the main memory, so they copy MoEC's evaluation."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -445,6 +451,13 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
     proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
     same_as = same_episodes(todo, st.memory, cfg.seed, proto)
+    merged = merge_free_rounds(st.history) < len(st.history)
+    for name, how in todo:
+        if how["memory"] == "no_merge":
+            if no_merge is None:
+                raise ValueError(f"evaluation {name} needs the adaptation without merging (run_no_merge)")
+            if not merged:  # nothing merged: the two arms are one adaptation, one memory
+                same_as[name] = "moec" if proto(how) == cfg.protocol else f"moec@{proto(how)}"
 
     def record(name, res, wall):
         res["wall_s"] = wall
@@ -503,6 +516,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
             memory, cp = st.memory, pipe.cp
             if how["memory"] == "empty":
                 memory = pipe.empty_memory()
+            elif how["memory"] == "no_merge":
+                memory = no_merge.memory
             elif how["memory"] in ("groups", "fraction"):
                 memory = adapt.restrict_memory(memory, variant_mask(how, memory, cfg.seed))
             if how.get("params") == "mono":
@@ -592,7 +607,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
         if "no_merge" in cfg.ablations:
             no_merge = run_no_merge(pipe, cfg, worlds, st, out, monolithic="full_ft" in cfg.baselines, log=log,
                                     metrics=metrics, clock=clock)
-        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock)
+        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock, no_merge=no_merge)
     studies = run_studies(cfg, out, log=log)
     results = {
         "summary": report.summary(evals, {"rounds": json_safe(st.history)}, protocol=cfg.protocol),

@@ -606,3 +606,39 @@ def test_no_merge_arm_shares_the_main_rounds_before_the_first_merge(pipeline_and
         assert outright.count_curve == scratch.count_curve and same(outright.memory, scratch.memory)
         assert not (tmp_path / "c" / "adapt_no_merge").exists()  # nothing was re-played
     assert cont is not None  # the continue path ran: nothing merges in this tiny run's first round
+
+
+def test_no_merge_arm_is_evaluated_on_its_own_memory(pipeline_and_worlds, tmp_path):
+    """The ``no_merge`` ablation evaluates Fig. 6's arm without merging (``moec_no_merge``) on MoEC's worlds
+    with that arm's memory, and the report pairs it with MoEC (App. B.4's "no noticeable impact"); where the
+    main adaptation merged nothing, the two arms are one memory and its evaluation is MoEC's, copied."""
+    import dataclasses
+    from experiments import report
+    cfg, pipe, worlds = pipeline_and_worlds
+    cfg = dataclasses.replace(cfg, ablations=("no_merge",), baselines=(), protocols=("held_out",))
+    assert [n for n, _ in run.variants(cfg, None)] == ["base", "moec", "moec_no_merge"]
+    mem = _memory_from_failures(pipe, worlds)
+    valid = np.asarray(mem.valid)
+    half = valid & (np.arange(valid.size) < int(valid.sum()) // 2)
+    merged = adapt.AdaptState(memory=mem, mono=None, round=1, history=[{"merges": [{"kept": 0}]}])
+    # A merge happened: the arm without merging plays its own memory (here half of MoEC's experts).
+    arm = adapt.AdaptState(memory=adapt.restrict_memory(mem, half), mono=None, round=1, history=[{"merges": []}])
+    ev = run.run_evaluations(pipe, cfg, worlds, merged, tmp_path / "a", log=lambda *a: None, no_merge=arm)
+    own = adapt.evaluate_frozen(pipe, worlds, cfg.trials, adapt.restrict_memory(mem, half), cfg.seed)
+    assert "same_episode_as" not in ev["moec_no_merge"]
+    assert ev["moec_no_merge"]["experts_live"] == int(half.sum()) < ev["moec"]["experts_live"]
+    assert ev["moec_no_merge"]["world_success"] == own["world_success"]
+    assert ev["moec_no_merge"]["tasks"] == own["tasks"]
+    pr = report.summary(ev, {"rounds": merged.history})["paired"]["moec_vs_moec_no_merge"]
+    a, b = ev["moec"]["world_success"], ev["moec_no_merge"]["world_success"]
+    assert (pr["wins"], pr["losses"]) == (sum(x and not y for x, y in zip(a, b)), sum(y and not x for x, y in zip(a, b)))
+    lines = report.merge_effect({"evaluations": ev}, cfg)
+    assert any(f"+{pr['wins']} / -{pr['losses']} for MoEC" in s for s in lines)
+    # Nothing merged: the arm is the main adaptation, so MoEC's evaluation is copied, not re-played.
+    still = dataclasses.replace(merged, history=[{"merges": []}])
+    ev2 = run.run_evaluations(pipe, cfg, worlds, still, tmp_path / "b", log=lambda *a: None, no_merge=still)
+    assert ev2["moec_no_merge"]["same_episode_as"] == "moec" and ev2["moec_no_merge"]["wall_s"] == 0.0
+    assert ev2["moec_no_merge"]["world_success"] == ev2["moec"]["world_success"]
+    assert any("nothing merged" in s for s in report.merge_effect({"evaluations": ev2}, cfg))
+    with pytest.raises(ValueError, match="without merging"):
+        run.run_evaluations(pipe, cfg, worlds, merged, tmp_path / "c", log=lambda *a: None)
