@@ -219,6 +219,21 @@ def test_seeds_pool_runs_that_read_the_shipped_checkpoints_from_different_checko
         seeds.pool(runs)
 
 
+def test_seeds_pool_moec_against_its_arm_without_merging_where_every_run_has_it():
+    from experiments import seeds
+    runs = [_run(0, [True, False], [True, True], [True, True]), _run(1, [False, True], [True, True], [False, True])]
+    assert "moec_vs_moec_no_merge" not in seeds.pool(runs)["protocols"]["held_out"]["paired"]
+    nm = lambda ws: {"tasks": {"t": {"success_rate": float(np.mean(ws))}}, "world_success": ws}  # noqa: E731
+    runs[0][1]["evaluations"]["moec_no_merge"] = nm([False, True])  # seed 0: one world each way
+    assert "moec_no_merge" not in seeds.pool(runs)["protocols"]["held_out"]["mean"]  # seed 1 has no such arm
+    runs[1][1]["evaluations"]["moec_no_merge"] = nm([True, True])  # seed 1: nothing merged, the same worlds
+    h = seeds.pool(runs)["protocols"]["held_out"]
+    pr = h["paired"]["moec_vs_moec_no_merge"]
+    assert (pr["wins"], pr["losses"], pr["both"], pr["worlds"]) == (1, 0, 3, 4)
+    assert pr["diff_per_seed"] == [0.5, 0.0] and h["mean"]["moec_no_merge"] == pytest.approx(0.75)
+    assert "moec vs moec_no_merge, all 4 worlds" in seeds.markdown(seeds.pool(runs))
+
+
 def test_merge_gate_table_names_the_gate_that_failed():
     from experiments import report
     ad = {"rounds": [{"round": 1, "consolidation_passes": 2, "merge_gates": [
