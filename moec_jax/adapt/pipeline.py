@@ -60,7 +60,10 @@ class PipelineConfig:
     episode drops its ended worlds into a smaller batch, down to this many rows
     (``moec_jax.adapt.compaction``; 0: never; at least ``max_routes``; plain episodes only, not copies);
     ppo_death_penalty: not in the paper, 0 (Eq. 13's reward alone) by default: subtracted from the experts' and
-    the monolithic baseline's PPO reward on a step the agent dies (``subgoal_env.SubgoalEnv.death_penalty``)."""
+    the monolithic baseline's PPO reward on a step the agent dies (``subgoal_env.SubgoalEnv.death_penalty``);
+    own_compact_min: between calls the own-context check drops its decided copies (success, death or budget
+    spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); its outcomes are
+    the same, since every copy draws its noise from its own key (``Pipeline.own_contexts``)."""
 
     def __post_init__(self):
         if self.insert not in INSERT_POLICIES:
@@ -77,6 +80,8 @@ class PipelineConfig:
                              f"max_routes={self.max_routes}")
         if not (self.ppo_death_penalty >= 0 and np.isfinite(self.ppo_death_penalty)):
             raise ValueError(f"PipelineConfig.ppo_death_penalty={self.ppo_death_penalty!r} must be finite and >= 0")
+        if self.own_compact_min < 0:
+            raise ValueError(f"PipelineConfig.own_compact_min={self.own_compact_min} must be 0 (off) or > 0")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
             raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
@@ -105,6 +110,7 @@ class PipelineConfig:
     insert: str = "if_better"
     fail_capacity: int = 128
     compact_min: int = 0
+    own_compact_min: int = 0
     failure: failure_lib.FailureConfig = dataclasses.field(default_factory=failure_lib.FailureConfig)
 
 
@@ -619,7 +625,9 @@ class Pipeline:
         Args: keys [B, 2]; heads: name -> stacked head params, leaves [B, ...] (head h of context j
         is ``heads[h][j]``); states EnvState [B]; env_params EnvParams [B]; rows i32 [B, 3]; n: the
         real contexts (the rest pad to a fixed B; not run past step 0); progress: called with the steps
-        run (``OWN_CHUNK`` per call, up to ``own_budgets(...).max()``), or None.  Returns n dicts
+        run (``OWN_CHUNK`` per call, up to ``own_budgets(...).max()``), or None.  With ``cfg.own_compact_min``
+        the decided copies leave the batch between calls (a copy's outcome is fixed once it is decided, and its
+        actions and world noise come from its own key and step index, so the outcomes do not change).  Returns n dicts
         {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}}}."""
         names = list(heads)
         B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
@@ -671,16 +679,31 @@ class Pipeline:
                                                  [heads[h] for h in names], fresh)
         step0 = np.asarray(c.state.step)
         budget_w = np.broadcast_to(budgets[:, None, None, None], key_sh).reshape(-1)
+        sizes = compaction.batch_sizes(budget_w.size, self.cfg.own_compact_min, multiple=16)  # whole head tiles
+        rows_w = np.arange(budget_w.size)  # the copy (row of the full batch) of each row of the batch now
+        won = np.zeros(budget_w.size, bool)
         for i in range(-(-int(budgets.max()) // OWN_CHUNK)):
             c = self._own_step_b(heads_w, wk, c, pp, r, jnp.int32(i * OWN_CHUNK))
             if progress is not None:
                 progress(OWN_CHUNK)
-            over = np.asarray(c.state.step) - step0 >= budget_w
-            if bool((np.asarray(c.success | c.done) | over).all()):
+            success, first = np.asarray(c.success), np.asarray(c.first)
+            # Decided: a success, an ended episode (outcome frozen) or the budget spent (a later success would
+            # come after it); so a decided copy's `won` is final.
+            decided = success | np.asarray(c.done) | (np.asarray(c.state.step) - step0 >= budget_w)
+            if bool(decided.all()):
                 if progress is not None:  # every copy is decided: the rest of the budget is not needed
                     progress(max(0, int(budgets.max()) - (i + 1) * OWN_CHUNK))
                 break
-        won = (np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)).reshape(key_sh)
+            size = compaction.target_size(sizes, int((~decided).sum()))
+            if size < rows_w.size:  # a smaller batch holds the undecided copies: drop decided ones
+                won[rows_w] = success & (first - step0 <= budget_w)
+                keep = compaction.keep_rows(decided, size)
+                take = lambda t, ix=jnp.asarray(keep): jax.tree.map(lambda x: x[ix], t)  # noqa: E731
+                c, wk, pp, r = take(c), take(wk), take(pp), take(r)
+                heads_w = {"heads": heads_w["heads"], "index": take(heads_w["index"])}
+                rows_w, step0, budget_w = rows_w[keep], step0[keep], budget_w[keep]
+        won[rows_w] = np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)
+        won = won.reshape(key_sh)
         ok = won.mean(-1)
         return [{"budget": int(budgets[j]),
                  **{s: {h: float(ok[j, si, hi]) for hi, h in enumerate(names)} for si, s in enumerate(OWN_SETS)

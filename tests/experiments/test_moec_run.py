@@ -199,6 +199,55 @@ def test_own_context_check_tells_a_head_that_succeeds_from_one_that_fails(pipeli
     assert set(out["fresh"]) == {"attack", "idle"} and out["fresh"]["idle"] == 0.0
 
 
+def test_own_context_check_with_compaction_equals_the_full_batch(pipeline_and_worlds, sp, jit_reset):
+    """``own_compact_min``: the decided copies leave the own-context batch between calls, and every copy's
+    outcome is the full batch's (two contexts whose budgets span one and three calls, a head that succeeds
+    at once, the base head and a perturbed one)."""
+    import copy
+    import dataclasses
+    from conftest import flat_state
+    from envs import actions as A
+    from moec_jax.control import failure as failure_lib
+    cfg, pipe, worlds = pipeline_and_worlds
+    params = jax.tree.map(lambda x: x[0], worlds.params)
+    s0 = jit_reset(jax.random.PRNGKey(0), params)[0]
+    flat = flat_state(s0, sp).replace(pitch=jnp.int32(2))
+    base = pipe.base_params["head"]
+    attack = {**base, "pi_out": {**base["pi_out"], "bias": jnp.zeros_like(base["pi_out"]["bias"]).at[A.ATTACK].set(30.0)}}
+    leaves, tree = jax.tree.flatten(base)
+    noisy = tree.unflatten([x + 0.5 * jax.random.normal(jax.random.PRNGKey(7 + i), x.shape, x.dtype)
+                            for i, x in enumerate(leaves)])
+    stack = lambda *xs: jax.tree.map(lambda *ys: jnp.stack(ys), *xs)  # noqa: E731
+    states, env_params = stack(flat, s0), stack(params, params)
+    rows = np.stack([task_lib.subgoal_row("mine", "dirt", 1), task_lib.subgoal_row("collect", "wheat_seeds", 1)])
+    heads = {h: stack(p, p) for h, p in (("attack", attack), ("base", base), ("noisy", noisy))}
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+
+    def check(min_rows):
+        p = copy.copy(pipe)  # the same compiled pieces; budgets of one call (mine) and three (collect)
+        p.cfg = dataclasses.replace(pipe.cfg, own_compact_min=min_rows, failure=failure_lib.FailureConfig(
+            budget={v: 250 if v == "collect" else 60 for v in task_lib.VERBS},
+            per_unit={v: 0 for v in task_lib.VERBS}, window=dict(pipe.cfg.failure.window)))
+        seen = []
+        if p._own_step_b is None:  # build the compiled pieces, then watch the batch sizes
+            p.own_contexts(keys, heads, states, env_params, rows, 2)
+        step = p._own_step_b
+        p._own_step_b = lambda hw, wk, *a: (seen.append(int(wk.shape[0])), step(hw, wk, *a))[1]
+        out = p.own_contexts(keys, heads, states, env_params, rows, 2)
+        pipe._own_args_b, pipe._own_init_b, pipe._own_step_b = p._own_args_b, p._own_init_b, step
+        return out, seen
+
+    full, full_sizes = check(0)
+    part, part_sizes = check(96)
+    assert len(set(full_sizes)) == 1 and part_sizes[0] == full_sizes[0] and min(part_sizes) < full_sizes[0]
+    assert [o["budget"] for o in full] == [60, 250]
+    assert part == full
+    outs = [x for o in full for s in o["outcomes"].values() for v in s.values() for x in v]
+    assert any(outs) and not all(outs)  # mixed outcomes: some copies decided early, some ran to the budget
+    with pytest.raises(ValueError, match="own_compact_min"):
+        dataclasses.replace(pipe.cfg, own_compact_min=-1)
+
+
 def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, monkeypatch):
     assert run.main(_argv(ckpts, tmp_path, "whole"), cache=cache) == 0
     whole = json.loads((tmp_path / "whole" / "results.json").read_text())
