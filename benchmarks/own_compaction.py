@@ -7,8 +7,9 @@ its growth candidates as ``adapt.adapt_round`` does: up to ``max_new_experts`` r
 with their subgoals and budgets.  Then times ``Pipeline.own_contexts`` on them, the base head against a
 perturbed copy of it (a stand-in for a trained head: the run's heads come out of PPO), with
 ``own_compact_min`` 0 (the full batch) and each ``--compact-min``, side by side in one process
-(``benchmarks.common.timed_side_by_side``: each setting compiles on its first call, then the rounds alternate
-their order).  Records each setting's batch sizes, the world-step rows it stepped, and whether every outcome
+(``benchmarks.common.timed_side_by_side``, after one untimed full-batch call that compiles the check's
+programs, ``full_batch_first_call_s``: each setting's first call then compiles only its smaller batch sizes,
+``first_s``, and the rounds alternate their order).  Records each setting's batch sizes, the world-step rows it stepped, and whether every outcome
 equals the full batch's.  Prints one JSON line (machine and versions included); ``--out`` appends it.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import time
 
 import numpy as np
 
@@ -71,16 +73,20 @@ def main(argv=None) -> dict:
     budgets = pipe.own_budgets(states, rows, len(chosen))
     N = B * len(adapt.pipeline.OWN_SETS) * len(heads) * pipe.cfg.own_copies
 
+    # Build (and compile) the full batch's pieces once, outside the timing: each setting's first call then
+    # compiles only its smaller batch sizes.
+    t0 = time.perf_counter()
+    p0 = copy.copy(pipe)
+    p0.cfg = dataclasses.replace(pipe.cfg, own_compact_min=0)
+    p0.own_contexts(keys, heads, states, params, rows, len(chosen))
+    build_s = time.perf_counter() - t0
     settings, batches = {}, {}
     for cm in [0, *a.compact_min]:
-        p = copy.copy(pipe)  # the same compiled pieces, another own_compact_min
+        p = copy.copy(p0)  # the same compiled pieces, another own_compact_min
         p.cfg = dataclasses.replace(pipe.cfg, own_compact_min=cm)
         seen = batches[cm] = []
 
         def call(p=p, seen=seen):
-            if p._own_step_b is None:
-                p.own_contexts(keys, heads, states, params, rows, len(chosen))  # build the pieces first
-                pipe._own_args_b, pipe._own_init_b, pipe._own_step_b = p._own_args_b, p._own_init_b, p._own_step_b
             step = p._own_step_b
             seen.clear()
             p._own_step_b = lambda hw, wk, *r: (seen.append(int(wk.shape[0])), step(hw, wk, *r))[1]
@@ -103,6 +109,7 @@ def main(argv=None) -> dict:
     row = {"bench": "own_compaction", "preset": a.preset, "seed": a.seed, "contexts": len(chosen),
            "subgoals": [row_text(r) for r in rows[:len(chosen)]],
            "budgets": [int(b) for b in budgets[:len(chosen)]], "copies": N, "mean_success": successes,
+           "full_batch_first_call_s": round(build_s, 2),
            "settings": out_rows, "equal": all(r["equal"] for r in out_rows), "commit": run.git_commit(),
            "machine": machine_info()}
     emit(row, a.out)

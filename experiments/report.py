@@ -163,7 +163,8 @@ def slot_tags(memory_summary: dict) -> dict:
 
 def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     """The headline numbers of a run (``results.json["summary"]``): mean success over tasks per
-    variant, the paired comparisons MoEC vs base and vs full fine-tuning, merges, the protocol."""
+    variant, the paired comparisons (``SUMMARY_PAIRS``: MoEC vs base, vs full fine-tuning and vs its arm without
+    merging, where each was evaluated), merges, the protocol."""
     # fsum: the same mean whatever the tasks' order (a run's order, or results.json's sorted keys).
     out = {n: math.fsum(t["success_rate"] for t in evals[n]["tasks"].values()) / len(evals[n]["tasks"])
            for n in SUMMARY_VARIANTS if n in evals and "tasks" in evals[n]}
@@ -578,6 +579,8 @@ def merge_effect(results: dict, cfg) -> list[str]:
                          f"its evaluation is MoEC's ({a.get('experts_live', '?')} live experts).")
             continue
         pr = paired(sub, "moec", "moec_no_merge")
+        if pr is None:  # an evaluation without world_success (made before it was recorded)
+            continue
         lines.append(f"- Protocol `{p}`: MoEC {100 * np.mean(a['world_success']):.1f} % with "
                      f"{a.get('experts_live', '?')} live experts, without merging "
                      f"{100 * np.mean(b['world_success']):.1f} % with {b.get('experts_live', '?')}; paired on the "

@@ -43,7 +43,7 @@ DEFAULT_COMPILE_CACHE = "~/.cache/moec_jax/xla"
 # Keys a resumed run may change (``--resume RUN --set ...``): more (or fewer) evaluations and studies, and how
 # they are batched; the adaptation a run has checkpointed does not depend on them, and finished
 # evaluations are reused.
-RESUME_KEYS = ("ablations", "studies", "eval_copies", "adapt.compact_min")
+RESUME_KEYS = ("ablations", "studies", "eval_copies", "adapt.compact_min", "adapt.own_compact_min")
 
 
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:

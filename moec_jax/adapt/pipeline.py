@@ -62,8 +62,9 @@ class PipelineConfig:
     ppo_death_penalty: not in the paper, 0 (Eq. 13's reward alone) by default: subtracted from the experts' and
     the monolithic baseline's PPO reward on a step the agent dies (``subgoal_env.SubgoalEnv.death_penalty``);
     own_compact_min: between calls the own-context check drops its decided copies (success, death or budget
-    spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); its outcomes are
-    the same, since every copy draws its noise from its own key (``Pipeline.own_contexts``)."""
+    spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); every copy draws
+    its noise from its own key, so its outcome is the full batch's, bitwise on XLA's CPU backend (tested; on other
+    backends a batch's size may pick other kernels, and the last bits of the backbone's features with them)."""
 
     def __post_init__(self):
         if self.insert not in INSERT_POLICIES:
@@ -627,7 +628,8 @@ class Pipeline:
         real contexts (the rest pad to a fixed B; not run past step 0); progress: called with the steps
         run (``OWN_CHUNK`` per call, up to ``own_budgets(...).max()``), or None.  With ``cfg.own_compact_min``
         the decided copies leave the batch between calls (a copy's outcome is fixed once it is decided, and its
-        actions and world noise come from its own key and step index, so the outcomes do not change).  Returns n dicts
+        actions and world noise come from its own key and step index, so the outcomes do not change: bitwise on
+        the CPU backend, tested).  Returns n dicts
         {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}}}."""
         names = list(heads)
         B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
