@@ -126,7 +126,11 @@ class RunConfig:
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
     # ppo_updates = 48: the learning curves of `python -m experiments.expert_curves`
     # (benchmarks/results/expert_curves.json) level off there (own-context success 19.5 % -> 43-45 % at 48-56 updates).
-    adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=48, max_new_experts=8)
+    # own_compact_min = 128: the own-context check's decided copies leave its batch: the same outcomes on round 0's
+    # 1024 copies, 2.3x faster, 1.2x on a first call that compiles the smaller batches
+    # (benchmarks/results/own_compaction.jsonl).
+    adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=48, max_new_experts=8,
+                                           own_compact_min=128)
     study: StudyConfig = field(default_factory=StudyConfig)
 
     def __post_init__(self):
