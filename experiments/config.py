@@ -81,7 +81,8 @@ class RunConfig:
     adapt: the pipeline (controller chunk, encoder, judge, routing budget, each new expert's
     head-only PPO: ``ppo_envs`` worlds x H = 128 steps x ``ppo_updates``, episodes from the saved
     failure state C_fail, each capped at the subgoal's failure budget from there (``ppo_episode_steps=0``,
-    the default; a positive value caps every episode at that many steps instead)), with
+    the default; a positive value caps every episode at that many steps instead); ``own_compact_min``: the
+    own-context check's decided copies leave its batch, down to this many rows, the same outcomes), with
     ``adapt.moec`` (MoECConfig) and ``adapt.failure`` (failure thresholds, App. A.3).
     planner: ``graph`` (the exact recipe-graph planner) or ``llm`` (:class:`moec_jax.scripted.plan_errors.LLMPlanner`
     through the endpoint of ``MOEC_LLM_*``, for the first plans and the judge's replanning; a failed reply
