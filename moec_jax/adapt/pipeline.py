@@ -82,7 +82,7 @@ class PipelineConfig:
         if not (self.ppo_death_penalty >= 0 and np.isfinite(self.ppo_death_penalty)):
             raise ValueError(f"PipelineConfig.ppo_death_penalty={self.ppo_death_penalty!r} must be finite and >= 0")
         if self.own_compact_min < 0:
-            raise ValueError(f"PipelineConfig.own_compact_min={self.own_compact_min} must be 0 (off) or > 0")
+            raise ValueError(f"PipelineConfig.own_compact_min={self.own_compact_min} must be >= 0 (0: off)")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
             raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
