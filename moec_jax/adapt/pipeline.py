@@ -35,6 +35,9 @@ INSERT_POLICIES = ("always", "if_better")
 OWN_CHUNK = 100  # steps per jitted call of the own-context check
 OWN_SETS = ("decide", "report", "fresh", "decide_fresh")
 RESET_CHUNK = 64  # worlds per call of the one compiled world generation (reset) a pipeline holds
+# Episode cap of a padding row of the experts' vmapped PPO (``expert_runners``): never reached (int32, with
+# room for ep_len to count up to it), so padding rows never truncate.
+PAD_EPISODE_CAP = 2**30
 PPO_CHUNK_MAX = 8  # at most this many PPO updates per jitted call (a progress tick between calls)
 
 
@@ -553,7 +556,11 @@ class Pipeline:
 
     def expert_runners(self, keys, heads, states, env_params, rows, n: int):
         """The stacked PPO runners of B new experts (``train_heads``' arguments) and their episode caps
-        ``[B]`` (padding rows get 1)."""
+        ``[B]``.  Padding rows get ``PAD_EPISODE_CAP``: a row that never truncates.  Truncation of any
+        world of any row runs the truncation bootstrap (the backbone on the final observations) for
+        all rows (``ppo.PPO._final_values``); with a cap of 1 the padding rows truncated on every step,
+        and an update with 2 padding rows of 8 took 1.2x as long (``benchmarks.expert_ppo --real``).
+        Real rows' results do not depend on it (``test_padding_rows_do_not_change_the_real_experts``)."""
         if self._vinit is None:
             # one device: no sharding constraints inside the vmapped program
             ppo = dataclasses.replace(self.trainer("head_only")[0], mesh=None)
@@ -568,7 +575,8 @@ class Pipeline:
             self._vchunk = jax.jit(jax.vmap(ppo.update_chunk))
         B = int(np.shape(rows)[0])
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
-        limits = np.array([self._ppo_limit(take(states, j), np.asarray(rows[j])) if j < n else 1 for j in range(B)],
+        limits = np.array([self._ppo_limit(take(states, j), np.asarray(rows[j])) if j < n else PAD_EPISODE_CAP
+                           for j in range(B)],
                           np.int32)
         k_start = jax.vmap(lambda k: jax.random.split(k, 3)[2])(keys)
         st, p_rep = self.start_states(k_start, states, env_params)

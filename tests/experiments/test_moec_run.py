@@ -470,6 +470,34 @@ def test_vmapped_expert_ppo_equals_sequential_ppo_per_head(pipeline_and_worlds, 
         assert np.array_equal(vm[j][2]["action"], sample["action"])
 
 
+def test_padding_rows_do_not_change_the_real_experts(pipeline_and_worlds, jit_reset):
+    """Padding rows of the vmapped expert PPO (n < B real experts) get an episode cap they never reach,
+    so they do not truncate and force the truncation bootstrap on every step; the real rows' results
+    are bitwise those of padding rows capped at 1 step (the old caps, which truncated every step)."""
+    from moec_jax.adapt.pipeline import PAD_EPISODE_CAP
+    cfg, pipe, worlds = pipeline_and_worlds
+    B = pipe.cfg.max_new_experts
+    n = B - 1
+    assert n >= 1
+    params = jax.tree.map(lambda x: x[:B], worlds.params)
+    states = jax.vmap(lambda k, p: jit_reset(k, p)[0])(jax.random.split(jax.random.PRNGKey(5), B), params)
+    rows = np.asarray(worlds.plans)[:B, 0]
+    keys = jax.random.split(jax.random.PRNGKey(7), B)
+    heads = jax.tree.map(lambda x: jnp.stack([x] * B), pipe.base_params["head"])
+    runners, limits = pipe.expert_runners(keys, heads, states, params, rows, n)
+    assert list(limits[n:]) == [PAD_EPISODE_CAP] * (B - n) and all(0 < c < PAD_EPISODE_CAP for c in limits[:n])
+    old = runners.replace(env=runners.env.replace(limit=runners.env.limit.at[n:].set(1)))
+    new, m_new = pipe.advance_experts(runners)
+    old, m_old = pipe.advance_experts(old)
+    for a, b in zip(jax.tree.leaves((new.params["head"], new.sample)), jax.tree.leaves((old.params["head"], old.sample))):
+        assert np.array_equal(np.asarray(a)[:n], np.asarray(b)[:n])
+    for f in ("episodes", "success_rate", "mean_return", "policy_loss"):
+        assert np.array_equal(np.asarray(getattr(m_new, f))[:n], np.asarray(getattr(m_old, f))[:n]), f
+    # the old caps made the padding rows end an episode on every step; the new ones end on success or death only
+    assert np.all(np.asarray(m_old.episodes)[n:] == pipe.cfg.moec.rollout_len * pipe.cfg.ppo_envs)
+    assert np.all(np.asarray(m_new.episodes)[n:] < np.asarray(m_old.episodes)[n:])
+
+
 def test_ppo_runs_in_whole_chunks_and_reports_each():
     """``ppo_chunk`` divides the update count (one compiled scan length); ``_chunked`` calls the chunk
     until the count is reached, ticks progress per call and concatenates metrics along the update axis."""
