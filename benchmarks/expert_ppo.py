@@ -11,6 +11,11 @@ preset (the base head's weights) and times, compile excluded (``benchmarks.commo
 * ``rollout_s``: its rollout alone (policy, env, truncation bootstrap);
 * ``env_s``: the SubgoalEnv steps alone for H steps, random valid actions.
 
+``--real N`` (< B) makes the last B - N rows padding, as a round with N new experts has them
+(``Pipeline.expert_runners``), and also times the update with the padding rows capped at 1 step, as they
+were before ``PAD_EPISODE_CAP`` (``update_pad_cap1_s``; they truncated on every step and so ran the
+truncation bootstrap for every row on every step), side by side in this process.
+
 Prints one JSON line (machine and versions included); ``--out`` appends it to a JSONL file.
 """
 from __future__ import annotations
@@ -32,6 +37,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--preset", default="default", help=f"one of {list(cfg_lib.PRESETS)}")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None, help="append the JSON line to this file")
+    ap.add_argument("--real", type=int, default=0, help="real heads of the B (the rest padding; 0: all B)")
     a = ap.parse_args(argv)
     if a.repeats < 1:
         ap.error(f"--repeats {a.repeats} must be >= 1")
@@ -41,15 +47,19 @@ def main(argv=None) -> dict:
         ap.error(str(e).strip('"'))
     if cfg.agent != "moec":
         ap.error(f"--preset {a.preset!r} runs the {cfg.agent!r} agent, which trains no experts")
+    if not 0 <= a.real <= cfg.adapt.max_new_experts:
+        ap.error(f"--real {a.real} must be in [1, {cfg.adapt.max_new_experts}] (the preset's "
+                 "adapt.max_new_experts) or 0 (all)")
     worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
     pipe = run.build_pipeline(cfg, worlds.n)
     B, E = pipe.cfg.max_new_experts, pipe.cfg.ppo_envs
+    n = a.real or B
     pick = np.arange(B) % worlds.n
     params = jax.tree.map(lambda x: x[pick], worlds.params)
     states = pipe.reset_worlds(jax.random.split(jax.random.PRNGKey(5), B), params)[0]
     rows = np.asarray(worlds.plans)[pick, 0]
     heads = jax.tree.map(lambda x: jnp.stack([x] * B), pipe.base_params["head"])
-    runners, _ = pipe.expert_runners(jax.random.split(jax.random.PRNGKey(6), B), heads, states, params, rows, B)
+    runners, _ = pipe.expert_runners(jax.random.split(jax.random.PRNGKey(6), B), heads, states, params, rows, n)
     ppo = dataclasses.replace(pipe.trainer("head_only")[0], mesh=None)
     H = ppo.cfg.rollout_len
     keys = jax.random.split(jax.random.PRNGKey(0), B)
@@ -62,13 +72,21 @@ def main(argv=None) -> dict:
             return (carry, obs), out.reward
         return jax.lax.scan(body, (r.env, r.obs), jax.random.split(k, H))[0]
 
-    row = {"bench": "expert_ppo", "preset": a.preset, "heads": B, "worlds_per_head": E, "rollout_len": H}
-    for name, fn, args in (("update", jax.jit(jax.vmap(ppo.update)), (runners,)),
+    row = {"bench": "expert_ppo", "preset": a.preset, "heads": B, "real_heads": n, "worlds_per_head": E,
+           "rollout_len": H}
+    update = jax.jit(jax.vmap(ppo.update))
+    timings = [("update", update, (runners,))]
+    if n < B:
+        cap1 = runners.replace(env=runners.env.replace(limit=runners.env.limit.at[n:].set(1)))
+        timings.append(("update_pad_cap1", update, (cap1,)))
+    for name, fn, args in (*timings,
                            ("rollout", jax.jit(jax.vmap(ppo.rollout)), (runners, keys)),
                            ("env", jax.jit(jax.vmap(env_only)), (runners, keys))):
         first, med, _ = timed(fn, *args, repeats=a.repeats)
         row[f"{name}_s"], row[f"{name}_compile_s"] = med, first - med
     row["steps_per_s"] = B * E * H / row["update_s"]
+    if n < B:
+        row["pad_cap1_over_now"] = row["update_pad_cap1_s"] / row["update_s"]
     row["machine"] = machine_info()
     emit(row, a.out)
     return row

@@ -95,6 +95,7 @@ def _cases(tmp: Path):
         ("experiments.expert_attribution", [str(a_dir)], "has no results.json"),
         ("experiments.expert_attribution", [str(a_dir), str(a_dir)], "distinct names"),
         ("experiments.expert_attribution", [str(tmp / "broken_run")], "is not readable JSON"),
+        ("benchmarks.expert_ppo", ["--real", "9"], "--real 9 must be in [1, 8]"),
     ]
 
 
