@@ -71,7 +71,8 @@ class RunConfig:
     ``paper`` (0.25 / 0.85, App. B.1) or ``manual``
     (``adapt.moec.delta_novel`` / ``delta_merge`` as given; setting them under another mode is an error,
     since they would be ignored).
-    adapt_rounds: adaptation episodes over all tasks.
+    adapt_rounds: adaptation episodes over all tasks (3, as the paper preset: with 2, no seed of the
+    default preset merged; with 3, seed 1 merges in its third round, README "Three adaptation rounds").
     step_limit_short / step_limit_long: task step limits (Table 5: 1500 / 12000).
     baselines / ablations / studies: what else runs (see BASELINES, ABLATIONS, STUDIES).
     log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.infra.metrics``; empty:
@@ -110,7 +111,7 @@ class RunConfig:
     backbone: str = DEFAULT_BACKBONE
     encoder_ckpt: str = DEFAULT_ENCODER
     thresholds: str = "failures"
-    adapt_rounds: int = 2
+    adapt_rounds: int = 3
     step_limit_short: int = 1500
     step_limit_long: int = 3000
     baselines: tuple[str, ...] = ("full_ft",)
