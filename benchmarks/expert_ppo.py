@@ -83,7 +83,9 @@ def main(argv=None) -> dict:
                            ("rollout", jax.jit(jax.vmap(ppo.rollout)), (runners, keys)),
                            ("env", jax.jit(jax.vmap(env_only)), (runners, keys))):
         first, med, _ = timed(fn, *args, repeats=a.repeats)
-        row[f"{name}_s"], row[f"{name}_compile_s"] = med, first - med
+        row[f"{name}_s"] = med
+        if name != "update_pad_cap1":  # the update's program, compiled already: no compile to report
+            row[f"{name}_compile_s"] = first - med
     row["steps_per_s"] = B * E * H / row["update_s"]
     if n < B:
         row["pad_cap1_over_now"] = row["update_pad_cap1_s"] / row["update_s"]
