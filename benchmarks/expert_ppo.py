@@ -11,10 +11,11 @@ preset (the base head's weights) and times, compile excluded (``benchmarks.commo
 * ``rollout_s``: its rollout alone (policy, env, truncation bootstrap);
 * ``env_s``: the SubgoalEnv steps alone for H steps, random valid actions.
 
-``--real N`` (< B) makes the last B - N rows padding, as a round with N new experts has them
+``--real N`` (N < B; N = B or 0: no padding) makes the last B - N rows padding, as a round with N new experts has them
 (``Pipeline.expert_runners``), and also times the update with the padding rows capped at 1 step, as they
 were before ``PAD_EPISODE_CAP`` (``update_pad_cap1_s``; they truncated on every step and so ran the
-truncation bootstrap for every row on every step), side by side in this process.
+truncation bootstrap for every row on every step), side by side in this process.  ``steps_per_s``
+counts the steps of all B rows, padding included.
 
 Prints one JSON line (machine and versions included); ``--out`` appends it to a JSONL file.
 """

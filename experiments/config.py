@@ -10,11 +10,12 @@ expert-PPO budget, with ``adapt.moec`` = :class:`~moec_jax.core.config.MoECConfi
 
 Presets (``python -m experiments.run --preset NAME``):
 
-* ``default`` -- one task of every group, 6 trials, 2 adaptation rounds, the
+* ``default`` -- one task of every group, 6 trials, 3 adaptation rounds (2 until ``78e8d3f``), the
   symbolic context encoder and long tasks capped at 3000 steps, evaluated on held-out worlds and
-  by the paper's re-run, without the monolithic baseline (``--set baselines=full_ft`` adds it, about
-  9 minutes more): about 10 minutes on a 2-core CPU (the caps are this preset's deviations from
-  Table 5, for CPU time).
+  by the paper's re-run, without the monolithic baseline (``--set baselines=full_ft`` adds its
+  equal-budget PPO to every round, about 4.5 minutes a round on the slower host below): 595-631 s
+  on a 2-core AMD EPYC of family 23 model 49 with a warm compile cache, about 800 s by arithmetic
+  (not measured) on one of model 1 (the caps are this preset's deviations from Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
   step limits, every baseline, ablation and study; episodes drop their ended worlds into smaller
   batches (``adapt.compact_min=64``: the same results, 1.7x faster evaluations at 462 worlds,

@@ -486,6 +486,8 @@ def test_padding_rows_do_not_change_the_real_experts(pipeline_and_worlds, jit_re
     heads = jax.tree.map(lambda x: jnp.stack([x] * B), pipe.base_params["head"])
     runners, limits = pipe.expert_runners(keys, heads, states, params, rows, n)
     assert list(limits[n:]) == [PAD_EPISODE_CAP] * (B - n) and all(0 < c < PAD_EPISODE_CAP for c in limits[:n])
+    # a real row truncates within the rollout, so both versions run the batched bootstrap with different padding
+    assert limits[:n].max() < pipe.cfg.moec.rollout_len
     old = runners.replace(env=runners.env.replace(limit=runners.env.limit.at[n:].set(1)))
     new, m_new = pipe.advance_experts(runners)
     old, m_old = pipe.advance_experts(old)
@@ -493,7 +495,10 @@ def test_padding_rows_do_not_change_the_real_experts(pipeline_and_worlds, jit_re
         assert np.array_equal(np.asarray(a)[:n], np.asarray(b)[:n])
     for f in ("episodes", "success_rate", "mean_return", "policy_loss"):
         assert np.array_equal(np.asarray(getattr(m_new, f))[:n], np.asarray(getattr(m_old, f))[:n]), f
-    # the old caps made the padding rows end an episode on every step; the new ones end on success or death only
+    for a, b in zip(jax.tree.leaves((new.obs, new.ep_return)), jax.tree.leaves((old.obs, old.ep_return))):
+        assert np.array_equal(np.asarray(a)[:n], np.asarray(b)[:n])
+    # the old caps made the padding rows end an episode on every step; the new ones end only on termination
+    # (the subgoal done, death, or the world's task solved)
     assert np.all(np.asarray(m_old.episodes)[n:] == pipe.cfg.moec.rollout_len * pipe.cfg.ppo_envs)
     assert np.all(np.asarray(m_new.episodes)[n:] < np.asarray(m_old.episodes)[n:])
 
