@@ -248,7 +248,7 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: d
                          "ppo_episode_cap": ppo.get("episode_cap"), "ppo_curve": curve,
                          "own_before": t.get("own_before"), "own_after": t.get("own_after"),
                          "fresh_before": own.get("fresh", {}).get("base"), "fresh_after": own.get("fresh", {}).get("expert"),
-                         "budget": own.get("budget")})
+                         "budget": own.get("budget"), **_own_deaths(own)})
             if t.get("slot") is not None:
                 holder[t["slot"]] = len(rows) - 1
     freed = {m.get("freed") for h in adaptation.get("rounds", []) for m in h.get("merges", [])}
@@ -264,6 +264,14 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: d
         if first is not None:
             rows[i]["first_vs_base"] = first["by_slot"].get(str(slot))
     return rows
+
+
+def _own_deaths(own: dict) -> dict:
+    """Death rates of the base head and the new head on the report copies of C_fail and the fresh worlds
+    (``own["deaths"]``, recorded since the own-context check counts them; None for older runs)."""
+    d = own.get("deaths") or {}
+    return {"own_deaths_before": d.get("report", {}).get("base"), "own_deaths_after": d.get("report", {}).get("expert"),
+            "fresh_deaths_before": d.get("fresh", {}).get("base"), "fresh_deaths_after": d.get("fresh", {}).get("expert")}
 
 
 def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None,
@@ -303,29 +311,40 @@ def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: 
                 f"{t['ref_successes']} (+{t['wins']}/-{t['losses']}, p = {_p(t['p_value'])})")
 
     cols = first is not None
+    deaths = any(r["own_deaths_before"] is not None for r in rows)
+
+    def died(r):
+        return (f"{f(r['own_deaths_before'])} -> {f(r['own_deaths_after'])} / "
+                f"{f(r['fresh_deaths_before'])} -> {f(r['fresh_deaths_after'])}")
     lines = ["Success % of the base head -> the new head on held-out copies of the failure state (report set) and "
              "on fresh worlds of the same context; each within the subgoal's failure budget. PPO curve: mean success "
              "of the finished PPO episodes per quarter of the updates. Routed: subgoal episodes MoEC's evaluation "
              "routed to the head (its success, its steps). Its worlds: the evaluation worlds that ran the head, "
              "solved by MoEC vs by the base controller on the same worlds and noise (+wins/-losses, exact McNemar p; "
              "alone: the worlds that ran no other head; descriptive: see the note below)."
+             + (" Died: % of the same copies (report / fresh) where the agent died within the budget, base head -> "
+                "new head." if deaths else "")
              + (" As first expert: the worlds where it was the first expert to run, its subgoal completed and the "
                 "task solved by MoEC vs by the base from that step on (the counterfactual below)." if cols else ""), "",
              "| round | task | subgoal | context | PPO curve | own: base -> expert | fresh: base -> expert "
-             "| inserted | routed in evaluation | its worlds: MoEC vs base |" + (" as first expert: MoEC vs base |" if cols else ""),
-             "|---:|---|---|---|---|---:|---:|---|---|---|" + ("---|" if cols else "")]
+             + ("| died, own / fresh " if deaths else "")
+             + "| inserted | routed in evaluation | its worlds: MoEC vs base |" + (" as first expert: MoEC vs base |" if cols else ""),
+             "|---:|---|---|---|---|---:|---:|" + ("---:|" if deaths else "") + "---|---|---|" + ("---|" if cols else "")]
     for r in rows:
         c = r["context"] or {}
         ctx = f"{c.get('biome', '?')}, t={c.get('time', '?')}, {c.get('below_surface', '?')} below surface"
         lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {curve(r['ppo_curve'])} | "
                      f"{f(r['own_before'])} -> {f(r['own_after'])} | {f(r['fresh_before'])} -> {f(r['fresh_after'])} | "
-                     f"{'yes' if r['inserted'] else 'no'} | {routed(r)} | {vs_base(r)} |" + (f" {as_first(r)} |" if cols else ""))
+                     + (f"{died(r)} | " if deaths else "") + f"{'yes' if r['inserted'] else 'no'} | {routed(r)} | {vs_base(r)} |" + (f" {as_first(r)} |" if cols else ""))
     s = own_context_summary(adaptation)
     if "inserted" in s:
         i = s["inserted"]
         lines += ["", f"Inserted heads ({i['n']}): own context {100 * i['own_before']:.1f}% -> {100 * i['own_after']:.1f}% "
                   f"({i['gain_points']:+.1f} points), fresh worlds {100 * i['fresh_before']:.1f}% -> "
-                  f"{100 * i['fresh_after']:.1f}%."]
+                  f"{100 * i['fresh_after']:.1f}%."
+                  + (f" Died within the budget: own context {100 * i['own_deaths_before']:.1f}% -> "
+                     f"{100 * i['own_deaths_after']:.1f}%, fresh worlds {100 * i['fresh_deaths_before']:.1f}% -> "
+                     f"{100 * i['fresh_deaths_after']:.1f}%." if "own_deaths_before" in i else "")]
     return "\n".join(lines)
 
 
@@ -349,7 +368,8 @@ def attribution_note(evals: dict) -> list[str]:
 
 def own_context_summary(adaptation: dict) -> dict:
     """Mean own-context success of the base head and of the new heads on the report copies (and the
-    fresh worlds), over every trained head and over the inserted ones."""
+    fresh worlds), over every trained head and over the inserted ones; with the mean death rates on the same
+    copies where the run records them."""
     rows = [r for r in expert_rows(adaptation) if r["own_before"] is not None]
     out = {"heads": len(rows)}
     for name, sel in (("all", rows), ("inserted", [r for r in rows if r["inserted"]])):
@@ -359,6 +379,9 @@ def own_context_summary(adaptation: dict) -> dict:
                          "fresh_before": float(np.mean([r["fresh_before"] for r in sel])),
                          "fresh_after": float(np.mean([r["fresh_after"] for r in sel]))}
             out[name]["gain_points"] = 100 * (out[name]["own_after"] - out[name]["own_before"])
+            if all(r["own_deaths_before"] is not None for r in sel):  # runs that record the copies' deaths
+                out[name].update({k: float(np.mean([r[k] for r in sel])) for k in (
+                    "own_deaths_before", "own_deaths_after", "fresh_deaths_before", "fresh_deaths_after")})
     return out
 
 

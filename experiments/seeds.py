@@ -239,6 +239,9 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
             entry["deaths"] = {v: _sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
+        if own and all("own_deaths_before" in o for o in own):  # runs whose own-context check counts deaths
+            entry["own_context_deaths"] = {k: [o[k] for o in own] for k in (
+                "own_deaths_before", "own_deaths_after", "fresh_deaths_before", "fresh_deaths_after")}
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
         out["protocols"][p] = entry
     out["wall_s"] = [r["meta"]["wall_s"] for _, r in runs]
@@ -322,6 +325,11 @@ def markdown(pooled: dict) -> str:
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "
                          f"(mean {np.mean(gains):+.1f}); merges per seed: {e['merges']}.")
+        if "own_context_deaths" in e:
+            d = {k: np.mean(v) for k, v in e["own_context_deaths"].items()}
+            lines.append(f"- Inserted experts' copies that died within the budget (mean over seeds), base head -> "
+                         f"new head: own context {f(d['own_deaths_before'])} -> {f(d['own_deaths_after'])} %, fresh "
+                         f"worlds of the context {f(d['fresh_deaths_before'])} -> {f(d['fresh_deaths_after'])} %.")
         lines.append("")
     lines.append(f"Wall time per run: {', '.join(f'{w:.0f} s' for w in pooled['wall_s'])}.")
     return "\n".join(lines) + "\n"

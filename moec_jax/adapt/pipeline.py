@@ -638,7 +638,10 @@ class Pipeline:
         the decided copies leave the batch between calls (a copy's outcome is fixed once it is decided, and its
         actions and world noise come from its own key and step index, so the outcomes do not change: bitwise on
         the CPU backend, tested).  Returns n dicts
-        {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}}}."""
+        {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}},
+        "deaths": {set: {head name: death rate}}, "died": {set: {head name: [bool] per copy]}}}: a copy died if
+        the agent's health reached 0 within the budget without the subgoal (what the success rate alone cannot
+        tell from running out of budget; a head that trades safety for speed shows here)."""
         names = list(heads)
         B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
         budgets = self.own_budgets(states, rows, n)
@@ -692,11 +695,18 @@ class Pipeline:
         sizes = compaction.batch_sizes(budget_w.size, self.cfg.own_compact_min, multiple=16)  # whole head tiles
         rows_w = np.arange(budget_w.size)  # the copy (row of the full batch) of each row of the batch now
         won = np.zeros(budget_w.size, bool)
+        died = np.zeros(budget_w.size, bool)
+
+        def settle(c, rows_w, step0, budget_w):  # the outcomes of the rows now in the batch
+            w = np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)
+            d = np.asarray(c.died_at)
+            won[rows_w], died[rows_w] = w, ~w & (d >= 0) & (d - step0 <= budget_w)
+
         for i in range(-(-int(budgets.max()) // OWN_CHUNK)):
             c = self._own_step_b(heads_w, wk, c, pp, r, jnp.int32(i * OWN_CHUNK))
             if progress is not None:
                 progress(OWN_CHUNK)
-            success, first = np.asarray(c.success), np.asarray(c.first)
+            success = np.asarray(c.success)
             # Decided: a success, an ended episode (outcome frozen) or the budget spent (a later success would
             # come after it); so a decided copy's `won` is final.
             decided = success | np.asarray(c.done) | (np.asarray(c.state.step) - step0 >= budget_w)
@@ -706,20 +716,24 @@ class Pipeline:
                 break
             size = compaction.target_size(sizes, int((~decided).sum()))
             if size < rows_w.size:  # a smaller batch holds the undecided copies: drop decided ones
-                won[rows_w] = success & (first - step0 <= budget_w)
+                settle(c, rows_w, step0, budget_w)
                 keep = compaction.keep_rows(decided, size)
                 take = lambda t, ix=jnp.asarray(keep): jax.tree.map(lambda x: x[ix], t)  # noqa: E731
                 c, wk, pp, r = take(c), take(wk), take(pp), take(r)
                 heads_w = {"heads": heads_w["heads"], "index": take(heads_w["index"])}
                 rows_w, step0, budget_w = rows_w[keep], step0[keep], budget_w[keep]
-        won[rows_w] = np.asarray(c.success) & (np.asarray(c.first) - step0 <= budget_w)
-        won = won.reshape(key_sh)
-        ok = won.mean(-1)
+        settle(c, rows_w, step0, budget_w)
+        won, died = won.reshape(key_sh), died.reshape(key_sh)
+        ok, dead = won.mean(-1), died.mean(-1)
+        per_set = lambda j, f: {s: {h: f(j, si, hi) for hi, h in enumerate(names)}  # noqa: E731
+                                for si, s in enumerate(OWN_SETS) if s in sets}
         return [{"budget": int(budgets[j]),
                  **{s: {h: float(ok[j, si, hi]) for hi, h in enumerate(names)} for si, s in enumerate(OWN_SETS)
                     if s in sets},
-                 "outcomes": {s: {h: [bool(x) for x in won[j, si, hi]] for hi, h in enumerate(names)}
-                              for si, s in enumerate(OWN_SETS) if s in sets}} for j in range(n)]
+                 "outcomes": per_set(j, lambda j, si, hi: [bool(x) for x in won[j, si, hi]]),
+                 "deaths": per_set(j, lambda j, si, hi: float(dead[j, si, hi])),
+                 "died": per_set(j, lambda j, si, hi: [bool(x) for x in died[j, si, hi]])}
+                for j in range(n)]
 
 
 def _chunked(chunk, runner, updates: int, progress=None, axis: int = 0):

@@ -62,6 +62,25 @@ def test_expert_rows_join_the_evaluation_routing_by_slot():
     assert s["merges"] == 1
 
 
+def test_expert_table_shows_the_own_context_deaths_where_the_run_records_them():
+    ad = {"rounds": [{"round": 0, "trained": [_trained("mine iron_ore x3", True, 0, [0.5], 0.25, 0.75),
+                                              _trained("mine logs x1", True, 1, [1.0], 0.5, 1.0)], "merges": []}]}
+    md = report.expert_table(ad)
+    assert "died" not in md and "Died" not in md  # a run from before the check counted deaths
+    assert "own_deaths_before" not in report.own_context_summary(ad)["inserted"]
+    deaths = ({"report": {"base": 0.0, "expert": 0.25}, "fresh": {"base": 0.125, "expert": 0.5}},
+              {"report": {"base": 0.5, "expert": 0.0}, "fresh": {"base": 0.0, "expert": 0.0}})
+    for t, d in zip(ad["rounds"][0]["trained"], deaths):
+        t["own"]["deaths"] = d
+    md = report.expert_table(ad)
+    assert "| died, own / fresh |" in md
+    assert "| 0 -> 25 / 12 -> 50 |" in md and "| 50 -> 0 / 0 -> 0 |" in md
+    s = report.own_context_summary(ad)["inserted"]
+    assert s["own_deaths_before"] == pytest.approx(0.25) and s["own_deaths_after"] == pytest.approx(0.125)
+    assert s["fresh_deaths_before"] == pytest.approx(0.0625) and s["fresh_deaths_after"] == pytest.approx(0.25)
+    assert "Died within the budget: own context 25.0% -> 12.5%, fresh worlds 6.2% -> 25.0%." in md
+
+
 def test_world_experts_by_hand():
     from types import SimpleNamespace
 

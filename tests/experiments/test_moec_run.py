@@ -196,7 +196,38 @@ def test_own_context_check_tells_a_head_that_succeeds_from_one_that_fails(pipeli
     assert out["budget"] == 60  # the test's failure budget, nothing of the count held yet
     for name in ("decide", "report"):
         assert out[name] == {"attack": 1.0, "idle": 0.0}, out
+        assert out["deaths"][name] == {"attack": 0.0, "idle": 0.0}, out["deaths"]  # nothing can hurt the agent here
     assert set(out["fresh"]) == {"attack", "idle"} and out["fresh"]["idle"] == 0.0
+    assert set(out["died"]) == set(out["outcomes"]) == set(out["deaths"])
+
+
+def test_own_context_check_counts_the_copies_that_die(pipeline_and_worlds, sp, jit_reset):
+    """A C_fail above lava at 1 health (``mine dirt``; the dirt lies under the lava): every copy of it dies
+    on its first step under either head, so its death rate is 1 and its success 0; a copy that died did not
+    succeed, in every set (the fresh worlds are new worlds of the context, not this one)."""
+    from conftest import flat_state
+    from envs import actions as A
+    cfg, pipe, worlds = pipeline_and_worlds
+    params = jax.tree.map(lambda x: x[0], worlds.params)
+    state = flat_state(jit_reset(jax.random.PRNGKey(0), params)[0], sp, top="lava").replace(
+        pitch=jnp.int32(2), health=jnp.float32(1.0))
+    base = pipe.base_params["head"]
+
+    def biased(action):
+        b = jnp.zeros_like(base["pi_out"]["bias"]).at[action].set(30.0)
+        return {**base, "pi_out": {**base["pi_out"], "bias": b}}
+
+    row = task_lib.subgoal_row("mine", "dirt", 1)
+    out = pipe.own_context(jax.random.PRNGKey(1), {"attack": biased(A.ATTACK), "idle": biased(A.NOOP)}, state, params, row)
+    for name in ("decide", "report"):
+        assert out[name] == {"attack": 0.0, "idle": 0.0}, out
+        assert out["deaths"][name] == {"attack": 1.0, "idle": 1.0}, out["deaths"]
+    for name, heads in out["died"].items():
+        for h, died in heads.items():
+            won = out["outcomes"][name][h]
+            assert len(died) == len(won) == cfg.adapt.own_copies
+            assert not any(d and w for d, w in zip(died, won)), (name, h)
+            assert out["deaths"][name][h] == np.mean(died)
 
 
 def test_own_context_check_with_compaction_equals_the_full_batch(pipeline_and_worlds, sp, jit_reset):

@@ -166,3 +166,21 @@ def test_pooled_groups_by_hand_with_table2_variants():
     assert g["G1"]["moec_vs_base"] == {"worlds": 4, "wins": 2, "losses": 0, "p_value": 0.5}
     assert (g["G2"]["moec_vs_base"]["wins"], g["G2"]["moec_vs_base"]["losses"]) == (0, 1)
     assert "moec_vs_base" not in seeds.per_group(per, ["base", "moec"], None)["G1"]
+
+
+def test_pooled_report_averages_the_own_context_deaths_over_seeds():
+    """Runs that record the own-context deaths pool them per seed; older runs pool without them."""
+    import copy
+    from pathlib import Path
+    from experiments import seeds
+    root = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "runs" / "default_3seeds_88819d6"
+    runs = [seeds.load(root / f"seed_{s}") for s in (0, 1)]
+    assert "own_context_deaths" not in seeds.pool(runs)["protocols"]["held_out"]
+    runs = copy.deepcopy(runs)
+    for (_, res), (before, after) in zip(runs, ((0.0, 0.25), (0.5, 0.25))):
+        res["summary"]["own_context"]["inserted"].update(own_deaths_before=before, own_deaths_after=after,
+                                                         fresh_deaths_before=0.0, fresh_deaths_after=0.125)
+    pooled = seeds.pool(runs)
+    d = pooled["protocols"]["held_out"]["own_context_deaths"]
+    assert d["own_deaths_before"] == [0.0, 0.5] and d["fresh_deaths_after"] == [0.125, 0.125]
+    assert "own context 25.0 -> 25.0 %, fresh worlds of the context 0.0 -> 12.5 %." in seeds.markdown(pooled)
