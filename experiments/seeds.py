@@ -244,8 +244,31 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                 "own_deaths_before", "own_deaths_after", "fresh_deaths_before", "fresh_deaths_after")}
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
         out["protocols"][p] = entry
+    by_tag = own_context_by_tag([r.get("adaptation", {}) for _, r in runs])
+    if by_tag is not None:
+        out["own_context_by_tag"] = by_tag
     out["wall_s"] = [r["meta"]["wall_s"] for _, r in runs]
     return out
+
+
+def own_context_by_tag(adaptations: list[dict]) -> dict | None:
+    """Per subgoal tag, over the inserted heads of all runs: how many, and the mean success and death rates of
+    the base head and the new head on the report copies of C_fail and on the fresh worlds of the context (each
+    head's own-context check, ``trained[].own``).  None unless every trained head records its copies' deaths
+    (runs before the check counted them)."""
+    heads = [t for a in adaptations for h in a.get("rounds", []) for t in h.get("trained", [])]
+    if not heads or not all("deaths" in (t.get("own") or {}) for t in heads):
+        return None
+    out = {}
+    for t in heads:
+        if t.get("inserted"):
+            tag = t["subgoal"].split()[1]  # "mine iron_ore x3" -> iron_ore
+            out.setdefault(tag, []).append(t["own"])
+    keys = (("report", "report"), ("report_deaths", "report"), ("fresh", "fresh"), ("fresh_deaths", "fresh"))
+    return {tag: {"heads": len(owns), **{k: {h: float(np.mean([(o["deaths"] if k.endswith("deaths") else o)[s][h]
+                                                              for o in owns])) for h in ("base", "expert")}
+                                         for k, s in keys}}
+            for tag, owns in sorted(out.items())}
 
 
 def markdown(pooled: dict) -> str:
@@ -330,6 +353,17 @@ def markdown(pooled: dict) -> str:
             lines.append(f"- Inserted experts' copies that died within the budget (mean over seeds), base head -> "
                          f"new head: own context {f(d['own_deaths_before'])} -> {f(d['own_deaths_after'])} %, fresh "
                          f"worlds of the context {f(d['fresh_deaths_before'])} -> {f(d['fresh_deaths_after'])} %.")
+        lines.append("")
+    if "own_context_by_tag" in pooled:
+        lines += ["Inserted heads by subgoal tag, pooled over seeds: mean success and deaths (the agent's health reached 0 "
+                  "within the budget) of the base head -> the new head on the held-out copies of each head's failure "
+                  "state (report set) and on fresh worlds of its context (`trained[].own` of each run).", "",
+                  "| tag | heads | own copies: success | own copies: died | fresh worlds: success | fresh worlds: died |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for tag, t in pooled["own_context_by_tag"].items():
+            lines.append(f"| {tag} | {t['heads']} | " + " | ".join(
+                f"{f(t[k]['base'])} -> {f(t[k]['expert'])}" for k in ("report", "report_deaths", "fresh", "fresh_deaths"))
+                + " |")
         lines.append("")
     lines.append(f"Wall time per run: {', '.join(f'{w:.0f} s' for w in pooled['wall_s'])}.")
     return "\n".join(lines) + "\n"

@@ -176,15 +176,10 @@ def test_consolidation_fires_at_the_first_idle_point_of_a_round(pipeline_and_wor
     assert st.last_consolidation > 0
 
 
-def test_own_context_check_tells_a_head_that_succeeds_from_one_that_fails(pipeline_and_worlds, sp, jit_reset):
-    """The own-context check on a hand-built context (flat world, looking down at grass, subgoal
-    ``mine dirt``): a head that always attacks succeeds on every held-out copy of C_fail, one that
-    never acts on none; both sets (decide / report) and the fresh worlds are measured."""
-    from conftest import flat_state
+def _attack_and_idle_own_context(pipe, state, params):
+    """The own-context check of ``mine dirt x1`` from ``state`` for two heads: the base head biased to always
+    attack, and to do nothing."""
     from envs import actions as A
-    cfg, pipe, worlds = pipeline_and_worlds
-    params = jax.tree.map(lambda x: x[0], worlds.params)
-    state = flat_state(jit_reset(jax.random.PRNGKey(0), params)[0], sp).replace(pitch=jnp.int32(2))
     base = pipe.base_params["head"]
 
     def biased(action):
@@ -192,7 +187,19 @@ def test_own_context_check_tells_a_head_that_succeeds_from_one_that_fails(pipeli
         return {**base, "pi_out": {**base["pi_out"], "bias": b}}
 
     row = task_lib.subgoal_row("mine", "dirt", 1)
-    out = pipe.own_context(jax.random.PRNGKey(1), {"attack": biased(A.ATTACK), "idle": biased(A.NOOP)}, state, params, row)
+    return pipe.own_context(jax.random.PRNGKey(1), {"attack": biased(A.ATTACK), "idle": biased(A.NOOP)}, state,
+                            params, row)
+
+
+def test_own_context_check_tells_a_head_that_succeeds_from_one_that_fails(pipeline_and_worlds, sp, jit_reset):
+    """The own-context check on a hand-built context (flat world, looking down at grass, subgoal
+    ``mine dirt``): a head that always attacks succeeds on every held-out copy of C_fail, one that
+    never acts on none; both sets (decide / report) and the fresh worlds are measured."""
+    from conftest import flat_state
+    cfg, pipe, worlds = pipeline_and_worlds
+    params = jax.tree.map(lambda x: x[0], worlds.params)
+    state = flat_state(jit_reset(jax.random.PRNGKey(0), params)[0], sp).replace(pitch=jnp.int32(2))
+    out = _attack_and_idle_own_context(pipe, state, params)
     assert out["budget"] == 60  # the test's failure budget, nothing of the count held yet
     for name in ("decide", "report"):
         assert out[name] == {"attack": 1.0, "idle": 0.0}, out
@@ -206,19 +213,11 @@ def test_own_context_check_counts_the_copies_that_die(pipeline_and_worlds, sp, j
     on its first step under either head, so its death rate is 1 and its success 0; a copy that died did not
     succeed, in every set (the fresh worlds are new worlds of the context, not this one)."""
     from conftest import flat_state
-    from envs import actions as A
     cfg, pipe, worlds = pipeline_and_worlds
     params = jax.tree.map(lambda x: x[0], worlds.params)
     state = flat_state(jit_reset(jax.random.PRNGKey(0), params)[0], sp, top="lava").replace(
         pitch=jnp.int32(2), health=jnp.float32(1.0))
-    base = pipe.base_params["head"]
-
-    def biased(action):
-        b = jnp.zeros_like(base["pi_out"]["bias"]).at[action].set(30.0)
-        return {**base, "pi_out": {**base["pi_out"], "bias": b}}
-
-    row = task_lib.subgoal_row("mine", "dirt", 1)
-    out = pipe.own_context(jax.random.PRNGKey(1), {"attack": biased(A.ATTACK), "idle": biased(A.NOOP)}, state, params, row)
+    out = _attack_and_idle_own_context(pipe, state, params)
     for name in ("decide", "report"):
         assert out[name] == {"attack": 0.0, "idle": 0.0}, out
         assert out["deaths"][name] == {"attack": 1.0, "idle": 1.0}, out["deaths"]

@@ -184,3 +184,26 @@ def test_pooled_report_averages_the_own_context_deaths_over_seeds():
     d = pooled["protocols"]["held_out"]["own_context_deaths"]
     assert d["own_deaths_before"] == [0.0, 0.5] and d["fresh_deaths_after"] == [0.125, 0.125]
     assert "own context 25.0 -> 25.0 %, fresh worlds of the context 0.0 -> 12.5 %." in seeds.markdown(pooled)
+    assert "own_context_by_tag" not in pooled  # the heads themselves do not record deaths in these runs
+
+
+def test_own_context_by_tag_by_hand():
+    from experiments import seeds
+
+    def head(subgoal, inserted, ok, died):
+        sets = {s: {"base": ok[0], "expert": ok[1]} for s in ("report", "fresh")}
+        return {"subgoal": subgoal, "inserted": inserted,
+                "own": {**sets, "deaths": {s: {"base": died[0], "expert": died[1]} for s in ("report", "fresh")}}}
+    a = {"rounds": [{"trained": [head("mine iron_ore x3", True, (0.5, 1.0), (0.0, 0.25)),
+                                 head("mine logs x1", False, (0.0, 0.0), (1.0, 1.0))]}]}
+    b = {"rounds": [{"trained": [head("mine iron_ore x5", True, (0.0, 0.5), (0.5, 0.75))]}]}
+    t = seeds.own_context_by_tag([a, b])
+    assert list(t) == ["iron_ore"]  # the logs head was not inserted
+    assert t["iron_ore"]["heads"] == 2
+    assert t["iron_ore"]["report"] == {"base": 0.25, "expert": 0.75}
+    assert t["iron_ore"]["report_deaths"] == {"base": 0.25, "expert": 0.5}
+    del b["rounds"][0]["trained"][0]["own"]["deaths"]
+    assert seeds.own_context_by_tag([a, b]) is None  # a run from before the check counted deaths
+    md = seeds.markdown({"seeds": [0], "runs": ["r"], "protocols": {}, "wall_s": [1.0],
+                         "own_context_by_tag": seeds.own_context_by_tag([a])})
+    assert "| iron_ore | 1 | 50.0 -> 100.0 | 0.0 -> 25.0 | 50.0 -> 100.0 | 0.0 -> 25.0 |" in md
