@@ -606,7 +606,7 @@ class Pipeline:
     def own_context(self, key, heads: dict, state, env_params, row, sets=OWN_SETS) -> dict:
         """``own_contexts`` for one failure context: ``heads`` name -> head params (no stacking axis),
         ``state`` / ``env_params`` without a batch axis, ``row [3]``.
-        -> {set: {head name: success rate}} plus ``budget``."""
+        -> {set: {head name: success rate}} plus ``budget``, ``outcomes``, ``deaths`` and ``died`` (``own_contexts``)."""
         one = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)  # noqa: E731
         return self.own_contexts(jnp.asarray(key)[None], {h: one(p) for h, p in heads.items()}, one(state),
                                  one(env_params), np.asarray(row)[None], 1, sets=sets)[0]

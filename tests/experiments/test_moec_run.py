@@ -227,6 +227,19 @@ def test_own_context_check_counts_the_copies_that_die(pipeline_and_worlds, sp, j
             assert len(died) == len(won) == cfg.adapt.own_copies
             assert not any(d and w for d, w in zip(died, won)), (name, h)
             assert out["deaths"][name][h] == np.mean(died)
+    # At full health the idle agent burns for a few steps before it dies: a death within a budget of 60 steps,
+    # but not within one of 2 (the copy is still alive when its budget ends, so it neither succeeded nor died).
+    import copy
+    import dataclasses
+    from moec_jax.control import failure as failure_lib
+    healthy = state.replace(health=jnp.float32(20.0))
+    for budget, want in ((60, 1.0), (2, 0.0)):
+        p = copy.copy(pipe)  # the same compiled pieces, another failure budget
+        p.cfg = dataclasses.replace(pipe.cfg, failure=failure_lib.FailureConfig.uniform(budget, budget))
+        out = _attack_and_idle_own_context(p, healthy, params)
+        assert out["budget"] == budget
+        for name in ("decide", "report"):
+            assert out[name]["idle"] == 0.0 and out["deaths"][name]["idle"] == want, (budget, out["deaths"])
 
 
 def test_own_context_check_with_compaction_equals_the_full_batch(pipeline_and_worlds, sp, jit_reset):
@@ -274,6 +287,14 @@ def test_own_context_check_with_compaction_equals_the_full_batch(pipeline_and_wo
     assert part == full
     outs = [x for o in full for s in o["outcomes"].values() for v in s.values() for x in v]
     assert any(outs) and not all(outs)  # mixed outcomes: some copies decided early, some ran to the budget
+    # Deaths through the compaction path: the first context above lava at 1 health dies on its first step, so
+    # its copies leave the batch at the first compaction while the collect copies run on.
+    states = stack(flat_state(s0, sp, top="lava").replace(pitch=jnp.int32(2), health=jnp.float32(1.0)), s0)
+    full, full_sizes = check(0)
+    part, part_sizes = check(96)
+    assert min(part_sizes) < full_sizes[0] and part == full
+    for name in ("decide", "report"):
+        assert all(all(d) for d in full[0]["died"][name].values()), full[0]["died"][name]
     with pytest.raises(ValueError, match="own_compact_min"):
         dataclasses.replace(pipe.cfg, own_compact_min=-1)
 
