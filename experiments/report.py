@@ -225,6 +225,15 @@ def first_expert_pooled(evals: dict, adaptation: dict) -> dict | None:
         str(k): first_expert.first_expert_counts([r for r in rows if r["slot"] == k]) for k in sorted({r["slot"] for r in rows})}}
 
 
+def _refusal(t: dict) -> str | None:
+    """Why the insertion policy refused a trained head (``trained[]`` record): "not better" or "dies more" on
+    its decision copies (``moec_jax.adapt.rounds.insertion_decision``); None if it was admitted, or for records
+    made before the decision was recorded."""
+    if t.get("admitted", True):
+        return None
+    return "not better" if not t.get("better_on_decide") else "dies more"
+
+
 def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None,
                 first: dict | None = None) -> list[dict]:
     """One row per trained head (every round): subgoal, context in words, PPO's learning curve, the
@@ -244,6 +253,7 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: d
             curve = (ppo.get("curve") or {}).get("success_rate")
             rows.append({"round": h.get("round"), "task": t.get("task"), "subgoal": t.get("subgoal"),
                          "context": t.get("context"), "inserted": t.get("inserted"), "slot": t.get("slot"),
+                         "refused": _refusal(t),
                          "ppo_success_last": ppo.get("success_rate"), "ppo_episodes_total": ppo.get("episodes_total"),
                          "ppo_episode_cap": ppo.get("episode_cap"), "ppo_curve": curve,
                          "own_before": t.get("own_before"), "own_after": t.get("own_after"),
@@ -335,7 +345,7 @@ def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: 
         ctx = f"{c.get('biome', '?')}, t={c.get('time', '?')}, {c.get('below_surface', '?')} below surface"
         lines.append(f"| {r['round']} | {r['task']} | {r['subgoal']} | {ctx} | {curve(r['ppo_curve'])} | "
                      f"{f(r['own_before'])} -> {f(r['own_after'])} | {f(r['fresh_before'])} -> {f(r['fresh_after'])} | "
-                     + (f"{died(r)} | " if deaths else "") + f"{'yes' if r['inserted'] else 'no'} | {routed(r)} | {vs_base(r)} |" + (f" {as_first(r)} |" if cols else ""))
+                     + (f"{died(r)} | " if deaths else "") + f"{'yes' if r['inserted'] else 'no' + (' (' + r['refused'] + ')' if r.get('refused') else '')} | {routed(r)} | {vs_base(r)} |" + (f" {as_first(r)} |" if cols else ""))
     s = own_context_summary(adaptation)
     if "inserted" in s:
         i = s["inserted"]

@@ -19,7 +19,7 @@ from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker, SubgoalFrom
 from moec_jax.adapt.evaluation import (EXPERT_GROUPS, PROTOCOLS, evaluate_frozen, evaluate_variants, group_mask,
                                        memory_summary, protocol_key, restrict_memory, size_mask, world_ends)
 from moec_jax.adapt.pipeline import Pipeline, PipelineConfig, controller_spec
-from moec_jax.adapt.rounds import AdaptState, adapt_round, growth_candidates
+from moec_jax.adapt.rounds import AdaptState, adapt_round, admits, growth_candidates, insertion_decision
 from moec_jax.adapt.state import (clean_partial_rounds, latest_round, load_round_memory, load_state, round_path, sample_template,
                                   save_round, save_state)
 from moec_jax.adapt.worlds import (ADAPT_STREAM, BC_STREAM, EVAL_STREAM, OWN_STREAM, PPO_STREAM, Worlds, injected_plans,

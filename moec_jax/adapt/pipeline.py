@@ -31,7 +31,7 @@ from moec_jax.rl import rollout as rollout_lib, subgoal_env
 from moec_jax.rl.rollout import run_episodes
 
 PyTree = Any
-INSERT_POLICIES = ("always", "if_better")
+INSERT_POLICIES = ("always", "if_better", "if_better_safe")  # moec_jax.adapt.rounds.insertion_decision
 OWN_CHUNK = 100  # steps per jitted call of the own-context check
 OWN_SETS = ("decide", "report", "fresh", "decide_fresh")
 RESET_CHUNK = 64  # worlds per call of the one compiled world generation (reset) a pipeline holds
@@ -56,8 +56,9 @@ class PipelineConfig:
     Table 5's H = 128 is the rollout length per update, not an episode cap); max_new_experts: heads
     trained per round; chunk: controller steps per jitted call; own_copies: worlds per held-out set
     of each new head's own-context check (``Pipeline.own_context``); insert: ``"always"`` (the
-    paper: every trained head is inserted) or ``"if_better"`` (only a head whose success on its
-    own context's decision copies beats the base head's); fail_capacity: control-failure snapshots kept
+    paper: every trained head is inserted), ``"if_better"`` (only a head whose success on its
+    own context's decision copies beats the base head's) or ``"if_better_safe"`` (those of them that also die on
+    no more of the decision copies than the base head; ``rounds.insertion_decision``); fail_capacity: control-failure snapshots kept
     per episode (every one is a growth candidate; past this many the oldest are dropped); clip_render:
     how the clip encoder's frames are made (``ControllerSpec.clip_render``); compact_min: between chunks an
     episode drops its ended worlds into a smaller batch, down to this many rows

@@ -80,6 +80,48 @@ class AdaptState:
     attribution: list = dataclasses.field(default_factory=list)
 
 
+def insertion_decision(own: dict) -> dict:
+    """Which insertion policies admit a new head, from its own-context check (issue #17).
+
+    Reads only the ``decide`` sets (copies of C_fail and fresh worlds of its context, 16 each by default),
+    never ``report`` / ``fresh``, so the reported own-context gain is not selected by the decision.
+
+    * ``better``: the head's success over ``decide`` + ``decide_fresh`` is above the base head's, and not
+      below it on ``decide_fresh`` (a head that learnt C_fail's world by heart can win those copies and lose
+      every new world of the context, which is where routing will send it).  ``if_better`` admits these.
+    * ``safe``: the head dies on no larger share of the decision copies than the base head (``deaths``:
+      the rate of copies whose agent reached 0 health within the subgoal's budget without the subgoal).
+      ``if_better_safe`` admits heads that are both.  Ours, not the paper's: Eq. 13's reward does not price a
+      death, but in a task a death ends the episode, while a failed subgoal can be replanned.
+
+    Args:
+      own: one entry of ``Pipeline.own_contexts`` (success rates per set and head; ``deaths`` per set and
+        head, absent in checks made before deaths were counted, where ``safe`` is None).
+    Returns:
+      {"better": bool, "safe": bool | None}.
+    """
+    better = (own["decide"]["expert"] + own["decide_fresh"]["expert"]
+              > own["decide"]["base"] + own["decide_fresh"]["base"]
+              and own["decide_fresh"]["expert"] >= own["decide_fresh"]["base"])
+    d = own.get("deaths")
+    safe = None if d is None else bool(d["decide"]["expert"] + d["decide_fresh"]["expert"]
+                                       <= d["decide"]["base"] + d["decide_fresh"]["base"])
+    return {"better": bool(better), "safe": safe}
+
+
+def admits(policy: str, decision: dict) -> bool:
+    """Whether insertion ``policy`` (``PipelineConfig.insert``) admits a head with this ``insertion_decision``."""
+    if policy == "always":
+        return True
+    if policy == "if_better":
+        return decision["better"]
+    if policy == "if_better_safe":
+        if decision["safe"] is None:
+            raise ValueError("insert='if_better_safe' needs the own-context check's death counts")
+        return decision["better"] and decision["safe"]
+    raise ValueError(f"insert={policy!r} is not an insertion policy")
+
+
 def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, monolithic: bool,
                 consolidate: bool | None = None, progress=None, bars=None) -> AdaptState:
     """One adaptation round (module docstring, steps 1-4).  Pure in its inputs: the keys come
@@ -147,15 +189,12 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         head, metrics, sample = results[j]
         heads.append(head)
         own = owns[j]
-        # The insertion decision reads the decide copies of C_fail and of fresh worlds of the context: better
-        # over both, and not worse on the fresh worlds (a head that learnt C_fail's world by heart can win
-        # its copies and lose every new world of the context, which is where routing will send it).
-        better = (own["decide"]["expert"] + own["decide_fresh"]["expert"]
-                  > own["decide"]["base"] + own["decide_fresh"]["base"]
-                  and own["decide_fresh"]["expert"] >= own["decide_fresh"]["base"])
+        # The insertion decision reads only the decide copies of C_fail and of fresh worlds of the context.
+        decision = insertion_decision(own)
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
                         "sample": sample, "own": own, "own_before": own["report"]["base"],
-                        "own_after": own["report"]["expert"], "better_on_decide": bool(better),
+                        "own_after": own["report"]["expert"], "better_on_decide": decision["better"],
+                        "safe_on_decide": decision["safe"], "admitted": admits(cfg.insert, decision),
                         "context": _context_words(state_w)})
         if progress is not None:
             progress(0)
@@ -173,8 +212,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         pad = B - len(chosen)
         stack = jax.tree.map(lambda *xs: jnp.stack(xs), *(heads + [pipe.base_params["head"]] * pad))
         want = np.arange(B) < len(chosen)
-        if cfg.insert == "if_better":  # insert only heads that beat the base on their decision copies
-            want &= np.array([t["better_on_decide"] for t in trained] + [False] * pad)
+        want &= np.array([t["admitted"] for t in trained] + [False] * pad)  # the insertion policy
         memory, info, ok = pipe._grow(memory, g[idx], carry.fail_z[idx], stack, jnp.int32(env_steps),
                                       jnp.asarray(want))
         slots, ok = np.asarray(info.slot), np.asarray(ok)

@@ -81,6 +81,65 @@ def test_expert_table_shows_the_own_context_deaths_where_the_run_records_them():
     assert "Died within the budget: own context 25.0% -> 12.5%, fresh worlds 6.2% -> 25.0%." in md
 
 
+def _own(decide, decide_fresh, deaths=None):
+    """An own-context check record: success rates (base, expert) on the two decision sets, and their death rates."""
+    own = {"decide": {"base": decide[0], "expert": decide[1]},
+           "decide_fresh": {"base": decide_fresh[0], "expert": decide_fresh[1]}}
+    if deaths is not None:
+        own["deaths"] = {"decide": {"base": deaths[0][0], "expert": deaths[0][1]},
+                         "decide_fresh": {"base": deaths[1][0], "expert": deaths[1][1]}}
+    return own
+
+
+def test_insertion_decision_and_policies_by_hand():
+    from moec_jax.adapt.rounds import admits, insertion_decision
+    # Seed 0's round-1 iron head of the three-round preset (slot 7, `seed_0_b1b347f`): better on both decision sets, but it died on
+    # 3 of the 16 fresh decision worlds where the base head died on 1 (rates per set of 16; no death on C_fail's).
+    iron = insertion_decision(_own((0.8125, 1.0), (0.5625, 0.75), ((0.0, 0.0), (0.0625, 0.1875))))
+    assert iron == {"better": True, "safe": False}
+    assert admits("always", iron) and admits("if_better", iron) and not admits("if_better_safe", iron)
+    # Better and dying no more often (equal deaths count as safe): every policy admits it.
+    ok = insertion_decision(_own((0.25, 0.5), (0.5, 0.5), ((0.125, 0.0), (0.0, 0.125))))
+    assert ok == {"better": True, "safe": True} and admits("if_better_safe", ok)
+    # Wins C_fail's copies, loses fresh worlds of its context: not better, even though it is safe.
+    by_heart = insertion_decision(_own((0.0, 1.0), (0.625, 0.0625), ((0.0, 0.0), (0.0, 0.0))))
+    assert by_heart == {"better": False, "safe": True}
+    assert admits("always", by_heart) and not admits("if_better", by_heart) and not admits("if_better_safe", by_heart)
+    # Equal success is not better.
+    assert insertion_decision(_own((0.5, 0.5), (0.5, 0.5)))["better"] is False
+    # Records from before deaths were counted: safe is unknown, and if_better_safe refuses to guess.
+    old = insertion_decision(_own((0.0, 0.5), (0.5, 0.5)))
+    assert old == {"better": True, "safe": None} and admits("if_better", old)
+    with pytest.raises(ValueError, match="death counts"):
+        admits("if_better_safe", old)
+    with pytest.raises(ValueError, match="'sometimes'"):
+        admits("sometimes", ok)
+
+
+def test_insert_policy_is_checked_by_name():
+    from moec_jax.adapt.pipeline import PipelineConfig
+    assert PipelineConfig(insert="if_better_safe").insert == "if_better_safe"
+    with pytest.raises(ValueError, match="if_better_safe"):
+        PipelineConfig(insert="if_safe")
+
+
+def test_expert_table_says_why_a_head_was_refused():
+    ad = {"rounds": [{"round": 0, "trained": [_trained("mine iron_ore x3", False, None, [0.5], 0.25, 0.75),
+                                              _trained("mine logs x1", False, None, [0.0], 0.5, 0.25),
+                                              _trained("mine dirt x1", True, 0, [1.0], 0.5, 1.0),
+                                              _trained("mine sand x1", False, None, [1.0], 0.5, 1.0)],
+                      "merges": []}]}
+    a, b, c, d = ad["rounds"][0]["trained"]
+    a.update(better_on_decide=True, safe_on_decide=False, admitted=False)
+    b.update(better_on_decide=False, safe_on_decide=True, admitted=False)
+    c.update(better_on_decide=True, safe_on_decide=True, admitted=True)
+    # d: a record from before the decision was stored (no "admitted"): no reason is invented.
+    rows = report.expert_rows(ad)
+    assert [r["refused"] for r in rows] == ["dies more", "not better", None, None]
+    md = report.expert_table(ad)
+    assert "| no (dies more) |" in md and "| no (not better) |" in md and "| yes |" in md and "| no |" in md
+
+
 def test_world_experts_by_hand():
     from types import SimpleNamespace
 

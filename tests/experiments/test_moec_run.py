@@ -125,6 +125,11 @@ def test_one_adaptation_round_grows_an_expert_and_keeps_memory_shapes(pipeline_a
     assert float(np.asarray(st.memory.stats.successes[slot]).sum()) == sum(seq)
     assert t0["better_on_decide"] == (own_sum(t0, "expert") > own_sum(t0, "base")
                                       and t0["own"]["decide_fresh"]["expert"] >= t0["own"]["decide_fresh"]["base"])
+    # The insertion policy's verdict is stored with every trained head, and only admitted heads went in.
+    for t in h["trained"]:
+        assert t["admitted"] == adapt.admits(pipe.cfg.insert, adapt.insertion_decision(t["own"]))
+        assert t["safe_on_decide"] == adapt.insertion_decision(t["own"])["safe"]
+        assert not t["inserted"] or t["admitted"]
     # The monolithic baseline trained its backbone on the same contexts; MoEC's backbone is untouched.
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), st.mono["backbone"], pipe.base_params["backbone"])
     assert any(jax.tree.leaves(moved))
