@@ -13,8 +13,8 @@ Presets (``python -m experiments.run --preset NAME``):
 * ``default`` -- one task of every group, 6 trials, 3 adaptation rounds (2 until ``78e8d3f``), the
   symbolic context encoder and long tasks capped at 3000 steps, evaluated on held-out worlds and
   by the paper's re-run, without the monolithic baseline (``--set baselines=full_ft`` adds its
-  equal-budget PPO to every round, about 4.5 minutes a round on the slower host below): 570-787 s
-  (seeds 0-8, three of them under 600 s) on a 2-core AMD EPYC of family 23 model 49 with a warm compile cache, about 800 s by arithmetic
+  equal-budget PPO to every round, about 4.5 minutes a round on the slower host below): 557-787 s
+  (seeds 0-11, five of them under 600 s) on a 2-core AMD EPYC of family 23 model 49 with a warm compile cache, about 800 s by arithmetic
   (not measured) on one of model 1 (the caps are this preset's deviations from Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
   step limits, every baseline, ablation and study; episodes drop their ended worlds into smaller
@@ -73,7 +73,7 @@ class RunConfig:
     (``adapt.moec.delta_novel`` / ``delta_merge`` as given; setting them under another mode is an error,
     since they would be ignored).
     adapt_rounds: adaptation episodes over all tasks (3, as the paper preset: with 2, none of seeds 0-2
-    of the default preset merged; with 3, six of seeds 0-8 merge, README "Three adaptation rounds").
+    of the default preset merged; with 3, nine of seeds 0-11 merge, ``docs/experts.md``).
     step_limit_short / step_limit_long: task step limits (Table 5: 1500 / 12000).
     baselines / ablations / studies: what else runs (see BASELINES, ABLATIONS, STUDIES).
     log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.infra.metrics``; empty:
