@@ -729,8 +729,7 @@ class Pipeline:
         per_set = lambda j, f: {s: {h: f(j, si, hi) for hi, h in enumerate(names)}  # noqa: E731
                                 for si, s in enumerate(OWN_SETS) if s in sets}
         return [{"budget": int(budgets[j]),
-                 **{s: {h: float(ok[j, si, hi]) for hi, h in enumerate(names)} for si, s in enumerate(OWN_SETS)
-                    if s in sets},
+                 **per_set(j, lambda j, si, hi: float(ok[j, si, hi])),
                  "outcomes": per_set(j, lambda j, si, hi: [bool(x) for x in won[j, si, hi]]),
                  "deaths": per_set(j, lambda j, si, hi: float(dead[j, si, hi])),
                  "died": per_set(j, lambda j, si, hi: [bool(x) for x in died[j, si, hi]])}
