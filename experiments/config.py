@@ -127,12 +127,15 @@ class RunConfig:
     protocols: tuple[str, ...] = ("held_out",)
     eval_copies: int = 1
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
-    # ppo_updates = 48: the learning curves of `python -m experiments.expert_curves`
-    # (benchmarks/results/expert_curves.json) level off there (own-context success 19.5 % -> 43-45 % at 48-56 updates).
+    # ppo_updates = 32: the learning curves of `python -m experiments.expert_curves`
+    # (benchmarks/results/expert_curves.json) level off at 48-56 updates (own-context success 19.5 % -> 43-45 %) and
+    # reach 39 % at 32.  48 was the default until this commit; with it the preset took 557-787 s over twelve seeds,
+    # over issue #17's 10 minutes in seven, and the experts' PPO was 55 % of a run.  No update schedule anneals, so
+    # an expert's head after 32 updates is the one the 48-update run had at its 32nd.
     # own_compact_min = 128: the own-context check's decided copies leave its batch: the same outcomes on round 0's
     # 1024 copies, 2.3x faster, 1.2x on a first call that compiles the smaller batches
     # (benchmarks/results/own_compaction.jsonl).
-    adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=48, max_new_experts=8,
+    adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=32, max_new_experts=8,
                                            own_compact_min=128)
     study: StudyConfig = field(default_factory=StudyConfig)
 
