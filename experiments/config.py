@@ -13,9 +13,9 @@ Presets (``python -m experiments.run --preset NAME``):
 * ``default`` -- one task of every group, 6 trials, 3 adaptation rounds (2 until ``78e8d3f``), the
   symbolic context encoder and long tasks capped at 3000 steps, evaluated on held-out worlds and
   by the paper's re-run, without the monolithic baseline (``--set baselines=full_ft`` adds its
-  equal-budget PPO to every round, about 4.5 minutes a round on the slower host below): 557-787 s
-  (seeds 0-11, five of them under 600 s) on a 2-core AMD EPYC of family 23 model 49 with a warm compile cache, about 800 s by arithmetic
-  (not measured) on one of model 1 (the caps are this preset's deviations from Table 5, for CPU time).
+  equal-budget PPO to every round, about 4.5 minutes a round on the slower host below): 399-458 s
+  (seeds 0-11 at ``d88559a``, 32 PPO updates per expert) on a 2-core AMD EPYC of family 23 model 49 with a warm compile
+  cache; 557-787 s with the 48 updates before (the caps are this preset's deviations from Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
   step limits, every baseline, ablation and study; episodes drop their ended worlds into smaller
   batches (``adapt.compact_min=64``: the same results, 1.7x faster evaluations at 462 worlds,
@@ -73,7 +73,8 @@ class RunConfig:
     (``adapt.moec.delta_novel`` / ``delta_merge`` as given; setting them under another mode is an error,
     since they would be ignored).
     adapt_rounds: adaptation episodes over all tasks (3, as the paper preset: with 2, none of seeds 0-2
-    of the default preset merged; with 3, nine of seeds 0-11 merge, ``docs/experts.md``).
+    of the default preset merged; with 3, nine of seeds 0-11 merge at 48 PPO updates per expert and five at
+    today's 32, ``docs/experts.md``).
     step_limit_short / step_limit_long: task step limits (Table 5: 1500 / 12000).
     baselines / ablations / studies: what else runs (see BASELINES, ABLATIONS, STUDIES).
     log_dir: where scalars go as JSONL + TensorBoard events (``moec_jax.infra.metrics``; empty:
@@ -129,7 +130,7 @@ class RunConfig:
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
     # ppo_updates = 32: the learning curves of `python -m experiments.expert_curves`
     # (benchmarks/results/expert_curves.json) level off at 48-56 updates (own-context success 19.5 % -> 43-45 %) and
-    # reach 39 % at 32.  48 was the default until this commit; with it the preset took 557-787 s over twelve seeds,
+    # reach 39 % at 32.  48 was the default until ``d88559a``; with it the preset took 557-787 s over twelve seeds,
     # over issue #17's 10 minutes in seven, and the experts' PPO was 55 % of a run.  No update schedule anneals, so
     # an expert's head after 32 updates is the one the 48-update run had at its 32nd.
     # own_compact_min = 128: the own-context check's decided copies leave its batch: the same outcomes on round 0's
