@@ -637,6 +637,16 @@ def _merge_thresholds(cfg) -> tuple[float, float]:
     return m.delta_merge, m.gamma_merge
 
 
+def compile_note(meta: dict) -> str:
+    """`` (XLA compile 142 s, 7 programs from the compile cache)`` from ``meta["compile"]`` (``run.RunClock``);
+    empty for runs made before it was recorded."""
+    c = meta.get("compile")
+    if not c:
+        return ""
+    return (f" (XLA compile {c['compile_s']:.0f} s over {c['compiles']} programs, {c['cache_hits']} of them "
+            f"loaded from the compile cache)")
+
+
 def moec_report(results: dict, cfg, out: Path) -> str:
     ev, ad, meta = results["evaluations"], results["adaptation"], results["meta"]
     main = [n for n in ("base", "full_ft", "moec") if n in ev]
@@ -649,7 +659,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
     md = [f"# MoEC in VoxelCraft: run `{cfg.name}`", "",
           f"{len(cfg.task_names())} tasks x {cfg.trials} trials, seed {cfg.seed}, encoder `{cfg.encoder}`, "
           f"{cfg.adapt_rounds} adaptation rounds, step limits {cfg.step_limit_short} (short) / "
-          f"{cfg.step_limit_long} (long). Wall time {meta['wall_s']:.0f} s on {meta['machine']} "
+          f"{cfg.step_limit_long} (long). Wall time {meta['wall_s']:.0f} s{compile_note(meta)} on {meta['machine']} "
           f"({meta.get('processor', '?')}, {meta['cpus']} CPUs, {meta['backend']}, jax {meta['jax']}), {meta['date']}.", "",
           ("Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds "
            "(held-out worlds); adaptation rollouts are never evaluated." if getattr(cfg, "protocol", "held_out") == "held_out"

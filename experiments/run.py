@@ -630,31 +630,75 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
     return results
 
 
+# JAX's monitoring events -> the names RunClock records them under.  The backend compile event covers a
+# compile-cache load too (it wraps ``compile_or_get_cached``), so ``compile_s`` is all the time XLA
+# spent producing executables; ``cache_load_s`` and ``cache_saved_s`` tell how much of it the cache answered.
+COMPILE_EVENTS = {"/jax/core/compile/backend_compile_duration": "compile_s",
+                  "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+                  "/jax/compilation_cache/cache_retrieval_time_sec": "cache_load_s",
+                  "/jax/compilation_cache/compile_time_saved_sec": "cache_saved_s"}
+COMPILE_COUNTS = {"/jax/core/compile/backend_compile_duration": "compiles",
+                  "/jax/compilation_cache/cache_hits": "cache_hits"}
+
+
+def compile_totals(parts: list[dict]) -> dict:
+    """The sum of ``parts`` (``RunClock`` compile records, one per process) field by field."""
+    keys = [*COMPILE_EVENTS.values(), *COMPILE_COUNTS.values()]
+    return {k: sum(p.get(k, 0) for p in parts) for k in keys}
+
+
 class RunClock:
     """Wall time of a run over all its processes: ``out/wall.json`` holds one entry per process (a
-    killed one keeps the time up to its last finished round or evaluation); ``total()`` sums them."""
+    killed one keeps the time up to its last finished round or evaluation); ``meta()`` sums them.
+
+    It also listens to JAX's compile events (``jax.monitoring``) while it is open, so a run can tell
+    its compile time from its run time and see what the persistent compile cache saved
+    (``meta()["compile"]``).  ``close()`` removes the listeners; ``main`` closes it when the run ends."""
 
     def __init__(self, out: Path):
         self.path, self.t0 = out / "wall.json", time.time()
         try:
-            self.before = [float(x) for x in json.loads(self.path.read_text())["processes"]]
+            saved = json.loads(self.path.read_text())
+            self.before = [float(x) for x in saved["processes"]]
+            self.compile_before = [dict(c) for c in saved.get("compile", [])]
         except (OSError, ValueError, KeyError, TypeError):
-            self.before = []
+            self.before, self.compile_before = [], []
+        self.compile = dict.fromkeys([*COMPILE_EVENTS.values(), *COMPILE_COUNTS.values()], 0)
+        jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+        jax.monitoring.register_event_listener(self._on_event)
         self.tick()
+
+    def _on_duration(self, event: str, secs: float, **_) -> None:
+        if event in COMPILE_EVENTS:
+            self.compile[COMPILE_EVENTS[event]] += float(secs)
+        if event in COMPILE_COUNTS:
+            self.compile[COMPILE_COUNTS[event]] += 1
+
+    def _on_event(self, event: str, **_) -> None:
+        if event in COMPILE_COUNTS:
+            self.compile[COMPILE_COUNTS[event]] += 1
+
+    def close(self) -> None:
+        jax.monitoring.unregister_event_duration_listener(self._on_duration)
+        jax.monitoring.unregister_event_listener(self._on_event)
 
     def own(self) -> float:
         return time.time() - self.t0
 
     def tick(self) -> None:
-        write_json(self.path, {"processes": self.before + [self.own()]})
+        write_json(self.path, {"processes": self.before + [self.own()],
+                               "compile": self.compile_before + [dict(self.compile)]})
 
     def processes(self) -> list[float]:
         return self.before + [self.own()]
 
     def meta(self) -> dict:
-        """``wall_s`` (all processes) and ``wall_s_processes`` from one reading of the clock."""
-        procs = self.processes()
-        return {"wall_s": sum(procs), "wall_s_processes": procs}
+        """``wall_s`` (all processes) and ``wall_s_processes`` from one reading of the clock, and
+        ``compile`` (summed over the processes that recorded it) with ``compile_processes``."""
+        procs, comp = self.processes(), self.compile_before + [dict(self.compile)]
+        return {"wall_s": sum(procs), "wall_s_processes": procs, "compile": compile_totals(comp),
+                "compile_processes": comp}
 
 
 def has_finished_work(out: Path) -> bool:
@@ -688,7 +732,10 @@ def main(argv=None, cache: dict | None = None) -> int:
           f"seed {cfg.seed} -> {out}", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     clock = RunClock(out)
-    res = run_random(cfg, out, clock) if cfg.agent == "random" else run_moec(cfg, out, cache, log=log, clock=clock)
+    try:
+        res = run_random(cfg, out, clock) if cfg.agent == "random" else run_moec(cfg, out, cache, log=log, clock=clock)
+    finally:
+        clock.close()
     print((out / "report.md").read_text())
     return 0 if res else 1
 

@@ -333,6 +333,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     procs = cut["meta"]["wall_s_processes"]
     assert len(procs) == 2 and procs[0] == pytest.approx(first[0])
     assert cut["meta"]["wall_s"] == pytest.approx(sum(procs))  # summed across the kill and the resume
+    assert len(cut["meta"]["compile_processes"]) == 2  # and the compile record of each process
     no_wall = lambda ev: {k: {f: x for f, x in v.items() if f not in ("wall_s", "batch")} for k, v in ev.items()}  # noqa: E731
     assert no_wall(cut["evaluations"]) == no_wall(whole["evaluations"])
     # The batched path ran, one episode per protocol (the default preset has two).

@@ -1,6 +1,8 @@
 """experiments.run: config validation, overrides, and the evaluation protocol on a tiny world."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -207,3 +209,28 @@ def test_own_context_by_tag_by_hand():
     md = seeds.markdown({"seeds": [0], "runs": ["r"], "protocols": {}, "wall_s": [1.0],
                          "own_context_by_tag": seeds.own_context_by_tag([a])})
     assert "| iron_ore | 1 | 50.0 -> 100.0 | 0.0 -> 25.0 | 50.0 -> 100.0 | 0.0 -> 25.0 |" in md
+
+
+def test_run_clock_records_compiles_per_process_and_stops_listening_when_closed(tmp_path):
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.report import compile_note
+
+    clock = run.RunClock(tmp_path)
+    jax.jit(lambda x: jnp.sin(x) * 3.25)(jnp.ones(7)).block_until_ready()  # a program no other test compiles
+    got = dict(clock.compile)
+    assert got["compiles"] >= 1 and got["compile_s"] > 0 and got["trace_s"] > 0
+    clock.tick()
+    clock.close()
+    jax.jit(lambda x: jnp.cos(x) * 1.75)(jnp.ones(5)).block_until_ready()
+    assert clock.compile == got  # closed: later compiles are not this run's
+    saved = json.loads((tmp_path / "wall.json").read_text())
+    assert saved["compile"] == [got] and len(saved["processes"]) == 1
+    again = run.RunClock(tmp_path)  # a resumed process adds its own record
+    again.close()
+    meta = again.meta()
+    assert meta["compile_processes"][0] == got and len(meta["compile_processes"]) == 2
+    assert meta["compile"]["compiles"] == got["compiles"] + again.compile["compiles"]
+    assert f"XLA compile {got['compile_s'] + again.compile['compile_s']:.0f} s" in compile_note(meta)
+    assert compile_note({"wall_s": 1.0}) == ""  # runs from before the record
