@@ -110,8 +110,9 @@ class PipelineConfig:
     max_routes: int = 8
     clip_render: str = "routed"
     own_copies: int = 16
-    # if_better (ours): on seed 0 of the default preset it measured 73.3 % vs always's 66.7 % (held out;
-    # README, benchmarks/results/runs/); the paper's policy is insert=always.
+    # if_better (ours; the paper's policy is insert=always): chosen on one seed of an early preset.  On the default
+    # preset at 32 PPO updates neither measures better over twelve seeds (always - if_better: -0.8 points held out,
+    # p = 0.60, t over seeds [-3.6, +1.9]; +1.1 re-run), so it stays; docs/experts.md, the insertion policies.
     insert: str = "if_better"
     fail_capacity: int = 128
     compact_min: int = 0
