@@ -15,7 +15,8 @@ Presets (``python -m experiments.run --preset NAME``):
   by the paper's re-run, without the monolithic baseline (``--set baselines=full_ft`` adds its
   equal-budget PPO to every round; its budget follows ``adapt.ppo_updates``, about 4.5 minutes a round at 48, not
   measured at 32): 399-472 s (seeds 0-17 at ``d88559a``, 32 PPO updates per expert) on a 2-core AMD EPYC of family 23
-  model 49 with a warm compile cache, 708 s for seed 0 with an empty one; 557-787 s with the 48 updates before (the
+  model 49 with a warm compile cache; seed 0 with an empty one 559-708 s, as fast or slow as the host ran (the
+  cache saves 82-91 s of compilation); 557-787 s with the 48 updates before (the
   caps are this preset's deviations from Table 5, for CPU time).
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
   step limits, every baseline, ablation and study; episodes drop their ended worlds into smaller

@@ -638,7 +638,8 @@ def _merge_thresholds(cfg) -> tuple[float, float]:
 
 
 def compile_note(meta: dict) -> str:
-    """`` (XLA compile 142 s, 7 programs from the compile cache)`` from ``meta["compile"]`` (``run.RunClock``);
+    """`` (XLA compile 136 s over 585 programs, 0 of them loaded from the compile cache)`` from ``meta["compile"]``
+    (``run.RunClock``);
     empty for runs made before it was recorded."""
     c = meta.get("compile")
     if not c:

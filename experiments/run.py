@@ -665,9 +665,9 @@ class RunClock:
         except (OSError, ValueError, KeyError, TypeError):
             self.before, self.compile_before = [], []
         self.compile = dict.fromkeys([*COMPILE_EVENTS.values(), *COMPILE_COUNTS.values()], 0)
+        self.tick()  # first: if wall.json cannot be written, no listener is left behind
         jax.monitoring.register_event_duration_secs_listener(self._on_duration)
         jax.monitoring.register_event_listener(self._on_event)
-        self.tick()
 
     def _on_duration(self, event: str, secs: float, **_) -> None:
         if event in COMPILE_EVENTS:
