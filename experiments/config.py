@@ -41,12 +41,12 @@ from moec_jax.core.config import (CALIBRATED_THRESHOLDS, FAILURE_THRESHOLDS, PAP
                                   MoECConfig)
 from moec_jax.infra import checks, config as config_lib
 from moec_jax.nets.encoder import ENCODERS
-from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER, SHIPPED
 from moec_jax.scripted.plan_errors import PlanErrorConfig
 
 AGENTS = ("moec", "random")
 BASELINES = ("full_ft",)  # the frozen base controller always runs
-ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge", "plan_errors")
+ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge", "plan_errors", "route_radius")
 STUDIES = ("sequential", "head_vs_full", "spread")
 JUDGES = ("rule", "llm")
 PLANNERS = ("graph", "llm")
@@ -92,6 +92,11 @@ class RunConfig:
     planner: ``graph`` (the exact recipe-graph planner) or ``llm`` (:class:`moec_jax.scripted.plan_errors.LLMPlanner`
     through the endpoint of ``MOEC_LLM_*``, for the first plans and the judge's replanning; a failed reply
     falls back to the graph planner, logged and counted).
+    route_gammas: the ``route_radius`` ablation's fallback thresholds: the adapted memory, frozen, evaluated
+    again under the headline protocol with ``adapt.moec.gamma_route`` (Sec. 3.2's gamma, which the paper leaves
+    open; 0.5 here) set to each, one variant ``moec_route_<gamma>`` per value.  A larger gamma sends a subgoal to
+    the base head unless an expert's key is closer to its context: the experts then run only near where they
+    were trained.  Only the evaluation changes; adaptation routed with ``adapt.moec.gamma_route``.
     plan_errors: the ``plan_errors`` ablation's injected planning errors (drop / count / swap rates of
     :class:`~moec_jax.scripted.plan_errors.PlanErrorConfig`): MoEC and the base controller are evaluated
     on the same worlds with corrupted plans, which the judge must attribute to planning (psi = 0) and
@@ -129,6 +134,7 @@ class RunConfig:
     planner: str = "graph"
     protocols: tuple[str, ...] = ("held_out",)
     eval_copies: int = 1
+    route_gammas: tuple[float, ...] = (0.6, 0.7, 0.8)
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
     # ppo_updates = 32: the learning curves of `python -m experiments.expert_curves`
     # (benchmarks/results/expert_curves.json) level off at 48-56 updates (own-context success 19.5 % -> 43-45 %) and
@@ -167,6 +173,13 @@ class RunConfig:
                 raise ValueError(f"adapt.{f}={getattr(self.adapt, f)} must be >= {lo}")
         if self.adapt.moec.capacity < 2:
             raise ValueError(f"adapt.moec.capacity={self.adapt.moec.capacity} must be >= 2")
+        if len(set(self.route_gammas)) != len(self.route_gammas) or not self.route_gammas:
+            raise ValueError(f"route_gammas={self.route_gammas!r} must hold at least one value, each once")
+        for g in self.route_gammas:
+            try:
+                self.adapt.moec.replace(gamma_route=g)  # MoECConfig's own range check names the allowed values
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"route_gammas: {g!r} is not a valid adapt.moec.gamma_route ({e})") from None
         if "plan_errors" in self.ablations and not any(self.plan_errors.rate(k) for k in ("drop", "count", "swap")):
             raise ValueError("ablation plan_errors needs a non-zero plan_errors.drop_rate, count_rate or swap_rate")
         if self.study.seed != StudyConfig().seed:
@@ -219,6 +232,11 @@ class RunConfig:
         """The :class:`moec_jax.adapt.PipelineConfig` of this run (thresholds resolved)."""
         return dataclasses.replace(self.adapt, moec=self.moec_config())
 
+    def with_gamma_route(self, gamma: float) -> "RunConfig":
+        """This config with the routing fallback threshold ``adapt.moec.gamma_route = gamma`` (Sec. 3.2)."""
+        return dataclasses.replace(self, adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(
+            gamma_route=float(gamma))))
+
     def static_params(self) -> StaticEnvParams:
         sea = max(4, round(self.world_height * StaticEnvParams.sea_level / StaticEnvParams.height))
         return StaticEnvParams(size=self.world_size, height=self.world_height, sea_level=sea)
@@ -257,6 +275,32 @@ def normalised(saved: dict) -> dict:
     ``eval_copies``) take their defaults, so configurations compare by what they mean.  ValueError if it is
     not a valid RunConfig."""
     return json.loads(json.dumps(config_lib.from_dict(RunConfig, saved).to_dict()))
+
+
+def shipped_checkpoint(path) -> str | None:
+    """``moec_jax/checkpoints/NAME`` if ``path`` is a shipped checkpoint of some checkout or install (its last
+    three parts), else None.  Two runs that name the shipped checkpoint of different checkouts load the same
+    file only if those checkouts ship the same one: arms checks that through the base evaluations, which are
+    equal world for world only for equal backbones (pool does not check it); a run's commit is in ``meta.commit``."""
+    parts, home = Path(str(path)).parts, SHIPPED.parts[-2:]  # ("moec_jax", "checkpoints")
+    if len(parts) >= 3 and parts[-3:-1] == home:
+        return "/".join(parts[-3:])
+    return None
+
+
+def relocate_shipped(cfg: RunConfig) -> tuple[RunConfig, list[str]]:
+    """A saved run's checkpoint paths that no longer exist but name a shipped checkpoint (the checkout the run
+    was made in is gone) pointed at this install's shipped one, with a note per path; other paths as saved
+    (a missing one is then refused by the caller's checks).  The shipped file must be the run's: the caller
+    says so in its note, and a resumed run's base evaluation is reused, not re-played."""
+    notes, kw = [], {}
+    for f in ("backbone", "encoder_ckpt"):
+        v = getattr(cfg, f)
+        name = shipped_checkpoint(v)
+        if name is not None and not Path(v).exists():
+            kw[f] = str(SHIPPED / Path(name).name)
+            notes.append(f"{f}={v!r} is gone; it names a shipped checkpoint, so this install's {kw[f]!r} is loaded")
+    return (dataclasses.replace(cfg, **kw) if kw else cfg), notes
 
 
 def load_run_config(run_dir) -> RunConfig:

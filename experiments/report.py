@@ -648,6 +648,52 @@ def compile_note(meta: dict) -> str:
             f"loaded from the compile cache)")
 
 
+def route_variants(evals: dict) -> list[tuple[float, str]]:
+    """(gamma, name) of the ``route_radius`` ablation's evaluations (``moec_route_<gamma>``), by gamma."""
+    out = []
+    for n, e in evals.items():
+        if n.startswith("moec_route_") and "@" not in n and "tasks" in e:
+            out.append((float(n[len("moec_route_"):]), n))
+    return sorted(out)
+
+
+def _expert_share(e: dict) -> tuple[int, int]:
+    """(steps on memory experts, all steps) over an evaluation's tasks."""
+    exp = sum(t.get("expert_steps", 0) for t in e["tasks"].values())
+    return exp, exp + sum(t.get("base_steps", 0) + t.get("macro_steps", 0) for t in e["tasks"].values())
+
+
+def route_radius_rows(evals: dict, gamma: float) -> list[dict]:
+    """The ``route_radius`` ablation as rows: MoEC (the run's fallback threshold ``gamma``) and every
+    ``moec_route_<gamma>`` evaluation, each with its mean success over tasks, its share of steps on experts,
+    its deaths and its paired comparison with the base controller and with MoEC on the same worlds."""
+    rows = []
+    for g, n in [(gamma, "moec")] + route_variants(evals):
+        e = evals[n]
+        exp, tot = _expert_share(e)
+        dead = e.get("world_death")
+        rows.append({"variant": n, "gamma_route": g, "success": float(np.mean([t["success_rate"] for t in e["tasks"].values()])),
+                     "expert_steps": exp, "steps": tot, "died": None if dead is None else sum(d is not None for d in dead),
+                     "vs_base": paired(evals, n, "base"), "vs_moec": None if n == "moec" else paired(evals, n, "moec")})
+    return rows
+
+
+def route_radius_table(rows: list[dict]) -> str:
+    """Markdown of :func:`route_radius_rows`."""
+    def vs(c):
+        if c is None:
+            return "-"
+        lo, hi = c["diff_ci95"]
+        return f"+{c['wins']} / -{c['losses']}, p = {c['p']:.2f}, {100 * c['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    lines = ["| fallback gamma | variant | success % | steps on experts | died | vs base: +/-, p, difference [95 %] | vs MoEC |",
+             "|---:|---|---:|---:|---:|---|---|"]
+    for r in rows:
+        share = f"{100 * r['expert_steps'] / r['steps']:.0f} %" if r["steps"] else "-"
+        lines.append(f"| {r['gamma_route']:.2f} | {r['variant']} | {100 * r['success']:.1f} | {share} | "
+                     f"{'-' if r['died'] is None else r['died']} | {vs(r['vs_base'])} | {vs(r['vs_moec'])} |")
+    return "\n".join(lines)
+
+
 def moec_report(results: dict, cfg, out: Path) -> str:
     ev, ad, meta = results["evaluations"], results["adaptation"], results["meta"]
     main = [n for n in ("base", "full_ft", "moec") if n in ev]
@@ -738,6 +784,14 @@ def moec_report(results: dict, cfg, out: Path) -> str:
                "| variant | failures | planning (psi = 0) | control (psi = 1) |", "|---|---:|---:|---:|"]
         md += [f"| {n} | {e.get('failures', '-')} | {e.get('planning', '-')} | {e.get('control', '-')} |" for n, e in pe.items()]
         md.append("")
+    if route_variants(ev) and "base" in ev:
+        gamma = cfg.moec_config().gamma_route if hasattr(cfg, "moec_config") else float("nan")
+        md += ["## Routing radius: Sec. 3.2's fallback threshold", "",
+               "The adapted memory, frozen, evaluated again on the same worlds with a larger fallback threshold gamma "
+               "(a subgoal goes to the base head unless an expert's score s_k of Eq. 5 reaches gamma; the paper "
+               f"leaves gamma open, this run routed with {gamma:.2f}). Only the evaluation changes. Paired on the same "
+               "worlds and action noise, exact McNemar p and a bootstrap interval over worlds (one seed: its memory).", "",
+               route_radius_table(route_radius_rows(ev, gamma)), ""]
     for name, s in (results.get("studies") or {}).items():
         md += [f"## Study: {name}", "", s.get("markdown", ""), "", f"![{name}](studies/{name}.png)", ""]
     md += [f"Figures: {', '.join(figs)}. Raw numbers: `results.json`, `evals/*.json`.", ""]

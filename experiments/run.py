@@ -43,7 +43,7 @@ DEFAULT_COMPILE_CACHE = "~/.cache/moec_jax/xla"
 # Keys a resumed run may change (``--resume RUN --set ...``): more (or fewer) evaluations and studies, and how
 # they are batched; the adaptation a run has checkpointed does not depend on them, and finished
 # evaluations are reused.
-RESUME_KEYS = ("ablations", "studies", "eval_copies", "adapt.compact_min", "adapt.own_compact_min")
+RESUME_KEYS = ("ablations", "studies", "eval_copies", "route_gammas", "adapt.compact_min", "adapt.own_compact_min")
 
 
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
@@ -87,6 +87,9 @@ def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
             cfg = cfg_lib.load_run_config(a.resume)
         except ValueError as e:
             ap.error(f"--resume {a.resume!r}: {e}")
+        cfg, notes = cfg_lib.relocate_shipped(cfg)
+        for n in notes:
+            print(f"[run] --resume {a.resume}: {n}", file=sys.stderr)
         try:
             cfg = cfg_lib.apply_overrides(cfg, a.set)
         except (KeyError, ValueError, OverflowError) as e:
@@ -344,7 +347,14 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
     if "plan_errors" in cfg.ablations:
         out.append(("base_plan_errors", {"memory": "empty", "plans": "errors"}))
         out.append(("moec_plan_errors", {"memory": "all", "plans": "errors"}))
+    if "route_radius" in cfg.ablations:  # Sec. 3.2's fallback gamma, which the paper leaves open
+        out += [(route_variant(g), {"memory": "all", "gamma_route": float(g)}) for g in cfg.route_gammas]
     return out
+
+
+def route_variant(gamma: float) -> str:
+    """The ``route_radius`` ablation's variant name for fallback threshold ``gamma`` (``moec_route_0.70``)."""
+    return f"moec_route_{float(gamma):.2f}"
 
 
 def max_batch(cfg) -> int:
@@ -387,8 +397,8 @@ def _first_expert_copies(hows: list[dict], n: int, starts=None) -> _FirstExpertC
 
 
 def _shipped(how: dict) -> bool:
-    """The variant runs the shipped controller, judge and plans."""
-    return not {"params", "judge", "plans"} & set(how)
+    """The variant runs the shipped controller, judge, plans and routing."""
+    return not {"params", "judge", "plans", "gamma_route"} & set(how)
 
 
 def _plain(how: dict, memory: str) -> bool:
@@ -432,14 +442,16 @@ def same_episodes(todo: list[tuple[str, dict]], memory, seed: int, proto) -> dic
 
 
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None,
-                    no_merge: adapt.AdaptState | None = None) -> dict:
+                    no_merge: adapt.AdaptState | None = None, pipe_for=None) -> dict:
     """Every variant of ``variants``, resuming from the ``evals/*.json`` already written.  Variants that
     differ only in their memory mask and share a protocol run as copies of one episode, up to
     ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each plays its separate evaluation's episode).
     A variant with the live slots and protocol of an earlier one (``same_episodes``) gets that evaluation's
     result, marked ``same_episode_as``, with ``wall_s`` 0 and without its first-expert records.
     no_merge: the adaptation without merging (``run_no_merge``), whose memory the ``moec_no_merge`` variants
-    play; where the main adaptation merged nothing it is the main memory, so they copy MoEC's evaluation."""
+    play; where the main adaptation merged nothing it is the main memory, so they copy MoEC's evaluation.
+    pipe_for: gamma -> the pipeline of ``cfg.with_gamma_route(gamma)`` (``route_radius`` variants; its routing is
+    compiled in, so each gamma is its own pipeline)."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -533,7 +545,12 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     bar.update(horizon)
                     continue
             t0 = time.time()
-            w = worlds
+            w, p = worlds, pipe
+            if "gamma_route" in how:
+                if pipe_for is None:
+                    raise ValueError(f"evaluation {name} needs a pipeline per routing threshold (pipe_for)")
+                p = pipe_for(how["gamma_route"])
+                t0 = time.time()  # its evaluation's time, not its pipeline's build
             if how.get("plans") == "errors":  # the same tasks and seeds, plans corrupted on purpose
                 plan_fn = adapt.injected_plans(cfg.plan_errors)
                 w = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
@@ -544,7 +561,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 sub = adapt.SubgoalFrom(w.n)
             elif _plain(how, "empty") and proto(how) in starts:
                 sub = adapt.SubgoalFrom(w.n, starts[proto(how)])
-            res = adapt.evaluate_frozen(pipe, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
+            res = adapt.evaluate_frozen(p, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
                                         progress=lambda k: bar.update(k), desc=name,
                                         key=adapt.protocol_key(proto(how), cfg.seed),
                                         on_trace=None if sub is None else sub.feed)
@@ -607,7 +624,9 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
         if "no_merge" in cfg.ablations:
             no_merge = run_no_merge(pipe, cfg, worlds, st, out, monolithic="full_ft" in cfg.baselines, log=log,
                                     metrics=metrics, clock=clock)
-        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock, no_merge=no_merge)
+        pipe_for = lambda g: build_pipeline(cfg.with_gamma_route(g), worlds.n, cache, log=log, planner=llm)  # noqa: E731
+        evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock, no_merge=no_merge,
+                                pipe_for=pipe_for)
     studies = run_studies(cfg, out, log=log)
     results = {
         "summary": report.summary(evals, {"rounds": json_safe(st.history)}, protocol=cfg.protocol),

@@ -27,12 +27,11 @@ from scipy import stats
 
 from envs import tasks as task_lib
 from experiments import first_expert, report
-from experiments.config import RunConfig, normalised
+from experiments.config import RunConfig, normalised, shipped_checkpoint  # noqa: F401 (re-exported)
 from experiments.report import protocol_evals
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
 from moec_jax.infra import checks, config as config_lib
 from moec_jax.infra.io import write_atomic, write_json
-from moec_jax.nets.pretrained import SHIPPED
 
 SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = report.SUMMARY_VARIANTS  # base, full_ft, moec and, where every run evaluated it, moec_no_merge
@@ -144,17 +143,6 @@ def load(run_dir: Path) -> tuple[dict, dict]:
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{str(run_dir)!r} is not a finished run directory ({e})") from e
     return cfg, res
-
-
-def shipped_checkpoint(path) -> str | None:
-    """``moec_jax/checkpoints/NAME`` if ``path`` is a shipped checkpoint of some checkout or install (its last
-    three parts), else None.  Two runs that name the shipped checkpoint of different checkouts load the same
-    file only if those checkouts ship the same one: arms checks that through the base evaluations, which are
-    equal world for world only for equal backbones (pool does not check it); a run's commit is in ``meta.commit``."""
-    parts, home = Path(str(path)).parts, SHIPPED.parts[-2:]  # ("moec_jax", "checkpoints")
-    if len(parts) >= 3 and parts[-3:-1] == home:
-        return "/".join(parts[-3:])
-    return None
 
 
 def _normalised(cfg: dict) -> dict:

@@ -1,0 +1,176 @@
+"""The ``route_radius`` ablation (Sec. 3.2's fallback threshold gamma) pooled over adaptation seeds.
+
+``python -m experiments.route_radius RUN_DIR [RUN_DIR ...] --out DIR [--confirm SEED ...]``
+
+Each ``RUN_DIR`` is a finished ``experiments.run`` directory that evaluated ``--set ablations=route_radius``
+(one ``moec_route_<gamma>`` evaluation per value of ``route_gammas``, on the headline protocol's worlds), one
+run per seed, all with the same configuration but ``seed`` and ``name``.  For MoEC (the runs' own gamma) and
+every gamma: mean success over the seeds; against the base controller and against MoEC on the pooled worlds,
+wins, losses, the exact McNemar p and a bootstrap 95 % interval of the difference over worlds; the per-seed
+differences and a Student-t interval over seeds (a seed's worlds share its adapted memory); and the share of
+steps the experts acted.
+
+``--confirm``: the seeds held back for a confirmation.  gamma* is then chosen on the other seeds (the largest
+pooled difference against the base; ties: the smaller gamma) and tested on the confirmation seeds against MoEC
+(the primary test of ``benchmarks/results/runs/updates_32_d88559a/route_radius/PREREGISTRATION.md``) and
+against the base.  Writes ``DIR/results.json`` and ``DIR/report.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import report, stats
+from experiments.seeds import SAME_EXCEPT, _normalised, load, save, seed_interval
+from moec_jax.infra import checks
+
+
+def _runs_by_seed(runs: list[tuple[dict, dict]]) -> dict[int, tuple[dict, dict]]:
+    """The runs keyed by seed; refuses a repeated seed, differing configurations and runs without the ablation."""
+    out, ref = {}, None
+    for cfg, res in runs:
+        seed, name = cfg.get("seed"), cfg.get("name")
+        if not isinstance(seed, int) or seed in out:
+            raise ValueError(f"run {name!r}: seed {seed!r} is missing or given twice; give one run per seed")
+        if not report.route_variants(res.get("evaluations", {})):
+            raise ValueError(f"run {name!r} has no moec_route_* evaluation: resume it with "
+                             "--set ablations=route_radius")
+        norm = {k: v for k, v in _normalised(cfg).items() if k not in SAME_EXCEPT}
+        if ref is None:
+            ref = (name, norm)
+        elif norm != ref[1]:
+            diff = sorted(k for k in set(norm) | set(ref[1]) if norm.get(k) != ref[1].get(k))
+            raise ValueError(f"runs {ref[0]!r} and {name!r} differ in {', '.join(diff)}; pool runs of one configuration")
+        out[seed] = (cfg, res)
+    return out
+
+
+def _gamma(cfg: dict) -> float:
+    return float(cfg.get("adapt", {}).get("moec", {}).get("gamma_route", 0.5))
+
+
+def _compare(evals_by_seed: dict[int, dict], name: str, ref: str) -> dict:
+    """``name`` against ``ref`` over the pooled worlds of the seeds, with per-seed differences."""
+    a, b, per = [], [], []
+    for ev in evals_by_seed.values():
+        x, y = ev[name]["world_success"], ev[ref]["world_success"]
+        a += list(x)
+        b += list(y)
+        per.append(float(100 * (np.mean(x) - np.mean(y))))
+    c = stats.paired_counts(a, b)
+    lo, hi = stats.bootstrap_diff_ci(a, b)
+    return {**c, "diff": float(100 * (np.mean(a) - np.mean(b))), "diff_ci95": [100 * lo, 100 * hi],
+            "diff_per_seed": per, "diff_ci95_seeds": seed_interval(per)}
+
+
+def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
+    """Every gamma of the runs (those all of them evaluated) against the base and MoEC, pooled over seeds."""
+    seeds = sorted(runs)
+    evals = {s: runs[s][1]["evaluations"] for s in seeds}
+    gammas = sorted(set.intersection(*[{g for g, _ in report.route_variants(ev)} for ev in evals.values()]))
+    own = sorted({_gamma(runs[s][0]) for s in seeds})
+    rows = []
+    for g, name in [(own[0], "moec")] + [(g, f"moec_route_{g:.2f}") for g in gammas]:
+        shares = [report._expert_share(ev[name]) for ev in evals.values()]
+        rows.append({"variant": name, "gamma_route": g, "seeds": seeds,
+                     "success": float(100 * np.mean([np.mean(ev[name]["world_success"]) for ev in evals.values()])),
+                     "expert_steps": int(sum(e for e, _ in shares)), "steps": int(sum(t for _, t in shares)),
+                     "died": int(sum(sum(d is not None for d in ev[name].get("world_death", [])) for ev in evals.values())),
+                     "vs_base": _compare(evals, name, "base"),
+                     "vs_moec": None if name == "moec" else _compare(evals, name, "moec")})
+    base = float(100 * np.mean([np.mean(ev["base"]["world_success"]) for ev in evals.values()]))
+    return {"seeds": seeds, "gamma_route_adapted": own, "base": base, "rows": rows}
+
+
+def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -> dict:
+    """gamma* on the seeds not in ``confirm`` (largest pooled difference against the base, ties to the smaller
+    gamma), then gamma* on the ``confirm`` seeds against MoEC (the primary test) and against the base."""
+    missing = [s for s in confirm if s not in runs]
+    if missing:
+        raise ValueError(f"--confirm seeds {missing} are not among the runs' seeds {sorted(runs)}")
+    select = {s: r for s, r in runs.items() if s not in confirm}
+    if not select:
+        raise ValueError("--confirm holds back every seed; leave at least one to select gamma on")
+    sel = pool(select)
+    cands = [r for r in sel["rows"] if r["variant"] != "moec"]
+    best = max(cands, key=lambda r: (round(r["vs_base"]["diff"], 9), -r["gamma_route"]))
+    conf = pool({s: runs[s] for s in confirm})
+    row = next(r for r in conf["rows"] if r["variant"] == best["variant"])
+    moec = next(r for r in conf["rows"] if r["variant"] == "moec")
+    primary = row["vs_moec"]
+    return {"selection_seeds": sorted(select), "confirmation_seeds": sorted(confirm),
+            "gamma_star": best["gamma_route"], "variant": best["variant"], "selection": sel,
+            "confirmation": conf, "primary": primary,
+            "better": bool(primary["p_value"] < 0.05 and primary["diff"] > 0),
+            "confirmation_moec_vs_base": moec["vs_base"], "confirmation_gamma_star_vs_base": row["vs_base"]}
+
+
+def _cmp(c: dict | None) -> str:
+    if c is None:
+        return "-"
+    lo, hi = c["diff_ci95"]
+    seeds = c.get("diff_ci95_seeds")
+    over = "-" if seeds is None else f"[{seeds[0]:+.1f}, {seeds[1]:+.1f}]"
+    return f"+{c['wins']} / -{c['losses']} | {stats.fmt_p(c['p_value'])} | {c['diff']:+.1f} | [{lo:+.1f}, {hi:+.1f}] | {over}"
+
+
+def table(pooled: dict) -> str:
+    lines = ["| gamma | variant | success % | steps on experts | died | vs base: +/- | p | difference | 95 %, worlds "
+             "| 95 %, seeds | vs MoEC: +/- | p | difference | 95 %, worlds | 95 %, seeds |",
+             "|---:|---|---:|---:|---:|---|---:|---:|---|---|---|---:|---:|---|---|"]
+    for r in pooled["rows"]:
+        share = f"{100 * r['expert_steps'] / r['steps']:.0f} %" if r["steps"] else "-"
+        vm = _cmp(r["vs_moec"]) if r["vs_moec"] else "- | - | - | - | -"
+        lines.append(f"| {r['gamma_route']:.2f} | {r['variant']} | {r['success']:.1f} | {share} | {r['died']} | "
+                     f"{_cmp(r['vs_base'])} | {vm} |")
+    return "\n".join(lines)
+
+
+def markdown(res: dict) -> str:
+    p = res["all"]
+    md = ["# Routing radius: Sec. 3.2's fallback threshold gamma over adaptation seeds", "",
+          f"Seeds {', '.join(map(str, p['seeds']))}; each seed's adapted memory, frozen, evaluated on its held-out "
+          f"worlds with MoEC's gamma ({', '.join(f'{g:.2f}' for g in p['gamma_route_adapted'])}, the one it adapted "
+          f"with) and each larger one. Base controller {p['base']:.1f} %. Paired on the same worlds: wins / "
+          "losses, exact McNemar p, the difference in points with a bootstrap 95 % interval over worlds and a "
+          "t interval over seeds.", "", "## All seeds", "", table(p), ""]
+    sc = res.get("select_confirm")
+    if sc:
+        pr = sc["primary"]
+        md += [f"## Selection (seeds {', '.join(map(str, sc['selection_seeds']))})", "", table(sc["selection"]), "",
+               f"gamma* = {sc['gamma_star']:.2f} (`{sc['variant']}`): the largest difference against the base.", "",
+               f"## Confirmation (seeds {', '.join(map(str, sc['confirmation_seeds']))})", "",
+               table(sc["confirmation"]), "",
+               f"Primary test, `{sc['variant']}` against MoEC on the confirmation seeds: +{pr['wins']} / -{pr['losses']}, "
+               f"p = {stats.fmt_p(pr['p_value'])}, {pr['diff']:+.1f} points: "
+               + ("**better** (p < 0.05, positive)." if sc["better"] else "**not better** (the rule needs p < 0.05 and a "
+                                                                          "positive difference)."), ""]
+    md.append(f"Command: `{res.get('command', '')}`")
+    return "\n".join(md) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", type=Path, help="finished runs with the route_radius ablation, one per seed")
+    ap.add_argument("--out", type=Path, required=True, help="directory for results.json and report.md")
+    ap.add_argument("--confirm", type=int, nargs="+", default=[], metavar="SEED",
+                    help="seeds held back: gamma* is chosen on the others and tested on these")
+    a = ap.parse_args(argv)
+    try:
+        checks.writable_dir(a.out)
+        runs = _runs_by_seed([load(r) for r in a.runs])
+        res = {"all": pool(runs)}
+        if a.confirm:
+            res["select_confirm"] = select_and_confirm(runs, a.confirm)
+    except ValueError as e:
+        ap.error(str(e))
+    res["command"] = "python -m experiments.route_radius " + " ".join(argv if argv is not None else sys.argv[1:])
+    save(a.out, res, markdown(res), "experiments.route_radius", argv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
