@@ -44,6 +44,9 @@ def _cases(tmp: Path):
         ("experiments.run", ["--set", "planner=llm"], "needs an endpoint"),
         ("experiments.run", ["--set", "ablations=plan_errors", "plan_errors.drop_rate=0", "plan_errors.count_rate=0",
                              "plan_errors.swap_rate=0"], "non-zero plan_errors"),
+        ("experiments.run", ["--set", "ablations=route_radius", "route_gammas=0.6,1.5"], "route_gammas: 1.5"),
+        ("experiments.route_radius", [str(a_dir), "--out", str(a_file)], "is a file"),
+        ("experiments.route_radius", [str(a_dir), "--out", str(tmp / "rr")], "not a finished run directory"),
         # pretraining, encoder, demos, solvability
         ("experiments.train_base", ["--set", "teacher_radius=-1"], "teacher_radius=-1"),
         ("experiments.train_base", ["--set", "betaa=0.5"], "betaa"),
