@@ -173,8 +173,9 @@ class RunConfig:
                 raise ValueError(f"adapt.{f}={getattr(self.adapt, f)} must be >= {lo}")
         if self.adapt.moec.capacity < 2:
             raise ValueError(f"adapt.moec.capacity={self.adapt.moec.capacity} must be >= 2")
-        if len(set(self.route_gammas)) != len(self.route_gammas) or not self.route_gammas:
-            raise ValueError(f"route_gammas={self.route_gammas!r} must hold at least one value, each once")
+        if len({f"{g:.2f}" for g in self.route_gammas}) != len(self.route_gammas) or not self.route_gammas:
+            raise ValueError(f"route_gammas={self.route_gammas!r} must hold at least one value, each once to two "
+                             "decimals (the variants are named moec_route_<gamma to two decimals>)")
         for g in self.route_gammas:
             try:
                 self.adapt.moec.replace(gamma_route=g)  # MoECConfig's own range check names the allowed values

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report, stats
-from experiments.seeds import SAME_EXCEPT, _normalised, load, save, seed_interval
+from experiments.seeds import SAME_EXCEPT, _normalised, load, per_task, save, seed_interval, world_tasks
 from moec_jax.infra import checks
 
 
@@ -82,7 +82,14 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
                      "vs_base": _compare(evals, name, "base"),
                      "vs_moec": None if name == "moec" else _compare(evals, name, "moec")})
     base = float(100 * np.mean([np.mean(ev["base"]["world_success"]) for ev in evals.values()]))
-    return {"seeds": seeds, "gamma_route_adapted": own, "base": base, "rows": rows}
+    # Per task (descriptive, one McNemar per task, uncorrected): each variant against the base.
+    names = [world_tasks(runs[s][0], evals[s]["base"]) for s in seeds]
+    tasks = None
+    if all(n is not None for n in names):
+        flat = [t for n in names for t in n]
+        tasks = {r["variant"]: per_task(flat, [x for ev in evals.values() for x in ev[r["variant"]]["world_success"]],
+                                        [x for ev in evals.values() for x in ev["base"]["world_success"]]) for r in rows}
+    return {"seeds": seeds, "gamma_route_adapted": own, "base": base, "rows": rows, "tasks": tasks}
 
 
 def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -> dict:
@@ -129,6 +136,21 @@ def table(pooled: dict) -> str:
     return "\n".join(lines)
 
 
+def task_table(pooled: dict) -> str:
+    """Per task, each variant's wins / losses against the base (descriptive)."""
+    tasks = pooled.get("tasks")
+    if not tasks:
+        return "(the runs' world layout could not be rebuilt: no per-task table)"
+    cols = [r["variant"] for r in pooled["rows"]]
+    first = tasks[cols[0]]
+    lines = ["| task | trials | base % | " + " | ".join(f"{c} % (+/-)" for c in cols) + " |",
+             "|---|---:|---:|" + "---|" * len(cols)]
+    for t, r in first.items():
+        cells = [f"{100 * tasks[c][t]['a']:.1f} (+{tasks[c][t]['wins']} / -{tasks[c][t]['losses']})" for c in cols]
+        lines.append(f"| {t} | {r['trials']} | {100 * r['b']:.1f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def markdown(res: dict) -> str:
     p = res["all"]
     md = ["# Routing radius: Sec. 3.2's fallback threshold gamma over adaptation seeds", "",
@@ -136,7 +158,9 @@ def markdown(res: dict) -> str:
           f"worlds with MoEC's gamma ({', '.join(f'{g:.2f}' for g in p['gamma_route_adapted'])}, the one it adapted "
           f"with) and each larger one. Base controller {p['base']:.1f} %. Paired on the same worlds: wins / "
           "losses, exact McNemar p, the difference in points with a bootstrap 95 % interval over worlds and a "
-          "t interval over seeds.", "", "## All seeds", "", table(p), ""]
+          "t interval over seeds.", "", "## All seeds", "", table(p), "",
+          "Per task, against the base on the same worlds (descriptive: one test per task, uncorrected):", "",
+          task_table(p), ""]
     sc = res.get("select_confirm")
     if sc:
         pr = sc["primary"]
