@@ -94,9 +94,10 @@ class RunConfig:
     falls back to the graph planner, logged and counted).
     route_gammas: the ``route_radius`` ablation's fallback thresholds: the adapted memory, frozen, evaluated
     again under the headline protocol with ``adapt.moec.gamma_route`` (Sec. 3.2's gamma, which the paper leaves
-    open; 0.5 here) set to each, one variant ``moec_route_<gamma>`` per value.  A larger gamma sends a subgoal to
-    the base head unless an expert's key is closer to its context: the experts then run only near where they
-    were trained.  Only the evaluation changes; adaptation routed with ``adapt.moec.gamma_route``.
+    open; 0.5 here) set to each, one variant ``moec_route_<gamma>`` per value (two decimals).  A subgoal goes to
+    the base head unless some expert's score s_k = cos - beta * sigma_k (Eq. 5) reaches gamma, so a larger gamma
+    runs the experts only in contexts closer to their keys (or with a more certain record).  Only the
+    evaluation changes; adaptation routed with ``adapt.moec.gamma_route``.
     plan_errors: the ``plan_errors`` ablation's injected planning errors (drop / count / swap rates of
     :class:`~moec_jax.scripted.plan_errors.PlanErrorConfig`): MoEC and the base controller are evaluated
     on the same worlds with corrupted plans, which the judge must attribute to planning (psi = 0) and
@@ -173,9 +174,12 @@ class RunConfig:
                 raise ValueError(f"adapt.{f}={getattr(self.adapt, f)} must be >= {lo}")
         if self.adapt.moec.capacity < 2:
             raise ValueError(f"adapt.moec.capacity={self.adapt.moec.capacity} must be >= 2")
-        if len({f"{g:.2f}" for g in self.route_gammas}) != len(self.route_gammas) or not self.route_gammas:
-            raise ValueError(f"route_gammas={self.route_gammas!r} must hold at least one value, each once to two "
-                             "decimals (the variants are named moec_route_<gamma to two decimals>)")
+        if len(set(self.route_gammas)) != len(self.route_gammas) or not self.route_gammas:
+            raise ValueError(f"route_gammas={self.route_gammas!r} must hold at least one value, each once")
+        for g in self.route_gammas:
+            if isinstance(g, float) and round(g, 2) != g:
+                raise ValueError(f"route_gammas: {g!r} has more than two decimals (its variant is named "
+                                 f"moec_route_<gamma to two decimals>); give e.g. {round(g, 2)}")
         for g in self.route_gammas:
             try:
                 self.adapt.moec.replace(gamma_route=g)  # MoECConfig's own range check names the allowed values
@@ -292,8 +296,10 @@ def shipped_checkpoint(path) -> str | None:
 def relocate_shipped(cfg: RunConfig) -> tuple[RunConfig, list[str]]:
     """A saved run's checkpoint paths that no longer exist but name a shipped checkpoint (the checkout the run
     was made in is gone) pointed at this install's shipped one, with a note per path; other paths as saved
-    (a missing one is then refused by the caller's checks).  The shipped file must be the run's: the caller
-    says so in its note, and a resumed run's base evaluation is reused, not re-played."""
+    (a missing one is then refused by the caller's checks).  Nothing here can tell whether this install ships
+    the file the run used (a resumed run's finished evaluations are reused, not re-played): ``experiments.run``
+    records each move in ``meta.relocated`` (with the commit), and a study that adds evaluations should re-play
+    one it can compare, e.g. ``route_radius`` at the run's own gamma against ``moec``."""
     notes, kw = [], {}
     for f in ("backbone", "encoder_ckpt"):
         v = getattr(cfg, f)

@@ -684,7 +684,7 @@ def route_radius_table(rows: list[dict]) -> str:
         if c is None:
             return "-"
         lo, hi = c["diff_ci95"]
-        return f"+{c['wins']} / -{c['losses']}, p = {c['p']:.2f}, {100 * c['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+        return f"+{c['wins']} / -{c['losses']}, p = {_p(c['p'])}, {100 * c['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
     lines = ["| fallback gamma | variant | success % | steps on experts | died | vs base: +/-, p, difference [95 %] | vs MoEC |",
              "|---:|---|---:|---:|---:|---|---|"]
     for r in rows:

@@ -71,6 +71,8 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
     seeds = sorted(runs)
     evals = {s: runs[s][1]["evaluations"] for s in seeds}
     gammas = sorted(set.intersection(*[{g for g, _ in report.route_variants(ev)} for ev in evals.values()]))
+    if not gammas:
+        raise ValueError("the runs share no moec_route_* gamma: resume them with the same --set route_gammas=...")
     own = sorted({_gamma(runs[s][0]) for s in seeds})
     rows = []
     for g, name in [(own[0], "moec")] + [(g, f"moec_route_{g:.2f}") for g in gammas]:
@@ -89,7 +91,11 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
         flat = [t for n in names for t in n]
         tasks = {r["variant"]: per_task(flat, [x for ev in evals.values() for x in ev[r["variant"]]["world_success"]],
                                         [x for ev in evals.values() for x in ev["base"]["world_success"]]) for r in rows}
-    return {"seeds": seeds, "gamma_route_adapted": own, "base": base, "rows": rows, "tasks": tasks}
+    per_seed = {str(s): {"base": float(100 * np.mean(evals[s]["base"]["world_success"])),
+                         **{r["variant"]: float(100 * np.mean(evals[s][r["variant"]]["world_success"])) for r in rows}}
+                for s in seeds}
+    return {"seeds": seeds, "gamma_route_adapted": own, "protocol": runs[seeds[0]][0].get("protocols", ["held_out"])[0],
+            "base": base, "rows": rows, "tasks": tasks, "per_seed": per_seed}
 
 
 def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -> dict:
@@ -102,14 +108,19 @@ def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -
     if not select:
         raise ValueError("--confirm holds back every seed; leave at least one to select gamma on")
     sel = pool(select)
-    cands = [r for r in sel["rows"] if r["variant"] != "moec"]
+    own = max(sel["gamma_route_adapted"])
+    cands = [r for r in sel["rows"] if r["variant"] != "moec" and r["gamma_route"] > own]  # larger gammas only
+    if not cands:
+        raise ValueError(f"no moec_route_* gamma above the runs' own {own}: nothing to select")
     best = max(cands, key=lambda r: (round(r["vs_base"]["diff"], 9), -r["gamma_route"]))
+    moec_sel = next(r for r in sel["rows"] if r["variant"] == "moec")
     conf = pool({s: runs[s] for s in confirm})
     row = next(r for r in conf["rows"] if r["variant"] == best["variant"])
     moec = next(r for r in conf["rows"] if r["variant"] == "moec")
     primary = row["vs_moec"]
     return {"selection_seeds": sorted(select), "confirmation_seeds": sorted(confirm),
             "gamma_star": best["gamma_route"], "variant": best["variant"], "selection": sel,
+            "selection_beats_moec": bool(best["vs_base"]["diff"] > moec_sel["vs_base"]["diff"]),
             "confirmation": conf, "primary": primary,
             "better": bool(primary["p_value"] < 0.05 and primary["diff"] > 0),
             "confirmation_moec_vs_base": moec["vs_base"], "confirmation_gamma_star_vs_base": row["vs_base"]}
@@ -151,21 +162,33 @@ def task_table(pooled: dict) -> str:
     return "\n".join(lines)
 
 
+def seed_table(pooled: dict) -> str:
+    """Per seed, the success % of the base and of every variant."""
+    cols = ["base"] + [r["variant"] for r in pooled["rows"]]
+    lines = ["| seed | " + " | ".join(cols) + " |", "|---:|" + "---:|" * len(cols)]
+    for s, row in pooled["per_seed"].items():
+        lines.append(f"| {s} | " + " | ".join(f"{row[c]:.1f}" for c in cols) + " |")
+    return "\n".join(lines)
+
+
 def markdown(res: dict) -> str:
     p = res["all"]
     md = ["# Routing radius: Sec. 3.2's fallback threshold gamma over adaptation seeds", "",
-          f"Seeds {', '.join(map(str, p['seeds']))}; each seed's adapted memory, frozen, evaluated on its held-out "
-          f"worlds with MoEC's gamma ({', '.join(f'{g:.2f}' for g in p['gamma_route_adapted'])}, the one it adapted "
-          f"with) and each larger one. Base controller {p['base']:.1f} %. Paired on the same worlds: wins / "
+          f"Seeds {', '.join(map(str, p['seeds']))}; each seed's adapted memory, frozen, evaluated on the worlds of "
+          f"its headline protocol (`{p['protocol']}`) with MoEC's gamma "
+          f"({', '.join(f'{g:.2f}' for g in p['gamma_route_adapted'])}, the one it adapted with) and each of "
+          f"`route_gammas`. Base controller {p['base']:.1f} %. Paired on the same worlds: wins / "
           "losses, exact McNemar p, the difference in points with a bootstrap 95 % interval over worlds and a "
           "t interval over seeds.", "", "## All seeds", "", table(p), "",
           "Per task, against the base on the same worlds (descriptive: one test per task, uncorrected):", "",
-          task_table(p), ""]
+          task_table(p), "", "Per seed (success %):", "", seed_table(p), ""]
     sc = res.get("select_confirm")
     if sc:
         pr = sc["primary"]
         md += [f"## Selection (seeds {', '.join(map(str, sc['selection_seeds']))})", "", table(sc["selection"]), "",
-               f"gamma* = {sc['gamma_star']:.2f} (`{sc['variant']}`): the largest difference against the base.", "",
+               f"gamma* = {sc['gamma_star']:.2f} (`{sc['variant']}`): the largest difference against the base of the "
+               "gammas above the runs' own; " + ("above" if sc["selection_beats_moec"] else "**not** above")
+               + " MoEC's own difference on these seeds.", "",
                f"## Confirmation (seeds {', '.join(map(str, sc['confirmation_seeds']))})", "",
                table(sc["confirmation"]), "",
                f"Primary test, `{sc['variant']}` against MoEC on the confirmation seeds: +{pr['wins']} / -{pr['losses']}, "
@@ -185,6 +208,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     try:
         checks.writable_dir(a.out)
+        if any(a.out.resolve() == r.resolve() for r in a.runs):
+            raise ValueError(f"--out {str(a.out)!r} is one of the runs: it would overwrite its results.json")
         runs = _runs_by_seed([load(r) for r in a.runs])
         res = {"all": pool(runs)}
         if a.confirm:

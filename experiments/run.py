@@ -185,11 +185,32 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
-def meta(cfg, wall: float) -> dict:
-    return {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
-            "machine": platform.platform(), "processor": cpu_model(), "cpu_kind": cpu_kind(),
-            "cpus": os.cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__,
-            "compile_cache": jax.config.jax_compilation_cache_dir or None}
+def meta(cfg, wall: float, out: Path | None = None) -> dict:
+    m = {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
+         "machine": platform.platform(), "processor": cpu_model(), "cpu_kind": cpu_kind(),
+         "cpus": os.cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__,
+         "compile_cache": jax.config.jax_compilation_cache_dir or None}
+    if out is not None and (out / RELOCATED).exists():
+        m["relocated"] = json.loads((out / RELOCATED).read_text())
+    return m
+
+
+RELOCATED = "relocated.json"  # a resumed run's checkpoint paths that moved (relocate_shipped), kept across resumes
+
+
+def record_relocation(out: Path, cfg) -> None:
+    """Append to ``out/relocated.json`` every checkpoint path of the saved ``config.json`` that ``cfg`` (the
+    resumed config) replaced: ``{"field", "from", "to", "commit"}``, so ``meta.relocated`` keeps the path the run
+    was made with after ``config.json`` names the new one."""
+    try:
+        saved = json.loads((out / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return
+    moved = [{"field": f, "from": saved.get(f), "to": getattr(cfg, f), "commit": git_commit()}
+             for f in ("backbone", "encoder_ckpt") if saved.get(f) not in (None, getattr(cfg, f))]
+    if moved:
+        old = json.loads((out / RELOCATED).read_text()) if (out / RELOCATED).exists() else []
+        write_json(out / RELOCATED, old + moved)
 
 
 def run_random(cfg, out: Path, clock: RunClock | None = None) -> dict:
@@ -487,6 +508,10 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 continue
             if path(name).exists():
                 evals[name] = json.loads(path(name).read_text())
+                if "gamma_route" in how and evals[name].get("gamma_route", how["gamma_route"]) != how["gamma_route"]:
+                    # (files of b79359a and before do not record it: their name is their gamma, two decimals)
+                    raise ValueError(f"{path(name)} was evaluated with gamma_route="
+                                     f"{evals[name].get('gamma_route')!r}, not {how['gamma_route']!r}; delete it to re-play")
                 fx = evals[name].get("first_expert")
                 if _plain(how, "all") and fx is not None:
                     starts[proto(how)] = (np.asarray(fx["t0"]), np.asarray(fx["p0"]))
@@ -573,6 +598,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["experts_live"] = int(jnp.sum(memory.valid))
+            if "gamma_route" in how:
+                res["gamma_route"] = how["gamma_route"]
             record(name, res, time.time() - t0)
     return evals
 
@@ -638,7 +665,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
                        "env_steps": st.env_steps, "attribution": st.attribution,
                        "memory": adapt.memory_summary(st.memory)},
         "studies": studies,
-        "meta": meta(cfg, time.time() - t0) | (clock.meta() if clock else {}) | {
+        "meta": meta(cfg, time.time() - t0, out) | (clock.meta() if clock else {}) | {
             "protocol": ("adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
                          "runs with frozen memory and no learning") if cfg.protocol == "held_out" else
                         ("rerun (Sec. 4.1): the worlds of adaptation round 0 (seed stream 1) reset and re-run with "
@@ -746,6 +773,8 @@ def main(argv=None, cache: dict | None = None) -> int:
             print(f"[run] {out} already holds this configuration: finished rounds and evaluations are reused",
                   file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
+    if resuming:
+        record_relocation(out, cfg)
     write_json(out / "config.json", cfg.to_dict())
     print(f"[run] {cfg.name}: agent={cfg.agent}, {len(cfg.task_names())} tasks x {cfg.trials} trials, "
           f"seed {cfg.seed} -> {out}", file=sys.stderr)

@@ -386,13 +386,16 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert more["summary"]["first_expert"]["first_agree"] == agree
     assert "## Each world's first expert against the base" in (tmp_path / "cut" / "report.md").read_text()
     # The routing-radius ablation on resume: at the run's own gamma (0.5) it plays MoEC's episode world for
-    # world (another pipeline object, the same compiled routing); a larger gamma sends fewer steps to experts.
+    # world (here the cached pipeline: the same routing config is the same compiled pipeline), and a larger
+    # gamma reaches the routing: fewer steps on experts.
     assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups,no_merge,route_radius",
                      "route_gammas=0.5,0.95"], cache=cache) == 0
     rr = json.loads((tmp_path / "cut" / "results.json").read_text())["evaluations"]
     same = ("world_success", "world_steps", "world_experts", "tasks")
     assert {k: rr["moec_route_0.50"][k] for k in same} == {k: rr["moec"][k] for k in same}
-    assert report_lib._expert_share(rr["moec_route_0.95"])[0] <= report_lib._expert_share(rr["moec"])[0]
+    assert report_lib._expert_share(rr["moec"])[0] > 0
+    assert report_lib._expert_share(rr["moec_route_0.95"])[0] < report_lib._expert_share(rr["moec"])[0]
+    assert rr["moec_route_0.95"]["gamma_route"] == 0.95
     assert {k: rr[k] for k in more["evaluations"]} == more["evaluations"]  # earlier evaluations reused
     assert "## Routing radius" in (tmp_path / "cut" / "report.md").read_text()
     from experiments import route_radius

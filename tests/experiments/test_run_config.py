@@ -234,3 +234,37 @@ def test_run_clock_records_compiles_per_process_and_stops_listening_when_closed(
     assert meta["compile"]["compiles"] == got["compiles"] + again.compile["compiles"]
     assert f"XLA compile {got['compile_s'] + again.compile['compile_s']:.0f} s" in compile_note(meta)
     assert compile_note({"wall_s": 1.0}) == ""  # runs from before the record
+
+
+def test_resume_relocates_a_gone_checkouts_shipped_checkpoints_and_records_the_move(tmp_path):
+    import dataclasses
+    from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER
+    gone = dataclasses.replace(C.preset("default"), backbone="/gone/checkout/moec_jax/checkpoints/backbone",
+                               encoder_ckpt="/my/own/encoder")
+    cfg, notes = C.relocate_shipped(gone)
+    # The shipped backbone of a checkout that is gone -> this install's; a user's own path is left as saved.
+    assert cfg.backbone == DEFAULT_BACKBONE and cfg.encoder_ckpt == "/my/own/encoder" != DEFAULT_ENCODER
+    assert len(notes) == 1 and "/gone/checkout" in notes[0]
+    assert C.relocate_shipped(cfg) == (cfg, [])  # an existing path is never moved
+    (tmp_path / "config.json").write_text(json.dumps(gone.to_dict()))
+    run.record_relocation(tmp_path, cfg)
+    run.record_relocation(tmp_path, cfg)  # a second resume from the original config records it again, appended
+    moved = run.meta(cfg, 0.0, tmp_path)["relocated"]
+    assert [(m["field"], m["from"], m["to"]) for m in moved] == [
+        ("backbone", "/gone/checkout/moec_jax/checkpoints/backbone", DEFAULT_BACKBONE)] * 2
+    assert "relocated" not in run.meta(cfg, 0.0)
+
+
+def test_route_gammas_are_validated_and_name_their_variants():
+    d = C.preset("default")
+    assert C.apply_overrides(d, ["route_gammas=0.55,0.9"]).route_gammas == (0.55, 0.9)
+    assert run.route_variant(0.6) == "moec_route_0.60"
+    for bad, needle in (("route_gammas=0.605", "two decimals"), ("route_gammas=0.6,0.6", "each once"),
+                        ("route_gammas=1.5", "route_gammas: 1.5"), ("route_gammas=", "at least one")):
+        with pytest.raises(ValueError, match=needle):
+            C.apply_overrides(d, [bad])
+    cfg = C.apply_overrides(d, ["ablations=route_radius", "route_gammas=0.7"])
+    names = dict(run.variants(cfg, None))
+    assert names["moec_route_0.70"] == {"memory": "all", "gamma_route": 0.7}
+    assert cfg.with_gamma_route(0.7).pipeline_config().moec.gamma_route == 0.7
+    assert cfg.pipeline_config().moec.gamma_route == 0.5  # the run's own routing is untouched
