@@ -2,7 +2,8 @@
 
 ``python -m experiments.route_radius RUN_DIR [RUN_DIR ...] --out DIR [--confirm SEED ...]``
 
-Each ``RUN_DIR`` is a finished ``experiments.run`` directory that evaluated ``--set ablations=route_radius``
+Each ``RUN_DIR`` is a finished ``experiments.run`` directory (read from its ``config.json`` and ``evals/*.json``,
+so a run committed without its large results.json pools too) that evaluated ``--set ablations=route_radius``
 (one ``moec_route_<gamma>`` evaluation per value of ``route_gammas``, on the headline protocol's worlds), one
 run per seed, all with the same configuration but ``seed`` and ``name``.  For MoEC (the runs' own gamma) and
 every gamma: mean success over the seeds; against the base controller and against MoEC on the pooled worlds,
@@ -10,8 +11,9 @@ wins, losses, the exact McNemar p and a bootstrap 95 % interval of the differenc
 differences and a Student-t interval over seeds (a seed's worlds share its adapted memory); and the share of
 steps the experts acted.
 
-``--confirm``: the seeds held back for a confirmation.  gamma* is then chosen on the other seeds (the largest
-pooled difference against the base; ties: the smaller gamma) and tested on the confirmation seeds against MoEC
+``--confirm``: the seeds held back for a confirmation.  gamma* is then chosen on the other seeds among
+``--candidates`` (default: every evaluated gamma but the runs' own; the largest pooled difference against the
+base; ties: the smaller gamma) and tested on the confirmation seeds against MoEC
 (the primary test of ``benchmarks/results/runs/updates_32_d88559a/route_radius/PREREGISTRATION.md``) and
 against the base.  Writes ``DIR/results.json`` and ``DIR/report.md``.
 """
@@ -24,8 +26,29 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report, stats
-from experiments.seeds import SAME_EXCEPT, _normalised, load, per_task, save, seed_interval, world_tasks
+import json
+
+from experiments.seeds import SAME_EXCEPT, _normalised, per_task, save, seed_interval, world_tasks
 from moec_jax.infra import checks
+
+
+# What a resume may add to a finished run without changing its adaptation (experiments.run.RESUME_KEYS' evaluations).
+ADDED_ON_RESUME = ("ablations", "studies", "route_gammas")
+
+
+def load(run_dir: Path) -> tuple[dict, dict]:
+    """(config.json, {"evaluations": every ``evals/<variant>.json``}) of a run: the files each evaluation writes,
+    so a run committed without its (large) results.json pools too.  A clear error when either is missing."""
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())
+        files = sorted((run_dir / "evals").glob("*.json"))
+        evals = {f.stem: json.loads(f.read_text()) for f in files}
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{str(run_dir)!r} is not a finished run directory ({e})") from e
+    for need in ("base", "moec"):
+        if need not in evals:
+            raise ValueError(f"{str(run_dir)!r} is not a finished run directory (no evals/{need}.json)")
+    return cfg, {"evaluations": evals}
 
 
 def _runs_by_seed(runs: list[tuple[dict, dict]]) -> dict[int, tuple[dict, dict]]:
@@ -38,7 +61,7 @@ def _runs_by_seed(runs: list[tuple[dict, dict]]) -> dict[int, tuple[dict, dict]]
         if not report.route_variants(res.get("evaluations", {})):
             raise ValueError(f"run {name!r} has no moec_route_* evaluation: resume it with "
                              "--set ablations=route_radius")
-        norm = {k: v for k, v in _normalised(cfg).items() if k not in SAME_EXCEPT}
+        norm = {k: v for k, v in _normalised(cfg).items() if k not in SAME_EXCEPT + ADDED_ON_RESUME}
         if ref is None:
             ref = (name, norm)
         elif norm != ref[1]:
@@ -98,9 +121,11 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
             "base": base, "rows": rows, "tasks": tasks, "per_seed": per_seed}
 
 
-def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -> dict:
-    """gamma* on the seeds not in ``confirm`` (largest pooled difference against the base, ties to the smaller
-    gamma), then gamma* on the ``confirm`` seeds against MoEC (the primary test) and against the base."""
+def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int],
+                       candidates: list[float] | None = None) -> dict:
+    """gamma* among ``candidates`` (None: every evaluated gamma but the runs' own) on the seeds not in ``confirm``
+    (largest pooled difference against the base, ties to the smaller gamma), then gamma* on the ``confirm`` seeds
+    against MoEC (the primary test) and against the base."""
     missing = [s for s in confirm if s not in runs]
     if missing:
         raise ValueError(f"--confirm seeds {missing} are not among the runs' seeds {sorted(runs)}")
@@ -108,10 +133,16 @@ def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -
     if not select:
         raise ValueError("--confirm holds back every seed; leave at least one to select gamma on")
     sel = pool(select)
-    own = max(sel["gamma_route_adapted"])
-    cands = [r for r in sel["rows"] if r["variant"] != "moec" and r["gamma_route"] > own]  # larger gammas only
+    own = sel["gamma_route_adapted"]
+    have = [r["gamma_route"] for r in sel["rows"] if r["variant"] != "moec"]
+    if candidates is not None:
+        missing = [g for g in candidates if not any(abs(g - h) < 1e-9 for h in have)]
+        if missing:
+            raise ValueError(f"--candidates {missing} were not evaluated in every run (evaluated: {have})")
+    keep = (lambda g: any(abs(g - c) < 1e-9 for c in candidates)) if candidates is not None else (lambda g: g not in own)
+    cands = [r for r in sel["rows"] if r["variant"] != "moec" and keep(r["gamma_route"])]
     if not cands:
-        raise ValueError(f"no moec_route_* gamma above the runs' own {own}: nothing to select")
+        raise ValueError(f"no moec_route_* gamma but the runs' own {own}: nothing to select")
     best = max(cands, key=lambda r: (round(r["vs_base"]["diff"], 9), -r["gamma_route"]))
     moec_sel = next(r for r in sel["rows"] if r["variant"] == "moec")
     conf = pool({s: runs[s] for s in confirm})
@@ -119,6 +150,7 @@ def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int]) -
     moec = next(r for r in conf["rows"] if r["variant"] == "moec")
     primary = row["vs_moec"]
     return {"selection_seeds": sorted(select), "confirmation_seeds": sorted(confirm),
+            "candidates": [r["gamma_route"] for r in cands],
             "gamma_star": best["gamma_route"], "variant": best["variant"], "selection": sel,
             "selection_beats_moec": bool(best["vs_base"]["diff"] > moec_sel["vs_base"]["diff"]),
             "confirmation": conf, "primary": primary,
@@ -187,7 +219,7 @@ def markdown(res: dict) -> str:
         pr = sc["primary"]
         md += [f"## Selection (seeds {', '.join(map(str, sc['selection_seeds']))})", "", table(sc["selection"]), "",
                f"gamma* = {sc['gamma_star']:.2f} (`{sc['variant']}`): the largest difference against the base of the "
-               "gammas above the runs' own; " + ("above" if sc["selection_beats_moec"] else "**not** above")
+               f"candidates {', '.join(f'{g:.2f}' for g in sc['candidates'])}; " + ("above" if sc["selection_beats_moec"] else "**not** above")
                + " MoEC's own difference on these seeds.", "",
                f"## Confirmation (seeds {', '.join(map(str, sc['confirmation_seeds']))})", "",
                table(sc["confirmation"]), "",
@@ -205,6 +237,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="directory for results.json and report.md")
     ap.add_argument("--confirm", type=int, nargs="+", default=[], metavar="SEED",
                     help="seeds held back: gamma* is chosen on the others and tested on these")
+    ap.add_argument("--candidates", type=float, nargs="+", default=None, metavar="GAMMA",
+                    help="the gammas gamma* is chosen from (default: every evaluated one but the runs' own)")
     a = ap.parse_args(argv)
     try:
         checks.writable_dir(a.out)
@@ -212,8 +246,10 @@ def main(argv=None) -> int:
             raise ValueError(f"--out {str(a.out)!r} is one of the runs: it would overwrite its results.json")
         runs = _runs_by_seed([load(r) for r in a.runs])
         res = {"all": pool(runs)}
+        if a.candidates is not None and not a.confirm:
+            raise ValueError("--candidates needs --confirm (they are what gamma* is selected from)")
         if a.confirm:
-            res["select_confirm"] = select_and_confirm(runs, a.confirm)
+            res["select_confirm"] = select_and_confirm(runs, a.confirm, a.candidates)
     except ValueError as e:
         ap.error(str(e))
     res["command"] = "python -m experiments.route_radius " + " ".join(argv if argv is not None else sys.argv[1:])
