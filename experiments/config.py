@@ -46,7 +46,7 @@ from moec_jax.scripted.plan_errors import PlanErrorConfig
 
 AGENTS = ("moec", "random")
 BASELINES = ("full_ft",)  # the frozen base controller always runs
-ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge", "plan_errors", "route_radius")
+ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge", "plan_errors", "route_radius", "eq18_routing")
 STUDIES = ("sequential", "head_vs_full", "spread")
 JUDGES = ("rule", "llm")
 PLANNERS = ("graph", "llm")
@@ -98,6 +98,9 @@ class RunConfig:
     the base head unless some expert's score s_k = cos - beta * sigma_k (Eq. 5) reaches gamma, so a larger gamma
     runs the experts only in contexts closer to their keys (or with a more certain record).  Only the
     evaluation changes; adaptation routed with ``adapt.moec.gamma_route``.
+    The ``eq18_routing`` ablation evaluates the adapted memory, frozen, again under the headline protocol with App.
+    A.1's uncertainty-aware routing (Eq. 18, ``adapt.moec.routing_variant=uncertainty``) instead of Eq. 6's softmax,
+    as ``moec_eq18``; adaptation routed with ``adapt.moec.routing_variant``.
     plan_errors: the ``plan_errors`` ablation's injected planning errors (drop / count / swap rates of
     :class:`~moec_jax.scripted.plan_errors.PlanErrorConfig`): MoEC and the base controller are evaluated
     on the same worlds with corrupted plans, which the judge must attribute to planning (psi = 0) and
@@ -237,10 +240,14 @@ class RunConfig:
         """The :class:`moec_jax.adapt.PipelineConfig` of this run (thresholds resolved)."""
         return dataclasses.replace(self.adapt, moec=self.moec_config())
 
+    def with_routing(self, **routing) -> "RunConfig":
+        """This config with routing fields of ``adapt.moec`` replaced (``gamma_route``, Sec. 3.2's fallback threshold;
+        ``routing_variant``, Eq. 6 or Eq. 18), validated."""
+        return dataclasses.replace(self, adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(**routing)))
+
     def with_gamma_route(self, gamma: float) -> "RunConfig":
         """This config with the routing fallback threshold ``adapt.moec.gamma_route = gamma`` (Sec. 3.2)."""
-        return dataclasses.replace(self, adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(
-            gamma_route=float(gamma))))
+        return self.with_routing(gamma_route=float(gamma))
 
     def static_params(self) -> StaticEnvParams:
         sea = max(4, round(self.world_height * StaticEnvParams.sea_level / StaticEnvParams.height))

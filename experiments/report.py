@@ -663,12 +663,13 @@ def _expert_share(e: dict) -> tuple[int, int]:
     return exp, exp + sum(t.get("base_steps", 0) + t.get("macro_steps", 0) for t in e["tasks"].values())
 
 
-def route_radius_rows(evals: dict, gamma: float) -> list[dict]:
+def route_radius_rows(evals: dict, gamma: float, variants: list[tuple[float, str]] | None = None) -> list[dict]:
     """The ``route_radius`` ablation as rows: MoEC (the run's fallback threshold ``gamma``) and every
-    ``moec_route_<gamma>`` evaluation, each with its mean success over tasks, its share of steps on experts,
-    its deaths and its paired comparison with the base controller and with MoEC on the same worlds."""
+    ``moec_route_<gamma>`` evaluation (or the (gamma, name) pairs of ``variants``, e.g. ``moec_eq18``), each with its
+    mean success over tasks, its share of steps on experts, its deaths and its paired comparison with the base
+    controller and with MoEC on the same worlds."""
     rows = []
-    for g, n in [(gamma, "moec")] + route_variants(evals):
+    for g, n in [(gamma, "moec")] + (route_variants(evals) if variants is None else variants):
         e = evals[n]
         exp, tot = _expert_share(e)
         dead = e.get("world_death")
@@ -792,6 +793,13 @@ def moec_report(results: dict, cfg, out: Path) -> str:
                f"leaves gamma open, this run routed with {gamma:.2f}). Only the evaluation changes. Paired on the same "
                "worlds and action noise, exact McNemar p and a bootstrap interval over worlds (one seed: its memory).", "",
                route_radius_table(route_radius_rows(ev, gamma)), ""]
+    if "moec_eq18" in ev and "base" in ev:
+        gamma = cfg.moec_config().gamma_route if hasattr(cfg, "moec_config") else float("nan")
+        md += ["## Uncertainty-aware routing (App. A.1, Eq. 18)", "",
+               "The adapted memory, frozen, evaluated again on the same worlds with Eq. 18's weights "
+               "alpha_k = softmax_k(cos_k / sigma_k) in place of Eq. 6's softmax((cos_k - beta sigma_k) / tau); the "
+               "fallback test (max s_k < gamma) is the same. Only the evaluation changes.", "",
+               route_radius_table(route_radius_rows(ev, gamma, [(gamma, "moec_eq18")])), ""]
     for name, s in (results.get("studies") or {}).items():
         md += [f"## Study: {name}", "", s.get("markdown", ""), "", f"![{name}](studies/{name}.png)", ""]
     md += [f"Figures: {', '.join(figs)}. Raw numbers: `results.json`, `evals/*.json`.", ""]

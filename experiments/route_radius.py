@@ -9,7 +9,8 @@ run per seed, all with the same configuration but ``seed`` and ``name``.  For Mo
 every gamma: mean success over the seeds; against the base controller and against MoEC on the pooled worlds,
 wins, losses, the exact McNemar p and a bootstrap 95 % interval of the difference over worlds; the per-seed
 differences and a Student-t interval over seeds (a seed's worlds share its adapted memory); and the share of
-steps the experts acted.
+steps the experts acted.  Where every run also evaluated ``--set ablations=eq18_routing`` (``moec_eq18``, App.
+A.1's Eq. 18 routing at the runs' own gamma), it is one more row.
 
 ``--confirm``: the seeds held back for a confirmation.  gamma* is then chosen on the other seeds among
 ``--candidates`` (default: every evaluated gamma but the runs' own; the largest pooled difference against the
@@ -98,7 +99,8 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
         raise ValueError("the runs share no moec_route_* gamma: resume them with the same --set route_gammas=...")
     own = sorted({_gamma(runs[s][0]) for s in seeds})
     rows = []
-    for g, name in [(own[0], "moec")] + [(g, f"moec_route_{g:.2f}") for g in gammas]:
+    extra = [(own[0], "moec_eq18")] if all("moec_eq18" in ev for ev in evals.values()) else []  # App. A.1's routing
+    for g, name in [(own[0], "moec")] + [(g, f"moec_route_{g:.2f}") for g in gammas] + extra:
         shares = [report._expert_share(ev[name]) for ev in evals.values()]
         rows.append({"variant": name, "gamma_route": g, "seeds": seeds,
                      "success": float(100 * np.mean([np.mean(ev[name]["world_success"]) for ev in evals.values()])),
@@ -134,13 +136,14 @@ def select_and_confirm(runs: dict[int, tuple[dict, dict]], confirm: list[int],
         raise ValueError("--confirm holds back every seed; leave at least one to select gamma on")
     sel = pool(select)
     own = sel["gamma_route_adapted"]
-    have = [r["gamma_route"] for r in sel["rows"] if r["variant"] != "moec"]
+    radius = [r for r in sel["rows"] if r["variant"].startswith("moec_route_")]
+    have = [r["gamma_route"] for r in radius]
     if candidates is not None:
         missing = [g for g in candidates if not any(abs(g - h) < 1e-9 for h in have)]
         if missing:
             raise ValueError(f"--candidates {missing} were not evaluated in every run (evaluated: {have})")
     keep = (lambda g: any(abs(g - c) < 1e-9 for c in candidates)) if candidates is not None else (lambda g: g not in own)
-    cands = [r for r in sel["rows"] if r["variant"] != "moec" and keep(r["gamma_route"])]
+    cands = [r for r in radius if keep(r["gamma_route"])]
     if not cands:
         raise ValueError(f"no moec_route_* gamma but the runs' own {own}: nothing to select")
     best = max(cands, key=lambda r: (round(r["vs_base"]["diff"], 9), -r["gamma_route"]))

@@ -370,7 +370,18 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
         out.append(("moec_plan_errors", {"memory": "all", "plans": "errors"}))
     if "route_radius" in cfg.ablations:  # Sec. 3.2's fallback gamma, which the paper leaves open
         out += [(route_variant(g), {"memory": "all", "gamma_route": float(g)}) for g in cfg.route_gammas]
+    if "eq18_routing" in cfg.ablations and cfg.adapt.moec.routing_variant != "uncertainty":  # App. A.1's variant
+        out.append(("moec_eq18", {"memory": "all", "routing_variant": "uncertainty"}))
     return out
+
+
+# The MoECConfig routing fields an evaluation variant may set (its own pipeline: routing is compiled in).
+ROUTING_KEYS = ("gamma_route", "routing_variant")
+
+
+def routing_of(how: dict) -> dict:
+    """The routing overrides of an evaluation variant (``{}``: the run's own routing)."""
+    return {k: how[k] for k in ROUTING_KEYS if k in how}
 
 
 def route_variant(gamma: float) -> str:
@@ -419,7 +430,7 @@ def _first_expert_copies(hows: list[dict], n: int, starts=None) -> _FirstExpertC
 
 def _shipped(how: dict) -> bool:
     """The variant runs the shipped controller, judge, plans and routing."""
-    return not {"params", "judge", "plans", "gamma_route"} & set(how)
+    return not {"params", "judge", "plans", *ROUTING_KEYS} & set(how)
 
 
 def _plain(how: dict, memory: str) -> bool:
@@ -471,8 +482,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     result, marked ``same_episode_as``, with ``wall_s`` 0 and without its first-expert records.
     no_merge: the adaptation without merging (``run_no_merge``), whose memory the ``moec_no_merge`` variants
     play; where the main adaptation merged nothing it is the main memory, so they copy MoEC's evaluation.
-    pipe_for: gamma -> the pipeline of ``cfg.with_gamma_route(gamma)`` (``route_radius`` variants; its routing is
-    compiled in, so each gamma is its own pipeline)."""
+    pipe_for: routing overrides (``routing_of``) -> the pipeline of ``cfg.with_routing(**overrides)`` (the
+    ``route_radius`` and ``eq18_routing`` variants; routing is compiled in, so each is its own pipeline)."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -508,10 +519,11 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 continue
             if path(name).exists():
                 evals[name] = json.loads(path(name).read_text())
-                if "gamma_route" in how and evals[name].get("gamma_route", how["gamma_route"]) != how["gamma_route"]:
-                    # (files of b79359a and before do not record it: their name is their gamma, two decimals)
-                    raise ValueError(f"{path(name)} was evaluated with gamma_route="
-                                     f"{evals[name].get('gamma_route')!r}, not {how['gamma_route']!r}; delete it to re-play")
+                for k, v in routing_of(how).items():
+                    # (files of b79359a and before do not record gamma_route: their name is their gamma, two decimals)
+                    if evals[name].get(k, v) != v:
+                        raise ValueError(f"{path(name)} was evaluated with {k}={evals[name].get(k)!r}, not {v!r}; "
+                                         "delete it to re-play")
                 fx = evals[name].get("first_expert")
                 if _plain(how, "all") and fx is not None:
                     starts[proto(how)] = (np.asarray(fx["t0"]), np.asarray(fx["p0"]))
@@ -571,10 +583,10 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     continue
             t0 = time.time()
             w, p = worlds, pipe
-            if "gamma_route" in how:
+            if routing_of(how):
                 if pipe_for is None:
-                    raise ValueError(f"evaluation {name} needs a pipeline per routing threshold (pipe_for)")
-                p = pipe_for(how["gamma_route"])
+                    raise ValueError(f"evaluation {name} needs a pipeline for its routing (pipe_for)")
+                p = pipe_for(routing_of(how))
                 t0 = time.time()  # its evaluation's time, not its pipeline's build
             if how.get("plans") == "errors":  # the same tasks and seeds, plans corrupted on purpose
                 plan_fn = adapt.injected_plans(cfg.plan_errors)
@@ -598,8 +610,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["experts_live"] = int(jnp.sum(memory.valid))
-            if "gamma_route" in how:
-                res["gamma_route"] = how["gamma_route"]
+            res.update(routing_of(how))
             record(name, res, time.time() - t0)
     return evals
 
@@ -651,7 +662,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
         if "no_merge" in cfg.ablations:
             no_merge = run_no_merge(pipe, cfg, worlds, st, out, monolithic="full_ft" in cfg.baselines, log=log,
                                     metrics=metrics, clock=clock)
-        pipe_for = lambda g: build_pipeline(cfg.with_gamma_route(g), worlds.n, cache, log=log, planner=llm)  # noqa: E731
+        pipe_for = lambda r: build_pipeline(cfg.with_routing(**r), worlds.n, cache, log=log, planner=llm)  # noqa: E731
         evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock, no_merge=no_merge,
                                 pipe_for=pipe_for)
     studies = run_studies(cfg, out, log=log)

@@ -388,7 +388,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     # The routing-radius ablation on resume: at the run's own gamma (0.5) it plays MoEC's episode world for
     # world (here the cached pipeline: the same routing config is the same compiled pipeline), and a larger
     # gamma reaches the routing: fewer steps on experts.
-    assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups,no_merge,route_radius",
+    assert run.main(["--resume", str(tmp_path / "cut"), "--set", "ablations=groups,no_merge,route_radius,eq18_routing",
                      "route_gammas=0.5,0.95"], cache=cache) == 0
     rr = json.loads((tmp_path / "cut" / "results.json").read_text())["evaluations"]
     same = ("world_success", "world_steps", "world_experts", "tasks")
@@ -398,10 +398,14 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert rr["moec_route_0.95"]["gamma_route"] == 0.95
     assert {k: rr[k] for k in more["evaluations"]} == more["evaluations"]  # earlier evaluations reused
     assert "## Routing radius" in (tmp_path / "cut" / "report.md").read_text()
+    # App. A.1's Eq. 18 routing over the same frozen memory: its own pipeline, recorded as such.
+    assert rr["moec_eq18"]["routing_variant"] == "uncertainty" and len(rr["moec_eq18"]["world_success"]) == len(
+        rr["moec"]["world_success"])
+    assert "## Uncertainty-aware routing" in (tmp_path / "cut" / "report.md").read_text()
     from experiments import route_radius
     assert route_radius.main([str(tmp_path / "cut"), "--out", str(tmp_path / "rr")]) == 0
     rows = json.loads((tmp_path / "rr" / "results.json").read_text())["all"]["rows"]
-    assert [r["variant"] for r in rows] == ["moec", "moec_route_0.50", "moec_route_0.95"]
+    assert [r["variant"] for r in rows] == ["moec", "moec_route_0.50", "moec_route_0.95", "moec_eq18"]
     assert rows[1]["vs_moec"]["wins"] == rows[1]["vs_moec"]["losses"] == 0
     with pytest.raises(SystemExit):  # only seed 0 is there: nothing left to select gamma on
         route_radius.main([str(tmp_path / "cut"), "--out", str(tmp_path / "rr"), "--confirm", "0"])
