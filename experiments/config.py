@@ -188,6 +188,9 @@ class RunConfig:
                 self.adapt.moec.replace(gamma_route=g)  # MoECConfig's own range check names the allowed values
             except (ValueError, TypeError) as e:
                 raise ValueError(f"route_gammas: {g!r} is not a valid adapt.moec.gamma_route ({e})") from None
+        if "eq18_routing" in self.ablations and self.adapt.moec.routing_variant == "uncertainty":
+            raise ValueError("ablation eq18_routing compares Eq. 18 with the run's routing, but "
+                             "adapt.moec.routing_variant='uncertainty' already is Eq. 18; drop one of them")
         if "plan_errors" in self.ablations and not any(self.plan_errors.rate(k) for k in ("drop", "count", "swap")):
             raise ValueError("ablation plan_errors needs a non-zero plan_errors.drop_rate, count_rate or swap_rate")
         if self.study.seed != StudyConfig().seed:

@@ -370,7 +370,7 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
         out.append(("moec_plan_errors", {"memory": "all", "plans": "errors"}))
     if "route_radius" in cfg.ablations:  # Sec. 3.2's fallback gamma, which the paper leaves open
         out += [(route_variant(g), {"memory": "all", "gamma_route": float(g)}) for g in cfg.route_gammas]
-    if "eq18_routing" in cfg.ablations and cfg.adapt.moec.routing_variant != "uncertainty":  # App. A.1's variant
+    if "eq18_routing" in cfg.ablations:  # App. A.1's variant (RunConfig refuses it on a run that routes with it)
         out.append(("moec_eq18", {"memory": "all", "routing_variant": "uncertainty"}))
     return out
 
