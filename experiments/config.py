@@ -246,7 +246,11 @@ class RunConfig:
     def with_routing(self, **routing) -> "RunConfig":
         """This config with routing fields of ``adapt.moec`` replaced (``gamma_route``, Sec. 3.2's fallback threshold;
         ``routing_variant``, Eq. 6 or Eq. 18), validated."""
-        return dataclasses.replace(self, adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(**routing)))
+        # The routing ablations are left out: this config builds a variant's pipeline, and eq18_routing is refused
+        # on a config that already routes with Eq. 18.
+        ablations = tuple(a for a in self.ablations if a not in ("route_radius", "eq18_routing"))
+        return dataclasses.replace(self, ablations=ablations,
+                                   adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(**routing)))
 
     def with_gamma_route(self, gamma: float) -> "RunConfig":
         """This config with the routing fallback threshold ``adapt.moec.gamma_route = gamma`` (Sec. 3.2)."""

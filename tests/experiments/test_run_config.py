@@ -270,5 +270,7 @@ def test_route_gammas_are_validated_and_name_their_variants():
     assert cfg.pipeline_config().moec.gamma_route == 0.5  # the run's own routing is untouched
     eq18 = dict(run.variants(C.apply_overrides(d, ["ablations=eq18_routing"]), None))
     assert eq18["moec_eq18"] == {"memory": "all", "routing_variant": "uncertainty"}
+    both = C.apply_overrides(d, ["ablations=eq18_routing,llm_judge"]).with_routing(routing_variant="uncertainty")
+    assert both.pipeline_config().moec.routing_variant == "uncertainty" and both.ablations == ("llm_judge",)
     with pytest.raises(ValueError, match="already is Eq. 18"):
         C.apply_overrides(d, ["ablations=eq18_routing", "adapt.moec.routing_variant=uncertainty"])
