@@ -252,9 +252,6 @@ class RunConfig:
         return dataclasses.replace(self, ablations=ablations,
                                    adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(**routing)))
 
-    def with_gamma_route(self, gamma: float) -> "RunConfig":
-        """This config with the routing fallback threshold ``adapt.moec.gamma_route = gamma`` (Sec. 3.2)."""
-        return self.with_routing(gamma_route=float(gamma))
 
     def static_params(self) -> StaticEnvParams:
         sea = max(4, round(self.world_height * StaticEnvParams.sea_level / StaticEnvParams.height))

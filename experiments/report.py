@@ -648,6 +648,11 @@ def compile_note(meta: dict) -> str:
             f"loaded from the compile cache)")
 
 
+def route_variant(gamma: float) -> str:
+    """The ``route_radius`` ablation's variant name for fallback threshold ``gamma`` (``moec_route_0.70``)."""
+    return f"moec_route_{float(gamma):.2f}"
+
+
 def route_variants(evals: dict) -> list[tuple[float, str]]:
     """(gamma, name) of the ``route_radius`` ablation's evaluations (``moec_route_<gamma>``), by gamma."""
     out = []

@@ -21,15 +21,15 @@ against the base.  Writes ``DIR/results.json`` and ``DIR/report.md``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from experiments import report, stats
-import json
-
-from experiments.seeds import SAME_EXCEPT, _normalised, per_task, save, seed_interval, world_tasks
+from experiments.arms import _paired
+from experiments.seeds import SAME_EXCEPT, _normalised, per_task, save, world_tasks
 from moec_jax.infra import checks
 
 
@@ -73,7 +73,8 @@ def _runs_by_seed(runs: list[tuple[dict, dict]]) -> dict[int, tuple[dict, dict]]
 
 
 def _gamma(cfg: dict) -> float:
-    return float(cfg.get("adapt", {}).get("moec", {}).get("gamma_route", 0.5))
+    """The fallback threshold a run adapted with (``adapt.moec.gamma_route``, its default where unsaved)."""
+    return float(_normalised(cfg)["adapt"]["moec"]["gamma_route"])
 
 
 def _compare(evals_by_seed: dict[int, dict], name: str, ref: str) -> dict:
@@ -84,10 +85,8 @@ def _compare(evals_by_seed: dict[int, dict], name: str, ref: str) -> dict:
         a += list(x)
         b += list(y)
         per.append(float(100 * (np.mean(x) - np.mean(y))))
-    c = stats.paired_counts(a, b)
-    lo, hi = stats.bootstrap_diff_ci(a, b)
-    return {**c, "diff": float(100 * (np.mean(a) - np.mean(b))), "diff_ci95": [100 * lo, 100 * hi],
-            "diff_per_seed": per, "diff_ci95_seeds": seed_interval(per)}
+    c = _paired(a, b, per)  # experiments.arms' pooled comparison; its world-level difference in points here
+    return {**c, "diff": 100 * c["diff"], "diff_ci95": [100 * x for x in c["diff_ci95"]]}
 
 
 def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
@@ -100,7 +99,7 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
     own = sorted({_gamma(runs[s][0]) for s in seeds})
     rows = []
     extra = [(own[0], "moec_eq18")] if all("moec_eq18" in ev for ev in evals.values()) else []  # App. A.1's routing
-    for g, name in [(own[0], "moec")] + [(g, f"moec_route_{g:.2f}") for g in gammas] + extra:
+    for g, name in [(own[0], "moec")] + [(g, report.route_variant(g)) for g in gammas] + extra:
         shares = [report._expert_share(ev[name]) for ev in evals.values()]
         rows.append({"variant": name, "gamma_route": g, "seeds": seeds,
                      "success": float(100 * np.mean([np.mean(ev[name]["world_success"]) for ev in evals.values()])),
@@ -119,7 +118,7 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
     per_seed = {str(s): {"base": float(100 * np.mean(evals[s]["base"]["world_success"])),
                          **{r["variant"]: float(100 * np.mean(evals[s][r["variant"]]["world_success"])) for r in rows}}
                 for s in seeds}
-    return {"seeds": seeds, "gamma_route_adapted": own, "protocol": runs[seeds[0]][0].get("protocols", ["held_out"])[0],
+    return {"seeds": seeds, "gamma_route_adapted": own, "protocol": _normalised(runs[seeds[0]][0])["protocols"][0],
             "base": base, "rows": rows, "tasks": tasks, "per_seed": per_seed}
 
 

@@ -369,7 +369,7 @@ def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
         out.append(("base_plan_errors", {"memory": "empty", "plans": "errors"}))
         out.append(("moec_plan_errors", {"memory": "all", "plans": "errors"}))
     if "route_radius" in cfg.ablations:  # Sec. 3.2's fallback gamma, which the paper leaves open
-        out += [(route_variant(g), {"memory": "all", "gamma_route": float(g)}) for g in cfg.route_gammas]
+        out += [(report.route_variant(g), {"memory": "all", "gamma_route": float(g)}) for g in cfg.route_gammas]
     if "eq18_routing" in cfg.ablations:  # App. A.1's variant (RunConfig refuses it on a run that routes with it)
         out.append(("moec_eq18", {"memory": "all", "routing_variant": "uncertainty"}))
     return out
@@ -382,11 +382,6 @@ ROUTING_KEYS = ("gamma_route", "routing_variant")
 def routing_of(how: dict) -> dict:
     """The routing overrides of an evaluation variant (``{}``: the run's own routing)."""
     return {k: how[k] for k in ROUTING_KEYS if k in how}
-
-
-def route_variant(gamma: float) -> str:
-    """The ``route_radius`` ablation's variant name for fallback threshold ``gamma`` (``moec_route_0.70``)."""
-    return f"moec_route_{float(gamma):.2f}"
 
 
 def max_batch(cfg) -> int:

@@ -8,7 +8,7 @@ import pytest
 
 from envs import tasks as task_lib
 
-from experiments import config as C, run
+from experiments import config as C, report, run
 from experiments.report import markdown_table
 from moec_jax.rl.rollout import evaluate_tasks
 
@@ -258,7 +258,7 @@ def test_resume_relocates_a_gone_checkouts_shipped_checkpoints_and_records_the_m
 def test_route_gammas_are_validated_and_name_their_variants():
     d = C.preset("default")
     assert C.apply_overrides(d, ["route_gammas=0.55,0.9"]).route_gammas == (0.55, 0.9)
-    assert run.route_variant(0.6) == "moec_route_0.60"
+    assert report.route_variant(0.6) == "moec_route_0.60"
     for bad, needle in (("route_gammas=0.605", "two decimals"), ("route_gammas=0.6,0.6", "each once"),
                         ("route_gammas=1.5", "route_gammas: 1.5"), ("route_gammas=", "at least one")):
         with pytest.raises(ValueError, match=needle):
@@ -266,7 +266,7 @@ def test_route_gammas_are_validated_and_name_their_variants():
     cfg = C.apply_overrides(d, ["ablations=route_radius", "route_gammas=0.7"])
     names = dict(run.variants(cfg, None))
     assert names["moec_route_0.70"] == {"memory": "all", "gamma_route": 0.7}
-    assert cfg.with_gamma_route(0.7).pipeline_config().moec.gamma_route == 0.7
+    assert cfg.with_routing(gamma_route=0.7).pipeline_config().moec.gamma_route == 0.7
     assert cfg.pipeline_config().moec.gamma_route == 0.5  # the run's own routing is untouched
     eq18 = dict(run.variants(C.apply_overrides(d, ["ablations=eq18_routing"]), None))
     assert eq18["moec_eq18"] == {"memory": "all", "routing_variant": "uncertainty"}
