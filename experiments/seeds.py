@@ -240,22 +240,27 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
 
 
 def own_context_by_tag(adaptations: list[dict]) -> dict | None:
-    """Per subgoal tag, over the inserted heads of all runs: how many, and the mean success and death rates of
-    the base head and the new head on the report copies of C_fail and on the fresh worlds of the context (each
-    head's own-context check, ``trained[].own``).  None unless every trained head records its copies' deaths
-    (runs before the check counted them)."""
+    """Per subgoal tag, over all runs: how many heads were trained and how many inserted, and over the inserted
+    ones the mean success and death rates of the base head and the new head on the report copies of C_fail and on
+    the fresh worlds of the context (each head's own-context check, ``trained[].own``; None for a tag with no
+    inserted head).  None unless every trained head records its copies' deaths (runs before the check counted
+    them).  Set beside each other, the two columns tell a head that learned its context from one that learned
+    C_fail's world by heart."""
     heads = [t for a in adaptations for h in a.get("rounds", []) for t in h.get("trained", [])]
     if not heads or not all("deaths" in (t.get("own") or {}) for t in heads):
         return None
-    out = {}
+    trained, out = {}, {}
     for t in heads:
+        tag = t["subgoal"].split()[1]  # "mine iron_ore x3" -> iron_ore
+        trained[tag] = trained.get(tag, 0) + 1
+        out.setdefault(tag, [])
         if t.get("inserted"):
-            tag = t["subgoal"].split()[1]  # "mine iron_ore x3" -> iron_ore
-            out.setdefault(tag, []).append(t["own"])
+            out[tag].append(t["own"])
     keys = (("report", "report"), ("report_deaths", "report"), ("fresh", "fresh"), ("fresh_deaths", "fresh"))
-    return {tag: {"heads": len(owns), **{k: {h: float(np.mean([(o["deaths"] if k.endswith("deaths") else o)[s][h]
-                                                              for o in owns])) for h in ("base", "expert")}
-                                         for k, s in keys}}
+    mean = lambda owns, k, s, h: (float(np.mean([(o["deaths"] if k.endswith("deaths") else o)[s][h] for o in owns]))  # noqa: E731
+                                  if owns else None)
+    return {tag: {"trained": trained[tag], "heads": len(owns),
+                  **{k: {h: mean(owns, k, s, h) for h in ("base", "expert")} for k, s in keys}}
             for tag, owns in sorted(out.items())}
 
 
@@ -343,14 +348,17 @@ def markdown(pooled: dict) -> str:
                          f"worlds of the context {f(d['fresh_deaths_before'])} -> {f(d['fresh_deaths_after'])} %.")
         lines.append("")
     if "own_context_by_tag" in pooled:
-        lines += ["Inserted heads by subgoal tag, pooled over seeds: mean success and deaths (the agent's health reached 0 "
-                  "within the budget) of the base head -> the new head on the held-out copies of each head's failure "
-                  "state (report set) and on fresh worlds of its context (`trained[].own` of each run).", "",
-                  "| tag | heads | own copies: success | own copies: died | fresh worlds: success | fresh worlds: died |",
-                  "|---|---:|---:|---:|---:|---:|"]
+        lines += ["Heads by subgoal tag, pooled over seeds: how many were trained and inserted, and over the inserted "
+                  "ones the mean success and deaths (the agent's health reached 0 within the budget) of the base head -> "
+                  "the new head on the held-out copies of each head's failure state (report set) and on fresh worlds of "
+                  "its context (`trained[].own` of each run). A head whose gain on the copies is not matched on the "
+                  "fresh worlds learned C_fail's world rather than its context; the evaluation's worlds are fresh.", "",
+                  "| tag | trained | inserted | own copies: success | own copies: died | fresh worlds: success | "
+                  "fresh worlds: died |", "|---|---:|---:|---:|---:|---:|---:|"]
         for tag, t in pooled["own_context_by_tag"].items():
-            lines.append(f"| {tag} | {t['heads']} | " + " | ".join(
-                f"{f(t[k]['base'])} -> {f(t[k]['expert'])}" for k in ("report", "report_deaths", "fresh", "fresh_deaths"))
+            lines.append(f"| {tag} | {t.get('trained', '-')} | {t['heads']} | " + " | ".join(
+                f"{f(t[k]['base'])} -> {f(t[k]['expert'])}" if t["heads"] else "-"
+                for k in ("report", "report_deaths", "fresh", "fresh_deaths"))
                 + " |")
         lines.append("")
     lines.append(f"Wall time per run: {', '.join(f'{w:.0f} s' for w in pooled['wall_s'])}.")

@@ -200,15 +200,18 @@ def test_own_context_by_tag_by_hand():
                                  head("mine logs x1", False, (0.0, 0.0), (1.0, 1.0))]}]}
     b = {"rounds": [{"trained": [head("mine iron_ore x5", True, (0.0, 0.5), (0.5, 0.75))]}]}
     t = seeds.own_context_by_tag([a, b])
-    assert list(t) == ["iron_ore"]  # the logs head was not inserted
-    assert t["iron_ore"]["heads"] == 2
+    assert list(t) == ["iron_ore", "logs"]
+    assert (t["iron_ore"]["trained"], t["iron_ore"]["heads"]) == (2, 2)
+    assert (t["logs"]["trained"], t["logs"]["heads"]) == (1, 0)  # trained, not inserted: no means
+    assert t["logs"]["report"] == {"base": None, "expert": None}
     assert t["iron_ore"]["report"] == {"base": 0.25, "expert": 0.75}
     assert t["iron_ore"]["report_deaths"] == {"base": 0.25, "expert": 0.5}
     del b["rounds"][0]["trained"][0]["own"]["deaths"]
     assert seeds.own_context_by_tag([a, b]) is None  # a run from before the check counted deaths
     md = seeds.markdown({"seeds": [0], "runs": ["r"], "protocols": {}, "wall_s": [1.0],
                          "own_context_by_tag": seeds.own_context_by_tag([a])})
-    assert "| iron_ore | 1 | 50.0 -> 100.0 | 0.0 -> 25.0 | 50.0 -> 100.0 | 0.0 -> 25.0 |" in md
+    assert "| iron_ore | 1 | 1 | 50.0 -> 100.0 | 0.0 -> 25.0 | 50.0 -> 100.0 | 0.0 -> 25.0 |" in md
+    assert "| logs | 1 | 0 | - | - | - | - |" in md
 
 
 def test_run_clock_records_compiles_per_process_and_stops_listening_when_closed(tmp_path):
