@@ -35,6 +35,9 @@ from moec_jax.infra.io import write_atomic, write_json
 
 SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = report.SUMMARY_VARIANTS  # base, full_ft, moec and, where every run evaluated it, moec_no_merge
+# The pairs pooled over seeds: the summary's (MoEC against the base, full fine-tuning and its no-merge arm) and
+# full fine-tuning against the base (what a monolithic learner does to the controller it starts from).
+PAIRS = (*report.SUMMARY_PAIRS, ("full_ft", "base"))
 # Run configs store checkpoints as absolute paths; the shipped ones (package data) then differ by the checkout
 # a run was made from (``/work/a/moec_jax/checkpoints/backbone`` and ``/work/b/...``) though they are one file.
 SHIPPED_CHECKPOINTS = ("backbone", "encoder_ckpt")
@@ -200,7 +203,7 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                 t["expert_step_share"] = float(sum(r.get("expert_steps", 0) for r in rows) / max(1, sum(steps)))
         ok = all(lay is not None for lay in layouts)
         entry["groups"] = per_group(per, [*variants[:1], *table2_variants(per), *variants[1:]], layouts if ok else None)
-        for a, b in report.SUMMARY_PAIRS:
+        for a, b in PAIRS:
             if a in pooled and b in pooled:
                 pr = report.paired({a: {"world_success": pooled[a]}, b: {"world_success": pooled[b]}}, a, b)
                 per_seed = [float(np.mean(e[a]["world_success"]) - np.mean(e[b]["world_success"])) for e in per]

@@ -96,6 +96,25 @@ def test_batched_variants_are_sized_by_what_can_share_an_episode(tmp_path):
         seeds.pool([a, ({**b[0], "trials": 3}, b[1])])
 
 
+def test_pooled_full_fine_tuning_pairs_count_the_worlds_by_hand():
+    """Two committed seeds of the default preset with the monolithic baseline: the pooled pairs against full
+    fine-tuning (MoEC's, and full fine-tuning's against the base) are the wins and losses over both seeds' worlds."""
+    from pathlib import Path
+    from experiments import seeds
+    root = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "runs" / "updates_32_d88559a" / "full_ft"
+    runs = [seeds.load(root / f"seed_{s}") for s in (0, 1)]
+    paired = seeds.pool(runs)["protocols"]["held_out"]["paired"]
+    ev = [r["evaluations"] for _, r in runs]
+    for a, b in (("moec", "full_ft"), ("full_ft", "base")):
+        x = [w for e in ev for w in e[a]["world_success"]]
+        y = [w for e in ev for w in e[b]["world_success"]]
+        wins, losses = sum(p and not q for p, q in zip(x, y)), sum(q and not p for p, q in zip(x, y))
+        got = paired[f"{a}_vs_{b}"]
+        assert (got["wins"], got["losses"], got["worlds"]) == (wins, losses, len(x))
+        assert got["diff"] == pytest.approx((wins - losses) / len(x))
+    assert paired["moec_vs_full_ft"]["wins"] > paired["moec_vs_full_ft"]["losses"]  # these two seeds: +34 / -6
+
+
 def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_trials_bar():
     """The pooled per-task table maps worlds to tasks as ``make_worlds`` lays them out: each task's pooled
     rate equals the mean of the seeds' own per-task rates (equal trials per seed); hand-made worlds check the
