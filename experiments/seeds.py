@@ -279,13 +279,14 @@ def markdown(pooled: dict) -> str:
         lines.append("")
         for k, pr in e["paired"].items():
             a, b = k.split("_vs_")
+            learned = "adapts its own memory" if "moec" in k else "fine-tunes its own policy"
             lines.append(f"- {a} vs {b}, all {pr['worlds']} worlds of the {len(pooled['seeds'])} seeds paired: "
                          f"+{pr['wins']} / -{pr['losses']} (both solved {pr['both']}), exact McNemar p = "
                          f"{report._p(pr['p_value'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
                          f"over worlds [{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}]; per seed "
                          + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"])
                          + (f"; t interval over seeds [{100 * pr['diff_ci95_seeds'][0]:+.1f}, "
-                            f"{100 * pr['diff_ci95_seeds'][1]:+.1f}] (each seed adapts its own memory, so its worlds "
+                            f"{100 * pr['diff_ci95_seeds'][1]:+.1f}] (each seed {learned}, so its worlds "
                             f"are not independent: this is the interval that counts the seeds)"
                             if pr.get("diff_ci95_seeds") else "") + ".")
         if "tasks_moec_vs_base" in e:

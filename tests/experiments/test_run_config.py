@@ -113,6 +113,8 @@ def test_pooled_full_fine_tuning_pairs_count_the_worlds_by_hand():
         assert (got["wins"], got["losses"], got["worlds"]) == (wins, losses, len(x))
         assert got["diff"] == pytest.approx((wins - losses) / len(x))
     assert paired["moec_vs_full_ft"]["wins"] > paired["moec_vs_full_ft"]["losses"]  # these two seeds: +34 / -6
+    md = seeds.markdown(seeds.pool(runs))
+    assert "- full_ft vs base, all 120 worlds" in md and "(each seed fine-tunes its own policy, so" in md
 
 
 def test_pooled_per_task_table_matches_each_seeds_task_rates_and_counts_the_trials_bar():
