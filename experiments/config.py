@@ -252,7 +252,6 @@ class RunConfig:
         return dataclasses.replace(self, ablations=ablations,
                                    adapt=dataclasses.replace(self.adapt, moec=self.adapt.moec.replace(**routing)))
 
-
     def static_params(self) -> StaticEnvParams:
         sea = max(4, round(self.world_height * StaticEnvParams.sea_level / StaticEnvParams.height))
         return StaticEnvParams(size=self.world_size, height=self.world_height, sea_level=sea)

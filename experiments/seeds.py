@@ -355,8 +355,8 @@ def markdown(pooled: dict) -> str:
         lines += ["Heads by subgoal tag, pooled over seeds: how many were trained and inserted, and over the inserted "
                   "ones the mean success and deaths (the agent's health reached 0 within the budget) of the base head -> "
                   "the new head on the held-out copies of each head's failure state (report set) and on fresh worlds of "
-                  "its context (`trained[].own` of each run). A head whose gain on the copies is not matched on the "
-                  "fresh worlds learned C_fail's world rather than its context; the evaluation's worlds are fresh.", "",
+                  "its context (`trained[].own` of each run). A gain on the copies that the fresh worlds do not match is "
+                  "specific to C_fail's world, not its context (a reading: the held-out evaluation's worlds are fresh).", "",
                   "| tag | trained | inserted | own copies: success | own copies: died | fresh worlds: success | "
                   "fresh worlds: died |", "|---|---:|---:|---:|---:|---:|---:|"]
         for tag, t in pooled["own_context_by_tag"].items():
