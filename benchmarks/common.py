@@ -12,6 +12,7 @@ import numpy as np
 
 
 def machine_info() -> dict:
+    """The machine and package versions a benchmark ran on (recorded beside every timing)."""
     import importlib.metadata as md
 
     def ver(p):
@@ -22,8 +23,13 @@ def machine_info() -> dict:
 
     from moec_jax.infra.io import cpu_kind, cpu_model
     cpu = cpu_model()
+    try:
+        load = os.getloadavg()  # 1, 5, 15 minutes: was anything else running?
+    except OSError:
+        load = None
     return {
         "platform": platform.platform(), "cpu": cpu, "cpu_kind": cpu_kind(), "cpu_count": os.cpu_count(),
+        "load_average": load,
         "jax_backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
         "python": sys.version.split()[0],
         "versions": {p: ver(p) for p in ("jax", "jaxlib", "flax", "optax", "brax", "numpy", "craftax")},

@@ -44,7 +44,7 @@ from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER, load_enc
 from moec_jax.rl.rollout import random_policy
 
 
-def _worlds(n: int) -> adapt.Worlds:
+def make_worlds(n: int) -> adapt.Worlds:
     per = -(-n // len(DEFAULT_TASKS))
     w = adapt.make_worlds(DEFAULT_TASKS, per, 1500, 3000)
     idx = np.arange(n)
@@ -52,7 +52,7 @@ def _worlds(n: int) -> adapt.Worlds:
                         w.plan_lens[idx])
 
 
-def _memory(spec: C.ControllerSpec, base_head, k: int, key) -> mem_lib.ExpertMemory:
+def make_memory(spec: C.ControllerSpec, base_head, k: int, key) -> mem_lib.ExpertMemory:
     """A memory with ``k`` experts over the plans' motor subgoals (keys random unit vectors, heads the
     base head plus small noise), so routing and the per-world head gather do real work."""
     m = spec.moec
@@ -76,8 +76,8 @@ def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone
     pc = dataclasses.replace(pc, moec=pc.moec.replace(delta_novel=novel, delta_merge=merge))
     spec = adapt.controller_spec(policy, enc_cfg, pc)
     cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"], encoder=enc_params[encoder])
-    worlds = _worlds(n)
-    memory = _memory(spec, params["head"], experts, jax.random.PRNGKey(7))
+    worlds = make_worlds(n)
+    memory = make_memory(spec, params["head"], experts, jax.random.PRNGKey(7))
     cb = judge_lib.JudgeCallback(judge_lib.make_judge("rule"), policy.sp)
     init = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, pc.moec.embed_dim))
     carry0 = init(jax.random.split(jax.random.PRNGKey(0), n), worlds.params, worlds.plans, worlds.plan_lens)

@@ -28,17 +28,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import sys
 import time
 
-import flax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from benchmarks.common import machine_info
 from moec_jax import (
     MoECConfig, RouteCache, create_memory, gather_heads, route, route_decisions, routed_head_params,
     select_head_params,
@@ -147,24 +144,6 @@ def make_fns(cfg: MoECConfig, max_decisions: int):
     return dict(route=jax.jit(route_fn), decisions=jax.jit(decisions_fn), gather=jax.jit(gather_fn),
                 step_route_all=jax.jit(step_route_all), step_cached=jax.jit(step_cached),
                 step_decisions=jax.jit(step_decisions), step_no_memory=jax.jit(step_no_memory))
-
-
-def machine_info():
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    return dict(platform=platform.platform(), cpu=cpu, cpu_count=os.cpu_count(),
-                load_average_at_end=load, jax_backend=jax.default_backend(),
-                devices=[str(d) for d in jax.devices()],
-                versions=dict(jax=jax.__version__, flax=flax.__version__, numpy=np.__version__,
-                              python=sys.version.split()[0]))
 
 
 def main(argv=None):

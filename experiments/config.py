@@ -21,7 +21,7 @@ Presets (``python -m experiments.run --preset NAME``):
 * ``paper`` -- the full protocol: all 77 tasks, 10 trials, the clip encoder, Table 5's
   step limits, every baseline, ablation and study; episodes drop their ended worlds into smaller
   batches (``adapt.compact_min=64``: the same results, 1.7x faster evaluations at 462 worlds,
-  ``benchmarks.eval_compaction``).
+  ``benchmarks.equivalence.eval_compaction``).
 * ``smoke`` -- two subgoal tasks, tiny budgets: a plumbing check in about a minute.
 * ``random`` -- the random agent (uniform over valid actions) on all tasks.
 """
@@ -37,6 +37,7 @@ from envs.types import StaticEnvParams
 from experiments.studies import StudyConfig
 from moec_jax.adapt.evaluation import PROTOCOLS
 from moec_jax.adapt.pipeline import PipelineConfig
+from moec_jax.adapt.variants import MEMORY_FRACTIONS  # noqa: F401 (Fig. 3; re-exported)
 from moec_jax.core.config import (CALIBRATED_THRESHOLDS, FAILURE_THRESHOLDS, PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL,
                                   MoECConfig)
 from moec_jax.infra import checks, config as config_lib
@@ -50,7 +51,6 @@ ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge", "plan_errors", "r
 STUDIES = ("sequential", "head_vs_full", "spread")
 JUDGES = ("rule", "llm")
 PLANNERS = ("graph", "llm")
-MEMORY_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)  # Fig. 3
 
 DEFAULT_TASKS = ("wooden_pickaxe", "stone_pickaxe", "iron_pickaxe", "redstone_torch", "gold_ingot", "diamond_pickaxe",
                  "iron_helmet", "yellow_dye", "cooked_beef", "wheat_seeds")
@@ -140,7 +140,7 @@ class RunConfig:
     eval_copies: int = 1
     route_gammas: tuple[float, ...] = (0.6, 0.7, 0.8)
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
-    # ppo_updates = 32: the learning curves of `python -m experiments.expert_curves`
+    # ppo_updates = 32: the learning curves of `python -m experiments.analysis.expert_curves`
     # (benchmarks/results/expert_curves.json) level off at 48-56 updates (own-context success 19.5 % -> 43-45 %) and
     # reach 39 % at 32.  48 was the default until ``d88559a``; with it the preset took 557-787 s over twelve seeds,
     # over issue #17's 10 minutes in seven, and the experts' PPO was 55 % of a run.  No update schedule anneals, so
@@ -204,7 +204,7 @@ class RunConfig:
         if self.thresholds == "failures" and self.adapt.encoder not in FAILURE_THRESHOLDS:
             raise ValueError(f"thresholds='failures' has no failure-context calibration for adapt.encoder="
                              f"{self.adapt.encoder!r} (calibrated: {sorted(FAILURE_THRESHOLDS)}); use thresholds="
-                             "calibrated|paper|manual or run python -m experiments.expert_curves --calibrate-only")
+                             "calibrated|paper|manual or run python -m experiments.analysis.expert_curves --calibrate-only")
         if self.thresholds != "manual":
             paper = MoECConfig()
             if (self.adapt.moec.delta_novel, self.adapt.moec.delta_merge) != (paper.delta_novel, paper.delta_merge):

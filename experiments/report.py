@@ -21,6 +21,7 @@ from envs.env import DAMAGE_SOURCES
 from experiments.stats import bootstrap_diff_ci, fmt_p as _p, paired_counts, sign_test  # noqa: F401 (re-exported)
 from moec_jax.adapt.deaths import death_counts
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
+from moec_jax.adapt.variants import route_variant  # noqa: F401 (re-exported)
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC",
@@ -118,7 +119,7 @@ def expert_attribution(evals: dict, name: str = "moec", ref: str = "base") -> di
     / losses and the exact McNemar p; ``alone``: the same on the worlds that ran this slot and no other.
     Descriptive, not one head's counterfactual: which worlds run a slot after the first expert depends on
     what the earlier experts did, and a world's outcome includes every routing decision after the episodes
-    part (``python -m experiments.expert_attribution`` pairs each world's *first* expert, fixed before
+    part (``python -m experiments.analysis.expert_attribution`` pairs each world's *first* expert, fixed before
     they part).  ``none``: the worlds that ran no slot, where both evaluations should play the same
     episode (wins = losses = 0 is consistent with that).  None when either evaluation lacks the per-world
     records."""
@@ -213,10 +214,10 @@ def death_table(counts: dict) -> str:
 
 
 def first_expert_pooled(evals: dict, adaptation: dict) -> dict | None:
-    """Each world's first expert against the base from the same step (``experiments.first_expert.pool`` of the
+    """Each world's first expert against the base from the same step (``experiments.analysis.first_expert.pool`` of the
     ``moec`` and ``base`` evaluations' ``first_expert`` records), with ``by_slot`` (the same counts per
     memory slot); None for runs without the records."""
-    from experiments import first_expert
+    from experiments.analysis import first_expert
     got = first_expert.from_evals(evals, slot_tags(adaptation.get("memory")))
     if got is None:
         return None
@@ -369,7 +370,7 @@ def attribution_note(evals: dict) -> list[str]:
             f"controller {n['ref_successes']} (+{n['wins']}/-{n['losses']})"
             + (": consistent with both playing the same episode there. On a head's worlds the difference is the "
                "memory's (every routing decision after the first expert's), not that head's alone; the "
-               "first-expert pairing (below where the run recorded it, else `python -m experiments.expert_attribution`) "
+               "first-expert pairing (below where the run recorded it, else `python -m experiments.analysis.expert_attribution`) "
                "is the counterfactual." if same
                else ": **they differ although no expert ran**, so something other than routing differs between "
                     "the two evaluations and the per-head differences above cannot be read as the experts' doing."),
@@ -648,11 +649,6 @@ def compile_note(meta: dict) -> str:
             f"loaded from the compile cache)")
 
 
-def route_variant(gamma: float) -> str:
-    """The ``route_radius`` ablation's variant name for fallback threshold ``gamma`` (``moec_route_0.70``)."""
-    return f"moec_route_{float(gamma):.2f}"
-
-
 def route_variants(evals: dict) -> list[tuple[float, str]]:
     """(gamma, name) of the ``route_radius`` ablation's evaluations (``moec_route_<gamma>``), by gamma."""
     out = []
@@ -662,7 +658,7 @@ def route_variants(evals: dict) -> list[tuple[float, str]]:
     return sorted(out)
 
 
-def _expert_share(e: dict) -> tuple[int, int]:
+def expert_share(e: dict) -> tuple[int, int]:
     """(steps on memory experts, all steps) over an evaluation's tasks."""
     exp = sum(t.get("expert_steps", 0) for t in e["tasks"].values())
     return exp, exp + sum(t.get("base_steps", 0) + t.get("macro_steps", 0) for t in e["tasks"].values())
@@ -676,7 +672,7 @@ def route_radius_rows(evals: dict, gamma: float, variants: list[tuple[float, str
     rows = []
     for g, n in [(gamma, "moec")] + (route_variants(evals) if variants is None else variants):
         e = evals[n]
-        exp, tot = _expert_share(e)
+        exp, tot = expert_share(e)
         dead = e.get("world_death")
         rows.append({"variant": n, "gamma_route": g, "success": float(np.mean([t["success_rate"] for t in e["tasks"].values()])),
                      "expert_steps": exp, "steps": tot, "died": None if dead is None else sum(d is not None for d in dead),
@@ -730,7 +726,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           "![experts](fig6_experts.png)", "", *merge_effect(results, cfg), "## Experts: own-context check", "",
           expert_table(ad, ev.get("moec"), expert_attribution(ev), first), "", *attribution_note(ev)]
     if first is not None:
-        from experiments import first_expert
+        from experiments.analysis import first_expert
         md += [*first_expert.markdown(
             first, "## Each world's first expert against the base from the same step",
             "MoEC's and the base's evaluations play the same resets and per-world action noise, so a world's two "

@@ -30,10 +30,11 @@ import numpy as np
 
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
-from experiments import config as cfg_lib, first_expert, report
+from experiments import config as cfg_lib, report
+from experiments.analysis import first_expert
 from moec_jax import adapt
 from moec_jax.infra import checks, checkpoint as ckpt_lib
-from moec_jax.infra.io import Progress, cpu_kind, cpu_model, json_safe, write_atomic, write_json
+from moec_jax.infra.io import Progress, cpu_kind, cpu_model, git_commit, json_safe, write_atomic, write_json
 
 
 # Compiles are most of a short run on CPU; programs with the judge's host callback are not cached by JAX.
@@ -174,17 +175,6 @@ def bytes_per_world(sp: StaticEnvParams) -> int:
     return 8 * int(np.prod(sp.shape))
 
 
-def git_commit() -> str | None:
-    """The commit of the checkout this code runs from (None outside a git checkout)."""
-    import subprocess
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True,
-                             timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
-
-
 def meta(cfg, wall: float, out: Path | None = None) -> dict:
     m = {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
          "machine": platform.platform(), "processor": cpu_model(), "cpu_kind": cpu_kind(),
@@ -254,17 +244,6 @@ def build_pipeline(cfg: cfg_lib.RunConfig, n: int, cache: dict | None = None, lo
     return pipe
 
 
-def merge_free_rounds(history: list[dict]) -> int:
-    """How many rounds from the first had no merge (``len(history)`` if none merged)."""
-    return next((i for i, h in enumerate(history) if h["merges"]), len(history))
-
-
-def growth_curve(history: list[dict]) -> list[list[int]]:
-    """The count curve (Fig. 6) a run without consolidation records for these rounds: one point per round
-    after growth, (env steps, live experts).  Equal to the merging run's rounds only while nothing merged."""
-    return [[h["env_steps"], h["experts"]] for h in history]
-
-
 def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithic: bool, label: str,
                    log=print, metrics=None, clock=None, pin_merge_free: bool = False) -> adapt.AdaptState:
     """Rounds ``0 .. adapt_rounds - 1``, resuming after the last checkpointed one in ``out``.
@@ -287,7 +266,7 @@ def run_adaptation(pipe, cfg, worlds, out: Path, *, consolidate: bool, monolithi
             st = adapt.adapt_round(pipe, st, worlds, cfg.seed, monolithic=monolithic, consolidate=consolidate,
                                    progress=lambda k: bar.update(k),
                                    bars=lambda desc, total, unit: Progress(total, f"{label} {desc}", unit=unit))
-            adapt.save_round(out, st, keep=2, pin=merge_free_rounds(st.history) if pin_merge_free else None)
+            adapt.save_round(out, st, keep=2, pin=adapt.merge_free_rounds(st.history) if pin_merge_free else None)
             if clock is not None:
                 clock.tick()
             h = st.history[-1]
@@ -311,15 +290,15 @@ def run_no_merge(pipe, cfg, worlds, main: adapt.AdaptState, out: Path, *, monoli
     fine-tuning baseline (the checkpoint's layout).  Resumes its own ``out / "adapt_no_merge"`` as before."""
     own = out / "adapt_no_merge"
     label = "adapt (no merging)"
-    f = merge_free_rounds(main.history)
+    f = adapt.merge_free_rounds(main.history)
     if adapt.latest_round(own) is None and f >= cfg.adapt_rounds:
         log(f"[run] {label}: no merge in the main adaptation's {f} rounds, so it is this arm's adaptation too")
-        return dataclasses.replace(main, mono=None, count_curve=growth_curve(main.history))
+        return dataclasses.replace(main, mono=None, count_curve=adapt.growth_curve(main.history))
     src = adapt.round_path(out / "adapt", f)
     if adapt.latest_round(own) is None and f > 0 and (src / ckpt_lib.MANIFEST).exists():
         template = adapt.AdaptState(memory=pipe.empty_memory(), mono=dict(pipe.base_params) if monolithic else None)
         st = adapt.load_state(src, template, adapt.sample_template(pipe))
-        st = dataclasses.replace(st, mono=None, count_curve=growth_curve(st.history))
+        st = dataclasses.replace(st, mono=None, count_curve=adapt.growth_curve(st.history))
         adapt.save_round(own, st)
         log(f"[run] {label}: rounds 0-{f - 1} are the main adaptation's (no merge before round {f}); "
             f"continuing from {src}")
@@ -346,52 +325,17 @@ def log_round(metrics, h: dict, st, sps: float, label: str) -> None:
         metrics.scalars(st.env_steps, {k: v for k, v in h["mono"].items() if k != "curve"}, prefix=f"{prefix}/mono")
 
 
-def variants(cfg, st: adapt.AdaptState) -> list[tuple[str, dict]]:
-    """(name, how) of every evaluation the config asks for, in report order."""
-    out = [("base", {"memory": "empty"})]
-    if "full_ft" in cfg.baselines:
-        out.append(("full_ft", {"memory": "empty", "params": "mono"}))
-    out.append(("moec", {"memory": "all"}))
-    for p in cfg.protocols[1:]:  # the main variants again under each further protocol
-        out += [(f"{n}@{p}", {**how, "protocol": p}) for n, how in list(out) if n in ("base", "full_ft", "moec")]
-    if "no_merge" in cfg.ablations:  # Fig. 6's arm without merging, evaluated (App. B.4: "no noticeable impact")
-        out += [("moec_no_merge" if p == cfg.protocol else f"moec_no_merge@{p}",
-                 {"memory": "no_merge", **({} if p == cfg.protocol else {"protocol": p})}) for p in cfg.protocols]
-    if "groups" in cfg.ablations:
-        for i, g in enumerate(adapt.EXPERT_GROUPS):
-            out.append((f"moec_w_{g}", {"memory": "groups", "groups": tuple(list(adapt.EXPERT_GROUPS)[:i + 1])}))
-    if "memory_size" in cfg.ablations:
-        for f in cfg_lib.MEMORY_FRACTIONS:
-            out.append((f"moec_mem_{int(round(100 * f))}", {"memory": "fraction", "fraction": f}))
-    if "llm_judge" in cfg.ablations:
-        out.append(("moec_llm_judge", {"memory": "all", "judge": "llm"}))
-    if "plan_errors" in cfg.ablations:
-        out.append(("base_plan_errors", {"memory": "empty", "plans": "errors"}))
-        out.append(("moec_plan_errors", {"memory": "all", "plans": "errors"}))
-    if "route_radius" in cfg.ablations:  # Sec. 3.2's fallback gamma, which the paper leaves open
-        out += [(report.route_variant(g), {"memory": "all", "gamma_route": float(g)}) for g in cfg.route_gammas]
-    if "eq18_routing" in cfg.ablations:  # App. A.1's variant (RunConfig refuses it on a run that routes with it)
-        out.append(("moec_eq18", {"memory": "all", "routing_variant": "uncertainty"}))
-    return out
-
-
-# The MoECConfig routing fields an evaluation variant may set (its own pipeline: routing is compiled in).
-ROUTING_KEYS = ("gamma_route", "routing_variant")
-
-
-def routing_of(how: dict) -> dict:
-    """The routing overrides of an evaluation variant (``{}``: the run's own routing)."""
-    return {k: how[k] for k in ROUTING_KEYS if k in how}
+def variants(cfg, st: adapt.AdaptState | None = None) -> list[tuple[str, dict]]:
+    """(name, how) of every evaluation the run config asks for, in report order (``adapt.variants``)."""
+    return adapt.variants(cfg.protocols, cfg.baselines, cfg.ablations, cfg.route_gammas)
 
 
 def max_batch(cfg) -> int:
     """The most variants one batched evaluation episode can hold: the maskable variants of one protocol."""
-    todo = [how for _, how in variants(cfg, None) if _maskable(how)]
-    per = [sum(how.get("protocol", cfg.protocol) == p for how in todo) for p in cfg.protocols]
-    return max(per, default=1)
+    return adapt.max_batch(variants(cfg), cfg.protocols)
 
 
-class _FirstExpertCopies:
+class FirstExpertCopies:
     """``adapt.SubgoalFrom`` readers of a batched evaluation episode's copies: the MoEC copy's (finds the
     starts) and the base copy's (follows them).  Each chunk feeds MoEC's rows first; the copies play in
     lockstep, so a start is known before the base's rows of its step are read.  Without a MoEC copy in the
@@ -413,59 +357,14 @@ class _FirstExpertCopies:
             sub.feed({k: np.asarray(trace[k])[:, v * self.n:(v + 1) * self.n] for k in adapt.SubgoalFrom.KEYS})
 
 
-def _first_expert_copies(hows: list[dict], n: int, starts=None) -> _FirstExpertCopies | None:
+def first_expert_copies(hows: list[dict], n: int, starts=None) -> FirstExpertCopies | None:
     """The first-expert readers of a batch of maskable variants (``starts``: MoEC's of this protocol, where
     its evaluation is already done), or None when there is nothing to read."""
-    moec = next((i for i, h in enumerate(hows) if _plain(h, "all")), None)
-    base = next((i for i, h in enumerate(hows) if _plain(h, "empty")), None)
+    moec = next((i for i, h in enumerate(hows) if adapt.is_plain(h, "all")), None)
+    base = next((i for i, h in enumerate(hows) if adapt.is_plain(h, "empty")), None)
     if moec is None and (base is None or starts is None):
         return None
-    return _FirstExpertCopies(moec, base, n, starts)
-
-
-def _shipped(how: dict) -> bool:
-    """The variant runs the shipped controller, judge, plans and routing."""
-    return not {"params", "judge", "plans", *ROUTING_KEYS} & set(how)
-
-
-def _plain(how: dict, memory: str) -> bool:
-    """The plain variant of ``memory`` (``all``: MoEC, ``empty``: the base controller)."""
-    return how["memory"] == memory and _shipped(how)
-
-
-def _maskable(how: dict) -> bool:
-    """A variant that differs from MoEC only in which memory slots are live (batchable as a copy)."""
-    return how["memory"] in ("empty", "all", "groups", "fraction") and _shipped(how)
-
-
-def variant_mask(how: dict, memory, seed: int) -> np.ndarray:
-    """bool ``[K]``: the slots of the adapted ``memory`` a maskable variant keeps (``empty``: none)."""
-    kind = how["memory"]
-    if kind == "empty":
-        return np.zeros(np.shape(memory.valid), bool)
-    if kind == "all":
-        return np.asarray(memory.valid)
-    if kind == "groups":
-        return adapt.group_mask(memory, how["groups"])
-    return adapt.size_mask(memory, how["fraction"], seed)
-
-
-def same_episodes(todo: list[tuple[str, dict]], memory, seed: int, proto) -> dict[str, str]:
-    """``{name: earlier name}`` for every maskable variant whose live slots and protocol equal an earlier
-    variant's in ``todo`` (e.g. Fig. 3's 0 % memory and the base controller, its 100 % and MoEC, or two
-    cumulative expert groups when a group has no experts): frozen routing reads only the live slots, so
-    both play one episode, world for world (``test_batched_variants_equal_separate_evaluations``: the
-    empty mask of the adapted memory equals the base controller's empty memory).  proto: how -> protocol."""
-    first, out = {}, {}
-    for name, how in todo:
-        if not _maskable(how):
-            continue
-        sig = (proto(how), variant_mask(how, memory, seed).tobytes())
-        if sig in first:
-            out[name] = first[sig]
-        else:
-            first[sig] = name
-    return out
+    return FirstExpertCopies(moec, base, n, starts)
 
 
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None,
@@ -484,13 +383,13 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     from moec_jax.infra.llm_client import LLMConfig
     evals = {}
     # MoEC's plain evaluation of each protocol first: the base's follows its first experts (first_expert).
-    todo = sorted(variants(cfg, st), key=lambda nh: not _plain(nh[1], "all"))
+    todo = sorted(variants(cfg, st), key=lambda nh: not adapt.is_plain(nh[1], "all"))
     starts = {}  # protocol -> MoEC's first-expert starts (t0, p0) per world
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
     path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
     proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
-    same_as = same_episodes(todo, st.memory, cfg.seed, proto)
-    merged = merge_free_rounds(st.history) < len(st.history)
+    same_as = adapt.same_episodes(todo, st.memory, cfg.seed, proto)
+    merged = adapt.merge_free_rounds(st.history) < len(st.history)
     for name, how in todo:
         if how["memory"] == "no_merge":
             if no_merge is None:
@@ -514,17 +413,17 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 continue
             if path(name).exists():
                 evals[name] = json.loads(path(name).read_text())
-                for k, v in routing_of(how).items():
+                for k, v in adapt.routing_of(how).items():
                     # (files of b79359a and before do not record gamma_route: their name is their gamma, two decimals)
                     if evals[name].get(k, v) != v:
                         raise ValueError(f"{path(name)} was evaluated with {k}={evals[name].get(k)!r}, not {v!r}; "
                                          "delete it to re-play")
                 fx = evals[name].get("first_expert")
-                if _plain(how, "all") and fx is not None:
+                if adapt.is_plain(how, "all") and fx is not None:
                     starts[proto(how)] = (np.asarray(fx["t0"]), np.asarray(fx["p0"]))
-                elif _plain(how, "all"):
+                elif adapt.is_plain(how, "all"):
                     log(f"[run] {name}: loaded without first_expert records (made before them), so the base "
-                        "evaluation is not paired with its first experts; python -m experiments.expert_attribution does it")
+                        "evaluation is not paired with its first experts; python -m experiments.analysis.expert_attribution does it")
                 bar.update(horizon)
                 continue
             if name in same_as and same_as[name] in evals and "skipped" not in evals[same_as[name]]:
@@ -535,14 +434,14 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 record(name, res | {"same_episode_as": src}, 0.0)
                 bar.update(horizon)
                 continue
-            if cfg.eval_copies > 1 and _maskable(how):
+            if cfg.eval_copies > 1 and adapt.is_maskable(how):
                 batch = [(n2, h2) for n2, h2 in todo[i:] if n2 not in evals and not path(n2).exists()
-                         and n2 not in same_as and _maskable(h2) and proto(h2) == proto(how)][:cfg.eval_copies]
+                         and n2 not in same_as and adapt.is_maskable(h2) and proto(h2) == proto(how)][:cfg.eval_copies]
                 if len(batch) > 1:
                     t0 = time.time()
                     names = [n2 for n2, _ in batch]
-                    masks = np.stack([variant_mask(h2, st.memory, cfg.seed) for _, h2 in batch])
-                    subs = _first_expert_copies([h2 for _, h2 in batch], worlds.n, starts.get(proto(how)))
+                    masks = np.stack([adapt.variant_mask(h2, st.memory, cfg.seed) for _, h2 in batch])
+                    subs = first_expert_copies([h2 for _, h2 in batch], worlds.n, starts.get(proto(how)))
                     results = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names,
                                                       progress=lambda k, v=len(batch): bar.update(k * v),
                                                       key=adapt.protocol_key(proto(how), cfg.seed),
@@ -563,7 +462,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
             elif how["memory"] == "no_merge":
                 memory = no_merge.memory
             elif how["memory"] in ("groups", "fraction"):
-                memory = adapt.restrict_memory(memory, variant_mask(how, memory, cfg.seed))
+                memory = adapt.restrict_memory(memory, adapt.variant_mask(how, memory, cfg.seed))
             if how.get("params") == "mono":
                 cp = C.ControllerParams(backbone=st.mono["backbone"], base_head=st.mono["head"], encoder=pipe.cp.encoder)
             judge = None
@@ -578,10 +477,10 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     continue
             t0 = time.time()
             w, p = worlds, pipe
-            if routing_of(how):
+            if adapt.routing_of(how):
                 if pipe_for is None:
                     raise ValueError(f"evaluation {name} needs a pipeline for its routing (pipe_for)")
-                p = pipe_for(routing_of(how))
+                p = pipe_for(adapt.routing_of(how))
                 t0 = time.time()  # its evaluation's time, not its pipeline's build
             if how.get("plans") == "errors":  # the same tasks and seeds, plans corrupted on purpose
                 plan_fn = adapt.injected_plans(cfg.plan_errors)
@@ -589,9 +488,9 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                                       plan_fn=plan_fn)
             # Each world's first expert (MoEC) and the base's episode of it from the same step (first_expert).
             sub = None
-            if _plain(how, "all"):
+            if adapt.is_plain(how, "all"):
                 sub = adapt.SubgoalFrom(w.n)
-            elif _plain(how, "empty") and proto(how) in starts:
+            elif adapt.is_plain(how, "empty") and proto(how) in starts:
                 sub = adapt.SubgoalFrom(w.n, starts[proto(how)])
             res = adapt.evaluate_frozen(p, w, cfg.trials, memory, cfg.seed, cp=cp, judge=judge,
                                         progress=lambda k: bar.update(k), desc=name,
@@ -605,7 +504,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
             if how.get("plans") == "errors":
                 res["injected"] = [[e.kind for e in errs] for _, errs in plan_fn.injector.history]
             res["experts_live"] = int(jnp.sum(memory.valid))
-            res.update(routing_of(how))
+            res.update(adapt.routing_of(how))
             record(name, res, time.time() - t0)
     return evals
 

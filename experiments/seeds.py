@@ -17,72 +17,27 @@ Writes ``DIR/results.json`` and ``DIR/report.md``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from envs import tasks as task_lib
-from experiments import first_expert, report
-from experiments.config import RunConfig, normalised, shipped_checkpoint  # noqa: F401 (re-exported)
+from experiments.analysis import first_expert
+from experiments import report
+from experiments.config import RunConfig  # noqa: F401 (re-exported)
+from experiments.pooling import (SAME_EXCEPT, load, normalised_config, per_task, pooled_counts, save, seed_interval,  # noqa: F401
+                                 sum_counts, world_tasks)
 from experiments.report import protocol_evals
+from experiments.stats import fmt_p
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
-from moec_jax.infra import checks, config as config_lib
-from moec_jax.infra.io import write_atomic, write_json
+from moec_jax.infra import checks
 
-SAME_EXCEPT = ("seed", "name", "out_root", "eval_copies")  # eval_copies: how variants are batched, not what they give
 MAIN = report.SUMMARY_VARIANTS  # base, full_ft, moec and, where every run evaluated it, moec_no_merge
 # The pairs pooled over seeds: the summary's (MoEC against the base, full fine-tuning and its no-merge arm) and
 # full fine-tuning against the base (what a monolithic learner does to the controller it starts from).
 PAIRS = (*report.SUMMARY_PAIRS, ("full_ft", "base"))
-# Run configs store checkpoints as absolute paths; the shipped ones (package data) then differ by the checkout
-# a run was made from (``/work/a/moec_jax/checkpoints/backbone`` and ``/work/b/...``) though they are one file.
-SHIPPED_CHECKPOINTS = ("backbone", "encoder_ckpt")
 MIN_TRIALS = 50  # issue #17: every task whose base success is strictly between 0 and 100 % needs at least this many
-
-
-def world_tasks(cfg: dict, evaluation: dict) -> list[str] | None:
-    """The task of every evaluation world of a run, in ``world_success`` order (task-major: each of
-    ``cfg.task_names()`` repeated ``trials`` times, as ``adapt.make_worlds`` lays them out); None when
-    that layout cannot be rebuilt from ``cfg`` or does not match ``evaluation`` (its per-task trials and
-    ``world_success``), e.g. a config this version cannot read or a task registry that has changed since."""
-    try:
-        rc = config_lib.from_dict(RunConfig, cfg)
-        names = [name for name in rc.task_names() for _ in range(rc.trials)]
-    except (ValueError, TypeError, KeyError):
-        return None
-    if (Counter(names) != {n: t.get("trials") for n, t in evaluation.get("tasks", {}).items()}
-            or len(names) != len(evaluation.get("world_success", ()))):
-        return None
-    return names
-
-
-def seed_interval(diffs: list[float], level: float = 0.95) -> list[float] | None:
-    """Student-t interval of the mean of per-seed differences (each seed adapts its own memory, so the
-    worlds of one seed are not independent of each other; the seed is the unit here); None below 2 seeds."""
-    if len(diffs) < 2:
-        return None
-    d = np.asarray(diffs, float)
-    half = stats.t.ppf(0.5 + level / 2, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
-    return [float(d.mean() - half), float(d.mean() + half)]
-
-
-def per_task(names: list[str], a: list[bool], b: list[bool]) -> dict:
-    """Per task over pooled worlds ``names`` (one name per world): trials, the success rates of ``a``
-    and ``b``, the paired wins / losses of ``a`` over ``b`` and their exact McNemar p (one test per
-    task, not corrected for the number of tasks: descriptive)."""
-    out = {}
-    for name in dict.fromkeys(names):
-        idx = [i for i, n in enumerate(names) if n == name]
-        x, y = [a[i] for i in idx], [b[i] for i in idx]
-        wins = sum(p and not q for p, q in zip(x, y))
-        losses = sum(q and not p for p, q in zip(x, y))
-        out[name] = {"trials": len(idx), "a": float(np.mean(x)), "b": float(np.mean(y)), "wins": wins,
-                     "losses": losses, "p_value": report.sign_test(wins, losses)}
-    return out
 
 
 def table2_variants(per: list[dict]) -> list[str]:
@@ -124,12 +79,6 @@ def per_group(per: list[dict], variants: list[str], layouts: list[list[str]] | N
     return out
 
 
-def pooled_counts(parts: list[dict]) -> dict:
-    """``report.paired_counts`` over the concatenated ``{"success", "ref"}`` outcome lists of ``parts``
-    (``report.tag_worlds``' entries of several runs)."""
-    return report.paired_counts([x for p in parts for x in p["success"]], [y for p in parts for y in p["ref"]])
-
-
 def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
     """Issue #17's trial count: the tasks whose base success (``b``) is strictly between 0 and 1, and
     whether each has at least ``min_trials`` trials."""
@@ -138,40 +87,9 @@ def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
             "met": bool(mixed) and all(v >= min_trials for v in mixed.values())}
 
 
-def load(run_dir: Path) -> tuple[dict, dict]:
-    """(config.json, results.json) of a finished run; a clear error otherwise."""
-    try:
-        cfg = json.loads((run_dir / "config.json").read_text())
-        res = json.loads((run_dir / "results.json").read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{str(run_dir)!r} is not a finished run directory ({e})") from e
-    return cfg, res
-
-
-def _normalised(cfg: dict) -> dict:
-    """Keys a run's config.json lacks (fields added after it was written) at their defaults, and shipped
-    checkpoint paths as ``moec_jax/checkpoints/NAME`` whatever checkout they were read from."""
-    try:
-        cfg = normalised(cfg)
-    except (ValueError, TypeError):
-        pass  # compared as written; pool names any difference
-    if not isinstance(cfg, dict):
-        return cfg
-    return {k: (shipped_checkpoint(v) or v) if k in SHIPPED_CHECKPOINTS else v for k, v in cfg.items()}
-
-
-def _sum_counts(parts: list[dict]):
-    """Nested dicts of counts (``adapt.deaths.death_counts``) summed key by key; a key some parts lack (e.g. an
-    expert subgoal one seed never grew) sums over the parts that have it."""
-    if isinstance(parts[0], dict):
-        keys = list(dict.fromkeys(k for p in parts for k in p))
-        return {k: _sum_counts([p[k] for p in parts if k in p]) for k in keys}
-    return sum(parts)
-
-
 def pool(runs: list[tuple[dict, dict]]) -> dict:
     """The pooled comparison of ``runs`` (see the module docstring)."""
-    runs = [(_normalised(cfg), res) for cfg, res in runs]
+    runs = [(normalised_config(cfg), res) for cfg, res in runs]
     cfg0 = runs[0][0]
     for cfg, _ in runs[1:]:
         diff = sorted(k for k in set(cfg) | set(cfg0) if k not in SAME_EXCEPT and cfg.get(k) != cfg0.get(k))
@@ -227,7 +145,7 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
         dead = [report.death_table_counts(e) for e in per]
         entry["runs_without_world_death"] = sum(not d for d in dead)
         if dead and all(dead):  # runs that record what each death was (world_death): the counts summed over runs
-            entry["deaths"] = {v: _sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
+            entry["deaths"] = {v: sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
         if own and all("own_deaths_before" in o for o in own):  # runs whose own-context check counts deaths
@@ -282,7 +200,7 @@ def markdown(pooled: dict) -> str:
             learned = "adapts its own memory" if "moec" in k else "fine-tunes its own policy"
             lines.append(f"- {a} vs {b}, all {pr['worlds']} worlds of the {len(pooled['seeds'])} seeds paired: "
                          f"+{pr['wins']} / -{pr['losses']} (both solved {pr['both']}), exact McNemar p = "
-                         f"{report._p(pr['p_value'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
+                         f"{fmt_p(pr['p_value'])}, difference {100 * pr['diff']:+.1f} points, bootstrap 95 % interval "
                          f"over worlds [{100 * pr['diff_ci95'][0]:+.1f}, {100 * pr['diff_ci95'][1]:+.1f}]; per seed "
                          + ", ".join(f"{100 * d:+.1f}" for d in pr["diff_per_seed"])
                          + (f"; t interval over seeds [{100 * pr['diff_ci95_seeds'][0]:+.1f}, "
@@ -294,7 +212,7 @@ def markdown(pooled: dict) -> str:
             lines += ["", "| task | trials | base | moec | moec +/- | McNemar p | MoEC steps on experts |",
                       "|---|---:|---:|---:|---|---:|---:|"]
             lines += [f"| {n} | {t['trials']} | {f(t['b'])} | {f(t['a'])} | +{t['wins']} / -{t['losses']} | "
-                      f"{report._p(t['p_value'])} | {100 * t['expert_step_share']:.0f} % |"
+                      f"{fmt_p(t['p_value'])} | {100 * t['expert_step_share']:.0f} % |"
                       for n, t in e["tasks_moec_vs_base"].items()]
             lines += ["", f"- Per task p-values are one test per task, not corrected for the number of tasks. "
                           f"Tasks with base success strictly between 0 and 100 %: {tb['tasks_mixed']}, the fewest "
@@ -311,28 +229,28 @@ def markdown(pooled: dict) -> str:
             for g, r in e["groups"].items():
                 pb = r.get("moec_vs_base")
                 lines.append(f"| {g} | {r['tasks']} | " + " | ".join(f"{f(r['mean'][v])} ± {f(r['std'][v])}" for v in gv)
-                             + (f" | +{pb['wins']} / -{pb['losses']} | {report._p(pb['p_value'])} |" if pb else " | - | - |"))
+                             + (f" | +{pb['wins']} / -{pb['losses']} | {fmt_p(pb['p_value'])} |" if pb else " | - | - |"))
             lines += ["", "- Per group p-values are one test per group, not corrected for the number of groups."]
         if e.get("experts_by_tag"):
             lines += ["", "Experts and the base controller on the experts' worlds, pooled over seeds: per subgoal tag, "
                           "the evaluation worlds that ran any expert of the tag, solved by MoEC and by the base "
                           "controller (same worlds and action noise). Descriptive: a world counts under every tag it "
                           "ran, and which later experts run depends on the earlier ones; `python -m "
-                          "experiments.expert_attribution` pairs each world's first expert.", "",
+                          "experiments.analysis.expert_attribution` pairs each world's first expert.", "",
                       "| tag | worlds | moec | base | moec +/- | McNemar p |", "|---|---:|---:|---:|---|---:|"]
             lines += [f"| {t} | {c['worlds']} | {c['successes']} | {c['ref_successes']} | +{c['wins']} / -{c['losses']} | "
-                      f"{report._p(c['p_value'])} |" for t, c in e["experts_by_tag"].items()]
+                      f"{fmt_p(c['p_value'])} |" for t, c in e["experts_by_tag"].items()]
             lines.append("")
         elif e.get("runs_without_world_experts"):
             lines += ["", f"- {e['runs_without_world_experts']} of the runs do not record which experts each world ran "
                           "(`world_experts`, added after them), so the experts are not paired with the base on their "
-                          "own worlds here; `python -m experiments.expert_attribution RUN_DIR ...` re-plays them."]
+                          "own worlds here; `python -m experiments.analysis.expert_attribution RUN_DIR ...` re-plays them."]
         if e.get("first_expert"):
             lines += ["", *first_expert.markdown(e["first_expert"], "### Each world's first expert against the base "
                                                                     "from the same step, pooled over seeds"), ""]
         elif e.get("runs_without_first_expert"):
             lines += [f"- {e['runs_without_first_expert']} of the runs do not record each world's first expert "
-                          "(`first_expert`, added after them); `python -m experiments.expert_attribution RUN_DIR ...` "
+                          "(`first_expert`, added after them); `python -m experiments.analysis.expert_attribution RUN_DIR ...` "
                           "pairs them by re-playing."]
         if e.get("deaths"):
             lines += ["", "How the evaluation episodes died, summed over seeds (cause: what hurt the agent most over its "
@@ -383,15 +301,6 @@ def main(argv=None) -> int:
         ap.error(str(e))
     save(a.out, pooled, markdown(pooled), "experiments.seeds", argv)
     return 0
-
-
-def save(out: Path, res: dict, md: str, module: str, argv) -> None:
-    """Write a pooled comparison: ``res`` (with the command that made it) as ``out/results.json`` and ``md`` as
-    ``out/report.md``, both atomically, and print ``md``."""
-    res["command"] = f"python -m {module} " + " ".join(argv if argv is not None else sys.argv[1:])
-    write_json(out / "results.json", res)
-    write_atomic(out / "report.md", md)
-    print(md)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@
 ``RUN_OR_CHECKPOINT`` is either
 
 * a base-controller checkpoint (a directory with ``manifest.json``, e.g. ``moec_jax/checkpoints/backbone``,
-  written by ``experiments.pretrain``): the base controller is watched with an **empty** expert
+  written by ``experiments.build.recipe``): the base controller is watched with an **empty** expert
   memory, so every motor subgoal is served by the base head and every craft / smelt / place / equip
   subgoal by the macro executor (routing, and so the encoder, cannot change what it does; the cheap
   ``symbolic`` encoder is used); or
@@ -21,18 +21,30 @@ first-person view | the map, and under them the step, the task, the current subg
 who acts (``base head``, ``expert #k``, ``macro executor``) and the latest subgoal outcomes
 (done, failed with the judge's verdict, task solved / died / out of time).
 
-Writes ``--out`` (GIF, default ``runs/watch/<task>.gif``) with ``experiments.video.save_gif``, and an
+Writes ``--out`` (GIF, default ``runs/watch/<task>.gif``) with ``experiments.save_gif``, and an
 MP4 when ``--mp4 PATH`` is given and ``imageio`` with ``imageio-ffmpeg`` is installed; prints a JSON
 summary (steps, success, subgoal outcomes, experts used, file sizes).
+
+    python -m experiments.watch --scripted [--out docs/episode.gif] [--biome B] [--subgoal S] [--steps N]
+        [--size PX] [--seed S]
+
+writes a GIF of the scripted context policy (``moec_jax.nets.context_data.scripted_action``) in a fresh
+world instead: first-person view | top-down map, the action under each frame (the README's episode GIF).
+
+The GIF helpers (:func:`save_gif`, :func:`upscale`, :func:`side_by_side`, :func:`text_overlay`) are
+host-side only (Pillow) and write atomically.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +52,6 @@ import numpy as np
 
 from envs import content, render as render_lib, tasks as task_lib
 from envs.types import BIOMES
-from experiments import video
 from moec_jax.infra import checks
 from moec_jax.control import controller as C
 from moec_jax.scripted.plans import row_text
@@ -49,6 +60,97 @@ from moec_jax.core import memory as mem_lib
 from moec_jax.scripted import planner, teacher as teacher_lib
 
 BAND = 44  # text rows under the pictures, in frame pixels (before upscaling)
+
+
+def _as_frames(frames) -> np.ndarray:
+    arr = np.asarray(frames)
+    if arr.ndim != 4 or arr.shape[-1] != 3:
+        raise ValueError(f"frames must be [T, H, W, 3], got shape {arr.shape}")
+    if arr.shape[0] == 0:
+        raise ValueError("frames is empty")
+    if arr.dtype != np.uint8:
+        raise ValueError(f"frames must be uint8, got {arr.dtype}")
+    return arr
+
+
+def upscale(frames: np.ndarray, scale: int) -> np.ndarray:
+    """Nearest-neighbour integer upscaling of ``[..., H, W, 3]``."""
+    if not (isinstance(scale, int) and 1 <= scale <= 32):
+        raise ValueError(f"scale={scale!r} must be an int in [1, 32]")
+    return np.repeat(np.repeat(frames, scale, axis=-3), scale, axis=-2)
+
+
+def side_by_side(a, b, gap: int = 2) -> np.ndarray:
+    """Join two ``[T, H, W, 3]`` sequences horizontally (shorter height padded black)."""
+    a, b = _as_frames(a), _as_frames(b)
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(f"sequences differ in length: {a.shape[0]} vs {b.shape[0]}")
+    h = max(a.shape[1], b.shape[1])
+    pad = lambda x: np.pad(x, ((0, 0), (0, h - x.shape[1]), (0, 0), (0, 0)))
+    return np.concatenate([pad(a), np.zeros((a.shape[0], h, gap, 3), np.uint8), pad(b)], axis=2)
+
+
+def save_gif(frames, path: str | Path, fps: float = 8.0, scale: int = 4,
+             overlay: Callable | None = None, loop: int = 0) -> Path:
+    """Write an animated GIF; returns the path.  ``fps`` in (0, 50]."""
+    from PIL import Image, ImageDraw
+
+    if not 0 < fps <= 50:
+        raise ValueError(f"fps={fps} must be in (0, 50]")
+    arr = upscale(_as_frames(frames), scale)
+    images = []
+    for t, f in enumerate(arr):
+        im = Image.fromarray(f)
+        if overlay is not None:
+            overlay(t, ImageDraw.Draw(im), im.size)
+        images.append(im.convert("P", palette=Image.ADAPTIVE))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".gif")
+    os.close(fd)
+    images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=loop)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600
+    os.replace(tmp, path)
+    return path
+
+
+def text_overlay(lines: Sequence[str], colour=(255, 255, 255)) -> Callable:
+    """An ``overlay`` that writes ``lines[t]`` in the top-left corner of frame ``t``."""
+    def draw(t, d, size):
+        if t < len(lines) and lines[t]:
+            d.text((2, 1), str(lines[t]), fill=(0, 0, 0))
+            d.text((1, 0), str(lines[t]), fill=colour)
+    return draw
+
+
+def episode_frames(seed: int, biome: str, subgoal: str, steps: int, size: int, map_scale: int):
+    """Roll the scripted context policy (``context_data.scripted_action``) in a fresh
+    default world; -> (first-person ``[T, size, size, 3]``, top-down ``[T, S, S, 3]``,
+    action names ``[T]``)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import actions as A, env as env_lib, render, tasks
+    from envs.types import StaticEnvParams
+    from moec_jax.nets import context_data as cd
+
+    sp, rp = StaticEnvParams(), render.RenderParams(width=size, height=size)
+    params = tasks.task_params("wooden_pickaxe", biome=biome)
+    sg = jnp.int32(cd.SUBGOALS.index(subgoal))
+
+    def run(key):
+        state, _ = env_lib.reset(key, params, sp)
+
+        def body(s, k):
+            ka, ks = jax.random.split(k)
+            a = cd.scripted_action(ka, s, sg, eps=0.1)
+            out = (render.render(s, params, sp, rp), render.top_down(s, sp, map_scale), a)
+            return env_lib.step(ks, s, a, params, sp)[0], out
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[1]
+
+    fp, td, acts = jax.jit(run)(jax.random.PRNGKey(seed))
+    return np.asarray(fp), np.asarray(td), [A.ACTION_NAMES[int(a)] for a in np.asarray(acts)]
 
 
 class WatchError(ValueError):
@@ -254,14 +356,14 @@ def _font(size: int):
 
 def compose(rec: dict) -> np.ndarray:
     """``[T, H + BAND, W, 3]`` uint8: first-person | map, with a black text band below."""
-    pics = video.side_by_side(rec["fp"], rec["td"])
+    pics = side_by_side(rec["fp"], rec["td"])
     band = np.zeros((pics.shape[0], BAND, pics.shape[2], 3), np.uint8)
     return np.concatenate([pics, band], axis=1)
 
 
 def write_video(frames: np.ndarray, lines, out: str | Path, fps: float = 8.0, scale: int = 2, every: int = 1,
                 mp4: str | Path | None = None) -> dict:
-    """GIF (``video.save_gif`` with a per-frame text overlay) and optionally an MP4; returns paths and sizes."""
+    """GIF (``save_gif`` with a per-frame text overlay) and optionally an MP4; returns paths and sizes."""
     frames, lines = frames[::every], lines[::every]
     top = (frames.shape[1] - BAND) * scale + 2
     font = _font(6 * scale)
@@ -271,7 +373,7 @@ def write_video(frames: np.ndarray, lines, out: str | Path, fps: float = 8.0, sc
         for j, (text, colour) in enumerate(lines[t]):
             draw.text((4, top + j * lh), text, fill=colour, font=font)
 
-    gif = video.save_gif(frames, out, fps=fps, scale=scale, overlay=overlay)
+    gif = save_gif(frames, out, fps=fps, scale=scale, overlay=overlay)
     info = {"gif": str(gif), "gif_bytes": gif.stat().st_size, "frames": int(frames.shape[0])}
     if mp4:
         try:
@@ -283,7 +385,7 @@ def write_video(frames: np.ndarray, lines, out: str | Path, fps: float = 8.0, sc
         from PIL import Image, ImageDraw
 
         with imageio.get_writer(str(mp4), fps=fps, macro_block_size=1) as w:
-            for t, f in enumerate(video.upscale(frames, scale)):
+            for t, f in enumerate(upscale(frames, scale)):
                 im = Image.fromarray(f)
                 overlay(t, ImageDraw.Draw(im), im.size)
                 w.append_data(np.asarray(im))
@@ -307,7 +409,38 @@ def watch(path, task: str = "wooden_pickaxe", out: str | Path | None = None, *, 
     return summary
 
 
+def scripted_main(argv) -> int:
+    """``--scripted``: a GIF of a scripted episode (first-person view | top-down map)."""
+    from moec_jax.nets.context_data import SUBGOAL_TARGETS
+
+    surface = [s for s, (band, _) in SUBGOAL_TARGETS.items() if band == "surface"]
+    ap = argparse.ArgumentParser(prog="python -m experiments.watch --scripted",
+                                 description="GIF of a scripted episode: first-person view | top-down map.")
+    ap.add_argument("--out", default="docs/episode.gif")
+    ap.add_argument("--biome", default="forest", choices=BIOMES)
+    ap.add_argument("--subgoal", default="log", choices=surface)
+    ap.add_argument("--steps", type=int, default=48)
+    ap.add_argument("--size", type=int, default=64, choices=(32, 48, 64, 96, 128))
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    if not 1 <= a.steps <= 2000:
+        ap.error(f"--steps={a.steps} must be in [1, 2000]")
+    try:
+        checks.writable_file(a.out, "--out", suffix=".gif")
+        checks.seed(a.seed)
+    except ValueError as e:
+        ap.error(str(e))
+    fp, td, acts = episode_frames(a.seed, a.biome, a.subgoal, a.steps, a.size, 2)
+    frames = side_by_side(upscale(fp, 2), td)
+    save_gif(frames, a.out, fps=6, scale=2, overlay=text_overlay(acts))
+    print(f"[watch] {a.steps} frames -> {a.out}")
+    return 0
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--scripted" in argv:
+        return scripted_main([x for x in argv if x != "--scripted"])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("path", metavar="RUN_OR_CHECKPOINT")
     ap.add_argument("--task", default="wooden_pickaxe")

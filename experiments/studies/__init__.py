@@ -11,30 +11,30 @@ from experiments.studies.common import (  # noqa: F401
     LABEL,
     STUDIES,
     StudyConfig,
-    _chunking,
-    _meta,
-    _sha1,
-    _Tracker,
-    _write,
+    chunking,
+    study_meta,
+    sha1,
+    Tracker,
+    write_study,
     evaluate_subgoals,
     planned_units,
     reset_worlds,
 )
 from experiments.studies.head_vs_full import (  # noqa: F401
-    _head_md,
-    _plot_head_vs_full,
+    head_markdown,
+    plot_head_vs_full,
     head_core,
     head_vs_full,
 )
 from experiments.studies.sequential import (  # noqa: F401
-    _plot_sequential,
-    _sequential_md,
+    plot_sequential,
+    sequential_markdown,
     sequential_core,
     sequential_finetune,
 )
 from experiments.studies.spread import (  # noqa: F401
-    _plot_spread,
-    _spread_md,
+    plot_spread,
+    spread_markdown,
     outcome_spread,
     spread_summary,
 )

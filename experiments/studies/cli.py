@@ -10,14 +10,14 @@ import jax
 
 from envs import content
 from envs.types import BIOMES
-from experiments.pretrain import DEFAULT_OUT, load_pretrained
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE as DEFAULT_OUT, load_pretrained
 from experiments.studies.common import (
     DEFAULT_ORDER,
     DEFAULT_OUT_DIR,
     STUDIES,
     StudyConfig,
-    _check_subgoal,
-    _check_subgoals,
+    check_subgoal,
+    check_subgoals,
 )
 from experiments.studies.head_vs_full import head_vs_full
 from experiments.studies.sequential import sequential_finetune
@@ -26,7 +26,7 @@ from moec_jax.infra import config as config_lib
 
 
 def _names(text: str, what: str) -> tuple[str, ...]:
-    return _check_subgoals([s.strip() for s in text.split(",") if s.strip()], what)
+    return check_subgoals([s.strip() for s in text.split(",") if s.strip()], what)
 
 
 def main(argv=None) -> int:
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
         elif a.study == "head_vs_full":
             kw = {"subgoals": _names(a.subgoals, "--subgoals")}
         else:
-            _check_subgoal(a.subgoal, "--subgoal")
+            check_subgoal(a.subgoal, "--subgoal")
             if a.biome not in BIOMES:
                 raise ValueError(f"--biome {a.biome!r}: closest {', '.join(content.closest(a.biome, BIOMES)) or '-'}; "
                                  f"valid: {', '.join(BIOMES)}")

@@ -6,7 +6,7 @@
     python -m experiments.studies spread       [--out DIR] ... [--subgoal log] [--trials N] [--steps N]
                                                [--count N] [--biome forest]
 
-All three start from a base controller (``experiments.pretrain.load_pretrained``; the shipped
+All three start from a base controller (``experiments.build.recipe.load_pretrained``; the shipped
 ``moec_jax/checkpoints/backbone`` plays STEVE-1's role) and are host functions returning a JSON-able dict
 (with a ``markdown`` string holding the table(s)); with ``out_dir`` each writes ``<study>.json``
 (``moec_jax.infra.io.write_json``) and ``<study>.png`` (matplotlib, Agg canvas).
@@ -33,7 +33,7 @@ flower_forest by default: the biomes where all four subgoals exist; desert has n
 from ``cfg.seed`` alone, so every policy of a study meets the same worlds; ``key`` drives training.
 Success = ``tasks.subgoal_done`` held at some step *while the agent was alive*; a world whose agent
 died counts as failed from then on (the one evaluation loop, :mod:`moec_jax.rl.rollout`, subgoal
-episodes; ``subgoal_batch`` and the subgoal->task table come from :mod:`experiments.pretrain`).
+episodes; ``subgoal_batch`` and the subgoal->task table come from :mod:`experiments.build.recipe`).
 
 Compiled functions are cached per (PPO object) and (policy, world shape, chunk): one PPO chunk per
 (mode, num_envs), compiled ahead of time (``jax.jit(...).lower(...).compile()``, timed) and reused by
@@ -58,7 +58,7 @@ import numpy as np
 from envs import content, tasks
 from envs.types import BIOMES, StaticEnvParams
 from envs.wrappers import VecEnv
-from experiments.pretrain import subgoal_batch
+from experiments.build.recipe import subgoal_batch
 from moec_jax.infra.io import Progress, write_json
 from moec_jax.nets.networks import Policy
 from moec_jax.rl import ppo as ppo_lib
@@ -125,7 +125,7 @@ class StudyConfig:
         return dataclasses.replace(self, **kw)
 
 
-def _check_subgoal(name: str, what: str = "subgoal") -> str:
+def check_subgoal(name: str, what: str = "subgoal") -> str:
     if name not in tasks.SUBGOALS:
         near = content.closest(name, tasks.SUBGOALS)
         raise ValueError(f"unknown {what} {name!r}" + (f"; closest: {', '.join(near)}" if near else "")
@@ -133,24 +133,24 @@ def _check_subgoal(name: str, what: str = "subgoal") -> str:
     return name
 
 
-def _check_subgoals(names, what: str) -> tuple[str, ...]:
+def check_subgoals(names, what: str) -> tuple[str, ...]:
     names = tuple(names)
     if not names:
         raise ValueError(f"{what}: needs at least one subgoal")
     for n in names:
-        _check_subgoal(n, what)
+        check_subgoal(n, what)
     if len(set(names)) != len(names):
         raise ValueError(f"{what} {names}: a subgoal appears twice")
     return names
 
 
-def _check_world(policy: Policy, sp: StaticEnvParams):
+def check_world(policy: Policy, sp: StaticEnvParams):
     if policy.sp.window != sp.window or policy.sp.mob_capacity != sp.mob_capacity:
         raise ValueError(f"the policy was built for window {policy.sp.window} / {policy.sp.mob_capacity} mobs but the "
                          f"world gives {sp.window} / {sp.mob_capacity}; pass the policy's StaticEnvParams")
 
 
-def _chunking(steps: int, max_chunk: int) -> tuple[int, int]:
+def chunking(steps: int, max_chunk: int) -> tuple[int, int]:
     """(chunk, n) with chunk * n == steps and chunk <= max_chunk, n as small as possible."""
     n = max(1, -(-steps // max_chunk))
     while steps % n:
@@ -159,7 +159,7 @@ def _chunking(steps: int, max_chunk: int) -> tuple[int, int]:
 
 
 # --------------------------------------------------------------------------- progress
-class _Tracker:
+class Tracker:
     """``progress``: None/False (silent), True (own ``moec_jax.infra.io.Progress`` bar on stderr), or an
     object with ``update(n)`` (e.g. a caller's ``Progress`` sized with :func:`planned_units`)."""
 
@@ -184,7 +184,7 @@ class _Tracker:
 def planned_units(study: str, cfg: StudyConfig, **kw) -> int:
     """Progress units a study reports (one per PPO update, one per evaluation chunk); ``kw``: the
     study's own arguments (order / reverse, subgoals, steps)."""
-    ev = _chunking(cfg.eval_steps, cfg.eval_chunk)[1]
+    ev = chunking(cfg.eval_steps, cfg.eval_chunk)[1]
     if study == "sequential":
         n = len(kw.get("order", DEFAULT_ORDER)) * (2 if kw.get("reverse", True) else 1)
         return ev + n * (cfg.ppo_updates + ev)
@@ -192,7 +192,7 @@ def planned_units(study: str, cfg: StudyConfig, **kw) -> int:
         n = len(kw.get("subgoals", ("seeds", "dirt")))
         return ev + 2 * n * (cfg.ppo_updates + ev)
     if study == "spread":
-        return _chunking(kw.get("steps", 1500), cfg.eval_chunk)[1]
+        return chunking(kw.get("steps", 1500), cfg.eval_chunk)[1]
     raise ValueError(f"unknown study {study!r}; valid: {', '.join(STUDIES)}")
 
 
@@ -223,8 +223,8 @@ def _eval_fns(policy: Policy, sp: StaticEnvParams, chunk: int):
     return _CACHE[key]
 
 
-def _rollout(policy, params, sp, key, env_params, rows, steps, max_chunk, tracker) -> rollout_lib.RolloutCarry:
-    chunk, n = _chunking(steps, max_chunk)
+def rollout(policy, params, sp, key, env_params, rows, steps, max_chunk, tracker) -> rollout_lib.RolloutCarry:
+    chunk, n = chunking(steps, max_chunk)
     init, run = _eval_fns(policy, sp, chunk)
     k0, key = jax.random.split(key)
     carry = init(*reset_worlds(sp, k0, env_params), rows)
@@ -235,7 +235,7 @@ def _rollout(policy, params, sp, key, env_params, rows, steps, max_chunk, tracke
     return jax.device_get(carry)
 
 
-def _eval_worlds(cfg: StudyConfig):
+def eval_worlds(cfg: StudyConfig):
     names = [s for s in tasks.SUBGOALS for _ in range(cfg.eval_trials)]
     biomes = [cfg.biomes[j % len(cfg.biomes)] for _ in tasks.SUBGOALS for j in range(cfg.eval_trials)]
     env_params, rows = subgoal_batch(names, biomes)
@@ -250,10 +250,10 @@ def evaluate_subgoals(policy: Policy, params: dict, sp: StaticEnvParams, cfg: St
     """The shared protocol (module docstring) -> ``{"subgoals": {subgoal: {success, mean_steps, died,
     worlds, success_by_biome}}, "wall_s"}``; success in [0, 1], mean_steps (first success step) over
     solved worlds (None if none), died = worlds whose agent died."""
-    tracker = tracker or _Tracker(None, 1, "")
-    names, biomes, env_params, rows = worlds or _eval_worlds(cfg)
+    tracker = tracker or Tracker(None, 1, "")
+    names, biomes, env_params, rows = worlds or eval_worlds(cfg)
     t0 = time.perf_counter()
-    c = _rollout(policy, params, sp, _eval_key(cfg), env_params, rows, cfg.eval_steps, cfg.eval_chunk, tracker)
+    c = rollout(policy, params, sp, _eval_key(cfg), env_params, rows, cfg.eval_steps, cfg.eval_chunk, tracker)
     names, biomes = np.array(names), np.array(biomes)
     out = {}
     for s in tasks.SUBGOALS:
@@ -268,7 +268,7 @@ def evaluate_subgoals(policy: Policy, params: dict, sp: StaticEnvParams, cfg: St
 
 
 # --------------------------------------------------------------------------- PPO plumbing
-def _sha1(tree) -> str:
+def sha1(tree) -> str:
     h = hashlib.sha1()
     for leaf in jax.tree.leaves(jax.device_get(tree)):
         a = np.ascontiguousarray(np.asarray(leaf))
@@ -277,12 +277,12 @@ def _sha1(tree) -> str:
     return h.hexdigest()
 
 
-def _l2(a, b) -> float:
+def param_distance(a, b) -> float:
     return float(math.sqrt(sum(float(jnp.sum((x.astype(jnp.float32) - y.astype(jnp.float32)) ** 2))
                                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))))
 
 
-class _PPORun:
+class PPORun:
     """One PPO object, its jitted init and its ahead-of-time compiled update chunk (cached per process)."""
 
     def __init__(self, policy: Policy, sp: StaticEnvParams, cfg: StudyConfig, mode: str):
@@ -341,7 +341,7 @@ class _PPORun:
         return runner.params, info
 
 
-def _meta(cfg: StudyConfig, extra: Optional[dict]) -> dict:
+def study_meta(cfg: StudyConfig, extra: Optional[dict]) -> dict:
     m = {"config": asdict(cfg), "ppo_config": {k: v for k, v in asdict(cfg.ppo_config("full")).items() if k != "mode"},
          "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
          "platform": platform.platform(), "jax": jax.__version__, "created": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -352,17 +352,17 @@ def _meta(cfg: StudyConfig, extra: Optional[dict]) -> dict:
     return m
 
 
-def _pct(x) -> Optional[float]:
+def pct(x) -> Optional[float]:
     return None if x is None else round(100.0 * x, 1)
 
 
-def _fmt(x, nd=1) -> str:
+def fmt(x, nd=1) -> str:
     return "–" if x is None else f"{x:.{nd}f}"
 
 
 
 # --------------------------------------------------------------------------- files and figures
-def _write(res: dict, out_dir, name: str, plot) -> None:
+def write_study(res: dict, out_dir, name: str, plot) -> None:
     if out_dir is None:
         res["files"] = {}
         return
@@ -376,7 +376,7 @@ def _write(res: dict, out_dir, name: str, plot) -> None:
     write_json(out / f"{name}.json", res)
 
 
-def _figure(w, h):
+def figure(w, h):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     fig = Figure(figsize=(w, h))

@@ -12,17 +12,17 @@ from envs.types import StaticEnvParams
 from experiments.studies.common import (
     LABEL,
     StudyConfig,
-    _check_subgoals,
-    _check_world,
-    _eval_worlds,
-    _figure,
-    _fmt,
-    _meta,
-    _pct,
-    _PPORun,
-    _sha1,
-    _Tracker,
-    _write,
+    check_subgoals,
+    check_world,
+    eval_worlds,
+    figure,
+    fmt,
+    study_meta,
+    pct,
+    PPORun,
+    sha1,
+    Tracker,
+    write_study,
     evaluate_subgoals,
     planned_units,
 )
@@ -42,16 +42,16 @@ def head_vs_full(policy: Policy, params: dict, sp: StaticEnvParams, cfg: StudyCo
     ``init_s``: runner init) and ``backbone_unchanged`` (SHA-1 of the backbone equal to the base's).
     """
     t_start = time.perf_counter()
-    _check_world(policy, sp)
-    subgoals = _check_subgoals(subgoals, "subgoals")
+    check_world(policy, sp)
+    subgoals = check_subgoals(subgoals, "subgoals")
     modes = ("head_only", "full")
-    runs = {m: _PPORun(policy, sp, cfg, m) for m in modes}
-    worlds = _eval_worlds(cfg)
+    runs = {m: PPORun(policy, sp, cfg, m) for m in modes}
+    worlds = eval_worlds(cfg)
     rep = param_report(params)
     trainable = {"base": 0, "head_only": rep["head"]["params"], "full": rep["total"]["params"]}
     res = {"study": "head_vs_full", "subgoals": list(subgoals), "trainable_params": trainable,
-           "param_report": rep, **_meta(cfg, meta)}
-    with _Tracker(progress, planned_units("head_vs_full", cfg, subgoals=subgoals), "head_vs_full") as tr:
+           "param_report": rep, **study_meta(cfg, meta)}
+    with Tracker(progress, planned_units("head_vs_full", cfg, subgoals=subgoals), "head_vs_full") as tr:
         res["base"], res["results"] = head_core(
             params, subgoals, {m: (lambda p, s, k, r=r: r.adapt(p, s, k, tr)) for m, r in runs.items()},
             lambda p: evaluate_subgoals(policy, p, sp, cfg, tr, worlds), key)
@@ -59,9 +59,9 @@ def head_vs_full(policy: Policy, params: dict, sp: StaticEnvParams, cfg: StudyCo
         for m in modes:
             r[m]["trainable_params"] = trainable[m]
     res["compile_s"] = {m: runs[m].compiled_s() for m in modes}
-    res["markdown"] = _head_md(res)
+    res["markdown"] = head_markdown(res)
     res["wall_s"] = time.perf_counter() - t_start
-    _write(res, out_dir, "head_vs_full", _plot_head_vs_full)
+    write_study(res, out_dir, "head_vs_full", plot_head_vs_full)
     return res
 
 
@@ -70,7 +70,7 @@ def head_core(params: dict, subgoals, adapts: dict, evaluate_fn, key) -> tuple[d
     ``adapts``: {mode: adapt(params, subgoal, key) -> (params, info)}, each called from ``params`` with
     the same key ``fold_in(key, subgoal index)``.  -> (base eval, {subgoal: {"base", mode...}})."""
     base = evaluate_fn(params)
-    bb_sha = _sha1(params["backbone"])
+    bb_sha = sha1(params["backbone"])
     results = {}
     for si, s in enumerate(subgoals):
         k = jax.random.fold_in(key, si)
@@ -80,12 +80,12 @@ def head_core(params: dict, subgoals, adapts: dict, evaluate_fn, key) -> tuple[d
             ev = evaluate_fn(new)
             results[s][m] = {**ev["subgoals"][s], "train": info, "eval_wall_s": ev.get("wall_s"),
                              "other_subgoals": {o: v["success"] for o, v in ev["subgoals"].items() if o != s},
-                             "backbone_unchanged": _sha1(new["backbone"]) == bb_sha,
-                             "params_changed": _sha1(new) != _sha1(params)}
+                             "backbone_unchanged": sha1(new["backbone"]) == bb_sha,
+                             "params_changed": sha1(new) != sha1(params)}
     return base, results
 
 
-def _head_md(res) -> str:
+def head_markdown(res) -> str:
     c, tp = res["config"], res["trainable_params"]
     lines = [f"Head-only vs full-parameter PPO (Fig. 5): {c['ppo_updates']} updates x {c['num_envs']} worlds x "
              f"{c['rollout_len']} steps each; success % over {c['eval_trials']} worlds ({', '.join(c['biomes'])}), "
@@ -94,17 +94,17 @@ def _head_md(res) -> str:
              "| Subgoal | Base % | Head-only % | Full % | Head-only adapt s | Full adapt s | Head-only params | Full params |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for s, r in res["results"].items():
-        lines.append(f"| {LABEL[s]} | {_fmt(_pct(r['base']['success']))} | {_fmt(_pct(r['head_only']['success']))} | "
-                     f"{_fmt(_pct(r['full']['success']))} | {r['head_only']['train']['adapt_s']:.1f} | "
+        lines.append(f"| {LABEL[s]} | {fmt(pct(r['base']['success']))} | {fmt(pct(r['head_only']['success']))} | "
+                     f"{fmt(pct(r['full']['success']))} | {r['head_only']['train']['adapt_s']:.1f} | "
                      f"{r['full']['train']['adapt_s']:.1f} | {tp['head_only']:,} | {tp['full']:,} |")
     return "\n".join(lines) + "\n"
 
 
 
 
-def _plot_head_vs_full(res):
+def plot_head_vs_full(res):
     subs = res["subgoals"]
-    fig = _figure(1.8 + 2.2 * len(subs), 3.6)
+    fig = figure(1.8 + 2.2 * len(subs), 3.6)
     ax = fig.add_subplot(1, 1, 1)
     w, x = 0.26, np.arange(len(subs))
     for j, (m, lab, col) in enumerate((("base", "Base (no adaptation)", "#9e9e9e"), ("head_only", "Head-only", "#2e7d32"),

@@ -13,18 +13,18 @@ from experiments.studies.common import (
     DEFAULT_ORDER,
     LABEL,
     StudyConfig,
-    _check_subgoals,
-    _check_world,
-    _eval_worlds,
-    _figure,
-    _fmt,
-    _l2,
-    _meta,
-    _pct,
-    _PPORun,
-    _sha1,
-    _Tracker,
-    _write,
+    check_subgoals,
+    check_world,
+    eval_worlds,
+    figure,
+    fmt,
+    param_distance,
+    study_meta,
+    pct,
+    PPORun,
+    sha1,
+    Tracker,
+    write_study,
     evaluate_subgoals,
     planned_units,
 )
@@ -50,22 +50,22 @@ def sequential_finetune(policy: Policy, params: dict, sp: StaticEnvParams, cfg: 
     None}}]}``.  Every stage records the SHA-1 of the params it started from and ended with.
     """
     t_start = time.perf_counter()
-    _check_world(policy, sp)
-    order = _check_subgoals(order, "order")
+    check_world(policy, sp)
+    order = check_subgoals(order, "order")
     orders = {"forward": order}
     if reverse:
         orders["reverse"] = tuple(reversed(order))
-    run = _PPORun(policy, sp, cfg, "full")
-    worlds = _eval_worlds(cfg)
+    run = PPORun(policy, sp, cfg, "full")
+    worlds = eval_worlds(cfg)
     res = {"study": "sequential_finetune", "reading": "cumulative = continued full-parameter PPO of the same weights, "
-           "one subgoal per stage, fresh Adam state per stage", **_meta(cfg, meta)}
-    with _Tracker(progress, planned_units("sequential", cfg, order=order, reverse=reverse), "sequential") as tr:
+           "one subgoal per stage, fresh Adam state per stage", **study_meta(cfg, meta)}
+    with Tracker(progress, planned_units("sequential", cfg, order=order, reverse=reverse), "sequential") as tr:
         res["base"], res["orders"] = sequential_core(
             params, orders, lambda p, s, k: run.adapt(p, s, k, tr),
             lambda p: evaluate_subgoals(policy, p, sp, cfg, tr, worlds), key)
-    res["markdown"] = _sequential_md(res)
+    res["markdown"] = sequential_markdown(res)
     res["wall_s"] = time.perf_counter() - t_start
-    _write(res, out_dir, "sequential", _plot_sequential)
+    write_study(res, out_dir, "sequential", plot_sequential)
     return res
 
 
@@ -79,7 +79,7 @@ def sequential_core(params: dict, orders: dict, adapt, evaluate_fn, key) -> tupl
     "steps_table"}}).
     """
     base = evaluate_fn(params)
-    base_sha = _sha1(params)
+    base_sha = sha1(params)
     out = {}
     for oi, (oname, seq) in enumerate(orders.items()):
         prev, prev_sha, stages = params, base_sha, []
@@ -87,10 +87,10 @@ def sequential_core(params: dict, orders: dict, adapt, evaluate_fn, key) -> tupl
         for i, s in enumerate(seq):
             new, info = adapt(prev, s, jax.random.fold_in(k_order, i))
             ev = evaluate_fn(new)
-            new_sha = _sha1(new)
+            new_sha = sha1(new)
             stages.append({"stage": i + 1, "model": _stage_label(i, s), "trained_on": s, "seen": list(seq[:i + 1]),
                            "start_params_sha1": prev_sha, "end_params_sha1": new_sha,
-                           "param_l2_change": _l2(new, prev), "train": info, "eval": ev})
+                           "param_l2_change": param_distance(new, prev), "train": info, "eval": ev})
             prev, prev_sha = new, new_sha
         out[oname] = {"order": list(seq), "stages": stages, **_tables(seq, base, stages)}
     return {"eval": base, "params_sha1": base_sha}, out
@@ -105,10 +105,10 @@ def _tables(seq, base, stages) -> dict:
         return {"columns": list(seq), "rows": out}
 
     r1 = lambda x: None if x is None else round(x, 1)
-    return {"table": rows("success", _pct), "steps_table": rows("mean_steps", r1)}
+    return {"table": rows("success", pct), "steps_table": rows("mean_steps", r1)}
 
 
-def _sequential_md(res) -> str:
+def sequential_markdown(res) -> str:
     c = res["config"]
     lines = [f"Sequential full-parameter fine-tuning (Table 3): success % over {c['eval_trials']} worlds per subgoal "
              f"({', '.join(c['biomes'])}), {c['eval_steps']} steps; {c['ppo_updates']} PPO updates x "
@@ -118,15 +118,15 @@ def _sequential_md(res) -> str:
         lines += ["", f"**{oname} order**", "", "| Model | " + " | ".join(LABEL[s] for s in t["columns"]) + " |",
                   "|---|" + "---:|" * len(t["columns"])]
         for row in t["rows"]:
-            lines.append(f"| {row['model']} | " + " | ".join(_fmt(row["cells"][s]) for s in t["columns"]) + " |")
+            lines.append(f"| {row['model']} | " + " | ".join(fmt(row["cells"][s]) for s in t["columns"]) + " |")
     return "\n".join(lines) + "\n"
 
 
 
 
-def _plot_sequential(res):
+def plot_sequential(res):
     orders = list(res["orders"].values())
-    fig = _figure(5.2 * len(orders), 3.4)
+    fig = figure(5.2 * len(orders), 3.4)
     for k, o in enumerate(orders):
         ax = fig.add_subplot(1, len(orders), k + 1)
         t = o["table"]

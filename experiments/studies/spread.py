@@ -10,16 +10,16 @@ import numpy as np
 
 from envs import content, tasks
 from envs.types import BIOMES, StaticEnvParams
-from experiments.pretrain import SUBGOAL_TASK
+from experiments.build.recipe import SUBGOAL_TASK
 from experiments.studies.common import (
     StudyConfig,
-    _check_subgoal,
-    _check_world,
-    _figure,
-    _meta,
-    _rollout,
-    _Tracker,
-    _write,
+    check_subgoal,
+    check_world,
+    figure,
+    study_meta,
+    rollout,
+    Tracker,
+    write_study,
     planned_units,
 )
 from moec_jax.nets.networks import Policy
@@ -51,8 +51,8 @@ def outcome_spread(policy: Policy, params: dict, sp: StaticEnvParams, cfg: Study
     "max", ... "markdown", "files"}``.
     """
     t_start = time.perf_counter()
-    _check_world(policy, sp)
-    _check_subgoal(subgoal)
+    check_world(policy, sp)
+    check_subgoal(subgoal)
     if biome not in BIOMES:
         raise ValueError(f"unknown biome {biome!r}; closest: {', '.join(content.closest(biome, BIOMES)) or '-'}; "
                          f"valid: {', '.join(BIOMES)}")
@@ -65,21 +65,21 @@ def outcome_spread(policy: Policy, params: dict, sp: StaticEnvParams, cfg: Study
     p = p.replace(target_count=jnp.int32(max(count, int(p.target_count))))
     env_params = tasks.stack_params([p] * trials)
     rows = jnp.asarray(np.stack([row] * trials))
-    with _Tracker(progress, planned_units("spread", cfg, steps=steps), "spread") as tr:
+    with Tracker(progress, planned_units("spread", cfg, steps=steps), "spread") as tr:
         t0 = time.perf_counter()
-        c = _rollout(policy, params, sp, key, env_params, rows, steps, cfg.eval_chunk, tr)
+        c = rollout(policy, params, sp, key, env_params, rows, steps, cfg.eval_chunk, tr)
         roll_s = time.perf_counter() - t0
     res = {"study": "outcome_spread", "subgoal": subgoal, "row": [int(x) for x in row],
            "row_text": row_text(row), "biome": biome,
            "trials": trials, "steps": steps, **spread_summary(c.measure0, c.measure, c.collected, c.died_at),
-           "rollout_s": roll_s, **_meta(cfg, meta)}
-    res["markdown"] = _spread_md(res)
+           "rollout_s": roll_s, **study_meta(cfg, meta)}
+    res["markdown"] = spread_markdown(res)
     res["wall_s"] = time.perf_counter() - t_start
-    _write(res, out_dir, "spread", _plot_spread)
+    write_study(res, out_dir, "spread", plot_spread)
     return res
 
 
-def _spread_md(res) -> str:
+def spread_markdown(res) -> str:
     return (f"Outcome spread of the base controller (Fig. 1): `{res['row_text']}` in {res['biome']}, "
             f"{res['trials']} worlds x {res['steps']} steps, items per trial (held at the end minus at reset).\n\n"
             "| trials | mean | std | min | median | max | trials with 0 | deaths |\n"
@@ -90,8 +90,8 @@ def _spread_md(res) -> str:
 
 
 
-def _plot_spread(res):
-    fig = _figure(5.0, 3.2)
+def plot_spread(res):
+    fig = figure(5.0, 3.2)
     ax = fig.add_subplot(1, 1, 1)
     c, died = np.asarray(res["counts"]), np.asarray(res.get("died", [False] * len(res["counts"])), bool)
     x = np.arange(1, len(c) + 1)

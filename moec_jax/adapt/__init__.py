@@ -11,7 +11,8 @@ evaluation (Sec. 4.1), callable from research code without the CLI::
 Modules: :mod:`~moec_jax.adapt.worlds` (task worlds, seed streams), :mod:`~moec_jax.adapt.episodes`
 (expert-episode bookkeeping), :mod:`~moec_jax.adapt.pipeline` (the compiled pieces),
 :mod:`~moec_jax.adapt.rounds` (one adaptation round), :mod:`~moec_jax.adapt.evaluation` (the
-frozen protocol and the ablations' memory masks), :mod:`~moec_jax.adapt.deaths` (what hurt a world's agent and
+frozen protocol and the ablations' memory masks), :mod:`~moec_jax.adapt.variants` (the evaluation's variants
+as data, which of them share an episode, the no-merge arm's prefix), :mod:`~moec_jax.adapt.deaths` (what hurt a world's agent and
 who was acting when it died), :mod:`~moec_jax.adapt.state` (round checkpoints).
 """
 from moec_jax.adapt.deaths import LastSteps, death_counts, world_deaths
@@ -22,6 +23,9 @@ from moec_jax.adapt.pipeline import Pipeline, PipelineConfig, controller_spec
 from moec_jax.adapt.rounds import AdaptState, adapt_round, admits, growth_candidates, insertion_decision
 from moec_jax.adapt.state import (clean_partial_rounds, latest_round, load_round_memory, load_state, round_path, sample_template,
                                   save_round, save_state)
+from moec_jax.adapt.variants import (MEMORY_FRACTIONS, ROUTING_KEYS, growth_curve, is_maskable, is_plain, is_shipped,
+                                    max_batch, merge_free_rounds, protocol_of, route_variant, routing_of,
+                                    same_episodes, variant_mask, variants)
 from moec_jax.adapt.worlds import (ADAPT_STREAM, BC_STREAM, EVAL_STREAM, OWN_STREAM, PPO_STREAM, Worlds, injected_plans,
                                   llm_plans, make_worlds, stream_key)
 

@@ -9,7 +9,7 @@ can be read: the damage by source over it, the head acting on the last live step
 that died) and the last memory expert that acted in it.
 
 A death's *cause* is the source that dealt the most damage over the window (the last 30 live steps, the dying
-one included; ``experiments.base_deaths`` looks at 31): the stretch that took the agent's last health, not
+one included; ``experiments.analysis.base_deaths`` looks at 31): the stretch that took the agent's last health, not
 every point it lost in the episode (damage before the window is not counted).  ``killed_by`` is the source that
 dealt the most on the dying step itself.  Ties go to the earlier source in ``DAMAGE_SOURCES``.  A death on
 the very last allowed step is counted as ``limit`` by ``evaluation.world_ends`` and gets no record.

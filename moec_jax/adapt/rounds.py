@@ -195,7 +195,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                         "sample": sample, "own": own, "own_before": own["report"]["base"],
                         "own_after": own["report"]["expert"], "better_on_decide": decision["better"],
                         "safe_on_decide": decision["safe"], "admitted": admits(cfg.insert, decision),
-                        "context": _context_words(state_w)})
+                        "context": context_words(state_w)})
         if progress is not None:
             progress(0)
     mono_metrics = None
@@ -281,7 +281,7 @@ def growth_candidates(pipe: Pipeline, memory, carry):
     return n_fail, cand, chosen
 
 
-def _context_words(state) -> dict:
+def context_words(state) -> dict:
     """The failure context in words (per-expert report): biome, light, depth, time of day."""
     from envs.types import BIOMES
     s = jax.device_get(state)

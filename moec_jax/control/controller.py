@@ -62,7 +62,7 @@ class ControllerSpec:
     (App. A.2's clip exactly), ``"routed"`` keeps the last 16 *poses* (agent cell, yaw, pitch, time of
     day, mobs) and renders the 16 frames only for the worlds routed on a step, from the current
     blocks (a block mined or placed in the last 16 steps shows in its present state in every frame;
-    ``benchmarks.clip_fidelity`` measures how far such clips are from exact ones in the encoder's space).
+    ``benchmarks.equivalence.clip_fidelity`` measures how far such clips are from exact ones in the encoder's space).
     copies: the world batch ``N`` is ``copies`` copies of ``N / copies`` worlds (row ``r`` is world
     ``r % (N / copies)`` of copy ``r // (N / copies)``) that share their randomness: every copy of a world
     draws that world's action noise and env keys, and each copy routes at most ``max_routes`` worlds per

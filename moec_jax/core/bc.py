@@ -58,7 +58,7 @@ def bc_loss(apply_fn: Callable, params: PyTree, obs: PyTree, actions, action_mas
 
     Args: actions int32[M], action_mask bool[M, A] or None, weight float32[M]; smoothing: label
     smoothing over the legal actions (0 = the paper's plain cross-entropy; the base controller's
-    pretraining uses it to keep the policy's entropy off zero, see ``experiments.train_base``).
+    pretraining uses it to keep the policy's entropy off zero, see ``experiments.build.train_base``).
     Returns float32[] sum_m w_m * l_m / max(sum_m w_m, 1e-8) with
     l_m = (1 - smoothing) * (-log pi(a_m | o_m)) + smoothing * mean_{a legal} (-log pi(a | o_m)).
     """

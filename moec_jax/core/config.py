@@ -35,12 +35,12 @@ INIT_FROM = ("base", "best")
 PAPER_DELTA_NOVEL = 0.25  # App. A.3 / B.1
 PAPER_DELTA_MERGE = 0.85  # App. B.1
 
-# (delta_novel, delta_merge) measured per context encoder by `python -m experiments.calibrate_encoder`
+# (delta_novel, delta_merge) measured per context encoder by `python -m experiments.build.calibrate_encoder`
 # (benchmarks/results/encoder_calibration.json, "recommended"); the MoECConfig defaults are the clip
 # encoder's, the encoder that plays MineCLIP's role.
 CALIBRATED_THRESHOLDS = {"clip": (0.783, 0.581), "symbolic": (0.917, 0.877)}
 # (delta_novel, delta_merge) calibrated on *failure contexts* (issue #17) by
-# `python -m experiments.expert_curves --calibrate-only [--set adapt.encoder=clip]`
+# `python -m experiments.analysis.expert_curves --calibrate-only [--set adapt.encoder=clip]`
 # (benchmarks/results/failure_thresholds.json): over the same-subgoal pairs of the control failures of the
 # default preset's base episode, delta_novel = 1 - the median key cosine, delta_merge = 1 - delta_novel +
 # 0.10 (the paper's margin between its gates, 0.85 - (1 - 0.25)), so that experts admitted as novel can merge
@@ -80,7 +80,7 @@ class MoECConfig:
     # --- growth (Eq. 9-10, 21-22) ----------------------------------------
     gamma_grow: float = 0.5  # low-confidence gate max alpha_k < gamma_grow (Eq. 9); not in paper
     # Novelty: cosine distance > delta (Eq. 22, App. A.3 / B.1).  Paper: 0.25 (PAPER_DELTA_NOVEL);
-    # our default follows `python -m experiments.calibrate_encoder` for our clip encoder
+    # our default follows `python -m experiments.build.calibrate_encoder` for our clip encoder
     # (benchmarks/results/encoder_calibration.json: the separating threshold is 0.78, where
     # 0.25 separates same from different contexts with balanced accuracy 0.57 only).
     delta_novel: float = 0.78

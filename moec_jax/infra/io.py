@@ -11,6 +11,18 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 
+def git_commit() -> str | None:
+    """The commit of the checkout this package was imported from (wherever the caller's working
+    directory is); None when the package is not in a git checkout (an installed wheel) or git is missing."""
+    import subprocess
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (out.stdout.strip() or None) if out.returncode == 0 else None
+
+
 def write_atomic(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (never half-written)."""
     path = Path(path)

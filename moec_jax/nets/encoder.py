@@ -3,7 +3,7 @@
 MoEC keys its expert memory by ``z = f_v(X_t) / ||f_v(X_t)||`` of MineCLIP's video
 branch over the last 16 RGB frames (App. A.2).  MineCLIP's weights cannot be
 fetched here, so this module has our own MineCLIP-like pair, trained the same way
-(contrastive video-text pretraining, ``experiments.pretrain_encoder``) and then
+(contrastive video-text pretraining, ``experiments.build.pretrain_encoder``) and then
 frozen:
 
 * ``"clip"`` -- :class:`VideoEncoder`: frames normalised with CLIP statistics
@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from moec_jax.core.memory import l2_normalize
 from moec_jax.nets import context_data
 from moec_jax.nets.clips import CLIP_LEN
 
@@ -63,8 +64,10 @@ class EncoderConfig:
             raise ValueError(f"EncoderConfig.width={self.width} must be divisible by heads={self.heads}")
 
 
-def l2_normalize(x: jax.Array, eps: float = 1e-8) -> jax.Array:
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
+# The encoder normalises with eps 1e-8 (what the shipped encoder was trained and every committed run was made
+# with); the memory's keys with 1e-12.  One function (core.memory.l2_normalize), two documented epsilons:
+# they differ only for embeddings of norm below 1e-8, which a trained encoder does not produce.
+ENCODER_EPS = 1e-8
 
 
 def _patchify(x: jax.Array, p: int) -> jax.Array:
@@ -101,7 +104,7 @@ class VideoEncoder(nn.Module):
         h = nn.LayerNorm()(tok)
         tok = tok + nn.Dense(c.width)(nn.gelu(nn.Dense(2 * c.width)(h)))
         z = nn.Dense(c.embed_dim)(nn.LayerNorm()(tok[:, 0]))
-        return l2_normalize(z).reshape(lead + (c.embed_dim,))
+        return l2_normalize(z, ENCODER_EPS).reshape(lead + (c.embed_dim,))
 
 
 class TextEncoder(nn.Module):
@@ -116,7 +119,7 @@ class TextEncoder(nn.Module):
         mask = (tokens > 0)[..., None].astype(jnp.float32)
         bag = (e * mask).sum(-2) / jnp.maximum(mask.sum(-2), 1.0)
         h = nn.gelu(nn.Dense(2 * c.text_width)(nn.LayerNorm()(bag)))
-        return l2_normalize(nn.Dense(c.embed_dim)(h))
+        return l2_normalize(nn.Dense(c.embed_dim)(h), ENCODER_EPS)
 
 
 def init_clip_model(key: jax.Array, cfg: EncoderConfig) -> dict:
@@ -180,7 +183,7 @@ def fit_symbolic(params: dict, feats: jax.Array) -> dict:
 
 def encode_symbolic(params: dict, feats: jax.Array) -> jax.Array:
     """f_enc of the ``"symbolic"`` encoder: ``[..., 16, F]`` f32 -> ``[..., D]`` unit f32."""
-    return l2_normalize((feats.mean(-2) - params["mean"]) @ params["proj"])
+    return l2_normalize((feats.mean(-2) - params["mean"]) @ params["proj"], ENCODER_EPS)
 
 
 def encode(name: str, params: dict, x: jax.Array, cfg: EncoderConfig | None = None) -> jax.Array:

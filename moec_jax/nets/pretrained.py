@@ -85,7 +85,7 @@ def load_encoder(path: str | Path = DEFAULT_ENCODER) -> tuple[dict, EncoderConfi
     path = Path(path)
     if not (path / ckpt.MANIFEST).exists():
         raise ckpt.CheckpointError(f"no encoder checkpoint at {str(path)!r} (missing {ckpt.MANIFEST}); "
-                                   "train one with python -m experiments.pretrain_encoder")
+                                   "train one with python -m experiments.build.pretrain_encoder")
     cfg_json = ckpt.load_manifest(path)["config"]
     if cfg_json.get("kind") != "encoder":
         raise ckpt.CheckpointError(f"checkpoint {str(path)!r} holds a {cfg_json.get('kind', 'backbone')!r}, "

@@ -64,7 +64,7 @@ class PlanningError(ValueError):
 
 
 # --------------------------------------------------------------------------- the graph
-def _canonical(name: str) -> str:
+def canonical(name: str) -> str:
     """Resolve aliases (``flower`` -> ``small_flowers``) and one-member tags
     (``stone_tool_materials`` -> ``cobblestone``), validating the name, so that one
     resource has one node and its demand is counted once."""
@@ -118,7 +118,7 @@ def method(res: str):
     kind = content.DATA["items"].get(res, {}).get("kind")
     if kind in ("craft", "smelt"):
         r = _primary_recipe(res)
-        return ("craft", r.kind, tuple((_canonical(t), c) for t, c in r.inputs), r.count, r.station)
+        return ("craft", r.kind, tuple((canonical(t), c) for t, c in r.inputs), r.count, r.station)
     g = _gather_info(res)
     if g is None:
         raise PlanningError(f"no way to obtain {res!r} in this world (no recipe, block or mob drops it)")
@@ -140,7 +140,7 @@ def _deps(res: str):
     return out
 
 
-def _held_tier(inv: np.ndarray) -> int:
+def held_tier(inv: np.ndarray) -> int:
     tiers = np.asarray(content.TABLES["tool_tier"][0])
     return int(np.max(np.where(inv > 0, tiers, 0)))
 
@@ -161,7 +161,7 @@ def _topo(target: str, inv: np.ndarray) -> list[str]:
             raise PlanningError(f"recipe cycle through {r!r}")
         stack.add(r)
         for d, kind in _deps(r):
-            if kind == "keep" and d.endswith("_pickaxe") and _held_tier(inv) >= _tier_of(d):
+            if kind == "keep" and d.endswith("_pickaxe") and held_tier(inv) >= _tier_of(d):
                 continue  # a good enough pickaxe is already held
             visit(d)
         stack.discard(r)
@@ -220,7 +220,7 @@ def _build_order(target, count, inv, extra, order, sub) -> list[Subgoal]:
                 need[sub.get(FUEL, FUEL)] += math.ceil(n / 1.5)
         else:
             crafts[r] = net
-            if m[2] > 0 and net > 0 and _held_tier(inv) < m[2]:
+            if m[2] > 0 and net > 0 and held_tier(inv) < m[2]:
                 p = PICKAXE_FOR_TIER[m[2]]
                 need[p] = max(need[p], 1)
     plan, virt = [], {r: _tag_count(inv, r) for r in order}
@@ -291,11 +291,11 @@ def replay(plan: list[Subgoal], inventory: np.ndarray):
     inv = np.asarray(inventory, np.int64).copy()
     credit = 0.0
     for i, g in enumerate(plan):
-        res = _canonical(g.target)
+        res = canonical(g.target)
         tag = content.TAG[res]
         if g.verb in task_lib.MOTOR_VERBS:
             m = method(res)
-            if m[2] > 0 and _held_tier(inv) < m[2]:
+            if m[2] > 0 and held_tier(inv) < m[2]:
                 return inv, credit, (i, {PICKAXE_FOR_TIER[m[2]]: 1})
             have = int(np_tag_counts(inv)[tag])
             item = TAG_GATHER.get(res, res)
@@ -343,7 +343,7 @@ def plan_target(target: str, count: int = 1, inventory=None, equip: bool = False
     ``equip`` appends an equip subgoal (Armor tasks).  Raises PlanningError (a
     ValueError) when the target cannot be reached, KeyError for unknown names.
     """
-    res = _canonical(target)
+    res = canonical(target)
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
     if inventory is None:

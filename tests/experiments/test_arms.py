@@ -1,10 +1,10 @@
-"""experiments.arms: two settings compared on the same worlds, by hand (no JAX work)."""
+"""experiments.analysis.arms: two settings compared on the same worlds, by hand (no JAX work)."""
 import json
 
 import numpy as np
 import pytest
 
-from experiments import arms
+from experiments.analysis import arms
 
 
 def _run(seed, base, moec, penalty=0.0, trials=None):
@@ -55,7 +55,7 @@ def test_arms_cli_writes_results_and_refuses_bad_input(tmp_path, capsys):
         (tmp_path / name / "results.json").write_text(json.dumps(run[1]))
     assert arms.main(["--a", str(tmp_path / "a0"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "out")]) == 0
     res = json.loads((tmp_path / "out" / "results.json").read_text())
-    assert res["protocols"]["held_out"]["b_vs_a"]["wins"] == 2 and res["command"].startswith("python -m experiments.arms")
+    assert res["protocols"]["held_out"]["b_vs_a"]["wins"] == 2 and res["command"].startswith("python -m experiments.analysis.arms")
     assert "B moec vs A moec" in (tmp_path / "out" / "report.md").read_text()
     with pytest.raises(SystemExit):
         arms.main(["--a", str(tmp_path / "nope"), "--b", str(tmp_path / "b0"), "--out", str(tmp_path / "o2")])
@@ -70,7 +70,7 @@ def test_arms_pair_deaths_world_by_world_by_hand():
     lava, mob = {"cause": "lava"}, {"cause": "mob"}
     da = [None, lava, mob, None, lava, None]  # arm A's episodes: died in worlds 1, 2, 4
     db = [mob, lava, lava, None, None, lava]  # arm B's: 0, 1, 2, 5
-    got = arms._deaths_paired(da, db)
+    got = arms.deaths_paired(da, db)
     assert got["died"] == {"only_a": 1, "only_b": 2, "both": 2, "p_value": 1.0}
     assert got["lava"] == {"only_a": 1, "only_b": 2, "both": 1, "p_value": 1.0}  # world 2: mob in A, lava in B
     assert got["mob"] == {"only_a": 1, "only_b": 1, "both": 0, "p_value": 1.0}

@@ -1,5 +1,5 @@
 """The committed base-controller card (``benchmarks/results/base_card.json``, written by
-``python -m experiments.base_card``) covers every task and every motor subgoal the 77 plans use,
+``python -m experiments.build.base_card``) covers every task and every motor subgoal the 77 plans use,
 and the shipped checkpoint is the one it measured."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from envs import tasks as task_lib
-from experiments import base_card
+from experiments.build import base_card
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE
 from moec_jax.scripted import planner
 
@@ -21,7 +21,7 @@ CARD = ROOT / "benchmarks" / "results" / "base_card.json"
 @pytest.fixture(scope="module")
 def card():
     if not CARD.exists():
-        pytest.fail(f"{CARD} is missing: run `python -m experiments.base_card`")
+        pytest.fail(f"{CARD} is missing: run `python -m experiments.build.base_card`")
     return json.loads(CARD.read_text())
 
 

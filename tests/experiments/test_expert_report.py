@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments import expert_curves, report
+from experiments.analysis import expert_curves
+from experiments import report
 from moec_jax import adapt
 
 
@@ -325,7 +326,7 @@ def test_merge_gate_table_names_the_gate_that_failed():
 def test_first_expert_rows_and_counts_by_hand():
     from types import SimpleNamespace
 
-    from experiments import expert_attribution as ea, first_expert as fe
+    from experiments.analysis import expert_attribution as ea, first_expert as fe
     assert adapt.world_ends([True, False, False], [5, 5, 10], [10, 10, 10]) == ["solved", "died", "limit"]
     # 4 worlds: w0 and w1 ran slot 2 first, w2 slot 0; w3 no expert.  w1's base episode did not agree at t0.
     moec = SimpleNamespace(t0=np.array([3, 4, 0, -1]), slot=np.array([2, 2, 0, -1]), ok=np.array([True, True, False, False]),
@@ -353,7 +354,7 @@ def test_first_expert_rows_and_counts_by_hand():
 
 
 def test_deaths_by_depth_by_hand(tmp_path):
-    from experiments import expert_attribution as ea, first_expert as fe
+    from experiments.analysis import expert_attribution as ea, first_expert as fe
 
     def row(height, ref_height, end, ref_end, sub=(True, True), tag="iron_ore"):
         return {"sub_ok": sub[0], "sub_ref_ok": sub[1], "height": height, "ref_height": ref_height, "end": end,
@@ -374,7 +375,7 @@ def test_deaths_by_depth_by_hand(tmp_path):
     # --repool: the pooled first-expert part made again from a saved attribution's rows, nothing re-played.
     base = {"world": 0, "slot": 1, "steps": 10, "ref_steps": 20, "ok": False, "ref_ok": True, "health": 20.0,
             "ref_health": 20.0}
-    saved = {"command": "python -m experiments.expert_attribution runs/a", "commit": "abc", "protocol": "held_out",
+    saved = {"command": "python -m experiments.analysis.expert_attribution runs/a", "commit": "abc", "protocol": "held_out",
              "wall_s": 1.0, "machine": {"cpu": "x"},
              "pooled": {"by_tag": {}, "none": {"worlds": 0, "successes": 0, "ref_successes": 0, "wins": 0, "losses": 0,
                                                "p_value": 1.0}},
@@ -396,7 +397,7 @@ def test_deaths_by_depth_by_hand(tmp_path):
 
 
 def test_deaths_by_cause_and_the_report_death_table_by_hand():
-    from experiments import first_expert as fe
+    from experiments.analysis import first_expert as fe
 
     def death(cause, by="base", window=-1):
         return {"cause": cause, "by": by, "slot": 0 if by == "expert" else -1, "subgoal": "iron_ore",
@@ -439,7 +440,7 @@ def _hand_first_expert_evals():
     ``SubgoalFrom``s off hand traces.  w0: slot 2 takes subgoal 0 at t=1 and completes it by t=2 (the base by
     t=1); w1: no expert; w2: slot 0 takes subgoal 0 at t=0 and is replanned at t=2 (the base never resolves it
     and solves the task)."""
-    from experiments import first_expert as fe
+    from experiments.analysis import first_expert as fe
 
     def trace(expert, acted, ptr):
         T = len(expert)
@@ -462,7 +463,7 @@ def _hand_first_expert_evals():
 def test_first_expert_records_pair_each_world_from_the_saved_evaluations():
     import json
 
-    from experiments import first_expert as fe
+    from experiments.analysis import first_expert as fe
     evals = json.loads(json.dumps(_hand_first_expert_evals()))  # through JSON, as a run saves them
     rows, agree = fe.from_evals(evals, {2: "logs", 0: "iron_ore"})
     assert agree == {"started": 2, "agree": 2}
@@ -538,7 +539,8 @@ def test_batched_copies_read_first_experts_as_separate_evaluations_would():
     the records of a MoEC reader and a base reader fed their own rows; a lone base copy follows saved starts."""
     import json
 
-    from experiments import first_expert as fe, run
+    from experiments.analysis import first_expert as fe
+    from experiments import run
     rng = np.random.default_rng(3)
     n, T = 3, 12
     trace = {"expert": rng.choice([-2, -1, 0, 1], size=(T, 2 * n)), "ptr": rng.integers(-1, 3, (T, 2 * n)),
@@ -547,7 +549,7 @@ def test_batched_copies_read_first_experts_as_separate_evaluations_would():
              "entropy": np.zeros((T, 2 * n))}
     chunks = [slice(0, 5), slice(5, 12)]
     hows = [{"memory": "all"}, {"memory": "empty"}]
-    subs = run._first_expert_copies(hows, n)
+    subs = run.first_expert_copies(hows, n)
     for c in chunks:
         subs.feed({k: v[c] for k, v in trace.items()})
     m, b = adapt.SubgoalFrom(n), None
@@ -562,12 +564,12 @@ def test_batched_copies_read_first_experts_as_separate_evaluations_would():
     assert json.dumps(fe.record(subs.subs[0])) == json.dumps(fe.record(m))
     assert json.dumps(fe.record(subs.subs[1])) == json.dumps(fe.record(b))
     # MoEC already evaluated (resumed): the base copy alone follows its saved starts.
-    lone = run._first_expert_copies([{"memory": "empty"}, {"memory": "groups"}], n, (m.t0, m.p0))
+    lone = run.first_expert_copies([{"memory": "empty"}, {"memory": "groups"}], n, (m.t0, m.p0))
     for c in chunks:
         lone.feed({k: np.concatenate([v[c, n:], v[c, :n]], 1) for k, v in trace.items()})
     lone.subs[0].finish(np.zeros(n, bool))
     assert json.dumps(fe.record(lone.subs[0])) == json.dumps(fe.record(b))
-    assert run._first_expert_copies([{"memory": "empty"}], n) is None  # nothing to follow
+    assert run.first_expert_copies([{"memory": "empty"}], n) is None  # nothing to follow
     # A follower's starts may be added before their step, never changed.
     f = adapt.SubgoalFrom(n, (np.full(n, -1), np.full(n, -1)))
     f.add_starts([2, -1, -1], [0, -1, -1])
@@ -581,7 +583,8 @@ def test_batched_copies_read_first_experts_as_separate_evaluations_would():
 
 
 def test_first_expert_records_of_the_wrong_length_and_repool_arguments_are_refused(tmp_path):
-    from experiments import expert_attribution as ea, first_expert as fe, seeds
+    from experiments.analysis import expert_attribution as ea, first_expert as fe
+    from experiments import seeds
     evals = _hand_first_expert_evals()
     evals["base"]["world_success"] = evals["base"]["world_success"][:2]
     with pytest.raises(ValueError, match="differ in length"):

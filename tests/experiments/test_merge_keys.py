@@ -1,11 +1,11 @@
-"""experiments.merge_keys: Eq. 23's two tests per same-subgoal pair, by hand; checkpoint leaves read
+"""experiments.analysis.merge_keys: Eq. 23's two tests per same-subgoal pair, by hand; checkpoint leaves read
 without a template; bad run directories fail with the path named."""
 
 import numpy as np
 import pytest
 
 from envs import content
-from experiments import merge_keys
+from experiments.analysis import merge_keys
 from moec_jax.infra.checkpoint import CheckpointError, restore_leaves, save_checkpoint
 
 

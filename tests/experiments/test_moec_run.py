@@ -351,7 +351,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     more = json.loads((tmp_path / "cut" / "results.json").read_text())
     # Fig. 6's arm without merging: nothing merged in this run, so it is the main adaptation (run.run_no_merge).
     assert not any(h["merges"] for h in more["adaptation"]["rounds"])
-    assert more["adaptation"]["count_curve_no_merge"] == run.growth_curve(more["adaptation"]["rounds"])
+    assert more["adaptation"]["count_curve_no_merge"] == adapt.growth_curve(more["adaptation"]["rounds"])
     assert not (tmp_path / "cut" / "adapt_no_merge").exists()
     assert {f"moec_w_{g}" for g in adapt.EXPERT_GROUPS} <= set(more["evaluations"])
     # Groups whose live slots equal an earlier variant's are that variant's episode, copied (run.same_episodes).
@@ -366,7 +366,8 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert len(more["meta"]["wall_s_processes"]) == 3
     assert "Table 2" in (tmp_path / "cut" / "report.md").read_text()
     # Each expert against the base on its own worlds, from the run's records and re-played from its checkpoints.
-    from experiments import expert_attribution, report as report_lib
+    from experiments.analysis import expert_attribution
+    from experiments import report as report_lib
     ev = more["evaluations"]
     assert len(ev["moec"]["world_experts"]) == len(ev["moec"]["world_success"])
     at = report_lib.expert_attribution(ev)
@@ -380,7 +381,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert sum(e["first"]["task"]["worlds"] for e in r["experts"]) == ag["started"]
     assert (tmp_path / "attr" / "expert_attribution.md").read_text().startswith("# Experts against the base")
     # The run's own first-expert records (read while it evaluated, batched here) give the re-play's rows.
-    from experiments import first_expert
+    from experiments.analysis import first_expert
     rows, agree = first_expert.from_evals(ev, report_lib.slot_tags(more["adaptation"]["memory"]))
     assert rows == r["first_rows"] and agree == r["first_agree"]
     assert more["summary"]["first_expert"]["first_agree"] == agree
@@ -393,8 +394,8 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     rr = json.loads((tmp_path / "cut" / "results.json").read_text())["evaluations"]
     same = ("world_success", "world_steps", "world_experts", "tasks")
     assert {k: rr["moec_route_0.50"][k] for k in same} == {k: rr["moec"][k] for k in same}
-    assert report_lib._expert_share(rr["moec"])[0] > 0
-    assert report_lib._expert_share(rr["moec_route_0.95"])[0] < report_lib._expert_share(rr["moec"])[0]
+    assert report_lib.expert_share(rr["moec"])[0] > 0
+    assert report_lib.expert_share(rr["moec_route_0.95"])[0] < report_lib.expert_share(rr["moec"])[0]
     assert rr["moec_route_0.95"]["gamma_route"] == 0.95
     assert {k: rr[k] for k in more["evaluations"]} == more["evaluations"]  # earlier evaluations reused
     assert "## Routing radius" in (tmp_path / "cut" / "report.md").read_text()
@@ -402,7 +403,7 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert rr["moec_eq18"]["routing_variant"] == "uncertainty" and len(rr["moec_eq18"]["world_success"]) == len(
         rr["moec"]["world_success"])
     assert "## Uncertainty-aware routing" in (tmp_path / "cut" / "report.md").read_text()
-    from experiments import route_radius
+    from experiments.analysis import route_radius
     assert route_radius.main([str(tmp_path / "cut"), "--out", str(tmp_path / "rr")]) == 0
     rows = json.loads((tmp_path / "rr" / "results.json").read_text())["all"]["rows"]
     assert [r["variant"] for r in rows] == ["moec", "moec_route_0.50", "moec_route_0.95", "moec_eq18"]
@@ -750,7 +751,7 @@ def test_no_merge_arm_shares_the_main_rounds_before_the_first_merge(pipeline_and
                               label="adapt", log=quiet, pin_merge_free=True)
     scratch = run.run_adaptation(pipe, cfg, worlds, tmp_path / "b" / "adapt_no_merge", consolidate=False,
                                  monolithic=False, label="no merge", log=quiet)
-    f = run.merge_free_rounds(main.history)
+    f = adapt.merge_free_rounds(main.history)
     # The main arm keeps the checkpoint its no-merge arm would start from.
     assert f == 0 or (tmp_path / "a" / "adapt" / f"round_{f:03d}").exists()
     # Whatever merged in the main arm, pretend a merge in its last round: the no-merge arm then loads the main

@@ -1,4 +1,4 @@
-"""experiments.route_radius by hand: three made-up seeds of four worlds each, the pooled comparisons, the
+"""experiments.analysis.route_radius by hand: three made-up seeds of four worlds each, the pooled comparisons, the
 selection of gamma* on two seeds and its test on the third."""
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from experiments import route_radius, stats
+from experiments.analysis import route_radius
+from experiments import stats
 
 TASK = "wooden_pickaxe"
 

@@ -12,9 +12,9 @@ def test_variants_with_equal_live_slots_share_the_earlier_episode():
     tags = [content.tag_id(t) for t in ("logs", "iron_ore", "dandelion")]
     memory = SimpleNamespace(valid=np.array([True, True, True, False]), g=np.array(tags + [0]))
     cfg = cfg_lib.apply_overrides(cfg_lib.preset("default"), ["ablations=groups,memory_size"])
-    todo = sorted(run.variants(cfg, None), key=lambda nh: not run._plain(nh[1], "all"))  # run_evaluations' order
+    todo = sorted(run.variants(cfg, None), key=lambda nh: not adapt.is_plain(nh[1], "all"))  # run_evaluations' order
     proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
-    same = run.same_episodes(todo, memory, cfg.seed, proto)
+    same = adapt.same_episodes(todo, memory, cfg.seed, proto)
     # By hand: one log, one iron and one dandelion expert (dandelion is in no group of Table 2).
     assert same["moec_mem_0"] == "base"  # Fig. 3's 0 % point is the empty memory
     assert same["moec_mem_100"] == "moec" and same["moec_mem_80"] == "moec"  # round(0.8 * 2) = 2: every expert

@@ -53,7 +53,7 @@ def test_config_validation_and_overrides():
         apply_overrides(st.StudyConfig(), ["ppo_update=3"])
     with pytest.raises(ValueError, match="cannot convert to int"):
         apply_overrides(st.StudyConfig(), ["seed=x"])
-    assert st._chunking(1500, 250) == (250, 6) and st._chunking(7, 4) == (1, 7) and st._chunking(3, 250) == (3, 1)
+    assert st.chunking(1500, 250) == (250, 6) and st.chunking(7, 4) == (1, 7) and st.chunking(3, 250) == (3, 1)
     p = CFG.ppo_config("full")
     assert (p.mode, p.num_envs, p.rollout_len, p.total_updates, p.epochs, p.lr, p.clip_eps) == (
         "full", 8, 8, 2, 3, 3e-4, 0.2)
@@ -63,18 +63,18 @@ def test_sequential_core_chains_stages_and_builds_paper_table(tmp_path):
     calls = []
 
     def adapt(p, s, k):  # records the params each stage starts from
-        calls.append((st._sha1(p), s))
+        calls.append((st.sha1(p), s))
         return jax.tree.map(lambda x: x + 1.0, p), {"subgoal": s}
 
     base_p = fake_params()
     orders = {"forward": ("seeds", "dirt", "flower"), "reverse": ("flower", "dirt", "seeds")}
     base, out = st.sequential_core(base_p, orders, adapt, fake_eval, jax.random.PRNGKey(0))
-    assert base["params_sha1"] == st._sha1(base_p) and [s for _, s in calls] == list(orders["forward"] + orders["reverse"])
+    assert base["params_sha1"] == st.sha1(base_p) and [s for _, s in calls] == list(orders["forward"] + orders["reverse"])
     for name, seq in orders.items():
-        stages, prev = out[name]["stages"], st._sha1(base_p)
+        stages, prev = out[name]["stages"], st.sha1(base_p)
         for i, stg in enumerate(stages):
             assert stg["start_params_sha1"] == prev != stg["end_params_sha1"]
-            assert stg["end_params_sha1"] == st._sha1(fake_params(i + 1.0)) and stg["seen"] == list(seq[:i + 1])
+            assert stg["end_params_sha1"] == st.sha1(fake_params(i + 1.0)) and stg["seen"] == list(seq[:i + 1])
             prev = stg["end_params_sha1"]
         t = out[name]["table"]
         assert t["columns"] == list(seq)
@@ -83,10 +83,10 @@ def test_sequential_core_chains_stages_and_builds_paper_table(tmp_path):
         assert t["rows"][1]["cells"][seq[1]] is None and t["rows"][3]["cells"][seq[0]] == 30.0 + (
             list(tasks.SUBGOALS).index(seq[0]))
         assert out[name]["steps_table"]["rows"][0]["cells"][seq[0]] is None  # base: x = 0 -> never solved
-    res = {"study": "sequential_finetune", **st._meta(CFG, None), "base": base, "orders": out}
-    res["markdown"] = st._sequential_md(res)
+    res = {"study": "sequential_finetune", **st.study_meta(CFG, None), "base": base, "orders": out}
+    res["markdown"] = st.sequential_markdown(res)
     assert "| P_3 (+Flower) | 30.0 | 31.0 | 32.0 |" in res["markdown"] and "| P_1 (Seed) | 10.0 | – | – |" in res["markdown"]
-    st._write(res, tmp_path, "sequential", st._plot_sequential)
+    st.write_study(res, tmp_path, "sequential", st.plot_sequential)
     assert json.loads((tmp_path / "sequential.json").read_text())["orders"]["reverse"]["table"] == out["reverse"]["table"]
     assert (tmp_path / "sequential.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -107,10 +107,10 @@ def test_head_core_flags_backbone_and_writes_figure(tmp_path):
         assert set(r["head_only"]["other_subgoals"]) == set(tasks.SUBGOALS) - {s}
     res = {"study": "head_vs_full", "subgoals": ["seeds", "dirt"], "base": base, "results": results,
            "trainable_params": {"base": 0, "head_only": 2, "full": 5}, "compile_s": {"head_only": 1.0, "full": 2.0},
-           **st._meta(CFG, None)}
-    md = st._head_md(res)
+           **st.study_meta(CFG, None)}
+    md = st.head_markdown(res)
     assert "| Seed | 0.0 | 20.0 | 10.0 | 1.5 | 3.0 | 2 | 5 |" in md
-    st._write(res, tmp_path, "head_vs_full", st._plot_head_vs_full)
+    st.write_study(res, tmp_path, "head_vs_full", st.plot_head_vs_full)
     assert (tmp_path / "head_vs_full.png").stat().st_size > 0 and (tmp_path / "head_vs_full.json").exists()
 
 
@@ -119,8 +119,8 @@ def test_spread_summary_and_figure(tmp_path):
     assert s["counts"] == [3, 0, 7] and s["collected"] == [4, 0, 7] and s["died"] == [False, True, False]
     assert (s["min"], s["max"], s["zero_trials"]) == (0, 7, 1) and abs(s["mean"] - 10 / 3) < 1e-9
     res = {"study": "outcome_spread", "row_text": "mine logs x64", "biome": "forest", "trials": 3, "steps": 10, **s}
-    assert "| 3 | 3.33 |" in st._spread_md(res)
-    st._write(res, tmp_path, "spread", st._plot_spread)
+    assert "| 3 | 3.33 |" in st.spread_markdown(res)
+    st.write_study(res, tmp_path, "spread", st.plot_spread)
     assert json.loads((tmp_path / "spread.json").read_text())["counts"] == [3, 0, 7]
     assert (tmp_path / "spread.png").stat().st_size > 0
 
@@ -133,7 +133,7 @@ def test_planned_units_and_tracker():
     with pytest.raises(ValueError, match="valid: sequential"):
         st.planned_units("sequentail", CFG)
     c = Count()
-    with st._Tracker(c, 5, "x") as tr:
+    with st.Tracker(c, 5, "x") as tr:
         tr.update(2)
     assert c.n == 2
 
@@ -164,7 +164,7 @@ def test_sequential_end_to_end(base, tmp_path):
                                  out_dir=tmp_path)
     assert bar.n == st.planned_units("sequential", CFG, order=("dirt", "log"))
     for o in res["orders"].values():  # P_1 starts from the base, P_2 from P_1's end, and each changes the params
-        prev = st._sha1(base[1])
+        prev = st.sha1(base[1])
         for s in o["stages"]:
             assert s["start_params_sha1"] == prev != s["end_params_sha1"] and s["param_l2_change"] > 0
             assert s["train"]["updates"] == 2 and s["train"]["mode"] == "full" and s["train"]["nonfinite_at"] is None

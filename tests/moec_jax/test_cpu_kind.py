@@ -1,5 +1,5 @@
 """infra.io.cpu_kind reads what sets XLA's CPU code from cpuinfo; arms.machine_kind prints it per run."""
-from experiments.arms import machine_kind
+from experiments.analysis.arms import machine_kind
 from moec_jax.infra.io import cpu_kind
 
 ZEN = """processor\t: 0

@@ -10,7 +10,7 @@ from conftest import flat_state, give
 
 from envs import actions as A
 from envs import content, tasks
-from experiments import base_card
+from experiments.build import base_card
 from moec_jax.core.bc import bc_loss
 from moec_jax.nets.networks import NetworkConfig, Policy
 from moec_jax.scripted import dagger, planner

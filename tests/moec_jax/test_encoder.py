@@ -180,7 +180,7 @@ def test_caption_tokens(jit_reset, params, sp):
 def test_same_context_closer_than_different(name, context_set, enc_params, jit_encode):
     params, _, trained = enc_params
     if name == "clip" and not trained:
-        pytest.skip("no shipped encoder checkpoint (python -m experiments.pretrain_encoder)")
+        pytest.skip("no shipped encoder checkpoint (python -m experiments.build.pretrain_encoder)")
     frames, feats, labels = context_set
     p = params[name]
     if name == "symbolic" and not trained:

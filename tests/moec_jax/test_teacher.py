@@ -9,7 +9,7 @@ import pytest
 from conftest import flat_state, give
 from envs import actions as A
 from envs import content, env as env_lib, observation, tasks
-from experiments import demos, make_demos
+from experiments.build import demos, make_demos
 from moec_jax.scripted import macro, planner, teacher
 
 N_WORLDS, STEPS = 8, 300
@@ -59,7 +59,7 @@ def test_macro_replay_from_raw_materials(sp, rollout_fn, jit_reset):
         raw = {}
         for g in plan:
             if g.verb in tasks.MOTOR_VERBS:
-                item = planner.TAG_GATHER.get(planner._canonical(g.target), planner._canonical(g.target))
+                item = planner.TAG_GATHER.get(planner.canonical(g.target), planner.canonical(g.target))
                 raw[item] = max(raw.get(item, 0), g.count)
         p = tasks.task_params(n).replace(hostile_spawn_rate=jnp.float32(0.0), max_steps=jnp.int32(STEPS))
         st, _ = jit_reset(jax.random.PRNGKey(i), p)

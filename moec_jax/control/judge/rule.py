@@ -34,7 +34,7 @@ def _short_inputs(inv: np.ndarray, j: int) -> dict:
     out = {}
     for t, c in zip(_TB["rec_in_tag"][j], _TB["rec_in_cnt"][j]):
         if c > 0 and counts[t] < c:
-            out[planner._canonical(content.TAG_NAMES[int(t)])] = int(c - counts[t])
+            out[planner.canonical(content.TAG_NAMES[int(t)])] = int(c - counts[t])
     return out
 
 
@@ -46,8 +46,8 @@ def _produced_later(hc: HostContext, resources) -> list[str]:
     later = set()
     for v, t, c in np.asarray(hc.plan)[hc.ptr + 1: n]:
         if 0 <= int(v) < len(task_lib.VERBS) and 0 <= int(t) < content.NUM_TAGS:
-            later.add(planner._canonical(content.TAG_NAMES[int(t)]))
-    return [r for r in resources if planner._canonical(r) in later]
+            later.add(planner.canonical(content.TAG_NAMES[int(t)]))
+    return [r for r in resources if planner.canonical(r) in later]
 
 
 class RuleJudge:
@@ -76,7 +76,7 @@ class RuleJudge:
         if not 0 <= v < len(task_lib.VERBS) or not 0 <= tag < content.NUM_TAGS or count < 1:
             return "bad_subgoal", {}, f"{sub} is not a subgoal"
         verb = task_lib.VERBS[v]
-        res = planner._canonical(content.TAG_NAMES[tag])
+        res = planner.canonical(content.TAG_NAMES[tag])
         inv = _held(hc)
         try:
             m = planner.method(res)
@@ -86,9 +86,9 @@ class RuleJudge:
             if m[0] != "gather":
                 return "bad_subgoal", {}, f"{sub}: {res} is made by {m[1]}, not gathered"
             tier = m[2]
-            if tier > 0 and planner._held_tier(inv) < tier:
+            if tier > 0 and planner.held_tier(inv) < tier:
                 pick = planner.PICKAXE_FOR_TIER[tier]
-                return "tool_tier", {pick: 1}, f"{sub} needs a {pick} (tier {tier}), held tier {planner._held_tier(inv)}"
+                return "tool_tier", {pick: 1}, f"{sub} needs a {pick} (tier {tier}), held tier {planner.held_tier(inv)}"
             return None
         if verb in ("place", "equip"):
             item = content.ITEM.get(res)

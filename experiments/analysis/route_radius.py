@@ -1,6 +1,6 @@
 """The ``route_radius`` ablation (Sec. 3.2's fallback threshold gamma) pooled over adaptation seeds.
 
-``python -m experiments.route_radius RUN_DIR [RUN_DIR ...] --out DIR [--confirm SEED ...]``
+``python -m experiments.analysis.route_radius RUN_DIR [RUN_DIR ...] --out DIR [--confirm SEED ...]``
 
 Each ``RUN_DIR`` is a finished ``experiments.run`` directory (read from its ``config.json`` and ``evals/*.json``,
 so a run committed without its large results.json pools too) that evaluated ``--set ablations=route_radius``
@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report, stats
-from experiments.arms import _paired
-from experiments.seeds import SAME_EXCEPT, _normalised, per_task, save, world_tasks
+from experiments.pooling import SAME_EXCEPT, normalised_config, paired, per_task, save, world_tasks
+from moec_jax.adapt.variants import route_variant
 from moec_jax.infra import checks
 
 
@@ -62,7 +62,7 @@ def _runs_by_seed(runs: list[tuple[dict, dict]]) -> dict[int, tuple[dict, dict]]
         if not report.route_variants(res.get("evaluations", {})):
             raise ValueError(f"run {name!r} has no moec_route_* evaluation: resume it with "
                              "--set ablations=route_radius")
-        norm = {k: v for k, v in _normalised(cfg).items() if k not in SAME_EXCEPT + ADDED_ON_RESUME}
+        norm = {k: v for k, v in normalised_config(cfg).items() if k not in SAME_EXCEPT + ADDED_ON_RESUME}
         if ref is None:
             ref = (name, norm)
         elif norm != ref[1]:
@@ -74,7 +74,7 @@ def _runs_by_seed(runs: list[tuple[dict, dict]]) -> dict[int, tuple[dict, dict]]
 
 def _gamma(cfg: dict) -> float:
     """The fallback threshold a run adapted with (``adapt.moec.gamma_route``, its default where unsaved)."""
-    return float(_normalised(cfg)["adapt"]["moec"]["gamma_route"])
+    return float(normalised_config(cfg)["adapt"]["moec"]["gamma_route"])
 
 
 def _compare(evals_by_seed: dict[int, dict], name: str, ref: str) -> dict:
@@ -85,7 +85,7 @@ def _compare(evals_by_seed: dict[int, dict], name: str, ref: str) -> dict:
         a += list(x)
         b += list(y)
         per.append(float(100 * (np.mean(x) - np.mean(y))))
-    c = _paired(a, b, per)  # experiments.arms' pooled comparison; its world-level difference in points here
+    c = paired(a, b, per)  # experiments.pooling's comparison; its world-level difference in points here
     return {**c, "diff": 100 * c["diff"], "diff_ci95": [100 * x for x in c["diff_ci95"]]}
 
 
@@ -99,8 +99,8 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
     own = sorted({_gamma(runs[s][0]) for s in seeds})
     rows = []
     extra = [(own[0], "moec_eq18")] if all("moec_eq18" in ev for ev in evals.values()) else []  # App. A.1's routing
-    for g, name in [(own[0], "moec")] + [(g, report.route_variant(g)) for g in gammas] + extra:
-        shares = [report._expert_share(ev[name]) for ev in evals.values()]
+    for g, name in [(own[0], "moec")] + [(g, route_variant(g)) for g in gammas] + extra:
+        shares = [report.expert_share(ev[name]) for ev in evals.values()]
         rows.append({"variant": name, "gamma_route": g, "seeds": seeds,
                      "success": float(100 * np.mean([np.mean(ev[name]["world_success"]) for ev in evals.values()])),
                      "expert_steps": int(sum(e for e, _ in shares)), "steps": int(sum(t for _, t in shares)),
@@ -118,7 +118,7 @@ def pool(runs: dict[int, tuple[dict, dict]]) -> dict:
     per_seed = {str(s): {"base": float(100 * np.mean(evals[s]["base"]["world_success"])),
                          **{r["variant"]: float(100 * np.mean(evals[s][r["variant"]]["world_success"])) for r in rows}}
                 for s in seeds}
-    return {"seeds": seeds, "gamma_route_adapted": own, "protocol": _normalised(runs[seeds[0]][0])["protocols"][0],
+    return {"seeds": seeds, "gamma_route_adapted": own, "protocol": normalised_config(runs[seeds[0]][0])["protocols"][0],
             "base": base, "rows": rows, "tasks": tasks, "per_seed": per_seed}
 
 
@@ -254,8 +254,8 @@ def main(argv=None) -> int:
             res["select_confirm"] = select_and_confirm(runs, a.confirm, a.candidates)
     except ValueError as e:
         ap.error(str(e))
-    res["command"] = "python -m experiments.route_radius " + " ".join(argv if argv is not None else sys.argv[1:])
-    save(a.out, res, markdown(res), "experiments.route_radius", argv)
+    res["command"] = "python -m experiments.analysis.route_radius " + " ".join(argv if argv is not None else sys.argv[1:])
+    save(a.out, res, markdown(res), "experiments.analysis.route_radius", argv)
     return 0
 
 

@@ -1,6 +1,6 @@
 """Batched evaluation variants against separate ones on a finished run (issue #18).
 
-    python -m benchmarks.eval_batching RUN_DIR [--copies V] [--out FILE]
+    python -m benchmarks.equivalence.eval_batching RUN_DIR [--copies V] [--out FILE]
 
 Loads the adapted memory of ``RUN_DIR`` (a run of ``python -m experiments.run`` whose adaptation
 rounds are all checkpointed) and plays every evaluation variant that differs from MoEC only in its
@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from moec_jax.infra.io import git_commit
 from benchmarks.common import emit, machine_info
 
 
@@ -33,7 +34,7 @@ def main(argv=None) -> dict:
     if a.copies < 2:
         ap.error(f"--copies {a.copies} must be >= 2 (1 is the separate path)")
     cfg, worlds, pipe, st = load_adapted_run(ap, a.run_dir)
-    todo = [(n, h) for n, h in run.variants(cfg, st) if run._maskable(h)]
+    todo = [(n, h) for n, h in run.variants(cfg, st) if adapt.is_maskable(h)]
     protocols = list(dict.fromkeys(h.get("protocol", cfg.protocol) for _, h in todo))
     separate, batched, sep_s, bat_s = {}, {}, [], []
     for p in protocols:
@@ -41,7 +42,7 @@ def main(argv=None) -> dict:
         key = adapt.protocol_key(p, cfg.seed)
         for name, how in group:
             memory = pipe.empty_memory() if how["memory"] == "empty" else adapt.restrict_memory(
-                st.memory, run.variant_mask(how, st.memory, cfg.seed))
+                st.memory, adapt.variant_mask(how, st.memory, cfg.seed))
             t0 = time.perf_counter()
             separate[name] = adapt.evaluate_frozen(pipe, worlds, cfg.trials, memory, cfg.seed, desc=name, key=key)
             sep_s.append((1, time.perf_counter() - t0))
@@ -51,7 +52,7 @@ def main(argv=None) -> dict:
         for i in range(0, len(group), a.copies):
             part = group[i:i + a.copies]
             names = [n for n, _ in part]
-            masks = np.stack([run.variant_mask(h, st.memory, cfg.seed) for _, h in part])
+            masks = np.stack([adapt.variant_mask(h, st.memory, cfg.seed) for _, h in part])
             t0 = time.perf_counter()
             res = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names, key=key)
             bat_s.append((len(part), time.perf_counter() - t0))
@@ -72,7 +73,7 @@ def main(argv=None) -> dict:
            "batched_variants": [v for v, _ in bat_s],
            "separate_total_s": round(sum(s for _, s in sep_s), 2), "batched_total_s": round(sum(s for _, s in bat_s), 2),
            "separate_steady_s_per_variant": steady(sep_s), "batched_steady_s_per_variant": steady(bat_s),
-           "commit": run.git_commit(), **machine_info()}
+           "commit": git_commit(), **machine_info()}
     emit(row, a.out)
     return row
 

@@ -1,6 +1,6 @@
 """Compacted evaluation episodes against full-batch ones on a finished run (issue #18).
 
-    python -m benchmarks.eval_compaction RUN_DIR [--compact-min M ...] [--protocol P] [--out FILE]
+    python -m benchmarks.equivalence.eval_compaction RUN_DIR [--compact-min M ...] [--protocol P] [--out FILE]
 
 Loads the adapted memory of ``RUN_DIR`` (a run of ``python -m experiments.run`` whose adaptation rounds
 are all checkpointed) and plays the frozen evaluation of the base controller (empty memory), then of
@@ -17,11 +17,11 @@ from __future__ import annotations
 import argparse
 import time
 
+from moec_jax.infra.io import git_commit
 from benchmarks.common import emit, machine_info
 
 
 def main(argv=None) -> dict:
-    from experiments import run
     from experiments.rundir import load_adapted_run  # imports the pipeline: only once a run is asked for
     from moec_jax import adapt
     from moec_jax.adapt import compaction
@@ -65,7 +65,7 @@ def main(argv=None) -> dict:
         r["speedup_vs_full"] = round(full / r["steady_s"], 3)
     out = {"bench": "eval_compaction", "run_dir": str(a.run_dir), "worlds": int(worlds.n), "protocol": a.protocol,
            "chunk": cfg.adapt.chunk, "settings": rows, "equal": all(r["equal"] for r in rows),
-           "commit": run.git_commit(), **machine_info()}
+           "commit": git_commit(), **machine_info()}
     emit(out, a.out)
     return out
 

@@ -1,7 +1,7 @@
 """The base controller's card: what the base can do, per task and per motor subgoal in context,
 next to the scripted teacher in the same worlds (issue #16).
 
-    python -m experiments.base_card [--ckpt moec_jax/checkpoints/backbone] [--trials 10] [--seed 0]
+    python -m experiments.build.base_card [--ckpt moec_jax/checkpoints/backbone] [--trials 10] [--seed 0]
         [--tasks all|GROUP|NAME ...] [--out benchmarks/results/base_card]
 
 Both controllers run the graph planner's plan of every task (``trials`` seeded worlds per task,
@@ -36,9 +36,8 @@ import numpy as np
 from envs import content
 from envs import tasks as task_lib
 from envs.types import AGENT_FEATURES, BIOMES
-from experiments.pretrain import _git_commit
 from moec_jax.infra import checks
-from moec_jax.infra.io import Progress, cpu_model, write_atomic, write_json
+from moec_jax.infra.io import Progress, cpu_model, git_commit, write_atomic, write_json
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained
 from moec_jax.rl import rollout as rollout_lib
 from moec_jax.scripted import dagger
@@ -278,9 +277,9 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
     died = {w: sum(v[f"{w}_died"] for v in per_task.values()) for w in ("base", "teacher")}
     card = {"groups": groups, "tasks": per_task, "world_success": worlds_ok, "subgoals": subgoal_table(segs["base"], segs["teacher"]),
             "subgoal_summary": subgoal_summary(segs["base"], segs["teacher"]),
-            "meta": {"command": " ".join(["python -m experiments.base_card"] + sys.argv[1:]), "ckpt": str(ckpt),
+            "meta": {"command": " ".join(["python -m experiments.build.base_card"] + sys.argv[1:]), "ckpt": str(ckpt),
                      "params_sha256": params_sha256(params),
-                     "git_commit": _git_commit(), "machine": cpu_model(), "platform": platform.platform(),
+                     "git_commit": git_commit(), "machine": cpu_model(), "platform": platform.platform(),
                      "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M"), "trials": trials,
                      "seed": seed, "step_limits": {"short": task_lib.SHORT_STEPS, "long": task_lib.LONG_STEPS},
                      "policy": ("base: the MoEC controller with an empty memory (base head on motor subgoals, "

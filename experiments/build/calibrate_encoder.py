@@ -1,6 +1,6 @@
 """Calibrate the context encoders against MoEC's thresholds (Eq. 22-23, App. A.3 / A.4).
 
-``python -m experiments.calibrate_encoder [--ckpt moec_jax/checkpoints/encoder] [--clips N] [--seed S]
+``python -m experiments.build.calibrate_encoder [--ckpt moec_jax/checkpoints/encoder] [--clips N] [--seed S]
 [--out benchmarks/results/encoder_calibration]``
 
 On a fresh generated set (a seed the encoder never saw), for both encoders
@@ -33,7 +33,7 @@ from moec_jax.infra import checks
 from moec_jax.infra import checkpoint as ckpt
 from moec_jax.nets.pretrained import DEFAULT_ENCODER
 from moec_jax.infra.io import write_json
-from experiments.pretrain_encoder import generate
+from experiments.build.pretrain_encoder import generate
 from moec_jax.nets import encoder as enc
 from moec_jax.nets import pretrained
 from moec_jax.core.config import MoECConfig
@@ -197,7 +197,7 @@ def parse(argv=None):
         ap.error(str(e))
     if kind != "encoder":
         ap.error(f"--ckpt {a.ckpt!r} holds a {kind} checkpoint, not a context encoder "
-                 "(train one with python -m experiments.pretrain_encoder)")
+                 "(train one with python -m experiments.build.pretrain_encoder)")
     return a
 
 
@@ -220,7 +220,7 @@ def main(argv=None) -> int:
         results[name], raw[name] = analyse(z.astype(np.float64), data["context"], mcfg)
     out = Path(a.out)
     report = {
-        "command": "python -m experiments.calibrate_encoder " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python -m experiments.build.calibrate_encoder " + " ".join(argv if argv is not None else sys.argv[1:]),
         "checkpoint": a.ckpt, "seed": a.seed, "clips": a.clips,
         "contexts": int(len({tuple(c) for c in data["context"].tolist()})),
         "paper": {"delta_novel": mcfg.delta_novel, "delta_merge": mcfg.delta_merge,

@@ -1,6 +1,6 @@
 """The own-context check with its decided copies compacted away, against the full batch (issue #17's time).
 
-    python -m benchmarks.own_compaction [--preset default] [--seed 0] [--compact-min 128 256] [--repeats 2] [--out FILE]
+    python -m benchmarks.equivalence.own_compaction [--preset default] [--seed 0] [--compact-min 128 256] [--repeats 2] [--out FILE]
 
 Builds the preset's pipeline, plays adaptation round 0's episode (the run's keys, an empty memory) and takes
 its growth candidates as ``adapt.adapt_round`` does: up to ``max_new_experts`` real failure contexts C_fail
@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from moec_jax.infra.io import git_commit
 from benchmarks.common import emit, machine_info, timed_side_by_side
 
 
@@ -110,7 +111,7 @@ def main(argv=None) -> dict:
            "subgoals": [row_text(r) for r in rows[:len(chosen)]],
            "budgets": [int(b) for b in budgets[:len(chosen)]], "copies": N, "mean_success": successes,
            "full_batch_first_call_s": round(build_s, 2),
-           "settings": out_rows, "equal": all(r["equal"] for r in out_rows), "commit": run.git_commit(),
+           "settings": out_rows, "equal": all(r["equal"] for r in out_rows), "commit": git_commit(),
            "machine": machine_info()}
     emit(row, a.out)
     return row

@@ -7,7 +7,7 @@ subgoal; in the base's it follows the same subgoal from the same step.  This mod
 per-world rows, pooled counts and report tables.
 
 Used by ``experiments.run`` (each run's MoEC and base evaluations carry a ``first_expert`` record,
-:func:`record`, and ``report.md`` has the tables) and by ``python -m experiments.expert_attribution`` (the
+:func:`record`, and ``report.md`` has the tables) and by ``python -m experiments.analysis.expert_attribution`` (the
 same for finished runs, re-played from their checkpoints).
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Why two experts did or did not merge: the same-subgoal pairs of a finished run's adapted memory.
 
-``python -m experiments.merge_keys RUN_DIR [RUN_DIR ...] [--round N] [--out DIR]``
+``python -m experiments.analysis.merge_keys RUN_DIR [RUN_DIR ...] [--round N] [--out DIR]``
 
 Reads the newest (or ``--round N``) adaptation checkpoint of each run (``RUN_DIR/adapt/round_NNN``, kept by
 ``experiments.run``; committed run directories leave it out) and prints, for every pair of live experts

@@ -1,14 +1,14 @@
 """Train the base controller from nothing: teacher demonstrations on the 77 task plans, behaviour
 cloning, DAgger, then its card (issue #16; STEVE-1's role in the paper, Sec. 3.1).
 
-    python -m experiments.train_base [--out moec_jax/checkpoints/backbone] [--set key=value ...]
+    python -m experiments.build.train_base [--out moec_jax/checkpoints/backbone] [--set key=value ...]
         [--log-dir DIR] [--no-card] [--card-trials N]
 
 1. **Demonstrations.** The scripted teacher executes the graph planner's plan of every benchmark
    task (77 tasks, ``demo_trials`` seeded worlds each, the task's own biome, mobs and start
    inventory, nights and caves included) for at most ``demo_steps`` steps; every step on which a
    motor subgoal is in charge is kept (observation, the teacher's action, the subgoal row).
-2. **Behaviour cloning** of backbone + head (``experiments.pretrain.make_bc``; Adam, label
+2. **Behaviour cloning** of backbone + head (``experiments.build.recipe.make_bc``; Adam, label
    smoothing ``smoothing`` over the legal actions so that the policy keeps some entropy where the
    teacher's choice is not predictable from the local view).
 3. **DAgger** (:mod:`moec_jax.scripted.dagger`): ``dagger_iters`` rounds; in round i the learner
@@ -17,7 +17,7 @@ cloning, DAgger, then its card (issue #16; STEVE-1's role in the paper, Sec. 3.1
    teacher labels every state the head was in charge of; the labels are aggregated with all
    earlier data and the network is trained further (warm start).  Rounds with ``beta_i = 0`` measure
    the learner's own task success on worlds it has never been trained on (reported per round).
-4. **Card**: ``experiments.base_card`` on the result (``--no-card`` skips it).
+4. **Card**: ``experiments.build.base_card`` on the result (``--no-card`` skips it).
 
 Thin contexts stay thin on purpose: the data is what the 77 plans need in the tasks' own biomes
 (plains / forest / flower_forest mostly; desert, taiga, mountains only through the biome
@@ -38,17 +38,16 @@ import numpy as np
 
 from envs import content, crafting
 from envs.types import StaticEnvParams
-from experiments.demos import OBS_FIELDS, DemoSet
-from experiments.pretrain import (
+from experiments.build.demos import OBS_FIELDS, DemoSet
+from experiments.build.recipe import (
     DEFAULT_OUT,
     PretrainConfig,
-    _git_commit,
     behaviour_cloning,
     demo_mix,
 )
 from moec_jax.infra import checks
 from moec_jax.infra import config as config_lib
-from moec_jax.infra.io import Progress, cpu_model
+from moec_jax.infra.io import Progress, cpu_model, git_commit
 from moec_jax.infra.metrics import NullLogger, open_logger
 from moec_jax.nets.networks import NetworkConfig, Policy, param_report
 from moec_jax.nets.pretrained import save_pretrained
@@ -196,7 +195,7 @@ def danger_mask(obs: dict, sp: StaticEnvParams) -> np.ndarray:
 
 
 def as_demoset(chunks: list[dict], meta: dict, sp: StaticEnvParams | None = None, danger_repeat: int = 1) -> DemoSet:
-    """Aggregate collected data sets into one :class:`experiments.demos.DemoSet`; with ``sp`` and
+    """Aggregate collected data sets into one :class:`experiments.build.demos.DemoSet`; with ``sp`` and
     ``danger_repeat > 1`` the :func:`danger_mask` transitions appear ``danger_repeat`` times."""
     from envs.types import Observation
     obs = {f: np.concatenate([c["obs"][f] for c in chunks]) for f in OBS_FIELDS}
@@ -223,7 +222,7 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
     k_init, k_bc = jax.random.split(key)
     params = jax.jit(policy.init)(k_init)
     col = Collector(policy, sp, cfg)
-    card = {"command": " ".join(sys.argv), "git_commit": _git_commit(), "config": config_lib.to_dict(cfg),
+    card = {"command": " ".join(sys.argv), "git_commit": git_commit(), "config": config_lib.to_dict(cfg),
             "network": dataclasses.asdict(cfg.net), "params": param_report(params),
             "static_env_params": dataclasses.asdict(sp), "machine": cpu_model(), "rounds": []}
     log(f"[train_base] teacher demonstrations: {cfg.demo_trials} worlds x 77 tasks, <= {cfg.demo_steps} steps")
@@ -282,7 +281,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(DEFAULT_OUT))
     ap.add_argument("--log-dir", default=None)
-    ap.add_argument("--no-card", action="store_true", help="skip experiments.base_card at the end")
+    ap.add_argument("--no-card", action="store_true", help="skip experiments.build.base_card at the end")
     ap.add_argument("--card-trials", type=int, default=10)
     ap.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                     help="BaseConfig field or net.<NetworkConfig field>")
@@ -301,7 +300,7 @@ def main(argv=None) -> int:
         metrics.text("command", " ".join(sys.argv))
         train_base(a.out, cfg, metrics=metrics)
     if not a.no_card:
-        from experiments import base_card
+        from experiments.build import base_card
         base_card.main(["--ckpt", a.out, "--trials", str(a.card_trials)])
     return 0
 

@@ -1,6 +1,6 @@
 """How many PPO updates a new expert needs: learning curves on real failure contexts (issue #17).
 
-``python -m experiments.expert_curves [--preset default] [--set key=value ...] [--points 8]
+``python -m experiments.analysis.expert_curves [--preset default] [--set key=value ...] [--points 8]
 [--seed 0] [--out benchmarks/results/expert_curves.json]``
 
 One adaptation episode of the run's worlds with an empty memory (the base controller, round 0 of
@@ -32,7 +32,7 @@ import numpy as np
 from experiments import config as cfg_lib
 from moec_jax import adapt
 from envs import tasks as task_lib
-from moec_jax.adapt.rounds import _context_words
+from moec_jax.adapt.rounds import context_words
 from moec_jax.core.config import PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL
 from moec_jax.infra.io import Progress, cpu_model, write_json
 from moec_jax.scripted.plans import row_text
@@ -107,7 +107,7 @@ def main(argv=None) -> dict:
     calib = failure_thresholds(np.asarray(carry.fail_row)[motor], np.asarray(carry.fail_z)[motor])
     print(f"[curves] failure-context gates over {calib['pairs']} same-subgoal pairs: {calib}", file=sys.stderr)
     if a.calibrate_only:
-        out = {"command": "python -m experiments.expert_curves " + " ".join(argv if argv is not None else sys.argv[1:]),
+        out = {"command": "python -m experiments.analysis.expert_curves " + " ".join(argv if argv is not None else sys.argv[1:]),
                "encoder": cfg.encoder, "seed": cfg.seed, "control_failures": n_fail, "failure_thresholds": calib}
         write_json(a.out, out)
         return out
@@ -134,7 +134,7 @@ def main(argv=None) -> dict:
 
     stride = pipe.cfg.ppo_updates
     experts = [{"subgoal": row_text(rows[j]), "task": worlds.names[int(fail_world[j])], "episode_cap": int(limits[j]),
-                "context": _context_words(take(states, j)), "updates": [0], "own": {s: [] for s in sets},
+                "context": context_words(take(states, j)), "updates": [0], "own": {s: [] for s in sets},
                 "ppo_success": [], "ppo_episodes": []} for j in range(n)]
     with Progress(a.points + 2, "measure") as bar:
         for j, b in enumerate(measure(heads, "base")):
@@ -157,7 +157,7 @@ def main(argv=None) -> dict:
             bar.update(1)
     mean = {s: [float(np.mean([x["own"][s][i] for x in experts])) for i in range(a.points + 1)] for s in sets}
     base_mean = {s: float(np.mean([x["base"][s] for x in experts])) for s in sets}
-    out = {"command": "python -m experiments.expert_curves " + " ".join(argv if argv is not None else sys.argv[1:]),
+    out = {"command": "python -m experiments.analysis.expert_curves " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": {"cpu": cpu_model(), "jax": jax.__version__}, "preset": a.preset, "seed": cfg.seed,
            "ppo_envs": pipe.cfg.ppo_envs, "ppo_fresh_starts": pipe.cfg.ppo_fresh_starts, "stride": stride,
            "rollout_len": pipe.cfg.moec.rollout_len, "control_failures": n_fail, "candidates": len(cand),

@@ -1,6 +1,6 @@
 """How far routed clips (``clip_render="routed"``) are from clips rendered every step, in the encoder's space.
 
-    python -m benchmarks.clip_fidelity [--num-envs 64] [--steps 400] [--every 25] [--out FILE]
+    python -m benchmarks.equivalence.clip_fidelity [--num-envs 64] [--steps 400] [--every 25] [--out FILE]
 
 The controller (clip encoder, exact ``"every_step"`` clips, the shipped base controller, the default
 preset's ten tasks cycled over ``--num-envs`` worlds) runs for ``--steps`` steps.  Every ``--every``
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import emit, machine_info
-from benchmarks.controller_throughput import _memory, _worlds
+from benchmarks.controller_throughput import make_memory, make_worlds
 from moec_jax import adapt
 from moec_jax.control import controller as C
 from moec_jax.control import judge as judge_lib
@@ -47,8 +47,8 @@ def measure(n: int, steps: int, every: int, experts: int, backbone: str, encoder
     spec = adapt.controller_spec(policy, enc_cfg, pc)
     routed_spec = dataclasses.replace(spec, clip_render="routed")
     cp = C.ControllerParams(backbone=params["backbone"], base_head=params["head"], encoder=enc_params["clip"])
-    worlds = _worlds(n)
-    memory = _memory(spec, params["head"], experts, jax.random.PRNGKey(7))
+    worlds = make_worlds(n)
+    memory = make_memory(spec, params["head"], experts, jax.random.PRNGKey(7))
     cb = judge_lib.JudgeCallback(judge_lib.make_judge("rule"), policy.sp)
     carry = jax.jit(lambda keys, p, plans, lens: C.init_carry(keys, p, plans, lens, spec, pc.moec.embed_dim))(
         jax.random.split(jax.random.PRNGKey(seed), n), worlds.params, worlds.plans, worlds.plan_lens)
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         ap.error(str(e))
     row = measure(a.num_envs, a.steps, a.every, a.experts, a.backbone, a.encoder_ckpt, a.seed)
-    row["command"] = "python -m benchmarks.clip_fidelity " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    row["command"] = "python -m benchmarks.equivalence.clip_fidelity " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
     emit(row)
     if a.out:
         write_json(a.out, row)

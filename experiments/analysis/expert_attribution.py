@@ -1,6 +1,6 @@
 """Each expert against the base controller on the worlds it was routed in, for finished runs (issue #17).
 
-    python -m experiments.expert_attribution RUN_DIR [RUN_DIR ...] [--protocol P] [--compact-min M] [--out DIR]
+    python -m experiments.analysis.expert_attribution RUN_DIR [RUN_DIR ...] [--protocol P] [--compact-min M] [--out DIR]
 
 Loads each run's adapted memory from its checkpoints and plays the frozen evaluation of MoEC and of the base
 controller (the empty memory) on the run's evaluation worlds under ``--protocol`` (the keys the run used),
@@ -22,7 +22,7 @@ what earlier experts did, and worlds with several experts count in each.
 
 Also: whether MoEC's extra deaths follow the depth its experts left the agent at
 (``first_expert.deaths_by_depth``).  A run made today has the first-expert tables in its own ``report.md``
-(``experiments.first_expert``); this command makes them for runs from before, and pools several runs.
+(``experiments.analysis.first_expert``); this command makes them for runs from before, and pools several runs.
 
 Writes ``DIR/expert_attribution.json`` and ``.md`` (atomically; default DIR: the first run's parent).
 ``--repool FILE.json --out DIR`` pools a saved attribution's per-world rows again without re-playing.
@@ -34,8 +34,9 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import first_expert
-from experiments.first_expert import first_expert_counts, pool_first
+from experiments.analysis import first_expert
+from experiments.analysis.first_expert import first_expert_counts, pool_first
+from moec_jax.infra.io import git_commit
 
 
 def read_results(ap, run_dir: str) -> dict:
@@ -58,7 +59,7 @@ def read_results(ap, run_dir: str) -> dict:
 def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int) -> dict:
     """One run's reproduction check and per-slot attribution (see the module docstring); ``saved``: its
     ``results.json`` (:func:`read_results`)."""
-    from experiments import report, run
+    from experiments import report
     from experiments.rundir import load_adapted_run
     from moec_jax import adapt
 
@@ -113,7 +114,7 @@ def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int
 
 
 def to_markdown(out: dict) -> str:
-    from experiments.report import _p
+    from experiments.stats import fmt_p as _p
 
     def cell(a):
         return f"{a['worlds']} | {a['successes']} | {a['ref_successes']} | +{a['wins']} / -{a['losses']} | {_p(a['p_value'])}"
@@ -170,7 +171,6 @@ def repool(ap, a, argv) -> dict:
     import json
     import shlex
 
-    from experiments import run
     from moec_jax.infra.io import write_atomic, write_json
     if len(a.run_dirs) != 1 or a.out is None:
         ap.error("--repool takes one expert_attribution.json and --out DIR")
@@ -185,8 +185,8 @@ def repool(ap, a, argv) -> dict:
             or not all(isinstance(r, dict) and all(k in r for k in per_run) for r in out["runs"].values())):
         ap.error(f"{str(path)!r} is not an expert_attribution.json: it needs {list(top)} and, per run, {list(per_run)}")
     out["pooled"] |= pool_first(out["runs"])
-    out["repooled"] = {"command": "python -m experiments.expert_attribution " + shlex.join(
-        argv if argv is not None else sys.argv[1:]), "commit": run.git_commit()}
+    out["repooled"] = {"command": "python -m experiments.analysis.expert_attribution " + shlex.join(
+        argv if argv is not None else sys.argv[1:]), "commit": git_commit()}
     out_dir = Path(a.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "expert_attribution.json", out)
@@ -200,11 +200,10 @@ def main(argv=None) -> dict:
     import platform
     import shlex
 
-    from experiments import run
     from experiments.seeds import pooled_counts
     from moec_jax import adapt
     from moec_jax.infra.io import Progress, cpu_model, write_atomic, write_json
-    ap = argparse.ArgumentParser(prog="python -m experiments.expert_attribution", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m experiments.analysis.expert_attribution", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dirs", nargs="+", help="run directories with their adaptation checkpoints (adapt/round_*)")
     ap.add_argument("--protocol", default=None, choices=adapt.PROTOCOLS, help="default: held_out")
@@ -239,8 +238,8 @@ def main(argv=None) -> dict:
     pooled |= pool_first(runs)
     for r in runs.values():  # the per-world lists served the pooling; the counts stay (first_rows is small)
         r.pop("tag_worlds"), r.pop("none_worlds")
-    out = {"command": "python -m experiments.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),
-           "protocol": a.protocol, "compact_min": a.compact_min, "commit": run.git_commit(), "runs": runs,
+    out = {"command": "python -m experiments.analysis.expert_attribution " + shlex.join(argv if argv is not None else sys.argv[1:]),
+           "protocol": a.protocol, "compact_min": a.compact_min, "commit": git_commit(), "runs": runs,
            "pooled": pooled, "wall_s": round(time.perf_counter() - t0, 1),
            "machine": {"platform": platform.platform(), "cpu": cpu_model(), "cpu_count": os.cpu_count()}}
     out_dir.mkdir(parents=True, exist_ok=True)

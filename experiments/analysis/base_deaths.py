@@ -1,4 +1,4 @@
-"""Why the base controller dies: ``python -m experiments.base_deaths [--ckpt PATH] [--trials 2]``.
+"""Why the base controller dies: ``python -m experiments.analysis.base_deaths [--ckpt PATH] [--trials 2]``.
 
 Runs the base (learned head + macro executor under the graph plan, :func:`moec_jax.scripted.dagger.plan_policy`)
 on every long task (``trials`` worlds each, Table 5's 12000 steps) and, for every death, looks at the

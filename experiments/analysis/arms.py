@@ -1,7 +1,7 @@
 """Two arms of one experiment compared on the same worlds: runs that differ in a setting (e.g. ``--set
 adapt.ppo_death_penalty=1.0`` against the default), one run per adaptation seed in each arm.
 
-``python -m experiments.arms --a RUN_DIR [RUN_DIR ...] --b RUN_DIR [RUN_DIR ...] --out DIR [--variant moec]``
+``python -m experiments.analysis.arms --a RUN_DIR [RUN_DIR ...] --b RUN_DIR [RUN_DIR ...] --out DIR [--variant moec]``
 
 The runs of each arm are matched by seed (every seed must be in both arms, once).  A seed's two runs play the
 same evaluation worlds only if their configs agree on everything that lays the worlds out (tasks, trials,
@@ -23,7 +23,7 @@ import numpy as np
 
 from envs.env import DAMAGE_SOURCES
 from experiments import report, stats
-from experiments.seeds import SAME_EXCEPT, _normalised, _sum_counts, load, save, seed_interval
+from experiments.pooling import SAME_EXCEPT, load, normalised_config, paired, save, sum_counts
 from moec_jax.infra import checks
 
 WORLD_KEYS = ("tasks", "trials", "protocols", "world_size", "world_height", "step_limit_long",
@@ -63,14 +63,7 @@ def _by_seed(runs: list[tuple[dict, dict]], arm: str) -> dict[int, tuple[dict, d
     return out
 
 
-def _paired(a: list, b: list, per_seed: list[float]) -> dict:
-    """``a`` against ``b`` over the pooled worlds, with the per-seed differences and their t interval."""
-    c = stats.paired_counts(a, b)
-    return {**c, "diff": float(np.mean(a) - np.mean(b)), "diff_ci95": stats.bootstrap_diff_ci(a, b),
-            "diff_per_seed": per_seed, "diff_ci95_seeds": seed_interval(per_seed)}
-
-
-def _deaths_paired(da: list, db: list) -> dict:
+def deaths_paired(da: list, db: list) -> dict:
     """Per world of both arms (``world_death`` rows, None where the episode did not die): for any death and
     for each cause, in how many worlds only B's episode died of it (``only_b``), only A's (``only_a``), both,
     and the exact McNemar p of only_b against only_a."""
@@ -94,7 +87,7 @@ def machine_kind(res: dict) -> str:
 
 def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], variant: str = "moec") -> dict:
     """The comparison of the module docstring; ValueError naming what does not match."""
-    a, b = _by_seed([(_normalised(c), r) for c, r in arm_a], "A"), _by_seed([(_normalised(c), r) for c, r in arm_b], "B")
+    a, b = _by_seed([(normalised_config(c), r) for c, r in arm_a], "A"), _by_seed([(normalised_config(c), r) for c, r in arm_b], "B")
     if set(a) != set(b):
         raise ValueError(f"the arms' seeds differ: A has {sorted(a)}, B has {sorted(b)}; each seed must be in both")
     seeds = sorted(a)
@@ -136,16 +129,16 @@ def compare(arm_a: list[tuple[dict, dict]], arm_b: list[tuple[dict, dict]], vari
                  "per_seed": {"base": [rate(ea, "base", s) for s in seeds], "a": [rate(ea, variant, s) for s in seeds],
                               "b": [rate(eb, variant, s) for s in seeds]}}
         ps = entry["per_seed"]
-        entry["b_vs_a"] = _paired(vb, va, [y - x for x, y in zip(ps["a"], ps["b"])])
-        entry["a_vs_base"] = _paired(va, base, [y - x for x, y in zip(ps["base"], ps["a"])])
-        entry["b_vs_base"] = _paired(vb, base, [y - x for x, y in zip(ps["base"], ps["b"])])
+        entry["b_vs_a"] = paired(vb, va, [y - x for x, y in zip(ps["a"], ps["b"])])
+        entry["a_vs_base"] = paired(va, base, [y - x for x, y in zip(ps["base"], ps["a"])])
+        entry["b_vs_base"] = paired(vb, base, [y - x for x, y in zip(ps["base"], ps["b"])])
         if all("world_death" in e[s][variant] for e in (ea, eb) for s in seeds):
-            entry["deaths_paired"] = _deaths_paired([d for s in seeds for d in ea[s][variant]["world_death"]],
+            entry["deaths_paired"] = deaths_paired([d for s in seeds for d in ea[s][variant]["world_death"]],
                                                     [d for s in seeds for d in eb[s][variant]["world_death"]])
         for arm, e in (("a", ea), ("b", eb)):
             dead = [report.death_table_counts(e[s], ("base", variant)) for s in seeds]
             if all(variant in d for d in dead):
-                entry[f"deaths_{arm}"] = {v: _sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
+                entry[f"deaths_{arm}"] = {v: sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
         out["protocols"][p] = entry
     return out
 
@@ -202,7 +195,7 @@ def main(argv=None) -> int:
         res = compare([load(r) for r in args.a], [load(r) for r in args.b], args.variant)
     except ValueError as e:
         ap.error(str(e))
-    save(args.out, res, markdown(res), "experiments.arms", argv)
+    save(args.out, res, markdown(res), "experiments.analysis.arms", argv)
     return 0
 
 

@@ -1,6 +1,6 @@
-"""Demonstrations for backbone pretraining: ``python -m experiments.make_demos``.
+"""Demonstrations for backbone pretraining: ``python -m experiments.build.make_demos``.
 
-    python -m experiments.make_demos [--out demos/demos.npz] [--episodes N] [--worlds W]
+    python -m experiments.build.make_demos [--out demos/demos.npz] [--episodes N] [--worlds W]
                                      [--steps T] [--seed S] [--mix default|uniform]
                                      [--subgoals NAME ...] [--biomes BIOME ...] [--keep-failed]
 
@@ -9,7 +9,7 @@ teacher (:mod:`moec_jax.scripted.teacher`) in a fresh world of one biome; ``W`` 
 vmapped per batch of ``T`` steps.  Only steps of the teacher's motor behaviour are
 recorded (observation, action, subgoal row, episode start, biome) and, unless
 ``--keep-failed``, only episodes that reached their subgoal (filtered behaviour
-cloning).  The format is :mod:`experiments.demos` (compressed npz).
+cloning).  The format is :mod:`experiments.build.demos` (compressed npz).
 
 The ``default`` mix is deliberately uneven (see ``BIOME_MIX`` / ``NIGHT_FRACTION``):
 desert and mountains are thin and nights are rare, so a controller cloned from it
@@ -32,7 +32,7 @@ import numpy as np
 
 from envs import content, tasks as task_lib
 from envs.types import BIOMES, StaticEnvParams
-from experiments.demos import save_demos
+from experiments.build.demos import save_demos
 from moec_jax.infra import checks
 from moec_jax.infra.io import Progress
 from moec_jax.scripted import planner, teacher

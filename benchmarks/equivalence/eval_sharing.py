@@ -1,10 +1,10 @@
 """How many of a run's evaluations are another variant's episode (issue #18), from its committed results.
 
-    python -m benchmarks.eval_sharing RUN_DIR... [--preset paper] [--out FILE]
+    python -m benchmarks.equivalence.eval_sharing RUN_DIR... [--preset paper] [--out FILE]
 
-Frozen routing reads only the live memory slots, so two maskable variants (``experiments.run._maskable``:
+Frozen routing reads only the live memory slots, so two maskable variants (``moec_jax.adapt.is_maskable``:
 the base controller, MoEC, Table 2's expert groups, Fig. 3's memory sizes) with the same live slots under one
-protocol play one episode, and ``experiments.run.same_episodes`` lets the later one copy the earlier one's
+protocol play one episode, and ``moec_jax.adapt.same_episodes`` lets the later one copy the earlier one's
 result.  For every finished run given (its ``results.json`` and ``config.json``; no checkpoints needed) this
 rebuilds the adapted memory's live slots and subgoal tags from ``adaptation.memory`` and reports: the variants
 the run evaluated that ``same_episodes`` pairs with an earlier one, whether the run's own results of each pair
@@ -27,7 +27,7 @@ from benchmarks.common import emit, machine_info
 
 def live_slots(memory_summary: dict) -> SimpleNamespace:
     """``adaptation.memory`` of a ``results.json`` ({tag: [{"slot": k, ...}]}) -> an object with ``valid``
-    bool ``[K]`` and ``g`` int ``[K]`` (subgoal tag ids), all that ``experiments.run.variant_mask`` reads."""
+    bool ``[K]`` and ``g`` int ``[K]`` (subgoal tag ids), all that ``moec_jax.adapt.variant_mask`` reads."""
     from envs import content
     slots = [(e["slot"], tag) for tag, rows in memory_summary.items() for e in rows]
     k = 1 + max((s for s, _ in slots), default=-1)
@@ -39,8 +39,9 @@ def live_slots(memory_summary: dict) -> SimpleNamespace:
 
 def shared(cfg, memory) -> dict[str, str]:
     from experiments import run
-    todo = sorted(run.variants(cfg, None), key=lambda nh: not run._plain(nh[1], "all"))  # run_evaluations' order
-    return run.same_episodes(todo, memory, cfg.seed, lambda how: how.get("protocol", cfg.protocol))
+    from moec_jax import adapt
+    todo = sorted(run.variants(cfg, None), key=lambda nh: not adapt.is_plain(nh[1], "all"))  # run_evaluations' order
+    return adapt.same_episodes(todo, memory, cfg.seed, lambda how: how.get("protocol", cfg.protocol))
 
 
 def one_run(run_dir: Path, res: dict, preset: str | None) -> dict:
@@ -89,7 +90,7 @@ def main(argv=None) -> list[dict]:
     for row in rows:
         emit(row)
     if a.out:
-        out = {"command": "python -m benchmarks.eval_sharing " + " ".join(argv or __import__("sys").argv[1:]),
+        out = {"command": "python -m benchmarks.equivalence.eval_sharing " + " ".join(argv or __import__("sys").argv[1:]),
                "rows": rows, "machine": machine_info()}
         Path(a.out).write_text(json.dumps(out, indent=1, sort_keys=True))
     return rows

@@ -1,4 +1,4 @@
-"""The demonstration dataset format (written by ``experiments.make_demos``, read by pretraining).
+"""The demonstration dataset format (written by ``experiments.build.make_demos``, read by pretraining).
 
 One compressed ``.npz`` per dataset, ``N`` transitions in episode order:
 
@@ -86,7 +86,7 @@ def load_demos(path: str | Path) -> DemoSet:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"demo dataset {str(path)!r} does not exist (make one with "
-                                f"`python -m experiments.make_demos --out {path}`)")
+                                f"`python -m experiments.build.make_demos --out {path}`)")
     try:
         z = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - report any unreadable file the same way

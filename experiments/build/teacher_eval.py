@@ -1,6 +1,6 @@
-"""Solvability table: the scripted teacher on every task, ``python -m experiments.teacher_eval``.
+"""Solvability table: the scripted teacher on every task, ``python -m experiments.build.teacher_eval``.
 
-    python -m experiments.teacher_eval [--tasks all|GROUP|NAME ...] [--trials N] [--seed S]
+    python -m experiments.build.teacher_eval [--tasks all|GROUP|NAME ...] [--trials N] [--seed S]
                                        [--out DIR] [--max-searches K] [--chunk C]
 
 For each task the graph planner (:mod:`moec_jax.scripted.planner`) makes a plan from the
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     res = {"tasks": per_task, "groups": group_table(per_task), "meta": {
         "trials": a.trials, "seed": a.seed, "world": f"{sp.size}x{sp.size}x{sp.height}", "wall_s": time.time() - t0,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": platform.platform(), "backend": jax.default_backend(),
-        "command": "python -m experiments.teacher_eval " + " ".join(argv if argv is not None else sys.argv[1:])}}
+        "command": "python -m experiments.build.teacher_eval " + " ".join(argv if argv is not None else sys.argv[1:])}}
     out = Path(a.out)
     write_json(out / "solvability.json", res)
     md = markdown(res)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from experiments import video
+from experiments import watch as video
 
 
 def test_save_gif_round_trip(tmp_path):

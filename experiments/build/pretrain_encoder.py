@@ -1,6 +1,6 @@
 """Pretrain the context encoder (our MineCLIP, App. A.2) with CLIP's contrastive loss.
 
-``python -m experiments.pretrain_encoder [--out moec_jax/checkpoints/encoder] [--steps N] [--clips N]
+``python -m experiments.build.pretrain_encoder [--out moec_jax/checkpoints/encoder] [--steps N] [--clips N]
 [--worlds N] [--batch N] [--lr LR] [--seed S] [--log-dir DIR]``
 
 Data: ``--clips`` 16-frame clips from fresh worlds put into random contexts
@@ -150,7 +150,7 @@ def _main(a, argv, metrics) -> int:
     card = {
         "what": "context encoder f_enc (App. A.2): video branch of a CLIP-style video-text pair trained on "
                 "VoxelCraft clips (MineCLIP substitute); 'symbolic' is the random-projection alternative",
-        "command": "python -m experiments.pretrain_encoder " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python -m experiments.build.pretrain_encoder " + " ".join(argv if argv is not None else sys.argv[1:]),
         "steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "context_weight": a.context_weight,
         "render": {"width": rp.width, "height": rp.height, "fov": rp.fov, "pitch_deg": rp.pitch_deg,
                    "max_dist": rp.max_dist, "lamp_range": rp.lamp_range},

@@ -1,35 +1,27 @@
-"""Pretrain the base controller: backbone phi + base head pi_base (Sec. 3.1; STEVE-1's role in the paper).
+"""The base controller's training recipe: behaviour cloning, multi-subgoal PPO and the subgoal card
+(Sec. 3.1; STEVE-1's role in the paper), as functions that ``experiments.build.train_base`` and the
+studies (``experiments.studies``) call.
 
-    python -m experiments.pretrain [--demos PATH] [--out moec_jax/checkpoints/backbone] [--bc-steps N]
-        [--ppo-updates N] [--eval-worlds N] [--eval-steps N] [--seed S] [--log-dir DIR] [--set key=value ...]
+* :func:`make_bc` / :func:`behaviour_cloning`: goal-conditioned behaviour cloning of backbone + head on
+  the teacher's demonstrations (``experiments.build.demos`` format): cross-entropy of the masked logits
+  (``moec_jax.core.bc.bc_loss``) on the teacher's action given (observation, subgoal row); Adam, random
+  minibatches, 5% held out.
+* :func:`multi_subgoal_ppo`: PPO with full fine-tuning (``moec_jax.rl.ppo``, mode ``full``) on the PPO
+  mix: world i is conditioned on subgoal ``PPO_SUBGOALS[i % 4]`` in biome ``PPO_BIOMES[(i // 4) % 2]``
+  (plains and forest only; the paper's base controller is weak in some contexts, Fig. 1).
+* :func:`evaluate_card`: every subgoal of ``tasks.SUBGOALS`` in every biome of ``envs.types.BIOMES``,
+  ``eval_worlds`` fresh worlds each, actions sampled from the policy; success = ``tasks.subgoal_done``
+  held at some step.
 
-1. Goal-conditioned behaviour cloning of backbone + head on the teacher's demonstrations
-   (``experiments.demos`` format): cross-entropy of the masked logits (``moec_jax.core.bc.bc_loss``) on the
-   teacher's action given (observation, subgoal row); Adam, random minibatches, 5% held out.
-2. Optionally (``--ppo-updates N > 0``) multi-subgoal PPO with full fine-tuning (``moec_jax.rl.ppo``,
-   mode ``full``) on the PPO mix: world i is conditioned on subgoal ``PPO_SUBGOALS[i % 4]`` in biome
-   ``PPO_BIOMES[(i // 4) % 2]`` -- plains and forest only.  Desert, taiga, mountains and flower_forest
-   get no RL on purpose (the paper's base controller is weak in some contexts, Fig. 1); their only
-   training signal is whatever the demo mix holds (see the card's ``demos.mix``).
-3. Evaluation: every subgoal of ``tasks.SUBGOALS`` in every biome of ``envs.types.BIOMES``,
-   ``--eval-worlds`` fresh worlds each, up to ``--eval-steps`` steps, actions sampled from the policy;
-   success = ``tasks.subgoal_done`` held at some step.
-
-Writes an orbax checkpoint (``moec_jax.infra.checkpoint``; tree ``params`` = {"backbone", "head"}; config holds
-the NetworkConfig and StaticEnvParams) and ``<out>/card.json`` (data, steps, wall time, per-subgoal success
-by biome).  :func:`load_pretrained` reads it back.  ``--set`` takes PretrainConfig fields, ``net.<field>``
-(NetworkConfig) and ``ppo.<field>`` (PPOConfig).
+``PretrainConfig`` holds the recipe's knobs (``moec_jax.infra.config.apply_overrides`` takes ``--set``
+items for it: its fields, ``net.<field>`` for NetworkConfig, ``ppo.<field>`` for PPOConfig).  The older BC-only command that
+lived here (``python -m experiments.pretrain``) is retired: ``experiments.build.train_base`` builds the
+shipped base controller from these pieces.
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
-import subprocess
-import sys
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -38,13 +30,12 @@ import optax
 
 from envs import tasks
 from envs.types import BIOMES, StaticEnvParams
-from experiments.demos import DemoSet, load_demos
-from moec_jax.infra.io import write_json
-from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained, read_card, save_pretrained  # noqa: F401
+from experiments.build.demos import DemoSet, load_demos  # noqa: F401 (re-exported for the recipe's callers)
+from moec_jax.nets.pretrained import DEFAULT_BACKBONE
 from moec_jax.core.bc import bc_loss
-from moec_jax.infra import checks, config as config_lib
-from moec_jax.infra.metrics import NullLogger, log_ppo_row, open_logger
-from moec_jax.nets.networks import NetworkConfig, Policy, param_report
+from moec_jax.infra import config as config_lib
+from moec_jax.infra.metrics import NullLogger, log_ppo_row
+from moec_jax.nets.networks import NetworkConfig, Policy
 from moec_jax.rl import rollout as rollout_lib
 from moec_jax.rl.ppo import PPOConfig, make_train, train
 
@@ -85,11 +76,6 @@ class PretrainConfig:
             raise ValueError(f"PretrainConfig.holdout={self.holdout} must be in [0, 0.5)")
         if not self.bc_lr > 0:
             raise ValueError(f"PretrainConfig.bc_lr={self.bc_lr} must be > 0")
-
-
-def apply_overrides(cfg: PretrainConfig, items: list[str]) -> PretrainConfig:
-    """Dotted ``key=value`` strings (``bc_lr=0.01``, ``net.torso=64``, ``ppo.num_envs=8``) onto ``cfg``."""
-    return config_lib.apply_overrides(cfg, items, where="pretrain config")
 
 
 def static_params_for(demos: DemoSet) -> StaticEnvParams:
@@ -261,113 +247,3 @@ def evaluate_card(policy: Policy, params: dict, sp: StaticEnvParams, cfg: Pretra
             "max_steps": done, "died": int(died.sum()), "policy": "sampled from the masked logits",
             "loop": "moec_jax.rl.rollout (subgoal episodes; a death is a failure)",
             "wall_s": time.perf_counter() - t0}
-
-
-def _git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except Exception:  # noqa: BLE001
-        return None
-
-
-def pretrain(demos_path: str | None, out: str, cfg: PretrainConfig, sp: StaticEnvParams | None = None, log=print,
-             metrics=None) -> dict:
-    """The whole command; returns the card.  ``metrics``: a ``moec_jax.infra.metrics`` logger or None
-    (tags ``bc/*``, ``ppo/*``, ``eval/success/<subgoal>/<biome>``, ``eval/success_mean``)."""
-    metrics = metrics or NullLogger()
-    t_start = time.perf_counter()
-    key = jax.random.PRNGKey(cfg.seed)
-    demos = load_demos(demos_path) if demos_path else None
-    if demos is None and cfg.bc_steps:
-        raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)")
-    sp = sp or (static_params_for(demos) if demos is not None else StaticEnvParams())
-    net, ppo_cfg = cfg.net, cfg.ppo
-    policy = Policy(net, sp)
-    k_init, k_bc, k_ppo, k_eval = jax.random.split(key, 4)
-    params = jax.jit(policy.init)(k_init)
-    card = {"command": " ".join(sys.argv), "git_commit": _git_commit(), "config": config_lib.to_dict(cfg),
-            "network": asdict(net), "params": param_report(params), "static_env_params": asdict(sp)}
-    if demos is not None:
-        card["demos"] = {"path": str(demos_path), "transitions": len(demos),
-                         "episodes": int(np.asarray(demos.episode_start).sum()), "mix": demo_mix(demos),
-                         "meta": demos.meta}
-    if cfg.bc_steps:
-        params, card["bc"] = behaviour_cloning(policy, params, demos, cfg, k_bc, log, metrics)
-    if cfg.ppo_updates:
-        params, card["ppo"] = multi_subgoal_ppo(policy, params, sp, ppo_cfg, cfg.ppo_updates, k_ppo, log, metrics)
-    if cfg.eval_steps:
-        card["eval"] = evaluate_card(policy, params, sp, cfg, k_eval, log)
-        succ = card["eval"]["success"]
-        cells = {f"success/{s}/{b}": r for s, row in succ.items() for b, r in row.items()}
-        metrics.scalars(card.get("bc", {}).get("steps", 0), {**cells, "success_mean": float(np.mean(list(cells.values())))},
-                        prefix="eval")
-    card["wall_s"] = time.perf_counter() - t_start
-    run_state = {"bc_steps": card.get("bc", {}).get("steps", 0), "ppo_updates": card.get("ppo", {}).get("updates", 0)}
-    path = save_pretrained(out, params, policy, run_state, card)
-    log(f"wrote {path} and {path / 'card.json'}")
-    return card
-
-
-def remeasure_card(path: str | Path, cfg: PretrainConfig, log=print) -> dict:
-    """Re-run the card's evaluation of the checkpoint at ``path`` (same worlds per cell, steps and
-    seed as ``cfg``) and write it into ``path/card.json`` (``eval``), atomically."""
-    policy, params = load_pretrained(path)
-    card = read_card(path)
-    k_eval = jax.random.split(jax.random.PRNGKey(cfg.seed), 4)[3]  # the key pretrain() evaluates with
-    card["eval"] = evaluate_card(policy, params, policy.sp, cfg, k_eval, log)
-    card["eval"]["remeasured"] = {"command": " ".join(sys.argv), "git_commit": _git_commit(),
-                                  "date": time.strftime("%Y-%m-%d")}
-    write_json(Path(path) / "card.json", card)
-    return card
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--demos", default=None, help="demo dataset (.npz, experiments.demos format)")
-    ap.add_argument("--out", default=DEFAULT_OUT)
-    ap.add_argument("--bc-steps", type=int, default=None)
-    ap.add_argument("--ppo-updates", type=int, default=None)
-    ap.add_argument("--eval-worlds", type=int, default=None)
-    ap.add_argument("--eval-steps", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--log-dir", default=None, help="write scalars (bc/*, ppo/*, eval/*) as JSONL + TensorBoard "
-                    "events here (moec_jax.infra.metrics)")
-    ap.add_argument("--remeasure", default=None, metavar="CKPT",
-                    help="only re-measure the card's evaluation of the checkpoint CKPT with the current "
-                         "evaluation loop (rewrites CKPT/card.json's 'eval'; nothing is trained)")
-    ap.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
-                    help="PretrainConfig field, net.<NetworkConfig field> or ppo.<PPOConfig field>")
-    a = ap.parse_args(argv)
-    try:
-        cfg = apply_overrides(PretrainConfig(), a.set)
-        flags = {"bc_steps": a.bc_steps, "ppo_updates": a.ppo_updates, "eval_worlds": a.eval_worlds,
-                 "eval_steps": a.eval_steps, "seed": a.seed}
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in flags.items() if v is not None})
-        if a.remeasure is not None and not (Path(a.remeasure) / "manifest.json").exists():
-            raise ValueError(f"--remeasure {a.remeasure!r}: no checkpoint there (no manifest.json)")
-        if a.demos is None and cfg.bc_steps and a.remeasure is None:
-            raise ValueError("--bc-steps > 0 needs --demos PATH (make one with `python -m experiments.make_demos`)"
-                             "; or pass --bc-steps 0")
-        if a.demos is not None and not Path(a.demos).is_file():
-            raise ValueError(f"--demos {a.demos!r} is not a file (a .npz written by experiments.make_demos)"
-                             if Path(a.demos).exists() else f"--demos {a.demos!r} does not exist")
-        checks.seed(cfg.seed, "seed")
-        if a.remeasure is None:
-            checks.writable_dir(a.out, "--out")
-        if a.log_dir:
-            checks.writable_dir(a.log_dir, "--log-dir")
-    except (ValueError, OverflowError) as e:
-        ap.error(str(e))
-    if a.remeasure is not None:
-        card = remeasure_card(a.remeasure, cfg)
-        print(json.dumps(card["eval"]["success"], sort_keys=True))
-        return
-    with open_logger(a.log_dir) as metrics:
-        metrics.text("command", " ".join(sys.argv))
-        card = pretrain(a.demos, a.out, cfg, metrics=metrics)
-    if "eval" in card:
-        print(json.dumps(card["eval"]["success"], sort_keys=True))
-
-
-if __name__ == "__main__":
-    main()

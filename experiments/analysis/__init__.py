@@ -1,0 +1,1 @@
+"""Analyses of finished runs: arm comparisons, routing radius, merge keys, expert curves, deaths, first experts."""
