@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import emit, machine_info, timed
+from moec_jax.infra import checks
 
 
 def main(argv=None) -> dict:
@@ -40,6 +41,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None, help="append the JSON line to this file")
     ap.add_argument("--real", type=int, default=0, help="real heads of the B (the rest padding; 0: all B)")
     a = ap.parse_args(argv)
+    checks.outputs(ap, files={"--out": a.out})
     if a.repeats < 1:
         ap.error(f"--repeats {a.repeats} must be >= 1")
     try:

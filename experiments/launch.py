@@ -25,19 +25,18 @@ from moec_jax.infra import sharding
 
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
-    if "-m" not in argv:
-        print("usage: python -m experiments.launch [--coordinator H:P --num-processes P --process-id I] "
-              "-m MODULE [module args ...]\npython -m experiments.launch: error: -m MODULE is required",
-              file=sys.stderr)
-        raise SystemExit(2)
-    cut = argv.index("-m")
     ap = argparse.ArgumentParser(prog="python -m experiments.launch", description=__doc__,
+                                 usage="python -m experiments.launch [--coordinator H:P --num-processes P "
+                                       "--process-id I] -m MODULE [module args ...]",
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--coordinator", default=None, help="host:port of process 0 (or MOEC_COORDINATOR)")
     ap.add_argument("--num-processes", type=int, default=None, help="process count (or MOEC_NUM_PROCESSES)")
     ap.add_argument("--process-id", type=int, default=None, help="this process, 0-based (or MOEC_PROCESS_ID)")
     ap.add_argument("--timeout", type=int, default=300, help="seconds to wait for the coordinator (default 300)")
+    cut = argv.index("-m") if "-m" in argv else len(argv)  # the launcher's flags end where the module's begin
     a = ap.parse_args(argv[:cut])
+    if cut == len(argv):
+        ap.error("-m MODULE is required")
     if cut + 1 >= len(argv):
         ap.error("-m needs a module name")
     module, rest = argv[cut + 1], argv[cut + 2:]

@@ -11,6 +11,16 @@ Sub-packages, each layer importing only the ones listed before it (and ``envs``)
 * :mod:`moec_jax.control`  the controller scan, failure detection (App. A.3), the judge, attribution;
 * :mod:`moec_jax.adapt`    MoEC end to end: adaptation rounds and the frozen evaluation.
 
+The shipped controller in a few lines (the README's third example)::
+
+    import moec_jax as mj
+    policy, params = mj.load_pretrained()                 # base controller (backbone phi + base head)
+    enc_params, enc_cfg, _ = mj.load_encoder()            # context encoder f_enc
+    worlds = mj.make_worlds(["dirt"], trials=2, step_limit_short=300, step_limit_long=300)
+    cfg = mj.PipelineConfig(moec=mj.MoECConfig(), encoder="symbolic")
+    pipe = mj.Pipeline(policy, params, enc_params["symbolic"], enc_cfg, cfg, worlds.n)
+    res = mj.evaluate_frozen(pipe, worlds, 2, pipe.empty_memory(), seed=0)
+
 Every function is pure and jittable (the caller jits); capacities, embedding size and history
 length are static shapes.  Importing this package does no device work and loads no sub-module:
 the names below are resolved on first use.
@@ -128,6 +138,22 @@ _LAZY = {
     "ControllerCarry": "moec_jax.control.controller",
     "ControllerParams": "moec_jax.control.controller",
     "ControllerSpec": "moec_jax.control.controller",
+    "init_carry": "moec_jax.control.controller",
+    "run_controller": "moec_jax.control.controller:run",
+    # What a user needs to load and run the shipped controller.
+    "DEFAULT_BACKBONE": "moec_jax.nets.pretrained",
+    "DEFAULT_ENCODER": "moec_jax.nets.pretrained",
+    "load_pretrained": "moec_jax.nets.pretrained",
+    "load_encoder": "moec_jax.nets.pretrained",
+    "EncoderConfig": "moec_jax.nets.encoder",
+    "encode": "moec_jax.nets.encoder",
+    "AdaptState": "moec_jax.adapt.rounds",
+    "adapt_round": "moec_jax.adapt.rounds",
+    "Pipeline": "moec_jax.adapt.pipeline",
+    "PipelineConfig": "moec_jax.adapt.pipeline",
+    "make_worlds": "moec_jax.adapt.worlds",
+    "evaluate_frozen": "moec_jax.adapt.evaluation",
+    "variants": "moec_jax.adapt.variants",
 }
 _SUBPACKAGES = ("adapt", "control", "core", "infra", "nets", "rl", "scripted")
 
@@ -136,7 +162,8 @@ def __getattr__(name: str):
     if name in _SUBPACKAGES:
         return importlib.import_module(f"moec_jax.{name}")
     if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
+        module, _, attr = _LAZY[name].partition(":")
+        value = getattr(importlib.import_module(module), attr or name)
         globals()[name] = value
         return value
     raise AttributeError(f"module 'moec_jax' has no attribute {name!r}")

@@ -20,6 +20,7 @@ import numpy as np
 
 from moec_jax.infra.io import git_commit
 from benchmarks.common import emit, machine_info
+from moec_jax.infra import checks
 
 
 def main(argv=None) -> dict:
@@ -31,6 +32,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--copies", type=int, default=8, help="most variants per batched episode (default 8)")
     ap.add_argument("--out", default=None, help="append the JSON line to this file")
     a = ap.parse_args(argv)
+    checks.outputs(ap, files={"--out": a.out})
     if a.copies < 2:
         ap.error(f"--copies {a.copies} must be >= 2 (1 is the separate path)")
     cfg, worlds, pipe, st = load_adapted_run(ap, a.run_dir)

@@ -19,6 +19,7 @@ import time
 
 from moec_jax.infra.io import git_commit
 from benchmarks.common import emit, machine_info
+from moec_jax.infra import checks
 
 
 def main(argv=None) -> dict:
@@ -33,6 +34,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--protocol", default="held_out", choices=adapt.PROTOCOLS)
     ap.add_argument("--out", default=None, help="append the JSON line to this file")
     a = ap.parse_args(argv)
+    checks.outputs(ap, files={"--out": a.out})
 
     def check(cfg):
         bad = [m for m in a.compact_min if m < cfg.adapt.max_routes]

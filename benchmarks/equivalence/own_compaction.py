@@ -36,6 +36,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default=None, help="append the JSON line to this file")
     a = ap.parse_args(argv)
+    checks.outputs(ap, files={"--out": a.out})
     try:
         cfg = cfg_lib.preset(a.preset)
         checks.seed(a.seed, "--seed")

@@ -36,6 +36,7 @@ from pathlib import Path
 
 from experiments.analysis import first_expert
 from experiments.analysis.first_expert import first_expert_counts, pool_first
+from moec_jax.infra import checks
 from moec_jax.infra.io import git_commit
 
 
@@ -214,6 +215,7 @@ def main(argv=None) -> dict:
                     help="RUN_DIR is an expert_attribution.json: pool its per-world rows again (e.g. after this "
                          "command gained a table) and write the .json / .md to --out, without re-playing anything")
     a = ap.parse_args(argv)
+    checks.outputs(ap, dirs={"--out": a.out})
     if a.repool:
         if a.protocol is not None or a.compact_min is not None:
             ap.error("--repool re-pools saved rows: --protocol and --compact-min do not apply")
@@ -225,6 +227,7 @@ def main(argv=None) -> dict:
         ap.error(f"run directories need distinct names, got {names}")
     saved = [read_results(ap, d) for d in a.run_dirs]  # every run's results checked before the first compile
     out_dir = Path(a.out) if a.out else Path(a.run_dirs[0]).resolve().parent
+    checks.outputs(ap, dirs={"--out (default: the first run's parent)": out_dir})
     t0 = time.perf_counter()
     runs = {}
     with Progress(len(a.run_dirs), "expert attribution", unit="run") as bar:

@@ -36,6 +36,7 @@ from moec_jax.adapt.rounds import context_words
 from moec_jax.core.config import PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL
 from moec_jax.infra.io import Progress, cpu_model, write_json
 from moec_jax.scripted.plans import row_text
+from moec_jax.infra import checks
 
 DEFAULT_OUT = Path("benchmarks/results/expert_curves.json")
 MOTOR = [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS]
@@ -52,6 +53,7 @@ def parse(argv=None):
     ap.add_argument("--calibrate-only", action="store_true",
                     help="stop after the failure-context calibration of delta_novel / delta_merge")
     a = ap.parse_args(argv)
+    checks.outputs(ap, files={"--out": (a.out, ".json")})
     try:
         cfg = cfg_lib.apply_overrides(dataclasses.replace(cfg_lib.preset(a.preset), seed=a.seed), a.set)
     except (KeyError, ValueError) as e:

@@ -33,6 +33,7 @@ from moec_jax.core import consolidation
 from moec_jax.core.memory import l2_normalize
 from moec_jax.infra.checkpoint import CheckpointError, restore_leaves
 from moec_jax.infra.io import write_atomic, write_json
+from moec_jax.infra import checks
 
 
 def pairs_of(leaves: dict, delta_merge: float, gamma_merge: float) -> list[dict]:
@@ -105,6 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--round", type=int, default=None, help="the round checkpoint to read (default: the newest)")
     ap.add_argument("--out", type=Path, default=None, help="directory for merge_keys.json / merge_keys.md")
     a = ap.parse_args(argv)
+    checks.outputs(ap, dirs={"--out": a.out})
     if a.round is not None and a.round < 0:
         ap.error(f"--round must be >= 0, got {a.round}")
     if a.out is not None and a.out.exists() and not a.out.is_dir():

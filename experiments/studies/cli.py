@@ -23,6 +23,7 @@ from experiments.studies.head_vs_full import head_vs_full
 from experiments.studies.sequential import sequential_finetune
 from experiments.studies.spread import outcome_spread
 from moec_jax.infra import config as config_lib
+from moec_jax.infra import checks
 
 
 def _names(text: str, what: str) -> tuple[str, ...]:
@@ -54,6 +55,7 @@ def main(argv=None) -> int:
     sp_.add_argument("--count", type=int, default=64)
     sp_.add_argument("--biome", default="forest")
     a = ap.parse_args(argv)
+    checks.outputs(ap, dirs={"--out": a.out})
     p = parsers[a.study]
     try:
         cfg = config_lib.apply_overrides(StudyConfig(), a.set, where="study config")

@@ -1,2 +1,53 @@
 """The controller at run time (Sec. 3.1-3.3): the jitted scan over vmapped worlds, failure
-detection (App. A.3), the judge as a host callback (Eq. 8) and the attribution log (Fig. 4)."""
+detection (App. A.3), the judge as a host callback (Eq. 8) and the attribution log (Fig. 4).
+
+    from moec_jax.control import ControllerSpec, ControllerParams, init_carry, run_controller
+
+``run_controller`` is :func:`moec_jax.control.controller.run` (``steps`` controller steps in one scan).
+
+Importing it loads nothing: a name is imported on first use.
+"""
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "AttributionLog": "moec_jax.control.attribution",
+    "ControllerCarry": "moec_jax.control.controller",
+    "ControllerParams": "moec_jax.control.controller",
+    "ControllerSpec": "moec_jax.control.controller",
+    "carry_from_states": "moec_jax.control.controller",
+    "expert_usage": "moec_jax.control.controller",
+    "init_carry": "moec_jax.control.controller",
+    "FailureConfig": "moec_jax.control.failure",
+    "FailureContext": "moec_jax.control.failure",
+    "FailureParams": "moec_jax.control.failure",
+    "FailureTracker": "moec_jax.control.failure",
+    "init_tracker": "moec_jax.control.failure",
+    "make_context": "moec_jax.control.failure",
+    "JudgeCallback": "moec_jax.control.judge",
+    "JudgeOutput": "moec_jax.control.judge",
+    "LLMJudge": "moec_jax.control.judge",
+    "RuleJudge": "moec_jax.control.judge",
+    "make_judge": "moec_jax.control.judge",
+    "run_controller": "moec_jax.control.controller:run",
+}
+_MODULES = ('attribution', 'controller', 'failure', 'judge')
+
+
+def __getattr__(name: str):
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _LAZY:
+        module, _, attr = _LAZY[name].partition(":")
+        value = getattr(importlib.import_module(module), attr or name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY) + list(_MODULES))
+
+
+__all__ = sorted(_LAZY)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import re
+import tempfile
 from pathlib import Path
 
 MAX_SEED = 2**31 - 1
@@ -19,17 +20,31 @@ def _existing_ancestor(p: Path) -> Path:
     return p
 
 
+def _probe(folder: Path) -> str | None:
+    """Why nothing can be written in the existing directory ``folder`` (None: it can).  Creates and removes
+    a temporary directory there: permission bits and ``os.access`` say yes for root on read-only or virtual
+    file systems (``/proc``), where only a real write tells."""
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".moec_probe_", dir=folder))
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    return None
+
+
 def writable_dir(path, what: str = "--out") -> Path:
     """``path`` is (or can be made as) a writable directory: not a file, and its nearest existing
-    ancestor is a writable directory.  Nothing is created."""
+    ancestor is a directory in which something can really be written (probed with a temporary directory
+    that is removed at once).  Nothing is left behind."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise ValueError(f"{what}={str(path)!r} is a file, not a directory")
     anc = _existing_ancestor(p)
     if not anc.is_dir():
         raise ValueError(f"{what}={str(path)!r}: {str(anc)!r} is a file, so no directory can be made there")
-    if not os.access(anc, os.W_OK | os.X_OK):
-        raise ValueError(f"{what}={str(path)!r}: {str(anc)!r} is not writable")
+    why = None if os.access(anc, os.W_OK | os.X_OK) else "Permission denied"
+    why = why or _probe(anc)
+    if why is not None:
+        raise ValueError(f"{what}={str(path)!r}: nothing can be written in {str(anc)!r} ({why})")
     return p
 
 
@@ -79,3 +94,19 @@ def world_batch(n: int, bytes_per_world: int, what: str = "tasks x trials",
                          f"({bytes_per_world / 2**20:.2f} MiB per world); this machine has {have / 2**30:.1f} GiB: "
                          + hint)
     return n
+
+
+def outputs(ap, dirs: dict | None = None, files: dict | None = None) -> None:
+    """The one output check of a command line, before any work: every ``{flag: path}`` of ``dirs`` can be
+    made as a writable directory and every ``{flag: path or (path, suffix)}`` of ``files`` written as a file
+    (None: not given, skipped); otherwise ``ap.error`` (exit 2, one line naming the flag and the path)."""
+    try:
+        for flag, path in (dirs or {}).items():
+            if path is not None:
+                writable_dir(path, flag)
+        for flag, spec in (files or {}).items():
+            path, suffix = spec if isinstance(spec, tuple) else (spec, None)
+            if path is not None:
+                writable_file(path, flag, suffix=suffix)
+    except ValueError as e:
+        ap.error(str(e))

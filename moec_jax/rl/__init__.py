@@ -1,2 +1,52 @@
 """Reinforcement learning and evaluation: PPO (Table 5) as one jitted scan, the subgoal
-environment it trains on, and the one evaluation loop (:mod:`moec_jax.rl.rollout`)."""
+environment it trains on, and the one evaluation loop (:mod:`moec_jax.rl.rollout`, whose function
+``rollout`` is reached through the module).
+
+    from moec_jax.rl import PPOConfig, make_train, train
+
+Importing it loads nothing: a name is imported on first use.
+"""
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "PPO": "moec_jax.rl.ppo",
+    "LossInfo": "moec_jax.rl.ppo",
+    "NonFiniteLossError": "moec_jax.rl.ppo",
+    "PPOConfig": "moec_jax.rl.ppo",
+    "RunnerState": "moec_jax.rl.ppo",
+    "Transition": "moec_jax.rl.ppo",
+    "UpdateMetrics": "moec_jax.rl.ppo",
+    "compute_gae": "moec_jax.rl.ppo",
+    "make_train": "moec_jax.rl.ppo",
+    "ppo_loss": "moec_jax.rl.ppo",
+    "train": "moec_jax.rl.ppo",
+    "RolloutCarry": "moec_jax.rl.rollout",
+    "evaluate_tasks": "moec_jax.rl.rollout",
+    "network_policy": "moec_jax.rl.rollout",
+    "random_policy": "moec_jax.rl.rollout",
+    "rollout_init": "moec_jax.rl.rollout",
+    "run_episodes": "moec_jax.rl.rollout",
+    "SubgoalCarry": "moec_jax.rl.subgoal_env",
+    "SubgoalEnv": "moec_jax.rl.subgoal_env",
+}
+_MODULES = ('ppo', 'rollout', 'subgoal_env')
+
+
+def __getattr__(name: str):
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _LAZY:
+        module, _, attr = _LAZY[name].partition(":")
+        value = getattr(importlib.import_module(module), attr or name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY) + list(_MODULES))
+
+
+__all__ = sorted(_LAZY)

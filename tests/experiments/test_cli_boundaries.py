@@ -18,6 +18,7 @@ import pytest
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE
 
 BACKBONE = DEFAULT_BACKBONE
+NOWHERE = "/proc/moec_nowhere"  # /proc takes no new files, even for root
 LIMIT_S = 20.0  # importing jax dominates (2-4 s here); any compile or real work would take far longer
 
 
@@ -96,6 +97,25 @@ def _cases(tmp: Path):
         ("experiments.analysis.expert_attribution", [str(a_dir), str(a_dir)], "distinct names"),
         ("experiments.analysis.expert_attribution", [str(tmp / "broken_run")], "is not readable JSON"),
         ("benchmarks.expert_ppo", ["--real", "9"], "--real 9 must be in [1, 8]"),
+        # Output paths where nothing can be written (a virtual file system: permission bits say yes for root),
+        # refused by the one probe (moec_jax.infra.checks) before any work, in every command that writes.
+        *[(module, args, "nothing can be written in '/proc'") for module, args in (
+            ("experiments.build.teacher_eval", ["--tasks", "dirt", "--trials", "1", "--out", NOWHERE]),
+            ("experiments.build.make_demos", ["--out", NOWHERE + "/d.npz"]),
+            ("experiments.run", ["--set", f"out_root={NOWHERE}"]),
+            ("experiments.seeds", [str(a_dir), str(a_dir), "--out", NOWHERE]),
+            ("experiments.watch", [BACKBONE, "--out", NOWHERE + "/w.gif"]),
+            ("experiments.watch", ["--scripted", "--out", NOWHERE + "/e.gif"]),
+            ("experiments.analysis.expert_curves", ["--out", NOWHERE + "/c.json"]),
+            ("experiments.analysis.merge_keys", [str(a_dir), "--out", NOWHERE]),
+            ("experiments.analysis.expert_attribution", [str(a_dir), "--out", NOWHERE]),
+            ("experiments.analysis.arms", ["--a", str(a_dir), "--b", str(a_dir), "--out", NOWHERE]),
+            ("experiments.studies", ["spread", "--out", NOWHERE]),
+            ("experiments.build.base_card", ["--out", NOWHERE]),
+            ("benchmarks.expert_ppo", ["--out", NOWHERE + "/x.jsonl"]),
+            ("benchmarks.equivalence.eval_batching", [str(a_dir), "--out", NOWHERE + "/x.jsonl"]),
+            ("benchmarks.equivalence.own_compaction", ["--out", NOWHERE + "/x.jsonl"]),
+        )],
     ]
 
 

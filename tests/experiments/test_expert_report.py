@@ -284,12 +284,13 @@ def test_seeds_pool_worlds_across_seeds_and_refuse_mixed_configurations():
 
 def test_seeds_pool_runs_that_read_the_shipped_checkpoints_from_different_checkouts():
     from experiments import seeds
+    from experiments.config import shipped_checkpoint
     runs = [_run(0, [True, False], [True, True], [True, True]), _run(1, [False, True], [True, True], [False, True])]
     runs[0][0].update(backbone="/work/a/moec_jax/checkpoints/backbone", encoder_ckpt="/work/a/moec_jax/checkpoints/encoder")
     runs[1][0].update(backbone="/srv/b/moec_jax/checkpoints/backbone", encoder_ckpt="/srv/b/moec_jax/checkpoints/encoder")
     assert seeds.pool(runs)["protocols"]["held_out"]["paired"]["moec_vs_base"]["worlds"] == 4
-    assert seeds.shipped_checkpoint("/work/a/moec_jax/checkpoints/backbone") == "moec_jax/checkpoints/backbone"
-    assert seeds.shipped_checkpoint("/work/a/my_ckpts/backbone") is None
+    assert shipped_checkpoint("/work/a/moec_jax/checkpoints/backbone") == "moec_jax/checkpoints/backbone"
+    assert shipped_checkpoint("/work/a/my_ckpts/backbone") is None
     runs[1][0]["backbone"] = "/srv/b/my_ckpts/backbone"  # a checkpoint of one's own is another configuration
     with pytest.raises(ValueError, match="backbone"):
         seeds.pool(runs)
@@ -630,4 +631,7 @@ def test_report_summaries_recomputed_from_a_committed_run(tmp_path):
         for v in ("base", "moec"):
             assert a.pop(v) == pytest.approx(b.pop(v), rel=1e-15, abs=0)
     assert new == old
-    assert (run / "report.md").read_text().splitlines()[1:] == (src / "report.md").read_text().splitlines()[1:]
+    # The committed report names the analysis commands where they lived when it was written.
+    committed = (src / "report.md").read_text().replace("experiments.expert_attribution",
+                                                         "experiments.analysis.expert_attribution")
+    assert (run / "report.md").read_text().splitlines()[1:] == committed.splitlines()[1:]
