@@ -27,7 +27,7 @@ the names below are resolved on first use.
 """
 from __future__ import annotations
 
-import importlib
+from moec_jax.infra.lazy import attach
 
 _LAZY = {
     "BCBatch": "moec_jax.core.bc",
@@ -158,19 +158,4 @@ _LAZY = {
 _SUBPACKAGES = ("adapt", "control", "core", "infra", "nets", "rl", "scripted")
 
 
-def __getattr__(name: str):
-    if name in _SUBPACKAGES:
-        return importlib.import_module(f"moec_jax.{name}")
-    if name in _LAZY:
-        module, _, attr = _LAZY[name].partition(":")
-        value = getattr(importlib.import_module(module), attr or name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'moec_jax' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + list(_LAZY) + list(_SUBPACKAGES))
-
-
-__all__ = sorted(_LAZY)
+__getattr__, __dir__, __all__ = attach(__name__, _LAZY, _SUBPACKAGES)

@@ -131,3 +131,43 @@ print('ok', len(names))
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0 and r.stdout.strip().splitlines()[-1].startswith("ok"), r.stdout + r.stderr
+
+
+def _private_uses(path: Path) -> list[str]:
+    """Private names (``_x``, not dunders) of our modules that ``path`` imports or reads as an attribute of
+    a module of ours it imported (``from experiments.seeds import _load``; ``report._p``)."""
+    tree = ast.parse(path.read_text(), str(path))
+    private = lambda n: n.startswith("_") and not n.startswith("__")  # noqa: E731
+    ours, out = set(), []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").split(".")[0] in PACKAGES:
+            for a in node.names:
+                if private(a.name):
+                    out.append(f"{node.lineno}: from {node.module} import {a.name}")
+                ours.add(a.asname or a.name)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] in PACKAGES:
+                    ours.add(a.asname or a.name.split(".")[0])
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and private(node.attr):
+            base = node.value
+            while isinstance(base, ast.Attribute):
+                base = base.value
+            if isinstance(base, ast.Name) and base.id in ours:
+                out.append(f"{node.lineno}: {ast.unparse(node)}")
+    return out
+
+
+def test_no_private_name_crosses_a_module():
+    """What one module needs of another is public: no ``_name`` of ours is imported or reached elsewhere."""
+    bad = [f"{p.relative_to(ROOT)}:{u}" for p in _sources().values() for u in _private_uses(p)]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_private_name_checker_sees_a_use(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text("from experiments.seeds import _load, load\nfrom experiments import report\n"
+                 "import moec_jax.core.memory as mem\nx = report._p(1) + mem._helper + report.fmt_p(2)\n")
+    assert sorted(u.split(": ")[1] for u in _private_uses(f)) == [
+        "from experiments.seeds import _load", "mem._helper", "report._p"]

@@ -8,7 +8,7 @@ Importing it loads nothing: a name is imported on first use.
 """
 from __future__ import annotations
 
-import importlib
+from moec_jax.infra.lazy import attach
 
 _LAZY = {
     "PPO": "moec_jax.rl.ppo",
@@ -34,19 +34,4 @@ _LAZY = {
 _MODULES = ('ppo', 'rollout', 'subgoal_env')
 
 
-def __getattr__(name: str):
-    if name in _MODULES:
-        return importlib.import_module(f"{__name__}.{name}")
-    if name in _LAZY:
-        module, _, attr = _LAZY[name].partition(":")
-        value = getattr(importlib.import_module(module), attr or name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + list(_LAZY) + list(_MODULES))
-
-
-__all__ = sorted(_LAZY)
+__getattr__, __dir__, __all__ = attach(__name__, _LAZY, _MODULES)
