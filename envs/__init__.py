@@ -5,7 +5,7 @@ Quick start::
     import jax
     from envs import VoxelCraft, task_params
     env = VoxelCraft()                      # default StaticEnvParams (32 x 40 x 32)
-    params = task_params("wooden_pickaxe")
+    params = task_params("wooden_pickaxe")  # or task_params("wooden_pickaxe", context="night_taiga")
     state, ts = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
     state, ts = jax.jit(env.step)(jax.random.PRNGKey(1), state, 1, params)
 """
@@ -17,6 +17,7 @@ from envs import actions, content, env as _env
 from envs import render
 from envs.render import RenderParams
 from envs.actions import ACTION_NAMES, NUM_ACTIONS, action_id
+from envs.contexts import CONTEXTS, Context, get_context
 from envs.tasks import (GROUPS, SUBGOALS, TASKS, BENCHMARK_TASKS, get_task, subgoal_done,
                         subgoal_progress, subgoal_row, task_params, tasks_in, stack_params)
 from envs.types import (BIOMES, EnvParams, EnvState, Observation, StaticEnvParams, TimeStep,
@@ -52,4 +53,5 @@ __all__ = [
     "TimeStep", "BIOMES", "GROUPS", "TASKS", "BENCHMARK_TASKS", "SUBGOALS", "get_task", "task_params",
     "tasks_in", "stack_params", "subgoal_row", "subgoal_done", "subgoal_progress", "ACTION_NAMES",
     "NUM_ACTIONS", "action_id", "AGENT_FEATURES", "actions", "content", "RenderParams", "render",
+    "CONTEXTS", "Context", "get_context",
 ]

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import content, crafting
+from envs import content, contexts as contexts_lib, crafting
 from envs.types import BIOMES, EnvParams, EnvState, NUM_BIOMES
 
 GROUPS = ("Wooden", "Stone", "Iron", "Redstone", "Golden", "Diamond", "Armor", "Decoration", "Food", "Subgoal")
@@ -126,17 +126,24 @@ def biome_vector(biomes: dict) -> np.ndarray:
     return v / v.sum()
 
 
-def task_params(task: str | Task, base: EnvParams | None = None, *, biome: str | None = None) -> EnvParams:
-    """EnvParams for ``task`` (a name or Task); ``biome`` overrides the task's preference."""
+def task_params(task: str | Task, base: EnvParams | None = None, *, biome: str | None = None,
+                context=None) -> EnvParams:
+    """EnvParams for ``task`` (a name or Task); ``biome`` overrides the task's preference; ``context`` (a name
+    of ``envs.contexts.CONTEXTS`` or a ``Context``) moves its biomes, start time, hostile spawn rate, ore
+    abundance and mobs (``None`` fields keep the task's)."""
     if not isinstance(task, (str, Task)):
         raise TypeError(f"task_params: task must be a task name or a Task, got {task!r}")
     t = get_task(task) if isinstance(task, str) else task
+    ctx = None if context is None else contexts_lib.get_context(context)
+    if biome is not None and ctx is not None and ctx.biomes is not None:
+        raise ValueError(f"task_params: biome={biome!r} and context={ctx.name!r} both set the biome; give one")
     base = EnvParams.default() if base is None else base
     mobs = np.zeros((content.NUM_MOB_TYPES,), np.int32)
-    for m, n in t.mobs.items():
-        mobs[content.mob_id(m)] = n
-    return base.replace(
-        biome_probs=jnp.asarray(biome_vector({biome: 1.0} if biome else t.biomes)),
+    for m, n in (*t.mobs.items(), *(ctx.mobs.items() if ctx else ())):
+        mobs[content.mob_id(m)] += n
+    biomes = {biome: 1.0} if biome else (ctx.biomes if ctx is not None and ctx.biomes is not None else t.biomes)
+    out = base.replace(
+        biome_probs=jnp.asarray(biome_vector(biomes)),
         init_inventory=jnp.asarray(inventory_vector(t.init_inventory)),
         target_tag=jnp.int32(content.tag_id(t.target)),
         target_count=jnp.int32(t.count),
@@ -144,6 +151,11 @@ def task_params(task: str | Task, base: EnvParams | None = None, *, biome: str |
         max_steps=jnp.int32(t.max_steps),
         task_mobs=jnp.asarray(mobs),
     )
+    if ctx is not None:
+        moved = {"start_time": (ctx.start_time, jnp.int32), "hostile_spawn_rate": (ctx.hostile_spawn_rate, jnp.float32),
+                 "ore_abundance": (ctx.ore_abundance, jnp.float32)}
+        out = out.replace(**{k: dtype(v) for k, (v, dtype) in moved.items() if v is not None})
+    return out
 
 
 def stack_params(params: list[EnvParams]) -> EnvParams:

@@ -32,7 +32,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from envs import content, tasks as task_lib
+from envs import content, contexts as contexts_lib, tasks as task_lib
 from envs.types import StaticEnvParams
 from experiments.studies import StudyConfig
 from moec_jax.adapt.evaluation import PROTOCOLS
@@ -110,6 +110,11 @@ class RunConfig:
     seed stream, worlds adaptation never saw) and / or ``rerun`` (Sec. 4.1's protocol: the first adaptation
     round's worlds reset and re-run with the updated memory); a second protocol evaluates the base, the
     full fine-tune and MoEC again as ``<variant>@<protocol>``.
+    contexts: the contexts (``envs.contexts``) of the adaptation rounds and of the ``held_out`` and ``rerun``
+    evaluations: trial ``j`` of every task is played in ``contexts[j % len(contexts)]`` (so ``trials`` is a
+    multiple of their count); empty: every task in its own world (``source``), as the benchmark defines it.
+    source_contexts: the contexts of the ``source`` protocol's evaluation worlds (a seed stream of their own),
+    laid out the same way: where the base controller was trained, to see what adaptation cost there.
     eval_copies: evaluation variants that differ only in their memory mask (the base controller, MoEC, the
     ``groups`` and ``memory_size`` ablations) and share a protocol are played as copies of the worlds in one
     episode, this many at a time (:func:`moec_jax.adapt.evaluate_variants`; every copy plays its separate
@@ -137,6 +142,8 @@ class RunConfig:
     out_root: str = "runs"
     planner: str = "graph"
     protocols: tuple[str, ...] = ("held_out",)
+    contexts: tuple[str, ...] = ()
+    source_contexts: tuple[str, ...] = ("source",)
     eval_copies: int = 1
     route_gammas: tuple[float, ...] = (0.6, 0.7, 0.8)
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
@@ -195,6 +202,15 @@ class RunConfig:
             raise ValueError("ablation plan_errors needs a non-zero plan_errors.drop_rate, count_rate or swap_rate")
         if self.study.seed != StudyConfig().seed:
             raise ValueError(f"study.seed={self.study.seed}: the studies use the run's seed; set seed instead")
+        for f in ("contexts", "source_contexts"):
+            names = getattr(self, f)
+            for c in names:
+                contexts_lib.get_context(c)  # raises with the closest valid names
+            if names and self.trials % len(names):
+                raise ValueError(f"trials={self.trials} must be a multiple of the {len(names)} {f} {names!r} "
+                                 "(every task plays each of them equally often)")
+        if not self.source_contexts and "source" in self.protocols:
+            raise ValueError("protocol 'source' needs source_contexts (e.g. source_contexts=source)")
         checks.name(self.name, "name")
         checks.seed(self.seed, "seed")
         if not self.tasks:

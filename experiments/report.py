@@ -583,6 +583,36 @@ def merge_gate_table(adaptation: dict, delta_merge: float, gamma_merge: float) -
     return "\n".join(lines)
 
 
+def context_table(evals: dict) -> str | None:
+    """Success % per protocol and context (``envs.contexts``) of the base, full fine-tuning and MoEC, from
+    their evaluations' ``contexts``; None where no evaluation played named contexts."""
+    rows = []
+    for name, e in evals.items():
+        variant, _, protocol = name.partition("@")
+        if variant in ("base", "full_ft", "moec") and "contexts" in e:
+            for c, v in e["contexts"].items():
+                rows.append((protocol or "headline", c, variant, v))
+    if not rows:
+        return None
+    cells = {}
+    for protocol, c, variant, v in rows:
+        cells.setdefault((protocol, c), {})[variant] = v
+    cols = [v for v in ("base", "full_ft", "moec") if any(v in d for d in cells.values())]
+    out = ["| protocol | context | worlds | " + " | ".join(cols) + " |", "|---|---|---:|" + "---:|" * len(cols)]
+    for (protocol, c), d in cells.items():
+        n = next(iter(d.values()))["worlds"]
+        out.append(f"| {protocol} | `{c}` | {n} | " + " | ".join(_pct(d[v]["success_rate"]) if v in d else "-"
+                                                                for v in cols) + " |")
+    return "\n".join(out)
+
+
+def context_section(evals: dict) -> list[str]:
+    table = context_table(evals)
+    return [] if table is None else ["## Per context (success %)", "",
+                                     "Each world's context is in `world_context` of `evals/*.json`; "
+                                     "`envs.contexts` says what each one moves.", "", table, ""]
+
+
 def protocol_notes(results: dict) -> list[str]:
     """One line per further evaluation protocol (``results["summaries"]``): means and the paired tests."""
     lines = []
@@ -715,7 +745,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
            else "Evaluation re-runs the worlds of the first adaptation round, reset (Sec. 4.1's protocol), with the "
                 "memory read-only and no learning."), "",
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
-          *protocol_notes(results),
+          *protocol_notes(results), *context_section(ev),
           "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
           + " ".join(judge_note(n, ev[n]) for n in main if "judge" in ev[n]), "",
           "## Per task (success %)", "", per_task(ev, main, cfg.task_names()), "",

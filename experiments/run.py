@@ -367,8 +367,19 @@ def first_expert_copies(hows: list[dict], n: int, starts=None) -> FirstExpertCop
     return FirstExpertCopies(moec, base, n, starts)
 
 
+def protocol_worlds(cfg, worlds, plan_fn=None) -> dict:
+    """protocol -> its evaluation worlds: the run's own (``held_out``, ``rerun``: the adaptation's tasks and
+    contexts) and, for ``source``, the same tasks and trials in ``cfg.source_contexts`` (the same count of
+    worlds, so one compiled pipeline plays every protocol)."""
+    out = {p: worlds for p in cfg.protocols if p != "source"}
+    if "source" in cfg.protocols:
+        out["source"] = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
+                                          plan_fn=plan_fn, contexts=cfg.source_contexts)
+    return out
+
+
 def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, clock=None,
-                    no_merge: adapt.AdaptState | None = None, pipe_for=None) -> dict:
+                    no_merge: adapt.AdaptState | None = None, pipe_for=None, worlds_of: dict | None = None) -> dict:
     """Every variant of ``variants``, resuming from the ``evals/*.json`` already written.  Variants that
     differ only in their memory mask and share a protocol run as copies of one episode, up to
     ``cfg.eval_copies`` at a time (``adapt.evaluate_variants``: each plays its separate evaluation's episode).
@@ -377,7 +388,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     no_merge: the adaptation without merging (``run_no_merge``), whose memory the ``moec_no_merge`` variants
     play; where the main adaptation merged nothing it is the main memory, so they copy MoEC's evaluation.
     pipe_for: routing overrides (``routing_of``) -> the pipeline of ``cfg.with_routing(**overrides)`` (the
-    ``route_radius`` and ``eq18_routing`` variants; routing is compiled in, so each is its own pipeline)."""
+    ``route_radius`` and ``eq18_routing`` variants; routing is compiled in, so each is its own pipeline).
+    worlds_of: protocol -> its worlds (``protocol_worlds``; None: ``worlds`` for every protocol)."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -388,6 +400,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
     path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
     proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
+    worlds_of = worlds_of or {}
+    world_set = lambda how: worlds_of.get(proto(how), worlds)  # noqa: E731
     same_as = adapt.same_episodes(todo, st.memory, cfg.seed, proto)
     merged = adapt.merge_free_rounds(st.history) < len(st.history)
     for name, how in todo:
@@ -442,7 +456,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     names = [n2 for n2, _ in batch]
                     masks = np.stack([adapt.variant_mask(h2, st.memory, cfg.seed) for _, h2 in batch])
                     subs = first_expert_copies([h2 for _, h2 in batch], worlds.n, starts.get(proto(how)))
-                    results = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names,
+                    results = adapt.evaluate_variants(pipe, world_set(how), cfg.trials, st.memory, masks, cfg.seed, names,
                                                       progress=lambda k, v=len(batch): bar.update(k * v),
                                                       key=adapt.protocol_key(proto(how), cfg.seed),
                                                       on_trace=None if subs is None else subs.feed)
@@ -476,7 +490,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                     bar.update(horizon)
                     continue
             t0 = time.time()
-            w, p = worlds, pipe
+            w, p = world_set(how), pipe
             if adapt.routing_of(how):
                 if pipe_for is None:
                     raise ValueError(f"evaluation {name} needs a pipeline for its routing (pipe_for)")
@@ -485,7 +499,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
             if how.get("plans") == "errors":  # the same tasks and seeds, plans corrupted on purpose
                 plan_fn = adapt.injected_plans(cfg.plan_errors)
                 w = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
-                                      plan_fn=plan_fn)
+                                      plan_fn=plan_fn, contexts=cfg.contexts or None)
             # Each world's first expert (MoEC) and the base's episode of it from the same step (first_expert).
             sub = None
             if adapt.is_plain(how, "all"):
@@ -544,8 +558,9 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
         from moec_jax.infra.llm_client import ChatClient, LLMConfig
         from moec_jax.scripted.plan_errors import LLMPlanner
         llm = LLMPlanner(ChatClient(LLMConfig.from_env()))
-    worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
-                               plan_fn=adapt.llm_plans(llm) if llm is not None else None)
+    plan_fn = adapt.llm_plans(llm) if llm is not None else None
+    worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long, plan_fn=plan_fn,
+                               contexts=cfg.contexts or None)
     pipe = build_pipeline(cfg, worlds.n, cache, log=log, planner=llm)
     from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:
@@ -558,7 +573,7 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
                                     metrics=metrics, clock=clock)
         pipe_for = lambda r: build_pipeline(cfg.with_routing(**r), worlds.n, cache, log=log, planner=llm)  # noqa: E731
         evals = run_evaluations(pipe, cfg, worlds, st, out, log=log, metrics=metrics, clock=clock, no_merge=no_merge,
-                                pipe_for=pipe_for)
+                                pipe_for=pipe_for, worlds_of=protocol_worlds(cfg, worlds, plan_fn))
     studies = run_studies(cfg, out, log=log)
     results = {
         "summary": report.summary(evals, {"rounds": json_safe(st.history)}, protocol=cfg.protocol),

@@ -87,6 +87,25 @@ def trials_bar(tasks: dict, min_trials: int = MIN_TRIALS) -> dict:
             "met": bool(mixed) and all(v >= min_trials for v in mixed.values())}
 
 
+def context_means(per: list[dict], variants: list[str]) -> dict | None:
+    """Per context (``envs.contexts``) of one protocol's evaluations over seeds: each variant's success per
+    seed and its mean, and each pair's per-seed difference in points with its t interval; None unless every
+    seed's evaluations name their worlds' contexts."""
+    if not variants or not all("contexts" in e[v] for e in per for v in variants):
+        return None
+    out = {}
+    for c in per[0][variants[0]]["contexts"]:
+        seeds = {v: [float(e[v]["contexts"][c]["success_rate"]) for e in per] for v in variants}
+        row = {"worlds": [e[variants[0]]["contexts"][c]["worlds"] for e in per], "per_seed": seeds,
+               "mean": {v: float(np.mean(x)) for v, x in seeds.items()}}
+        for a, b in PAIRS:
+            if a in seeds and b in seeds:
+                d = [100 * (x - y) for x, y in zip(seeds[a], seeds[b])]
+                row[f"{a}_vs_{b}"] = {"diff": float(np.mean(d)), "diff_per_seed": d, "diff_ci95_seeds": seed_interval(d)}
+        out[c] = row
+    return out
+
+
 def pool(runs: list[tuple[dict, dict]]) -> dict:
     """The pooled comparison of ``runs`` (see the module docstring)."""
     runs = [(normalised_config(cfg), res) for cfg, res in runs]
@@ -119,6 +138,9 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
                 rows = [e["moec"]["tasks"][name] for e in per]
                 steps = [sum(r.get(k, 0) for k in ("expert_steps", "base_steps", "macro_steps")) for r in rows]
                 t["expert_step_share"] = float(sum(r.get("expert_steps", 0) for r in rows) / max(1, sum(steps)))
+        by_ctx = context_means(per, variants)
+        if by_ctx is not None:
+            entry["contexts"] = by_ctx
         ok = all(lay is not None for lay in layouts)
         entry["groups"] = per_group(per, [*variants[:1], *table2_variants(per), *variants[1:]], layouts if ok else None)
         for a, b in PAIRS:
@@ -207,6 +229,15 @@ def markdown(pooled: dict) -> str:
                             f"{100 * pr['diff_ci95_seeds'][1]:+.1f}] (each seed {learned}, so its worlds "
                             f"are not independent: this is the interval that counts the seeds)"
                             if pr.get("diff_ci95_seeds") else "") + ".")
+        if "contexts" in e:
+            cv = [v for v in vs if v in next(iter(e["contexts"].values()))["mean"]]
+            pairs = [k for k in ("moec_vs_base", "moec_vs_full_ft", "full_ft_vs_base") if k in next(iter(e["contexts"].values()))]
+            lines += ["", "| context | " + " | ".join(cv) + " | " + " | ".join(f"{k} (points, t interval over seeds)" for k in pairs)
+                      + " |", "|---|" + "---:|" * len(cv) + "---|" * len(pairs)]
+            for c, r in e["contexts"].items():
+                ci = lambda x: "" if x is None else f" [{x[0]:+.1f}, {x[1]:+.1f}]"  # noqa: E731
+                lines.append(f"| `{c}` | " + " | ".join(f(r["mean"][v]) for v in cv) + " | "
+                             + " | ".join(f"{r[k]['diff']:+.1f}{ci(r[k]['diff_ci95_seeds'])}" for k in pairs) + " |")
         if "tasks_moec_vs_base" in e:
             tb = e["trials_bar"]
             lines += ["", "| task | trials | base | moec | moec +/- | McNemar p | MoEC steps on experts |",

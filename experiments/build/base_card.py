@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import content
+from envs.contexts import get_context
 from envs import tasks as task_lib
 from envs.types import AGENT_FEATURES, BIOMES
 from moec_jax.infra import checks
@@ -224,7 +225,9 @@ def controller_base(pipe, worlds, key, desc: str):
 
 
 def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int = 250, log=print,
-              encoder_ckpt: str | None = None) -> dict:
+              encoder_ckpt: str | None = None, context: str | None = None) -> dict:
+    """The card (module docstring); ``context``: play every world in this ``envs.contexts`` context (None: each
+    task's own world)."""
     from moec_jax.adapt import Pipeline, PipelineConfig, make_worlds
     from moec_jax.nets.pretrained import DEFAULT_ENCODER, load_encoder
     t0 = time.perf_counter()
@@ -240,7 +243,8 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
         names = [n for n in names_all if task_lib.get_task(n).horizon == horizon]
         if not names:
             continue
-        worlds = make_worlds(names, trials, task_lib.SHORT_STEPS, task_lib.LONG_STEPS)
+        worlds = make_worlds(names, trials, task_lib.SHORT_STEPS, task_lib.LONG_STEPS,
+                             contexts=None if context is None else [context])
         pipe = Pipeline(policy, params, enc_params["symbolic"], enc_cfg, PipelineConfig(encoder="symbolic", chunk=chunk),
                         worlds.n, log=log)
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), CARD_STREAM), h)
@@ -282,6 +286,7 @@ def base_card(ckpt: str, trials: int, seed: int, selectors=("all",), chunk: int 
                      "git_commit": git_commit(), "machine": cpu_model(), "platform": platform.platform(),
                      "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M"), "trials": trials,
                      "seed": seed, "step_limits": {"short": task_lib.SHORT_STEPS, "long": task_lib.LONG_STEPS},
+                     "context": context,
                      "policy": ("base: the MoEC controller with an empty memory (base head on motor subgoals, "
                                 "actions sampled; macro executor; failure detection; rule judge, which replans "
                                 "planning errors); teacher: the scripted teacher on the same reset worlds"),
@@ -330,6 +335,43 @@ def markdown(card: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def context_cards(ckpt: str, trials: int, seed: int, contexts, selectors=("all",), chunk: int = 250,
+                  log=print) -> dict:
+    """The card in each of ``contexts`` (``envs.contexts`` names), on the same seeds: base and teacher per
+    task and context, and per context the teacher's lead (teacher minus base, points) that a context-shift
+    target needs (at least 25) and the tasks the teacher solves there (every one above 0)."""
+    cards = {c: base_card(ckpt, trials, seed, selectors, chunk, log, context=c) for c in contexts}
+    summary = {}
+    for c, card in cards.items():
+        base = float(np.mean([v["base"] for v in card["tasks"].values()]))
+        teacher = float(np.mean([v["teacher"] for v in card["tasks"].values()]))
+        summary[c] = {"base": base, "teacher": teacher, "teacher_lead": 100 * (teacher - base),
+                      "solvable": all(v["teacher"] > 0 for v in card["tasks"].values()),
+                      "tasks": {n: {"base": v["base"], "teacher": v["teacher"]} for n, v in card["tasks"].items()}}
+    first = next(iter(cards.values()))["meta"]
+    return {"contexts": summary, "cards": cards,
+            "meta": {k: first[k] for k in ("ckpt", "params_sha256", "git_commit", "machine", "platform", "jax", "date",
+                                           "trials", "seed", "step_limits", "policy")}
+            | {"command": " ".join(["python -m experiments.build.base_card"] + sys.argv[1:]),
+               "wall_s": sum(c["meta"]["wall_s"] for c in cards.values())}}
+
+
+def context_markdown(res: dict) -> str:
+    """The context cards as one task x context table of base / teacher success %."""
+    m, ctx = res["meta"], res["contexts"]
+    tasks = list(next(iter(ctx.values()))["tasks"])
+    lines = [f"# Base controller and teacher by context ({m['trials']} worlds per task and context, seed {m['seed']})",
+             "", f"`{m['command']}`; checkpoint `{m['ckpt']}`; {m['machine']}; {m['date']}.", "",
+             "| context | " + " | ".join(tasks) + " | mean base | mean teacher | teacher lead (points) | teacher solves every task |",
+             "|---|" + "---:|" * (len(tasks) + 3) + "---|"]
+    for c, v in ctx.items():
+        cells = [f"{_pct(v['tasks'][t]['base'])} / {_pct(v['tasks'][t]['teacher'])}" for t in tasks]
+        lines.append(f"| `{c}` | " + " | ".join(cells) + f" | {_pct(v['base'])} | {_pct(v['teacher'])} | "
+                     f"{v['teacher_lead']:+.1f} | {'yes' if v['solvable'] else 'no'} |")
+    lines += ["", "Cells: base % / teacher % on the same reset worlds."]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", default=str(DEFAULT_BACKBONE))
@@ -338,6 +380,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", default=["all"])
     ap.add_argument("--out", default=DEFAULT_OUT, help="path prefix: writes OUT.json and OUT.md")
     ap.add_argument("--chunk", type=int, default=250)
+    ap.add_argument("--contexts", nargs="+", default=None, metavar="CONTEXT",
+                    help="play the card in each of these envs.contexts contexts (base and teacher per task and context)")
     a = ap.parse_args(argv)
     try:
         if a.trials < 1:
@@ -349,11 +393,19 @@ def main(argv=None) -> int:
             raise ValueError(f"--ckpt {a.ckpt!r}: no checkpoint there (no manifest.json)")
         for s in a.tasks:
             task_lib.tasks_in(s)
+        for c in a.contexts or ():
+            get_context(c)
         checks.writable_file(a.out + ".json", "--out", suffix=".json")
     except KeyError as e:
         ap.error(str(e).strip('"'))
     except ValueError as e:
         ap.error(str(e))
+    if a.contexts:
+        res = context_cards(a.ckpt, a.trials, a.seed, a.contexts, a.tasks, a.chunk)
+        write_json(a.out + ".json", res)
+        write_atomic(a.out + ".md", md := context_markdown(res))
+        print(md)
+        return 0
     card = base_card(a.ckpt, a.trials, a.seed, a.tasks, a.chunk)
     write_json(a.out + ".json", card)
     write_atomic(a.out + ".md", markdown(card))

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import tasks as task_lib
+from envs.contexts import get_context
 from envs.types import StaticEnvParams
 from moec_jax.infra import checks
 from moec_jax.rl.rollout import group_table, task_table
@@ -42,13 +43,14 @@ def resolve_tasks(selectors) -> list[task_lib.Task]:
 
 
 def run_teacher(task_list, trials: int, seed: int, sp: StaticEnvParams, max_searches: int = 8,
-                chunk: int = 250, desc: str = "teacher"):
-    """Run the teacher on ``trials`` worlds per task; returns per-world arrays and plans."""
+                chunk: int = 250, desc: str = "teacher", context: str | None = None):
+    """Run the teacher on ``trials`` worlds per task (in ``context``, an ``envs.contexts`` name; None: each
+    task's own world); returns per-world arrays and plans."""
     plans = {t.name: planner.plan_task(t) for t in task_list}
     worlds = [t for t in task_list for _ in range(trials)]
     rows = np.stack([planner.plan_array(plans[t.name])[0] for t in worlds])
     lens = np.array([len(plans[t.name]) for t in worlds], np.int32)
-    params = task_lib.stack_params([task_lib.task_params(t) for t in worlds])
+    params = task_lib.stack_params([task_lib.task_params(t, context=context) for t in worlds])
     keys = jax.random.split(jax.random.PRNGKey(seed), len(worlds))
     carry = jax.jit(lambda k, p, r, n: teacher.init_rollout(k, p, r, n, sp))(keys, params, jnp.asarray(rows),
                                                                             jnp.asarray(lens))
@@ -88,7 +90,8 @@ def summarise(task_list, trials, plans, carry) -> dict:
 
 def markdown(res: dict) -> str:
     m = res["meta"]
-    lines = [f"# Solvability: scripted teacher, {m['trials']} worlds per task (seed {m['seed']})", "",
+    where = f", context `{m['context']}`" if m.get("context") else ""
+    lines = [f"# Solvability: scripted teacher, {m['trials']} worlds per task (seed {m['seed']}){where}", "",
              f"World {m['world']}; {m['date']}; {m['machine']}; wall time {m['wall_s']:.0f} s.", "",
              "| group | tasks | success % (mean ± std across tasks) | tasks with success > 0 | mean steps when solved |",
              "|---|---:|---:|---:|---:|"]
@@ -117,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results/solvability")
     ap.add_argument("--max-searches", type=int, default=16, help="grid searches per step across the batch")
     ap.add_argument("--chunk", type=int, default=250, help="steps per jitted call (progress granularity)")
+    ap.add_argument("--contexts", nargs="+", default=None, metavar="CONTEXT",
+                    help="envs.contexts names: the table once per context (default: each task's own world)")
     a = ap.parse_args(argv)
     try:
         task_list = resolve_tasks(a.tasks)
@@ -126,29 +131,40 @@ def main(argv=None) -> int:
         if v < lo:
             ap.error(f"{name}={v} must be >= {lo}")
     try:
+        for c in a.contexts or ():
+            get_context(c)
         checks.seed(a.seed)
         checks.writable_dir(a.out, "--out")
-    except ValueError as e:
-        ap.error(str(e))
+    except (KeyError, ValueError) as e:
+        ap.error(str(e).strip('"'))
     sp = StaticEnvParams()
     t0 = time.time()
-    per_task = {}
-    for horizon in ("short", "long"):
-        group = [t for t in task_list if t.horizon == horizon]
-        if not group:
-            continue
-        plans, carry, _ = run_teacher(group, a.trials, a.seed, sp, a.max_searches, a.chunk,
-                                      desc=f"teacher ({horizon}, {len(group)} tasks x {a.trials})")
-        per_task.update(summarise(group, a.trials, plans, carry))
-    order = [t.name for t in task_list]
-    per_task = {n: per_task[n] for n in order}
-    res = {"tasks": per_task, "groups": group_table(per_task), "meta": {
-        "trials": a.trials, "seed": a.seed, "world": f"{sp.size}x{sp.size}x{sp.height}", "wall_s": time.time() - t0,
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": platform.platform(), "backend": jax.default_backend(),
-        "command": "python -m experiments.build.teacher_eval " + " ".join(argv if argv is not None else sys.argv[1:])}}
+    by_context = {}
+    for context in (a.contexts or [None]):
+        per_task = {}
+        for horizon in ("short", "long"):
+            group = [t for t in task_list if t.horizon == horizon]
+            if not group:
+                continue
+            where = f", {context}" if context else ""
+            plans, carry, _ = run_teacher(group, a.trials, a.seed, sp, a.max_searches, a.chunk,
+                                          desc=f"teacher ({horizon}, {len(group)} tasks x {a.trials}{where})",
+                                          context=context)
+            per_task.update(summarise(group, a.trials, plans, carry))
+        order = [t.name for t in task_list]
+        by_context[context] = {n: per_task[n] for n in order}
+    meta = {"trials": a.trials, "seed": a.seed, "world": f"{sp.size}x{sp.size}x{sp.height}", "wall_s": time.time() - t0,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": platform.platform(), "backend": jax.default_backend(),
+            "command": "python -m experiments.build.teacher_eval " + " ".join(argv if argv is not None else sys.argv[1:])}
+    if a.contexts is None:
+        per_task = by_context[None]
+        res = {"tasks": per_task, "groups": group_table(per_task), "meta": meta}
+        md = markdown(res)
+    else:
+        res = {"contexts": {c: {"tasks": t, "groups": group_table(t)} for c, t in by_context.items()}, "meta": meta}
+        md = "\n".join(markdown({**r, "meta": {**meta, "context": c}}) for c, r in res["contexts"].items())
     out = Path(a.out)
     write_json(out / "solvability.json", res)
-    md = markdown(res)
     write_atomic(out / "solvability.md", md)
     print(md)
     return 0

@@ -26,7 +26,7 @@ from moec_jax.adapt.state import (clean_partial_rounds, latest_round, load_round
 from moec_jax.adapt.variants import (MEMORY_FRACTIONS, ROUTING_KEYS, growth_curve, is_maskable, is_plain, is_shipped,
                                     max_batch, merge_free_rounds, protocol_of, route_variant, routing_of,
                                     same_episodes, variant_mask, variants)
-from moec_jax.adapt.worlds import (ADAPT_STREAM, BC_STREAM, EVAL_STREAM, OWN_STREAM, PPO_STREAM, Worlds, injected_plans,
+from moec_jax.adapt.worlds import (ADAPT_STREAM, BC_STREAM, EVAL_STREAM, OWN_STREAM, PPO_STREAM, SOURCE_STREAM, Worlds, injected_plans,
                                   llm_plans, make_worlds, stream_key)
 
 __all__ = [n for n in dir() if not n.startswith("_")]

@@ -10,7 +10,7 @@ import numpy as np
 from envs import content
 from moec_jax.adapt import deaths
 from moec_jax.adapt.pipeline import Pipeline
-from moec_jax.adapt.worlds import ADAPT_STREAM, EVAL_STREAM, Worlds, stream_key
+from moec_jax.adapt.worlds import ADAPT_STREAM, EVAL_STREAM, SOURCE_STREAM, Worlds, stream_key
 from moec_jax.core import memory as mem_lib
 from moec_jax.rl.rollout import group_table, task_table
 
@@ -93,7 +93,14 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
     for k in np.nonzero(res.usage[:, :-2].sum(0))[0]:
         experts.setdefault(str(int(k)), {"episodes": 0, "successes": 0, "steps": 0})["steps"] = int(res.usage[:, k].sum())
     ends = world_ends(res.success, res.steps, worlds.params.max_steps)
-    return {"tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
+    by_context = {}
+    if worlds.contexts is not None:  # per context over its worlds (envs.contexts), beside the per-task table
+        ok = np.asarray(res.success, bool)
+        for c in dict.fromkeys(worlds.contexts):
+            m = np.asarray([x == c for x in worlds.contexts])
+            by_context[c] = {"worlds": int(m.sum()), "success_rate": float(ok[m].mean())}
+        by_context = {"contexts": by_context, "world_context": list(worlds.contexts)}
+    return {**by_context, "tasks": per_task, "groups": group_table(per_task), "episodes": int(worlds.n), "experts": experts,
             "world_success": [bool(x) for x in res.success],  # task-major, the same worlds for every variant
             "world_steps": [int(x) for x in res.steps],  # controller steps each world played (its row's live share)
             "world_end": ends,
@@ -129,15 +136,19 @@ def world_experts(res) -> list[list[list[int]]]:
             for w in range(usage.shape[0])]
 
 
-PROTOCOLS = ("held_out", "rerun")
+PROTOCOLS = ("held_out", "rerun", "source")
 
 
 def protocol_key(protocol: str, seed: int):
     """The evaluation episode's key under ``protocol``: ``held_out`` (the evaluation stream: worlds
-    adaptation never saw) or ``rerun`` (Sec. 4.1: "after adaptation, we reset the environment and re-run
-    the episode with the updated expert library": the worlds of the first adaptation round, reset)."""
+    adaptation never saw), ``rerun`` (Sec. 4.1: "after adaptation, we reset the environment and re-run
+    the episode with the updated expert library": the worlds of the first adaptation round, reset) or
+    ``source`` (a stream of its own, for held-out worlds of the source contexts: the context-shift track
+    asks whether adapting to the target contexts cost anything where the base was trained)."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol={protocol!r} is not one of {PROTOCOLS}")
+    if protocol == "source":
+        return stream_key(seed, SOURCE_STREAM)
     return stream_key(seed, EVAL_STREAM) if protocol == "held_out" else stream_key(seed, ADAPT_STREAM, 0)
 
 

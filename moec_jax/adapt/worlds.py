@@ -13,45 +13,58 @@ from envs import tasks as task_lib
 from envs.types import EnvParams
 from moec_jax.scripted import planner
 
-ADAPT_STREAM, EVAL_STREAM, PPO_STREAM, BC_STREAM, OWN_STREAM = 1, 2, 3, 4, 5
+ADAPT_STREAM, EVAL_STREAM, PPO_STREAM, BC_STREAM, OWN_STREAM, SOURCE_STREAM = 1, 2, 3, 4, 5, 6
 
 
 @dataclass
 class Worlds:
     """``N`` evaluation or adaptation worlds: task name per world, EnvParams ``[N]``,
-    plans ``[N, P, 3]`` i32 and their lengths ``[N]``."""
+    plans ``[N, P, 3]`` i32 and their lengths ``[N]``; ``contexts``: each world's context name
+    (``envs.contexts``), or None where every world is its task's own (``source``)."""
 
     names: list
     params: EnvParams
     plans: jax.Array
     plan_lens: jax.Array
+    contexts: list | None = None
 
     @property
     def n(self) -> int:
         return len(self.names)
 
 
-def make_worlds(task_names, trials: int, step_limit_short: int, step_limit_long: int, plan_fn=None) -> Worlds:
+def make_worlds(task_names, trials: int, step_limit_short: int, step_limit_long: int, plan_fn=None,
+                contexts=None) -> Worlds:
     """``trials`` worlds per task (task-major), each with a plan and the task's step limit capped at
     ``step_limit_short`` / ``step_limit_long`` (Table 5).
 
     ``plan_fn(task, trial) -> list[Subgoal]`` makes each world's plan (default: the graph planner's
     plan of the task, the same for every trial); e.g. :func:`injected_plans` (planning errors on
-    purpose) or :func:`llm_plans` (the LLM planner)."""
-    names, params, plans, lens = [], [], [], []
+    purpose) or :func:`llm_plans` (the LLM planner).  ``contexts``: context names (``envs.contexts``);
+    trial ``j`` of every task is played in ``contexts[j % len(contexts)]``, so ``trials`` must be a
+    multiple of their count (each (task, context) cell gets ``trials / len(contexts)`` worlds)."""
+    from envs import contexts as contexts_lib
+    if contexts is not None:
+        contexts = [contexts_lib.get_context(c).name for c in contexts]
+        if not contexts or trials % len(contexts):
+            raise ValueError(f"trials={trials} must be a positive multiple of the {len(contexts)} contexts {contexts}")
+    names, params, plans, lens, ctx_of = [], [], [], [], []
     for name in task_names:
         t = task_lib.get_task(name)
         limit = step_limit_short if t.horizon == "short" else step_limit_long
         graph = planner.plan_array(planner.plan_task(t)) if plan_fn is None else None
-        p = task_lib.task_params(t).replace(max_steps=jnp.int32(min(t.max_steps, limit)))
+        by_ctx = {c: task_lib.task_params(t, context=c).replace(max_steps=jnp.int32(min(t.max_steps, limit)))
+                  for c in (contexts or [None])}
         for trial in range(trials):
+            c = None if contexts is None else contexts[trial % len(contexts)]
             rows, n = graph if plan_fn is None else planner.plan_array(plan_fn(t, trial))
             names.append(t.name)
-            params.append(p)
+            params.append(by_ctx[c])
             plans.append(rows)
             lens.append(n)
+            ctx_of.append(c)
     return Worlds(names, task_lib.stack_params(params), jnp.asarray(np.stack(plans)),
-                  jnp.asarray(lens, jnp.int32))
+                  jnp.asarray(lens, jnp.int32), None if contexts is None else ctx_of)
 
 
 def injected_plans(config):

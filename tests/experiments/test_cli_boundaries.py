@@ -63,6 +63,10 @@ def _cases(tmp: Path):
         ("experiments.build.make_demos", ["--out", str(a_file / "d.npz")], "is a file"),
         ("experiments.build.teacher_eval", ["--out", str(a_file)], "is a file"),
         ("experiments.build.teacher_eval", ["--tasks", "iron_pikaxe"], "iron_pickaxe"),
+        ("experiments.build.teacher_eval", ["--contexts", "night_tiaga"], "night_taiga"),
+        ("experiments.build.base_card", ["--contexts", "mountain"], "mountains"),
+        ("experiments.run", ["--set", "contexts=taiga,nite"], "Closest valid names: night"),
+        ("experiments.run", ["--set", "contexts=taiga,night,mountains,forest"], "multiple of the 4 contexts"),
         # viewers
         ("experiments.watch", [BACKBONE, "--out", str(a_file / "w.gif")], "is a file"),
         ("experiments.watch", [BACKBONE, "--task", "nope"], "nope"),

@@ -456,6 +456,36 @@ def test_plan_errors_ablation_runs_end_to_end_and_is_reported(ckpts, cache, tmp_
     assert "Planning errors on purpose" in (tmp_path / "pe" / "report.md").read_text()
 
 
+def test_context_shift_run_adapts_on_targets_and_evaluates_the_source_too(ckpts, cache, tmp_path):
+    """The context-shift track end to end on the tiny world: adaptation and the held-out evaluation play the
+    target contexts (trial j of a task in contexts[j % 2]), the ``source`` protocol plays the same tasks in the
+    source context on a stream of its own, and results, report and pooling say it per context."""
+    argv = _argv(ckpts, tmp_path, "shift", extra=["adapt_rounds=1", "contexts=taiga,night",
+                                                  "protocols=held_out,source", "baselines=full_ft"])
+    argv = [a for a in argv if a != "adapt_rounds=2"]
+    assert run.main(argv, cache=cache) == 0
+    res = json.loads((tmp_path / "shift" / "results.json").read_text())
+    ev = res["evaluations"]
+    assert {"base", "moec", "full_ft", "base@source", "moec@source", "full_ft@source"} <= set(ev)
+    assert ev["moec"]["world_context"] == ["taiga", "night"] * len(TASKS)
+    assert set(ev["moec"]["contexts"]) == {"taiga", "night"} and ev["moec"]["contexts"]["taiga"]["worlds"] == len(TASKS)
+    assert ev["moec@source"]["world_context"] == ["source"] * 2 * len(TASKS)
+    # The source protocol's worlds are other worlds (their own stream), not the targets' with other params.
+    assert ev["base@source"]["world_steps"] != ev["base"]["world_steps"] or ev["base@source"] != ev["base"]
+    md = (tmp_path / "shift" / "report.md").read_text()
+    assert "## Per context (success %)" in md and "| source | `source` |" in md and "`night`" in md
+    from experiments import seeds
+    cfg = json.loads((tmp_path / "shift" / "config.json").read_text())
+    other = json.loads(json.dumps(res))
+    pooled = seeds.pool([(cfg, res), ({**cfg, "seed": 1, "name": "shift1"}, other)])
+    ctx = pooled["protocols"]["held_out"]["contexts"]
+    assert set(ctx) == {"taiga", "night"} and ctx["night"]["moec_vs_base"]["diff_per_seed"][0] == pytest.approx(
+        100 * (ev["moec"]["contexts"]["night"]["success_rate"] - ev["base"]["contexts"]["night"]["success_rate"]))
+    assert set(pooled["protocols"]["source"]["contexts"]) == {"source"}
+    assert "moec_vs_full_ft" in pooled["protocols"]["source"]["paired"]
+    assert "| `night` |" in seeds.markdown(pooled)
+
+
 @pytest.mark.slow  # one more pipeline compile (about 50 s); the plan functions and the validation are tested by default
 def test_llm_planner_run_end_to_end_against_a_local_endpoint(ckpts, cache, tmp_path, monkeypatch):
     """planner=llm: the first plans (and the judge's replans) come from an OpenAI-compatible endpoint,
