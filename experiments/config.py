@@ -23,6 +23,8 @@ Presets (``python -m experiments.run --preset NAME``):
   batches (``adapt.compact_min=64``: the same results, 1.7x faster evaluations at 462 worlds,
   ``benchmarks.equivalence.eval_compaction``).
 * ``smoke`` -- two subgoal tasks, tiny budgets: a plumbing check in about a minute.
+* ``shift`` -- the context-shift track: six short tasks adapted and evaluated in two target contexts the
+  base was never trained in (``mountains``, ``hostile_night``), and evaluated again in the source.
 * ``random`` -- the random agent (uniform over valid actions) on all tasks.
 """
 from __future__ import annotations
@@ -57,6 +59,18 @@ DEFAULT_TASKS = ("wooden_pickaxe", "stone_pickaxe", "iron_pickaxe", "redstone_to
 
 
 THRESHOLDS = ("failures", "calibrated", "paper", "manual")
+
+# The context-shift track (``--preset shift``; benchmarks/results/shift/SPLIT.md has the measurements and the rule).
+# Source: ``source``, every task in its own world, which is exactly where the shipped base controller's
+# demonstrations and DAgger rounds were played (``moec_jax.scripted.dagger.task_worlds``), so the shipped base is
+# the track's base.  Tasks: short tasks the base solves in the source (97.9 % on the card) and the teacher in
+# every target.  Targets: of each kind of shift (biome; time of day and hazards) the context with the largest
+# teacher lead over the base among those where the teacher solves every task, leads by at least 25 points and
+# the symbolic key tells the context from the source (leave-one-out nearest-centroid accuracy >= 0.9):
+# mountains (+66.7 points, accuracy 0.995) and hostile_night (+54.2, 1.000).
+SHIFT_TASKS = ("wooden_pickaxe", "stone_pickaxe", "furnace", "cooked_beef", "cooked_mutton", "wheat_seeds")
+SHIFT_TARGETS = ("mountains", "hostile_night")
+SHIFT_SOURCE = ("source",)
 
 
 @dataclass(frozen=True)
@@ -292,6 +306,10 @@ PRESETS = {
                        ablations=("groups", "memory_size", "no_merge", "llm_judge"), studies=STUDIES,
                        adapt=_adapt(encoder="clip", compact_min=64)),
     "random": RunConfig(name="random", agent="random", tasks=("all",), trials=2, adapt=_adapt(chunk=500)),
+    # Adaptation and the held-out / rerun evaluations in the target contexts, a third protocol on held-out
+    # source worlds; the base, full fine-tuning and MoEC.  8 trials: 4 per task and target context per seed.
+    "shift": RunConfig(name="shift", tasks=SHIFT_TASKS, trials=8, contexts=SHIFT_TARGETS, source_contexts=SHIFT_SOURCE,
+                       protocols=("held_out", "rerun", "source"), baselines=("full_ft",)),
 }
 
 

@@ -97,3 +97,14 @@ def test_scarce_ores_make_fewer_ore_blocks():
 def test_the_table_lists_every_context():
     md = contexts.table_markdown()
     assert all(f"`{n}`" in md for n in contexts.NAMES) and len(md.splitlines()) == len(contexts.NAMES) + 2
+
+
+def test_key_separation_by_hand():
+    """experiments.analysis.context_keys.separation: leave-one-out nearest centroids on made-up keys."""
+    from experiments.analysis.context_keys import separation
+    a = np.array([[1.0, 0.0], [0.9, 0.1], [0.95, -0.05]])
+    b = np.array([[0.0, 1.0], [0.1, 0.9], [-0.05, 0.95]])
+    r = separation(a / np.linalg.norm(a, axis=1, keepdims=True), b / np.linalg.norm(b, axis=1, keepdims=True))
+    assert r["accuracy"] == 1.0 and r["separates"] and r["cos_across"] < 0.2 < 0.9 < r["cos_within"]
+    same = separation(a, a.copy())  # one distribution twice: no world is nearer its own side's centroid
+    assert same["accuracy"] <= 0.5 and not same["separates"]

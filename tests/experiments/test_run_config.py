@@ -298,3 +298,33 @@ def test_route_gammas_are_validated_and_name_their_variants():
     assert both.pipeline_config().moec.routing_variant == "uncertainty" and both.ablations == ("llm_judge",)
     with pytest.raises(ValueError, match="already is Eq. 18"):
         C.apply_overrides(d, ["ablations=eq18_routing", "adapt.moec.routing_variant=uncertainty"])
+
+
+def test_shift_preset_targets_follow_the_written_rule_on_the_committed_measurements():
+    """benchmarks/results/shift/SPLIT.md's rule, applied to its committed measurements, picks the preset's targets."""
+    import json
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2] / "benchmarks/results/shift"
+    card = json.loads((root / "contexts_card.json").read_text())["contexts"]
+    keys = json.loads((root / "context_keys.json").read_text())["contexts"]
+    tasks = C.SHIFT_TASKS
+
+    def qualifies(c):
+        v = card.get(c)
+        if v is None or c not in keys:
+            return False
+        base = sum(v["tasks"][t]["base"] for t in tasks) / len(tasks)
+        teacher = sum(v["tasks"][t]["teacher"] for t in tasks) / len(tasks)
+        solves = all(v["tasks"][t]["teacher"] > 0 for t in tasks)
+        return solves and 100 * (teacher - base) >= 25 and keys[c]["accuracy"] >= 0.9, 100 * (teacher - base)
+
+    kinds = {"biome": ("taiga", "mountains"), "time": ("night", "hostile_night")}
+    chosen = []
+    for members in kinds.values():
+        ok = [(qualifies(c)[1], c) for c in members if qualifies(c) and qualifies(c)[0]]
+        chosen.append(max(ok)[1])
+    assert tuple(chosen) == C.SHIFT_TARGETS
+    p = C.preset("shift")
+    assert p.contexts == C.SHIFT_TARGETS and p.source_contexts == ("source",) and "source" in p.protocols
+    assert "full_ft" in p.baselines and p.trials % len(p.contexts) == 0
+    assert all(task_lib.get_task(t).horizon == "short" for t in p.task_names())
