@@ -133,6 +133,10 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
         if ("moec" in pooled and "base" in pooled and all(lay is not None for lay in layouts)
                 and len(names) == len(pooled["base"]) == len(pooled["moec"])):
             entry["tasks_moec_vs_base"] = per_task(names, pooled["moec"], pooled["base"])
+            ctx = [c for e in per for c in (e["moec"].get("world_context") or [])]
+            if len(ctx) == len(names):  # the task x context layout of a context-shift run
+                entry["task_contexts_moec_vs_base"] = per_task([f"{n} @ {c}" for n, c in zip(names, ctx)],
+                                                               pooled["moec"], pooled["base"])
             entry["trials_bar"] = trials_bar(entry["tasks_moec_vs_base"])
             for name, t in entry["tasks_moec_vs_base"].items():  # where MoEC's steps went, pooled over seeds
                 rows = [e["moec"]["tasks"][name] for e in per]
@@ -238,6 +242,10 @@ def markdown(pooled: dict) -> str:
                 ci = lambda x: "" if x is None else f" [{x[0]:+.1f}, {x[1]:+.1f}]"  # noqa: E731
                 lines.append(f"| `{c}` | " + " | ".join(f(r["mean"][v]) for v in cv) + " | "
                              + " | ".join(f"{r[k]['diff']:+.1f}{ci(r[k]['diff_ci95_seeds'])}" for k in pairs) + " |")
+        if "task_contexts_moec_vs_base" in e:
+            lines += ["", "| task @ context | trials | base | moec | moec +/- | McNemar p |", "|---|---:|---:|---:|---|---:|"]
+            lines += [f"| {n} | {t['trials']} | {f(t['b'])} | {f(t['a'])} | +{t['wins']} / -{t['losses']} | "
+                      f"{fmt_p(t['p_value'])} |" for n, t in e["task_contexts_moec_vs_base"].items()]
         if "tasks_moec_vs_base" in e:
             tb = e["trials_bar"]
             lines += ["", "| task | trials | base | moec | moec +/- | McNemar p | MoEC steps on experts |",

@@ -484,6 +484,9 @@ def test_context_shift_run_adapts_on_targets_and_evaluates_the_source_too(ckpts,
     assert set(pooled["protocols"]["source"]["contexts"]) == {"source"}
     assert "moec_vs_full_ft" in pooled["protocols"]["source"]["paired"]
     assert "| `night` |" in seeds.markdown(pooled)
+    cells = pooled["protocols"]["held_out"]["task_contexts_moec_vs_base"]
+    assert set(cells) == {f"{t} @ {c}" for t in TASKS for c in ("taiga", "night")}
+    assert all(v["trials"] == 2 for v in cells.values())  # one world per task and context, two seeds
 
 
 @pytest.mark.slow  # one more pipeline compile (about 50 s); the plan functions and the validation are tested by default
