@@ -65,6 +65,12 @@ class PipelineConfig:
     (``moec_jax.adapt.compaction``; 0: never; at least ``max_routes``; plain episodes only, not copies);
     ppo_death_penalty: not in the paper, 0 (Eq. 13's reward alone) by default: subtracted from the experts' and
     the monolithic baseline's PPO reward on a step the agent dies (``subgoal_env.SubgoalEnv.death_penalty``);
+    insert_level: with ``if_better`` (and ``if_better_safe``), a new head must also beat the base head by a one-sided
+    exact sign test on the paired decision copies at this level (``rounds.insertion_decision``; 0: off, the rates
+    alone; a tie is never admitted under a test);
+    ppo_critic_warmup: the experts' first PPO updates that train only the head's value branch (``PPOConfig.critic_warmup``;
+    not in the paper, 0: off); ppo_normalize_advantages: PPO's per-minibatch advantage normalisation (not in the paper;
+    PureJaxRL's default, on);
     own_compact_min: between calls the own-context check drops its decided copies (success, death or budget
     spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); every copy draws
     its noise from its own key, so its outcome is the full batch's, bitwise on XLA's CPU backend (tested; on other
@@ -85,6 +91,11 @@ class PipelineConfig:
                              f"max_routes={self.max_routes}")
         if not (self.ppo_death_penalty >= 0 and np.isfinite(self.ppo_death_penalty)):
             raise ValueError(f"PipelineConfig.ppo_death_penalty={self.ppo_death_penalty!r} must be finite and >= 0")
+        if self.ppo_critic_warmup < 0 or self.ppo_critic_warmup >= self.ppo_updates:
+            raise ValueError(f"PipelineConfig.ppo_critic_warmup={self.ppo_critic_warmup} must be in [0, ppo_updates="
+                             f"{self.ppo_updates}) (critic-only updates come first; the rest train the policy)")
+        if not 0.0 <= self.insert_level < 1.0:
+            raise ValueError(f"PipelineConfig.insert_level={self.insert_level} must be in [0, 1) (0: no sign test)")
         if self.own_compact_min < 0:
             raise ValueError(f"PipelineConfig.own_compact_min={self.own_compact_min} must be >= 0 (0: off)")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
@@ -98,6 +109,9 @@ class PipelineConfig:
     ppo_episode_steps: int = 0
     ppo_fresh_fraction: float = 0.5
     ppo_death_penalty: float = 0.0
+    ppo_critic_warmup: int = 0
+    ppo_novelty_coef: float = 0.0
+    ppo_normalize_advantages: bool = True
 
     @property
     def ppo_fresh_starts(self) -> int:
@@ -114,6 +128,7 @@ class PipelineConfig:
     # preset at 32 PPO updates neither measures better over twelve seeds (always - if_better: -0.8 points held out,
     # p = 0.60, t over seeds [-3.6, +1.9]; +1.1 re-run), so it stays; docs/experts.md, the insertion policies.
     insert: str = "if_better"
+    insert_level: float = 0.0
     fail_capacity: int = 128
     compact_min: int = 0
     own_compact_min: int = 0
@@ -434,7 +449,10 @@ class Pipeline:
             pc = PPOConfig.from_moec(c.moec, num_envs=c.ppo_envs, mode=mode, reset_to="initial",
                                      updates_per_chunk=ppo_chunk(c.ppo_updates), total_updates=c.ppo_updates,
                                      sample_size=c.bc_samples if mode == "head_only" else 0,
-                                     episode_steps=c.ppo_episode_steps or 1500, death_penalty=c.ppo_death_penalty)
+                                     episode_steps=c.ppo_episode_steps or 1500, death_penalty=c.ppo_death_penalty,
+                                     critic_warmup=c.ppo_critic_warmup if mode == "head_only" else 0,
+                                     novelty_coef=c.ppo_novelty_coef if mode == "head_only" else 0.0,
+                                     normalize_advantages=c.ppo_normalize_advantages)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None]
         return self._trainers[mode]

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -80,7 +81,17 @@ class AdaptState:
     attribution: list = dataclasses.field(default_factory=list)
 
 
-def insertion_decision(own: dict) -> dict:
+def one_sided_sign_p(wins: int, losses: int) -> float:
+    """Exact one-sided sign test of paired outcomes: P(X >= wins) for X ~ Binomial(wins + losses, 1/2), the
+    chance of at least this many wins if the head were no better than the base head (1.0 without any
+    discordant pair, so a tie is never significant)."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    return float(sum(math.comb(n, k) for k in range(wins, n + 1)) / 2 ** n)
+
+
+def insertion_decision(own: dict, level: float = 0.0) -> dict:
     """Which insertion policies admit a new head, from its own-context check (issue #17).
 
     Reads only the ``decide`` sets (copies of C_fail and fresh worlds of its context, 16 each by default),
@@ -94,19 +105,34 @@ def insertion_decision(own: dict) -> dict:
       ``if_better_safe`` admits heads that are both.  Ours, not the paper's: Eq. 13's reward does not price a
       death, but in a task a death ends the episode, while a failed subgoal can be replanned.
 
+    * with ``level > 0``, ``better`` also needs a strict improvement by a one-sided exact sign test on the
+      paired decision copies (every head meets the same copies under the same keys, ``Pipeline.own_contexts``):
+      wins (the head solves a copy the base head does not) against losses, ``p <= level``
+      (:func:`one_sided_sign_p`); a tie is refused.  ``p_better`` is recorded either way.
+
     Args:
-      own: one entry of ``Pipeline.own_contexts`` (success rates per set and head; ``deaths`` per set and
-        head, absent in checks made before deaths were counted, where ``safe`` is None).
+      own: one entry of ``Pipeline.own_contexts`` (success rates per set and head; per-copy ``outcomes``;
+        ``deaths`` per set and head, absent in checks made before deaths were counted, where ``safe`` is None).
+      level: the sign test's level (``PipelineConfig.insert_level``; 0: no test, the rates alone).
     Returns:
-      {"better": bool, "safe": bool | None}.
+      {"better": bool, "safe": bool | None, "p_better": float | None}.
     """
     better = (own["decide"]["expert"] + own["decide_fresh"]["expert"]
               > own["decide"]["base"] + own["decide_fresh"]["base"]
               and own["decide_fresh"]["expert"] >= own["decide_fresh"]["base"])
+    p_better = None
+    out = own.get("outcomes")
+    if out is not None:
+        pairs = [(e, b) for s in ("decide", "decide_fresh") for e, b in zip(out[s]["expert"], out[s]["base"])]
+        p_better = one_sided_sign_p(sum(e and not b for e, b in pairs), sum(b and not e for e, b in pairs))
+    if level > 0:
+        if p_better is None:
+            raise ValueError("insert_level > 0 needs the own-context check's per-copy outcomes")
+        better = better and p_better <= level
     d = own.get("deaths")
     safe = None if d is None else bool(d["decide"]["expert"] + d["decide_fresh"]["expert"]
                                        <= d["decide"]["base"] + d["decide_fresh"]["base"])
-    return {"better": bool(better), "safe": safe}
+    return {"better": bool(better), "safe": safe, "p_better": p_better}
 
 
 def admits(policy: str, decision: dict) -> bool:
@@ -190,11 +216,12 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         heads.append(head)
         own = owns[j]
         # The insertion decision reads only the decide copies of C_fail and of fresh worlds of the context.
-        decision = insertion_decision(own)
+        decision = insertion_decision(own, cfg.insert_level)
         trained.append({"world": int(w), "task": worlds.names[w], "subgoal": row_text(row), "ppo": metrics,
                         "sample": sample, "own": own, "own_before": own["report"]["base"],
                         "own_after": own["report"]["expert"], "better_on_decide": decision["better"],
-                        "safe_on_decide": decision["safe"], "admitted": admits(cfg.insert, decision),
+                        "safe_on_decide": decision["safe"], "p_better_on_decide": decision["p_better"],
+                        "admitted": admits(cfg.insert, decision),
                         "context": context_words(state_w)})
         if progress is not None:
             progress(0)

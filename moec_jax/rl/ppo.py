@@ -69,6 +69,10 @@ class PPOConfig:
     max_grad_norm: float = 0.5  # not in paper (PureJaxRL)
     adam_eps: float = 1e-5  # not in paper (PureJaxRL)
     normalize_advantages: bool = True  # not in paper (PureJaxRL)
+    # not in paper: the first ``critic_warmup`` updates train only the value branch (the head's ``v_hidden`` and
+    # ``v_out``): a new expert's critic is the base head's, which behaviour cloning never trained, so its first
+    # advantages are mostly critic noise; 0 (off) by default
+    critic_warmup: int = 0
     mode: str = "head_only"  # 'head_only' (Sec. 3.3) | 'full'
     episode_steps: int = 1500  # Table 5 short-task step limit, per subgoal episode
     reset_to: str = "fresh"  # 'fresh' | 'initial' (restore the saved failure state)
@@ -76,6 +80,7 @@ class PPOConfig:
     shaping: str = "none"  # 'none' (Eq. 13 only) | 'progress' (heuristic, off by default)
     shaping_coef: float = 0.0
     death_penalty: float = 0.0  # not in paper (Eq. 13 has none): subtracted on a dying step (SubgoalEnv)
+    novelty_coef: float = 0.0  # not in paper: count-based exploration bonus per step (SubgoalEnv), 0: off
     updates_per_chunk: int = 1
     total_updates: int = 10
     # not in paper: transitions (obs, cond, action) of the latest update's rollout kept in
@@ -400,6 +405,7 @@ class PPO:
                                   {"obs": flat[0].obs, "cond": flat[0].cond.astype(jnp.int32),
                                    "action": flat[0].action})
         grad_fn = jax.value_and_grad(self._minibatch_loss, has_aux=True)
+        warm = runner.update < c.critic_warmup  # critic-only update: every gradient but the value branch's is 0
 
         def minibatch(carry, idx):
             trainable, opt_state = carry
@@ -408,6 +414,9 @@ class PPO:
             # gradient the compiler all-reduces); identity without one.
             mb, a, t = constrain_worlds((mb, a, t), self.mesh)
             (_, info), grads = grad_fn(trainable, params, mb, a, t)
+            if c.critic_warmup:  # (static) Adam's moments of a zeroed leaf stay 0, so it does not move at all
+                grads = jax.tree_util.tree_map_with_path(
+                    lambda path, g: g if is_value_leaf(path) else jnp.where(warm, jnp.zeros_like(g), g), grads)
             updates, opt_state = opt.update(grads, opt_state, trainable)
             return (optax.apply_updates(trainable, updates), opt_state), (info, optax.tree.norm(grads))
 
@@ -439,6 +448,14 @@ class PPO:
         return jax.lax.scan(self.update, runner, None, length=self.cfg.updates_per_chunk)
 
 
+VALUE_LAYERS = ("v_hidden", "v_out")  # the head's value branch (networks.Head)
+
+
+def is_value_leaf(path) -> bool:
+    """Whether a parameter path (``jax.tree_util`` keys) lies in the head's value branch."""
+    return any(getattr(k, "key", None) in VALUE_LAYERS for k in path)
+
+
 def make_train(cfg: PPOConfig, sp, net: NetworkConfig | None = None, policy: Policy | None = None) -> PPO:
     """PPO on VoxelCraft subgoals: ``SubgoalEnv`` (Eq. 13 rewards) + ``networks.Policy``.
 
@@ -448,7 +465,7 @@ def make_train(cfg: PPOConfig, sp, net: NetworkConfig | None = None, policy: Pol
     policy = policy or Policy(net or NetworkConfig(), sp)
     env = SubgoalEnv(cfg.num_envs, sp, reset_to=cfg.reset_to, reset_mode=cfg.reset_mode,
                      episode_steps=cfg.episode_steps, shaping=cfg.shaping, shaping_coef=cfg.shaping_coef,
-                     death_penalty=cfg.death_penalty)
+                     death_penalty=cfg.death_penalty, novelty_coef=cfg.novelty_coef)
     return PPO(cfg, policy, env)
 
 

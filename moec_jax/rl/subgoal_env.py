@@ -7,6 +7,10 @@
   ``shaping_coef * subgoal_progress(before, after) / count`` (a heuristic, named as such).
   Optional, off by default and not in the paper: ``death_penalty`` subtracts that much on the step the
   agent dies (under Eq. 13 alone a death costs nothing more than running out of budget, ``adapt.deaths``).
+  Optional, off by default and not in the paper: ``novelty_coef`` adds a count-based exploration bonus
+  ``novelty_coef / sqrt(n)`` on every step, ``n`` the visits of the agent's cell in this episode so far
+  (this one included; cells of the padded grid, counts reset with the episode), so a sparse Eq. 13 reward is
+  not the only signal while the target is still out of sight.
 * Termination: the subgoal is complete (the executor moves on to the next subgoal), or the
   world's own termination (death, or the EnvParams task succeeding; pick params whose task
   does not end the episode early if that matters).
@@ -45,7 +49,8 @@ SHAPING = ("none", "progress")
 class SubgoalCarry:
     """state EnvState [N]; params EnvParams [N]; subgoal i32 [N, 3]; ep_len i32 [N];
     initial / initial_obs: saved states [N] and their observations (None unless reset_to='initial');
-    limit i32 [N]: each world's episode length cap (None: ``SubgoalEnv.episode_steps`` for all)."""
+    limit i32 [N]: each world's episode length cap (None: ``SubgoalEnv.episode_steps`` for all);
+    visits i32 [N, X, Y, Z]: this episode's visits per cell (None unless ``novelty_coef > 0``)."""
 
     state: EnvState
     params: EnvParams
@@ -54,6 +59,7 @@ class SubgoalCarry:
     initial: Optional[EnvState] = None
     initial_obs: Optional[Observation] = None
     limit: Optional[jax.Array] = None
+    visits: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -89,8 +95,11 @@ class SubgoalEnv:
     shaping: str = "none"
     shaping_coef: float = 0.0
     death_penalty: float = 0.0
+    novelty_coef: float = 0.0
 
     def __post_init__(self):
+        if not (self.novelty_coef >= 0 and math.isfinite(self.novelty_coef)):
+            raise ValueError(f"SubgoalEnv.novelty_coef={self.novelty_coef!r} must be finite and >= 0")
         if not (self.death_penalty >= 0 and math.isfinite(self.death_penalty)):
             raise ValueError(f"SubgoalEnv.death_penalty={self.death_penalty!r} must be finite and >= 0")
         if self.reset_to not in RESET_TO:
@@ -115,19 +124,20 @@ class SubgoalEnv:
         lead = jax.tree.leaves(params)[0].shape[:1]
         if lead != (n,):
             raise ValueError(f"params must be batched with leading axis num_envs={n} (use envs.batch_params); got {lead}")
+        visits = jnp.zeros((n, *self.sp.shape), jnp.int32) if self.novelty_coef else None
         if initial_states is None:
             if self.reset_to == "initial":
                 raise ValueError("reset_to='initial' needs initial_states (an EnvState batch of num_envs saved worlds)")
             state, ts = self.vec.reset(key, params)
             obs = ts.observation
-            return SubgoalCarry(state, params, subgoal, jnp.zeros((n,), jnp.int32), limit=limit), obs
+            return SubgoalCarry(state, params, subgoal, jnp.zeros((n,), jnp.int32), limit=limit, visits=visits), obs
         lead = initial_states.pos.shape[:1]
         if lead != (n,):
             raise ValueError(f"initial_states must hold num_envs={n} worlds; got leading axis {lead}")
         obs = observe_states(initial_states, params, self.sp)
         keep = self.reset_to == "initial"
         return SubgoalCarry(initial_states, params, subgoal, jnp.zeros((n,), jnp.int32),
-                            initial_states if keep else None, obs if keep else None, limit), obs
+                            initial_states if keep else None, obs if keep else None, limit, visits), obs
 
     def condition(self, carry: SubgoalCarry) -> jax.Array:
         """The subgoal rows [N, 3] the policy is conditioned on."""
@@ -143,6 +153,12 @@ class SubgoalEnv:
         if self.shaping == "progress":
             prog = jax.vmap(tasks.subgoal_progress)(before, state, carry.subgoal)
             reward = reward + self.shaping_coef * prog / jnp.maximum(carry.subgoal[:, 2], 1)
+        visits = carry.visits
+        if self.novelty_coef:  # only then: the default program is Eq. 13's alone
+            x, y, z = state.pos[:, 0], state.pos[:, 1], state.pos[:, 2]
+            rows = jnp.arange(x.shape[0])
+            visits = visits.at[rows, x, y, z].add(1)
+            reward = reward + self.novelty_coef * jax.lax.rsqrt(visits[rows, x, y, z].astype(jnp.float32))
         if self.death_penalty:  # only then: the default program is Eq. 13's alone
             reward = reward - self.death_penalty * (ts.terminated & (state.health <= 0) & ~done_sub)
         ep_len = carry.ep_len + 1
@@ -165,5 +181,7 @@ class SubgoalEnv:
 
             state, ts = jax.lax.cond(done.any(), reset, lambda a: a, (state, ts))
             obs = ts.observation
-        carry = carry.replace(state=state, ep_len=jnp.where(done, 0, ep_len))
+        if visits is not None:  # a new episode counts its cells afresh
+            visits = jnp.where(done[:, None, None, None], 0, visits)
+        carry = carry.replace(state=state, ep_len=jnp.where(done, 0, ep_len), visits=visits)
         return carry, obs, out

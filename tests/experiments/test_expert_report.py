@@ -93,7 +93,13 @@ def _own(decide, decide_fresh, deaths=None):
 
 
 def test_insertion_decision_and_policies_by_hand():
-    from moec_jax.adapt.rounds import admits, insertion_decision
+    from moec_jax.adapt.rounds import admits
+    from moec_jax.adapt.rounds import insertion_decision as decide
+
+    def insertion_decision(own):  # the rates' verdicts (these records carry no per-copy outcomes: p_better None)
+        d = decide(own)
+        assert d.pop("p_better") is None
+        return d
     # Seed 0's round-1 iron head of the three-round preset (slot 7, `seed_0_b1b347f`): better on both decision sets, but it died on
     # 3 of the 16 fresh decision worlds where the base head died on 1 (rates per set of 16; no death on C_fail's).
     iron = insertion_decision(_own((0.8125, 1.0), (0.5625, 0.75), ((0.0, 0.0), (0.0625, 0.1875))))
@@ -115,6 +121,31 @@ def test_insertion_decision_and_policies_by_hand():
         admits("if_better_safe", old)
     with pytest.raises(ValueError, match="'sometimes'"):
         admits("sometimes", ok)
+
+
+def test_insertion_sign_test_refuses_a_tie_and_needs_a_strict_paired_improvement():
+    """PipelineConfig.insert_level: a one-sided exact sign test on the paired decision copies."""
+    from moec_jax.adapt.rounds import insertion_decision, one_sided_sign_p
+    assert one_sided_sign_p(0, 0) == 1.0 and one_sided_sign_p(3, 3) == pytest.approx(42 / 64)
+    assert one_sided_sign_p(5, 0) == pytest.approx(1 / 32) and one_sided_sign_p(6, 1) == pytest.approx(8 / 128)
+
+    def own(expert, base):  # decide: the first 4 copies, decide_fresh: the rest
+        rate = lambda x: sum(x) / len(x)  # noqa: E731
+        return {"decide": {"expert": rate(expert[:4]), "base": rate(base[:4])},
+                "decide_fresh": {"expert": rate(expert[4:]), "base": rate(base[4:])},
+                "outcomes": {"decide": {"expert": expert[:4], "base": base[:4]},
+                             "decide_fresh": {"expert": expert[4:], "base": base[4:]}}}
+
+    T, F = True, False
+    tie = own([T, F, T, F, T, F, T, F], [F, T, F, T, T, F, T, F])  # 2 wins, 2 losses: rates equal
+    assert insertion_decision(tie, 0.1)["better"] is False and insertion_decision(tie)["p_better"] == pytest.approx(11 / 16)
+    one_up = own([T, T, F, F, T, T, F, F], [T, F, F, F, T, T, F, F])  # better by rates, 1 win 0 losses: p = 0.5
+    assert insertion_decision(one_up)["better"] is True and insertion_decision(one_up, 0.1)["better"] is False
+    clear = own([T, T, T, T, T, T, T, F], [F, F, F, F, F, T, F, F])  # 6 wins, 0 losses: p = 1/64
+    assert insertion_decision(clear, 0.05)["better"] is True
+    assert insertion_decision(clear)["p_better"] == pytest.approx(1 / 64)
+    with pytest.raises(ValueError, match="outcomes"):
+        insertion_decision({k: v for k, v in clear.items() if k != "outcomes"}, 0.1)
 
 
 def test_insert_policy_is_checked_by_name():

@@ -254,3 +254,56 @@ def test_subgoal_env_death_penalty_only_on_the_dying_step(sp, jit_reset, params)
     np.testing.assert_array_equal(np.asarray(got[0.5].terminated), [True, False])
     with pytest.raises(ValueError, match="death_penalty"):
         SubgoalEnv(2, sp, death_penalty=float("nan"))
+
+
+def test_critic_warmup_moves_only_the_value_branch_then_everything(setup):
+    """PPOConfig.critic_warmup: the first updates change the head's v_hidden / v_out and nothing else (the
+    other leaves bit-identical, Adam's moments of a zeroed gradient stay 0); the next update moves the policy."""
+    from moec_jax.rl.ppo import is_value_leaf
+    ppo, _, runner0 = setup
+    warm = make_train(ppo.cfg.replace(critic_warmup=2, updates_per_chunk=1), TINY, policy=ppo.policy)
+    step = jax.jit(warm.update)
+    r1, _ = step(runner0)
+    r2, _ = step(r1)
+    r3, _ = step(r2)
+
+    def moved(a, b):
+        flat_a = jax.tree_util.tree_flatten_with_path(a.params["head"])[0]
+        flat_b = jax.tree.leaves(b.params["head"])
+        return {jax.tree_util.keystr(p): not np.array_equal(np.asarray(x), np.asarray(y))
+                for (p, x), y in zip(flat_a, flat_b)}, {jax.tree_util.keystr(p): is_value_leaf(p) for p, _ in flat_a}
+
+    for a, b in ((runner0, r1), (r1, r2)):
+        m, value = moved(a, b)
+        assert any(m[k] for k in m if value[k]) and not any(m[k] for k in m if not value[k]), m
+    m, value = moved(r2, r3)
+    assert any(m[k] for k in m if not value[k]), m  # past the warm-up the policy trains too
+    assert all(np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree.leaves(runner0.params["backbone"]), jax.tree.leaves(r3.params["backbone"])))
+
+
+def test_subgoal_env_novelty_bonus_counts_cells_per_episode(sp, jit_reset, params):
+    """``novelty_coef`` (not in the paper, off by default): novelty_coef / sqrt(visits of the agent's cell this
+    episode); standing still earns 0.5, 0.5/sqrt(2), 0.5/sqrt(3); the count restarts with the next episode;
+    the default env has no visit counts and gives Eq. 13's reward alone."""
+    from envs import actions as A
+    from moec_jax.rl.subgoal_env import SubgoalEnv
+    state = jit_reset(jax.random.PRNGKey(0), params)[0]
+    states = jax.tree.map(lambda x: jnp.stack([x]), state)
+    p1 = jax.tree.map(lambda x: jnp.stack([x]), params)
+    row = tasks.subgoal_row("mine", "diamond", 1)  # not reachable in three steps: the reward is the bonus alone
+    noop = jnp.full((1,), A.NOOP, jnp.int32)
+    env = SubgoalEnv(1, sp, reset_to="initial", episode_steps=3, novelty_coef=0.5)
+    carry, _ = env.init(jax.random.PRNGKey(1), p1, row, initial_states=states)
+    step = jax.jit(env.step)
+    rewards = []
+    for t in range(4):
+        carry, _, out = step(jax.random.PRNGKey(2 + t), carry, noop)
+        rewards.append(float(out.reward[0]))
+    np.testing.assert_allclose(rewards, [0.5, 0.5 / np.sqrt(2), 0.5 / np.sqrt(3), 0.5], rtol=1e-6)  # truncated at 3
+    assert int(carry.visits.sum()) == 1  # the new episode's first step
+    plain = SubgoalEnv(1, sp, reset_to="initial", episode_steps=3)
+    c0, _ = plain.init(jax.random.PRNGKey(1), p1, row, initial_states=states)
+    assert c0.visits is None and float(jax.jit(plain.step)(jax.random.PRNGKey(2), c0, noop)[2].reward[0]) == 0.0
+    with pytest.raises(ValueError, match="novelty_coef"):
+        SubgoalEnv(1, sp, novelty_coef=-1.0)
