@@ -10,9 +10,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 BLOCKS = re.findall(r"^```python\n(.*?)^```", README, re.S | re.M)
-POOLED = {
-    "MoEC vs the frozen base controller": ("benchmarks/results/runs/updates_32_d88559a/pooled_18/results.json", "base"),
-    "MoEC vs full fine-tuning": ("benchmarks/results/runs/updates_32_d88559a/full_ft/pooled/results.json", "full_ft"),
+SHIFT = "benchmarks/results/runs/shift/pooled/results.json"
+POOLED = {  # README row -> (pooled results, the other variant, protocol)
+    "default, MoEC vs the frozen base controller": (
+        "benchmarks/results/runs/updates_32_d88559a/pooled_18/results.json", "base", "held_out"),
+    "default, MoEC vs full fine-tuning": (
+        "benchmarks/results/runs/updates_32_d88559a/full_ft/pooled/results.json", "full_ft", "held_out"),
+    "shift, target contexts: MoEC vs the frozen base": (SHIFT, "base", "held_out"),
+    "shift, target contexts: MoEC vs full fine-tuning": (SHIFT, "full_ft", "held_out"),
+    "shift, source contexts: MoEC vs the frozen base": (SHIFT, "base", "source"),
 }
 
 
@@ -38,10 +44,10 @@ def _pct(x: float) -> str:
 
 @pytest.mark.parametrize("label", list(POOLED))
 def test_status_table_is_the_committed_pooled_results(label):
-    path, other = POOLED[label]
+    path, other, protocol = POOLED[label]
     res = json.loads((ROOT / path).read_text())
     assert path in README, f"the status table's source {path} is not named in README.md"
-    held = res["protocols"]["held_out"]
+    held = res["protocols"][protocol]
     pr = held["paired"][f"moec_vs_{other}"]
     lo, hi = pr["diff_ci95_seeds"]
     p = pr["p_value"]
