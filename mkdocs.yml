@@ -103,6 +103,7 @@ nav:
           - More rounds, merging (12-21): research/experts-2-rounds-and-merging.md
           - Three rounds (12-23 to 12-24): research/experts-3-three-rounds.md
           - 32 PPO updates (12-24): research/experts-4-32-updates.md
+      - The context-shift track (12-24): research/context-shift.md
   - API reference:
       - api/index.md
       - envs: api/envs.md
