@@ -34,7 +34,6 @@ from moec_jax.infra import checks
 
 def main(argv=None) -> dict:
     from experiments import config as cfg_lib, run
-    from moec_jax import adapt
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="default", help=f"one of {list(cfg_lib.PRESETS)}")
     ap.add_argument("--repeats", type=int, default=3)
@@ -53,7 +52,7 @@ def main(argv=None) -> dict:
     if not 0 <= a.real <= cfg.adapt.max_new_experts:
         ap.error(f"--real {a.real} must be in [1, {cfg.adapt.max_new_experts}] (the preset's "
                  "adapt.max_new_experts) or 0 (all)")
-    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
+    worlds = run.run_worlds(cfg)
     pipe = run.build_pipeline(cfg, worlds.n)
     B, E = pipe.cfg.max_new_experts, pipe.cfg.ppo_envs
     n = a.real or B

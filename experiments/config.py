@@ -39,7 +39,6 @@ from envs.types import StaticEnvParams
 from experiments.studies import StudyConfig
 from moec_jax.adapt.evaluation import PROTOCOLS
 from moec_jax.adapt.pipeline import PipelineConfig
-from moec_jax.adapt.variants import MEMORY_FRACTIONS  # noqa: F401 (Fig. 3; re-exported)
 from moec_jax.core.config import (CALIBRATED_THRESHOLDS, FAILURE_THRESHOLDS, PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL,
                                   MoECConfig)
 from moec_jax.infra import checks, config as config_lib

@@ -21,7 +21,6 @@ from envs.env import DAMAGE_SOURCES
 from experiments.stats import bootstrap_diff_ci, fmt_p as _p, paired_counts, sign_test  # noqa: F401 (re-exported)
 from moec_jax.adapt.deaths import death_counts
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
-from moec_jax.adapt.variants import route_variant  # noqa: F401 (re-exported)
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC",

@@ -367,14 +367,21 @@ def first_expert_copies(hows: list[dict], n: int, starts=None) -> FirstExpertCop
     return FirstExpertCopies(moec, base, n, starts)
 
 
+def run_worlds(cfg, plan_fn=None, contexts=None) -> adapt.Worlds:
+    """The run's worlds: its tasks and trials at its step limits, in ``contexts`` (default ``cfg.contexts``: the
+    adaptation's and the ``held_out`` / ``rerun`` evaluations'; empty, each task's own world)."""
+    contexts = cfg.contexts if contexts is None else contexts
+    return adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long, plan_fn=plan_fn,
+                             contexts=contexts or None)
+
+
 def protocol_worlds(cfg, worlds, plan_fn=None) -> dict:
     """protocol -> its evaluation worlds: the run's own (``held_out``, ``rerun``: the adaptation's tasks and
     contexts) and, for ``source``, the same tasks and trials in ``cfg.source_contexts`` (the same count of
     worlds, so one compiled pipeline plays every protocol)."""
     out = {p: worlds for p in cfg.protocols if p != "source"}
     if "source" in cfg.protocols:
-        out["source"] = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
-                                          plan_fn=plan_fn, contexts=cfg.source_contexts)
+        out["source"] = run_worlds(cfg, plan_fn, contexts=cfg.source_contexts)
     return out
 
 
@@ -399,7 +406,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     starts = {}  # protocol -> MoEC's first-expert starts (t0, p0) per world
     horizon = int(max(cfg.step_limit_short, cfg.step_limit_long))
     path = lambda name: out / "evals" / f"{name}.json"  # noqa: E731
-    proto = lambda how: how.get("protocol", cfg.protocol)  # noqa: E731
+    proto = lambda how: adapt.protocol_of(how, cfg.protocol)  # noqa: E731
     worlds_of = worlds_of or {}
     world_set = lambda how: worlds_of.get(proto(how), worlds)  # noqa: E731
     same_as = adapt.same_episodes(todo, st.memory, cfg.seed, proto)
@@ -498,8 +505,7 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 t0 = time.time()  # its evaluation's time, not its pipeline's build
             if how.get("plans") == "errors":  # the same tasks and seeds, plans corrupted on purpose
                 plan_fn = adapt.injected_plans(cfg.plan_errors)
-                w = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long,
-                                      plan_fn=plan_fn, contexts=cfg.contexts or None)
+                w = run_worlds(cfg, plan_fn)
             # Each world's first expert (MoEC) and the base's episode of it from the same step (first_expert).
             sub = None
             if adapt.is_plain(how, "all"):
@@ -552,15 +558,13 @@ def run_studies(cfg, out: Path, log=print) -> dict:
 
 def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = None) -> dict:
     t0 = time.time()
-    names = cfg.task_names()
     llm = None
     if cfg.planner == "llm":
         from moec_jax.infra.llm_client import ChatClient, LLMConfig
         from moec_jax.scripted.plan_errors import LLMPlanner
         llm = LLMPlanner(ChatClient(LLMConfig.from_env()))
     plan_fn = adapt.llm_plans(llm) if llm is not None else None
-    worlds = adapt.make_worlds(names, cfg.trials, cfg.step_limit_short, cfg.step_limit_long, plan_fn=plan_fn,
-                               contexts=cfg.contexts or None)
+    worlds = run_worlds(cfg, plan_fn)
     pipe = build_pipeline(cfg, worlds.n, cache, log=log, planner=llm)
     from moec_jax.infra.metrics import MetricsLogger
     with MetricsLogger(cfg.log_dir or out / "logs") as metrics:

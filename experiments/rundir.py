@@ -31,7 +31,8 @@ def load_run_controller(run_dir: str | Path):
 
 
 def load_adapted_run(ap, run_dir: str, check=None):
-    """A finished MoEC run's (config, worlds, pipeline, adapted AdaptState), loaded from its checkpoints;
+    """A finished MoEC run's (config, worlds, pipeline, adapted AdaptState), loaded from its checkpoints (the
+    worlds of its adaptation; ``run.protocol_worlds(cfg, worlds)[p]`` are protocol ``p``'s);
     ``ap.error`` (an ``argparse`` parser's) names what is wrong with ``run_dir`` before any compile, and what
     ``check(cfg)`` returns (an error message, or None) about the run's config."""
     try:
@@ -48,7 +49,7 @@ def load_adapted_run(ap, run_dir: str, check=None):
     if done < cfg.adapt_rounds:
         ap.error(f"{run_dir!r} has {done} of {cfg.adapt_rounds} adaptation rounds checkpointed; finish it first "
                  f"(python -m experiments.run --resume {run_dir})")
-    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
+    worlds = run.run_worlds(cfg)
     pipe = run.build_pipeline(cfg, worlds.n, log=lambda *_: None)
     st = run.run_adaptation(pipe, cfg, worlds, Path(run_dir) / "adapt", consolidate=cfg.adapt.consolidate,
                             monolithic="full_ft" in cfg.baselines, label="adapt", log=lambda *_: None)

@@ -25,7 +25,6 @@ import numpy as np
 from envs import tasks as task_lib
 from experiments.analysis import first_expert
 from experiments import report
-from experiments.config import RunConfig  # noqa: F401 (re-exported)
 from experiments.pooling import (SAME_EXCEPT, load, normalised_config, per_task, pooled_counts, save, seed_interval,  # noqa: F401
                                  sum_counts, world_tasks)
 from experiments.report import protocol_evals

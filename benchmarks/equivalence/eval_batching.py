@@ -37,26 +37,27 @@ def main(argv=None) -> dict:
         ap.error(f"--copies {a.copies} must be >= 2 (1 is the separate path)")
     cfg, worlds, pipe, st = load_adapted_run(ap, a.run_dir)
     todo = [(n, h) for n, h in run.variants(cfg, st) if adapt.is_maskable(h)]
-    protocols = list(dict.fromkeys(h.get("protocol", cfg.protocol) for _, h in todo))
+    protocols = list(dict.fromkeys(adapt.protocol_of(h, cfg.protocol) for _, h in todo))
+    worlds_of = run.protocol_worlds(cfg, worlds)
     separate, batched, sep_s, bat_s = {}, {}, [], []
     for p in protocols:
-        group = [(n, h) for n, h in todo if h.get("protocol", cfg.protocol) == p]
+        group = [(n, h) for n, h in todo if adapt.protocol_of(h, cfg.protocol) == p]
         key = adapt.protocol_key(p, cfg.seed)
         for name, how in group:
             memory = pipe.empty_memory() if how["memory"] == "empty" else adapt.restrict_memory(
                 st.memory, adapt.variant_mask(how, st.memory, cfg.seed))
             t0 = time.perf_counter()
-            separate[name] = adapt.evaluate_frozen(pipe, worlds, cfg.trials, memory, cfg.seed, desc=name, key=key)
+            separate[name] = adapt.evaluate_frozen(pipe, worlds_of[p], cfg.trials, memory, cfg.seed, desc=name, key=key)
             sep_s.append((1, time.perf_counter() - t0))
     for p in protocols:
-        group = [(n, h) for n, h in todo if h.get("protocol", cfg.protocol) == p]
+        group = [(n, h) for n, h in todo if adapt.protocol_of(h, cfg.protocol) == p]
         key = adapt.protocol_key(p, cfg.seed)
         for i in range(0, len(group), a.copies):
             part = group[i:i + a.copies]
             names = [n for n, _ in part]
             masks = np.stack([adapt.variant_mask(h, st.memory, cfg.seed) for _, h in part])
             t0 = time.perf_counter()
-            res = adapt.evaluate_variants(pipe, worlds, cfg.trials, st.memory, masks, cfg.seed, names, key=key)
+            res = adapt.evaluate_variants(pipe, worlds_of[p], cfg.trials, st.memory, masks, cfg.seed, names, key=key)
             bat_s.append((len(part), time.perf_counter() - t0))
             for n, r in zip(names, res):
                 r.pop("experts_live")

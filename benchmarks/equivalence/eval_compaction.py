@@ -23,6 +23,7 @@ from moec_jax.infra import checks
 
 
 def main(argv=None) -> dict:
+    from experiments import run
     from experiments.rundir import load_adapted_run  # imports the pipeline: only once a run is asked for
     from moec_jax import adapt
     from moec_jax.adapt import compaction
@@ -42,6 +43,7 @@ def main(argv=None) -> dict:
 
     cfg, worlds, pipe, st = load_adapted_run(ap, a.run_dir, check)
     key = adapt.protocol_key(a.protocol, cfg.seed)
+    worlds = run.protocol_worlds(cfg, worlds)[a.protocol]
 
     def evaluate(memory, name, cm):  # evaluate_frozen, keeping the episode's batch sizes
         n_before = len(pipe.attribution)

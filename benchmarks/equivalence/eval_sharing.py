@@ -41,7 +41,7 @@ def shared(cfg, memory) -> dict[str, str]:
     from experiments import run
     from moec_jax import adapt
     todo = sorted(run.variants(cfg, None), key=lambda nh: not adapt.is_plain(nh[1], "all"))  # run_evaluations' order
-    return adapt.same_episodes(todo, memory, cfg.seed, lambda how: how.get("protocol", cfg.protocol))
+    return adapt.same_episodes(todo, memory, cfg.seed, lambda how: adapt.protocol_of(how, cfg.protocol))
 
 
 def one_run(run_dir: Path, res: dict, preset: str | None) -> dict:

@@ -53,7 +53,7 @@ def main(argv=None) -> dict:
     from moec_jax.adapt import compaction
     from moec_jax.scripted.plans import row_text
     cfg = dataclasses.replace(cfg, seed=a.seed)
-    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
+    worlds = run.run_worlds(cfg)
     pipe = run.build_pipeline(cfg, worlds.n)
     memory = pipe.empty_memory()
     res = pipe.episode(adapt.stream_key(cfg.seed, adapt.ADAPT_STREAM, 0), worlds, memory, stage="round 0")

@@ -60,7 +60,7 @@ def read_results(ap, run_dir: str) -> dict:
 def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int) -> dict:
     """One run's reproduction check and per-slot attribution (see the module docstring); ``saved``: its
     ``results.json`` (:func:`read_results`)."""
-    from experiments import report
+    from experiments import report, run
     from experiments.rundir import load_adapted_run
     from moec_jax import adapt
 
@@ -74,6 +74,7 @@ def attribute_run(ap, run_dir: str, saved: dict, protocol: str, compact_min: int
     t0 = time.perf_counter()
     cfg, worlds, pipe, st = load_adapted_run(ap, run_dir, check)
     key = adapt.protocol_key(protocol, cfg.seed)
+    worlds = run.protocol_worlds(cfg, worlds)[protocol]
     # MoEC first: its first expert step per world is where the base's episode of the same world is followed.
     sub_m = adapt.SubgoalFrom(worlds.n)
     evals = {"moec": adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, cfg.seed, key=key,
@@ -227,7 +228,8 @@ def main(argv=None) -> dict:
         ap.error(f"run directories need distinct names, got {names}")
     saved = [read_results(ap, d) for d in a.run_dirs]  # every run's results checked before the first compile
     out_dir = Path(a.out) if a.out else Path(a.run_dirs[0]).resolve().parent
-    checks.outputs(ap, dirs={"--out (default: the first run's parent)": out_dir})
+    if a.out is None:  # a given --out was probed before any work
+        checks.outputs(ap, dirs={"--out (default: the first run's parent)": out_dir})
     t0 = time.perf_counter()
     runs = {}
     with Progress(len(a.run_dirs), "expert attribution", unit="run") as bar:

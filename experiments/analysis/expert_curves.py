@@ -95,9 +95,9 @@ def failure_thresholds(rows: np.ndarray, z: np.ndarray) -> dict:
 
 def main(argv=None) -> dict:
     cfg, a = parse(argv)
-    from experiments.run import build_pipeline
+    from experiments.run import build_pipeline, run_worlds
     t0 = time.perf_counter()
-    worlds = adapt.make_worlds(cfg.task_names(), cfg.trials, cfg.step_limit_short, cfg.step_limit_long)
+    worlds = run_worlds(cfg)
     pipe = build_pipeline(cfg, worlds.n)
     memory = pipe.empty_memory()
     horizon = int(np.max(np.asarray(worlds.params.max_steps)))

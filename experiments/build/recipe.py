@@ -30,10 +30,9 @@ import optax
 
 from envs import tasks
 from envs.types import BIOMES, StaticEnvParams
-from experiments.build.demos import DemoSet, load_demos  # noqa: F401 (re-exported for the recipe's callers)
+from experiments.build.demos import DemoSet
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE
 from moec_jax.core.bc import bc_loss
-from moec_jax.infra import config as config_lib
 from moec_jax.infra.metrics import NullLogger, log_ppo_row
 from moec_jax.nets.networks import NetworkConfig, Policy
 from moec_jax.rl import rollout as rollout_lib

@@ -10,7 +10,7 @@ import pytest
 from envs import tasks
 from envs.types import BIOMES
 from experiments.build import recipe as pt
-from experiments.build.demos import save_demos
+from experiments.build.demos import load_demos, save_demos
 from moec_jax.infra import metrics
 from moec_jax.infra.config import apply_overrides
 from moec_jax.nets.pretrained import load_pretrained, save_pretrained
@@ -51,7 +51,7 @@ NET = NetworkConfig(torso=32, head_hidden=32)
 
 def test_behaviour_cloning_lowers_the_loss_logs_it_and_saves_a_loadable_checkpoint(demo_path, tmp_path):
     cfg = pt.PretrainConfig(bc_steps=40, bc_batch=8, log_every=20, eval_steps=0, bc_lr=3e-3, net=NET)
-    demos = pt.load_demos(demo_path)
+    demos = load_demos(demo_path)
     policy = pt.Policy(NET, pt.static_params_for(demos))
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     with metrics.MetricsLogger(tmp_path / "logs") as ml:

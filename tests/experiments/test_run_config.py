@@ -10,6 +10,7 @@ from envs import tasks as task_lib
 
 from experiments import config as C, report, run
 from experiments.report import markdown_table
+from moec_jax import adapt
 from moec_jax.rl.rollout import evaluate_tasks
 
 
@@ -282,7 +283,7 @@ def test_resume_relocates_a_gone_checkouts_shipped_checkpoints_and_records_the_m
 def test_route_gammas_are_validated_and_name_their_variants():
     d = C.preset("default")
     assert C.apply_overrides(d, ["route_gammas=0.55,0.9"]).route_gammas == (0.55, 0.9)
-    assert report.route_variant(0.6) == "moec_route_0.60"
+    assert adapt.route_variant(0.6) == "moec_route_0.60"
     for bad, needle in (("route_gammas=0.605", "two decimals"), ("route_gammas=0.6,0.6", "each once"),
                         ("route_gammas=1.5", "route_gammas: 1.5"), ("route_gammas=", "at least one")):
         with pytest.raises(ValueError, match=needle):
@@ -328,3 +329,15 @@ def test_shift_preset_targets_follow_the_written_rule_on_the_committed_measureme
     assert p.contexts == C.SHIFT_TARGETS and p.source_contexts == ("source",) and "source" in p.protocols
     assert "full_ft" in p.baselines and p.trials % len(p.contexts) == 0
     assert all(task_lib.get_task(t).horizon == "short" for t in p.task_names())
+
+
+def test_every_tool_that_replays_a_run_builds_its_protocol_worlds_in_their_contexts():
+    """run.run_worlds / run.protocol_worlds: the one place a run's worlds are made (run, rundir and the replaying
+    tools), so a shift run's replays play its target contexts, and its ``source`` protocol the source."""
+    cfg = C.preset("shift")
+    worlds = run.run_worlds(cfg)
+    assert worlds.contexts == list(cfg.contexts) * (cfg.trials // 2) * len(cfg.task_names())
+    by = run.protocol_worlds(cfg, worlds)
+    assert by["held_out"] is worlds and by["rerun"] is worlds
+    assert by["source"].contexts == ["source"] * worlds.n and by["source"].names == worlds.names
+    assert run.run_worlds(C.preset("default")).contexts is None
