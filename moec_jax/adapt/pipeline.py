@@ -16,7 +16,7 @@ import numpy as np
 
 from envs import env as env_lib, tasks as task_lib
 from envs.types import StaticEnvParams
-from moec_jax.adapt import compaction, deaths
+from moec_jax.adapt import compaction, deaths, starts as starts_lib
 from moec_jax.adapt.episodes import EpisodeResult, SegmentTracker
 from moec_jax.adapt.worlds import Worlds
 from moec_jax.control import controller as C, failure as failure_lib, judge as judge_lib
@@ -34,6 +34,9 @@ PyTree = Any
 INSERT_POLICIES = ("always", "if_better", "if_better_safe")  # moec_jax.adapt.rounds.insertion_decision
 OWN_CHUNK = 100  # steps per jitted call of the own-context check
 OWN_SETS = ("decide", "report", "fresh", "decide_fresh")
+# The own-context sets with ``ppo_starts="subgoal_start"``: the fresh sets are held-out subgoal-start worlds.
+OWN_SETS_STARTS = ("decide", "report", "start", "decide_start")
+PPO_STARTS = ("spawn", "subgoal_start")
 RESET_CHUNK = 64  # worlds per call of the one compiled world generation (reset) a pipeline holds
 # Episode cap of a padding row of the experts' vmapped PPO (``expert_runners``): never reached (int32, with
 # room for ep_len to count up to it), so padding rows never truncate.
@@ -98,6 +101,12 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.insert_level={self.insert_level} must be in [0, 1) (0: no sign test)")
         if self.own_compact_min < 0:
             raise ValueError(f"PipelineConfig.own_compact_min={self.own_compact_min} must be >= 0 (0: off)")
+        if self.ppo_starts not in PPO_STARTS:
+            raise ValueError(f"PipelineConfig.ppo_starts={self.ppo_starts!r} must be one of {PPO_STARTS}")
+        if not 0.0 <= self.ppo_cfail_share <= 1.0:
+            raise ValueError(f"PipelineConfig.ppo_cfail_share={self.ppo_cfail_share} must be in [0, 1]")
+        if self.ppo_start_bank < 1:
+            raise ValueError(f"PipelineConfig.ppo_start_bank={self.ppo_start_bank} must be >= 1")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
             raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
@@ -112,11 +121,36 @@ class PipelineConfig:
     ppo_critic_warmup: int = 0
     ppo_novelty_coef: float = 0.0
     ppo_normalize_advantages: bool = True
+    ppo_starts: str = "spawn"
+    ppo_cfail_share: float = 0.0625
+    ppo_start_bank: int = 48
 
     @property
     def ppo_fresh_starts(self) -> int:
-        """How many of the ``ppo_envs`` PPO worlds start from a fresh world of the context."""
+        """How many of the ``ppo_envs`` PPO worlds start from a fresh world of the context (``ppo_starts="spawn"``)."""
         return min(int(round(self.ppo_fresh_fraction * self.ppo_envs)), self.ppo_envs - 1)
+
+    @property
+    def ppo_cfail_envs(self) -> int:
+        """With ``ppo_starts="subgoal_start"``: the PPO worlds that restart from C_fail every episode."""
+        return int(round(self.ppo_cfail_share * self.ppo_envs))
+
+    @property
+    def bank_slots(self) -> int:
+        """With ``ppo_starts="subgoal_start"``: start states per PPO world (``SubgoalEnv``'s bank ``[N, S]``), so
+        the ``ppo_start_bank`` subgoal-start worlds of a head are spread over its bank worlds' first episodes."""
+        e_b = self.ppo_envs - self.ppo_cfail_envs
+        return -(-self.ppo_start_bank // e_b) if e_b else 1
+
+    @property
+    def own_sets(self) -> tuple[str, ...]:
+        return OWN_SETS_STARTS if self.ppo_starts == "subgoal_start" else OWN_SETS
+
+    @property
+    def start_worlds(self) -> int:
+        """Fresh worlds played to the failing subgoal's start per new head (``Pipeline.subgoal_starts``): the
+        own-context check's two held-out sets and, unless every PPO world restarts at C_fail, the PPO bank."""
+        return 2 * self.own_copies + (self.ppo_start_bank if self.ppo_cfail_envs < self.ppo_envs else 0)
     max_new_experts: int = 8
     bc_samples: int = 256
     consolidate: bool = True
@@ -171,7 +205,7 @@ def controller_spec(policy: Policy, enc_cfg, cfg: PipelineConfig) -> C.Controlle
     encoder, routing budget and failure thresholds."""
     return C.ControllerSpec(sp=policy.sp, net=policy, moec=cfg.moec, encoder=cfg.encoder, enc_cfg=enc_cfg,
                             max_routes=cfg.max_routes, failure=cfg.failure, fail_capacity=cfg.fail_capacity,
-                            clip_render=cfg.clip_render)
+                            clip_render=cfg.clip_render, record_starts=cfg.ppo_starts == "subgoal_start")
 
 
 class Pipeline:
@@ -229,6 +263,8 @@ class Pipeline:
         self._fresh_args = jax.jit(jax.vmap(lambda k, s, p: fresh_start_args(k, s, p, F)))
         self._assemble = jax.jit(jax.vmap(lambda s, p, f: assemble_starts(s, p, f, E)))
         self._own_args_b = self._own_init_b = self._own_step_b = None
+        self._measure = None
+        self._layout = None  # the last bank layout [B, E, S] (start_states)
 
     def reset_worlds(self, keys, params):
         """Fresh resets of M worlds: (EnvState [M], TimeStep [M]) for keys ``[M, 2]`` and EnvParams
@@ -246,15 +282,36 @@ class Pipeline:
             outs.append(jax.tree.map(lambda x: x[:min(RESET_CHUNK, M - i)], out))
         return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs) if len(outs) > 1 else outs[0]
 
-    def start_states(self, keys, states, env_params):
+    def start_states(self, keys, states, env_params, bank=None):
         """The ``ppo_envs`` start states of B new experts' PPO worlds (issue #17), per context: ``ppo_envs -
         ppo_fresh_starts`` copies of the failure state C_fail (Sec. 3.3, "resumes from the failure point"),
         then ``ppo_fresh_starts`` fresh worlds of its context (``context_params``: the subgoal's start state
         in that context; reset keys split from ``keys[j]``, ``fresh_start_args``).
 
+        With ``bank`` (``ppo_starts="subgoal_start"``; issue #43): ``(EnvState [B, M], i32 [B])`` the subgoal-start
+        worlds of each context (``subgoal_starts``) and how many of the M are real; the result is then a bank of
+        ``bank_slots`` starts per PPO world, ``ppo_cfail_envs`` worlds on C_fail and the rest on the bank
+        (``starts.bank_layout``; a context with an empty bank trains on C_fail alone).
+
         Args: keys ``[B, 2]``; C_fail ``states`` EnvState [B]; the failing worlds' EnvParams [B].
-        Returns (EnvState [B, ppo_envs], EnvParams [B, ppo_envs])."""
+        Returns (EnvState [B, ppo_envs] or with a bank [B, ppo_envs, bank_slots], EnvParams [B, ppo_envs])."""
         B, F = int(np.shape(keys)[0]), self.cfg.ppo_fresh_starts
+        if bank is not None:
+            bank_states, sizes = bank
+            E, S, Fc = self.cfg.ppo_envs, self.cfg.bank_slots, self.cfg.ppo_cfail_envs
+            M = int(jax.tree.leaves(bank_states)[0].shape[1])
+            lay = np.stack([starts_lib.bank_layout(E, Fc, S, int(sz)) for sz in np.asarray(sizes)])  # [B, E, S]
+            self._layout = lay
+            ix = jnp.asarray(np.maximum(lay, 0))
+            cf = jnp.asarray(lay < 0)
+
+            def one(st, bk, ix, cf):
+                picked = jax.tree.map(lambda x: x[ix], bk)  # [E, S, ...]
+                return jax.tree.map(lambda c, b: jnp.where(cf.reshape(cf.shape + (1,) * (b.ndim - 2)), c, b),
+                                    _rep(_rep(st, S), E), picked)
+
+            del M
+            return jax.vmap(one)(states, bank_states, ix, cf), jax.vmap(lambda p: _rep(p, E))(env_params)
         fresh = None
         if F > 0:
             kf, pf = self._fresh_args(keys, states, env_params)  # [B, F, ...]
@@ -263,6 +320,62 @@ class Pipeline:
         if fresh is None:
             return jax.vmap(lambda s, p: assemble_starts(s, p, None, self.cfg.ppo_envs))(states, env_params)
         return self._assemble(states, env_params, fresh)
+
+    def budgets_of(self, states, rows, ppo: bool = True) -> np.ndarray:
+        """i64 ``[...]``: the failure budget (App. A.3) of subgoal ``rows [..., 3]`` from each of ``states`` (EnvState
+        with the same leading axes): ``failure.subgoal_budget`` at its measure (with ``ppo``, ``ppo_episode_steps``
+        instead where set: a PPO episode's cap)."""
+        rows = np.asarray(rows)
+        lead = rows.shape[:-1]
+        if ppo and self.cfg.ppo_episode_steps:
+            return np.full(lead, self.cfg.ppo_episode_steps, np.int64)
+        if self._measure is None:
+            self._measure = jax.jit(jax.vmap(task_lib.subgoal_measure))
+        flat = jax.tree.map(lambda x: jnp.asarray(x).reshape((-1,) + x.shape[len(lead):]), states)
+        meas = np.asarray(self._measure(flat, jnp.asarray(rows.reshape(-1, 3), jnp.int32)))
+        return np.array([failure_lib.subgoal_budget(self.cfg.failure, r, int(m))
+                         for r, m in zip(rows.reshape(-1, 3), meas)], np.int64).reshape(lead)
+
+    def subgoal_starts(self, key, worlds: Worlds, world_ids, rows, memory, per_context: int) -> dict:
+        """Fresh worlds of each failing world's task and context, played to the failing subgoal's start (issue #43).
+
+        For context j (``world_ids[j]``: its world in ``worlds``, ``rows[j]`` its subgoal row), ``per_context``
+        new worlds with that world's EnvParams and plan (new reset keys, so new terrain, ores and mobs; the same
+        biome distribution, start time, inventory and rates) play episodes of the current controller
+        (``memory``; nothing is learnt) in batches of the pipeline's n worlds, each until every world of the batch
+        has routed its first subgoal equal to its row or is done; each world is snapshot at that routing step
+        (``ControllerCarry.start_state``, where its key was taken).  The judge's verdicts of these episodes are
+        not logged (they are not the run's).
+
+        -> {"states": EnvState [T], "reached": bool [T], "z": f32 [T, D], "context": i32 [T], "step": i32 [T],
+        "episodes": batches played, "env_steps": their steps}, T = len(world_ids) * per_context (a world that
+        died or ran out of steps before the subgoal has ``reached`` False and a zero state)."""
+        if not self.spec.record_starts:
+            raise ValueError("subgoal_starts needs ppo_starts='subgoal_start' (the controller records subgoal starts)")
+        world_ids, rows = np.asarray(world_ids, np.int64), np.asarray(rows, np.int32)
+        ctx = np.repeat(np.arange(world_ids.size), per_context)
+        T = ctx.size
+        marks = (len(self.attribution.entries), len(self.judge.records), self.judge.stage)
+        parts, env_steps = [], 0
+        plans, lens = np.asarray(worlds.plans), np.asarray(worlds.plan_lens)
+        for b, i0 in enumerate(range(0, T, self.n)):
+            sel = np.minimum(np.arange(i0, i0 + self.n), T - 1)  # the last batch padded with its last world
+            w = world_ids[ctx[sel]]
+            wb = Worlds([worlds.names[i] for i in w], jax.tree.map(lambda x: np.asarray(x)[w], worlds.params),
+                        jnp.asarray(plans[w]), jnp.asarray(lens[w]),
+                        None if worlds.contexts is None else [worlds.contexts[i] for i in w])
+            res = self.episode(jax.random.fold_in(key, b), wb, memory, start_want=rows[ctx[sel]],
+                               stage="subgoal starts")
+            k = min(self.n, T - i0)
+            c = res.carry
+            parts.append(jax.device_get((jax.tree.map(lambda x: x[:k], c.start_state), c.start_at[:k], c.start_z[:k])))
+            env_steps += int(np.asarray(c.steps)[:k].sum())
+        del self.attribution.entries[marks[0]:]
+        del self.judge.records[marks[1]:]
+        self.judge.stage = marks[2]
+        states, at, z = jax.tree.map(lambda *xs: np.concatenate(xs), *parts) if len(parts) > 1 else parts[0]
+        return {"states": states, "reached": np.asarray(at) >= 0, "z": np.asarray(z), "context": ctx,
+                "step": np.asarray(at), "episodes": len(parts), "env_steps": env_steps}
 
     def reset_attribution(self) -> None:
         """Forget the judge verdicts logged so far (a cached pipeline reused for a new run)."""
@@ -286,7 +399,8 @@ class Pipeline:
         return self._runs_copies[copies, worlds]
 
     def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
-                stage: str | None = None, on_trace=None, masks=None, compact_min: int | None = None) -> EpisodeResult:
+                stage: str | None = None, on_trace=None, masks=None, compact_min: int | None = None,
+                start_want=None) -> EpisodeResult:
         """Run ``worlds`` from fresh resets (keys from ``key``) until all are done or the longest
         step limit passes.  Nothing is learnt here; ``memory`` is only read.  ``on_trace(trace)``
         sees every chunk's controller trace (host arrays ``[chunk, N]``, ``controller.step``).
@@ -301,7 +415,10 @@ class Pipeline:
         only as many rows as ``compaction.batch_sizes`` needs for the worlds still playing; the result equals
         the full batch's (every world draws its own noise and keys; tested bitwise on XLA's CPU backend), but
         for the final ``carry.state`` of a world that left the batch: it is its state when it left, where the
-        full batch steps ended worlds on to the horizon.  ``result.rows`` lists each chunk's batch size."""
+        full batch steps ended worlds on to the horizon.  ``result.rows`` lists each chunk's batch size.
+
+        start_want: i32 ``[n, 3]``, each world's subgoal row whose start to snapshot (``ControllerCarry.start_state``;
+        needs ``ppo_starts="subgoal_start"``); the episode then ends once every world has reached it or is done."""
         if worlds.n != self.n:
             raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
         cp = cp or self.cp
@@ -320,6 +437,12 @@ class Pipeline:
         carry = self._init(state, ts.observation, env_params, plans, plan_lens)
         if masks is not None:
             carry = carry.replace(slot_mask=jnp.asarray(np.repeat(masks, self.n, axis=0)))
+        stop = None
+        if start_want is not None:
+            if carry.start_want is None or masks is not None:
+                raise ValueError("start_want needs ppo_starts='subgoal_start' and a plain episode (no masks)")
+            carry = carry.replace(start_want=jnp.asarray(start_want, jnp.int32).reshape(self.n, 3))
+            stop = lambda c: bool(((np.asarray(c.start_at) >= 0) | np.asarray(c.done)).all())  # noqa: E731
         run = self._run_copies(V)
         n_all = V * self.n
         if self.mesh is not None:
@@ -389,7 +512,8 @@ class Pipeline:
                 on_trace(trace)
 
         # The one evaluation loop's host driver (moec_jax.rl.rollout), with the controller scan as the chunk.
-        carry = run_episodes(step_chunk, carry, k_run, horizon, self.cfg.chunk, progress=progress, on_chunk=on_chunk)
+        carry = run_episodes(step_chunk, carry, k_run, horizon, self.cfg.chunk, progress=progress, on_chunk=on_chunk,
+                             stop=stop)
         if part["ids"] is not None:  # every world's final rows, the episode's fields from the last batch
             full = part["full"]
             compaction.scatter(full, part["ids"], compaction.per_world(jax.device_get(carry)))
@@ -457,11 +581,6 @@ class Pipeline:
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None]
         return self._trainers[mode]
 
-    def _ppo_limit(self, state, row) -> int:
-        """Each PPO episode's cap: ``ppo_episode_steps``, or the subgoal's failure budget from ``state``."""
-        return self.cfg.ppo_episode_steps or failure_lib.subgoal_budget(
-            self.cfg.failure, np.asarray(row), int(task_lib.subgoal_measure(state, jnp.asarray(row, jnp.int32))))
-
     def _metrics(self, m, limit: int) -> dict:
         """An expert's PPO metrics (``UpdateMetrics`` leaves ``[U]``, host): the last update's scalars,
         totals, and the per-update learning curve (success rate and finished episodes)."""
@@ -474,20 +593,23 @@ class Pipeline:
                          "entropy": [round(float(x), 4) for x in np.asarray(m.entropy)]}
         return last
 
-    def train_head(self, key, mode: str, params: dict, state, env_params, row, progress=None):
+    def train_head(self, key, mode: str, params: dict, state, env_params, row, progress=None, bank=None):
         """PPO (``mode``) for one saved failure ``state`` (EnvState, no batch axis) on subgoal ``row [3]``:
         ``ppo_envs`` worlds from ``start_states`` (C_fail copies and fresh worlds of its context).
-        progress: called with the updates done after each jitted chunk (or None).
+        progress: called with the updates done after each jitted chunk (or None); bank: (EnvState [M], real count)
+        of subgoal-start worlds (``start_states``) or None.
         -> (params, metrics dict (``_metrics``), BC sample of the trained head's trajectories or None)."""
         trainer = self.trainer(mode)
         ppo, init, chunk = trainer
         E = self.cfg.ppo_envs
         k_init, _, k_start = jax.random.split(key, 3)
-        limit = self._ppo_limit(state, row)
         one = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)  # noqa: E731
-        states, p_rep = jax.tree.map(lambda x: x[0], self.start_states(one(k_start), one(state), one(env_params)))
+        st1, p1 = self.start_states(one(k_start), one(state), one(env_params), bank=None if bank is None else one(bank))
+        limits = self._start_limits(st1, np.asarray(row)[None], 1)[0]
+        limit = int(np.max(limits))
+        states, p_rep = jax.tree.map(lambda x: x[0], (st1, p1))
         runner = init(k_init, params, p_rep, jnp.broadcast_to(jnp.asarray(row, jnp.int32), (E, 3)),
-                      initial_states=states, limits=jnp.full((E,), limit, jnp.int32))
+                      initial_states=states, limits=jnp.asarray(limits, jnp.int32))
         if self.mesh is not None:
             runner = sharding.shard_runner(runner, self.mesh)
         if chunk is None:  # compiled once per mode, with the runner's shardings when sharded
@@ -502,7 +624,7 @@ class Pipeline:
         sample = _bc_sample(runner.sample) if runner.sample is not None else None
         return runner.params, metrics, sample
 
-    def train_mono(self, key, params: dict, states, env_params, rows, n: int, progress=None):
+    def train_mono(self, key, params: dict, states, env_params, rows, n: int, progress=None, bank=None):
         """The monolithic baseline's full-parameter PPO on one round's failure contexts, all at once: one
         shared policy on ``B x ppo_envs`` worlds (B = ``max_new_experts``; context j's worlds are
         ``start_states`` of it, as its expert's; with n < B real contexts they repeat in turn), for
@@ -525,9 +647,10 @@ class Pipeline:
         take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
         ctx = np.arange(B) % n
         k_init, k_start = jax.random.split(key)
-        st_b, p_b = self.start_states(jax.random.split(k_start, B), take(states, ctx), take(env_params, ctx))
+        st_b, p_b = self.start_states(jax.random.split(k_start, B), take(states, ctx), take(env_params, ctx),
+                                      bank=None if bank is None else take(bank, ctx))
         flat = lambda t: jax.tree.map(lambda x: x.reshape((B * E,) + x.shape[2:]), t)  # noqa: E731
-        limits = np.repeat([self._ppo_limit(take(states, int(j)), np.asarray(rows[int(j)])) for j in ctx], E)
+        limits = self._start_limits(st_b, np.asarray(rows)[ctx], B).reshape((B * E,) + tuple(st_b.pos.shape[2:-1]))
         row_flat = np.repeat(np.asarray(rows)[ctx], E, axis=0)
         runner = init(k_init, params, flat(p_b), jnp.asarray(row_flat, jnp.int32), initial_states=flat(st_b),
                       limits=jnp.asarray(limits, jnp.int32))
@@ -549,7 +672,7 @@ class Pipeline:
         """The monolithic baseline's PPO updates for n of B contexts (``train_mono``: n experts' budget)."""
         return max(1, int(round(self.cfg.ppo_updates * n / B)))
 
-    def train_heads(self, keys, heads, states, env_params, rows, n: int, progress=None):
+    def train_heads(self, keys, heads, states, env_params, rows, n: int, progress=None, bank=None):
         """Head-only PPO of up to B new experts at once, vmapped over their stacked heads (issue #18):
         the same program per head as ``train_head`` (same keys -> the same result up to float reduction
         order; tested), one compile for B.
@@ -557,7 +680,8 @@ class Pipeline:
         Args: keys [B, 2]; heads: stacked head params, leaves [B, ...]; states EnvState [B] (C_fail of
         each); env_params EnvParams [B]; rows i32 [B, 3]; n: how many of the B rows are real (the rest
         only pad to a fixed B, one compiled shape; their results are dropped); progress: called with
-        the head-updates done (of ``n * ppo_updates``) after each jitted chunk, or None.
+        the head-updates done (of ``n * ppo_updates``) after each jitted chunk, or None; bank: the subgoal-start
+        worlds of each context (``start_states``), or None.
         Returns a list of n (head params, metrics, BC sample).  With a mesh of several devices, one
         ``train_head`` after another (the sharded trainer)."""
         bb = self.base_params["backbone"]
@@ -567,41 +691,51 @@ class Pipeline:
             for j in range(n):
                 p, mt, smp = self.train_head(keys[j], "head_only", {"backbone": bb, "head": take(heads, j)},
                                              take(states, j), take(env_params, j), np.asarray(rows[j]),
-                                             progress=progress)
+                                             progress=progress, bank=None if bank is None else take(bank, j))
                 out.append((p["head"], mt, smp))
             return out
-        runners, limits = self.expert_runners(keys, heads, states, env_params, rows, n)
+        runners, limits = self.expert_runners(keys, heads, states, env_params, rows, n, bank=bank)
         runners, m = self.advance_experts(runners, None if progress is None else (lambda k: progress(k * n)))
         return self.finish_experts(runners, m, keys, limits, n)
 
-    def expert_runners(self, keys, heads, states, env_params, rows, n: int):
+    def expert_runners(self, keys, heads, states, env_params, rows, n: int, bank=None):
         """The stacked PPO runners of B new experts (``train_heads``' arguments) and their episode caps
-        ``[B]``.  Padding rows get ``PAD_EPISODE_CAP``: a row that never truncates.  Truncation of any
+        (``[B, ppo_envs]``, or ``[B, ppo_envs, bank_slots]`` with a ``bank``, ``start_states``).  Padding rows get
+        ``PAD_EPISODE_CAP``: a row that never truncates.  Truncation of any
         world of any row runs the truncation bootstrap (the backbone on the final observations) for
         all rows (``ppo.PPO._final_values``); with a cap of 1 the padding rows truncated on every step,
         and an update with 2 padding rows of 8 took 1.2x as long (``benchmarks.expert_ppo --real``).
         Real rows' results do not depend on it (``test_padding_rows_do_not_change_the_real_experts``)."""
+        E = self.cfg.ppo_envs
         if self._vinit is None:
             # one device: no sharding constraints inside the vmapped program
             ppo = dataclasses.replace(self.trainer("head_only")[0], mesh=None)
-            bb, E = self.base_params["backbone"], self.cfg.ppo_envs
+            bb = self.base_params["backbone"]
 
             def init_one(k, head, st, p_rep, row, limit):
                 k_init = jax.random.split(k, 3)[0]
                 return ppo.init(k_init, {"backbone": bb, "head": head}, p_rep, jnp.broadcast_to(row, (E, 3)),
-                                initial_states=st, limits=jnp.full((E,), limit, jnp.int32))
+                                initial_states=st, limits=limit)
 
             self._vinit = jax.jit(jax.vmap(init_one))
             self._vchunk = jax.jit(jax.vmap(ppo.update_chunk))
         B = int(np.shape(rows)[0])
-        take = lambda t, j: jax.tree.map(lambda x: x[j], t)  # noqa: E731
-        limits = np.array([self._ppo_limit(take(states, j), np.asarray(rows[j])) if j < n else PAD_EPISODE_CAP
-                           for j in range(B)],
-                          np.int32)
         k_start = jax.vmap(lambda k: jax.random.split(k, 3)[2])(keys)
-        st, p_rep = self.start_states(k_start, states, env_params)
-        runners = self._vinit(keys, heads, st, p_rep, jnp.asarray(rows, jnp.int32), jnp.asarray(limits))
+        st, p_rep = self.start_states(k_start, states, env_params, bank=bank)
+        limits = self._start_limits(st, rows, n)
+        runners = self._vinit(keys, heads, st, p_rep, jnp.asarray(rows, jnp.int32), jnp.asarray(limits, jnp.int32))
         return runners, limits
+
+    def _start_limits(self, st, rows, n: int) -> np.ndarray:
+        """i64 episode caps of start states ``st`` ([B, E] or [B, E, S]) on subgoals ``rows [B, 3]``; padding
+        rows (``j >= n``) ``PAD_EPISODE_CAP``."""
+        lead = tuple(st.pos.shape[:-1])  # pos is [..., 3]
+        rows = np.asarray(rows)
+        r = np.broadcast_to(rows.reshape((rows.shape[0],) + (1,) * (len(lead) - 1) + (3,)), lead + (3,))
+        out = np.full(lead, PAD_EPISODE_CAP, np.int64)
+        if n:
+            out[:n] = self.budgets_of(jax.tree.map(lambda x: x[:n], st), r[:n])
+        return out
 
     def advance_experts(self, runners, progress=None):
         """``ppo_updates`` more PPO updates of every stacked runner (vmapped scans of ``ppo_chunk``
@@ -619,17 +753,21 @@ class Pipeline:
                 self.log(f"[adapt] PPO of new expert {j} produced a non-finite loss at update {int(bad[j])}; "
                          "the parameters from before it are kept")
             sample = _bc_sample(take(runners.sample, j))
-            out.append((take(runners.params["head"], j), self._metrics(take(m, j), int(limits[j])), sample))
+            metrics = self._metrics(take(m, j), int(np.max(limits[j])))
+            if runners.env.draws is not None and self._layout is not None:  # the distinct worlds its episodes began in
+                metrics["distinct_starts"] = starts_lib.distinct_seen(self._layout[j], np.asarray(runners.env.draws[j]))
+            out.append((take(runners.params["head"], j), metrics, sample))
         return out
 
     # ---- the own-context check of a new head (issue #17)
-    def own_context(self, key, heads: dict, state, env_params, row, sets=OWN_SETS) -> dict:
+    def own_context(self, key, heads: dict, state, env_params, row, sets=None, starts=None) -> dict:
         """``own_contexts`` for one failure context: ``heads`` name -> head params (no stacking axis),
-        ``state`` / ``env_params`` without a batch axis, ``row [3]``.
+        ``state`` / ``env_params`` without a batch axis, ``row [3]``, ``starts`` EnvState [2, own_copies] or None.
         -> {set: {head name: success rate}} plus ``budget``, ``outcomes``, ``deaths`` and ``died`` (``own_contexts``)."""
         one = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)  # noqa: E731
         return self.own_contexts(jnp.asarray(key)[None], {h: one(p) for h, p in heads.items()}, one(state),
-                                 one(env_params), np.asarray(row)[None], 1, sets=sets)[0]
+                                 one(env_params), np.asarray(row)[None], 1, sets=sets,
+                                 starts=None if starts is None else one(starts))[0]
 
     def own_budgets(self, states, rows, n: int) -> np.ndarray:
         """i64 [B]: each own-context copy's step budget, the subgoal ``rows[j]``'s failure budget from
@@ -639,8 +777,8 @@ class Pipeline:
             task_lib.subgoal_measure(take(states, j), jnp.asarray(rows[j], jnp.int32)))) if j < n else 0
                          for j in range(int(np.shape(rows)[0]))], np.int64)
 
-    def own_contexts(self, keys, heads: dict, states, env_params, rows, n: int, sets=OWN_SETS,
-                     progress=None) -> list[dict]:
+    def own_contexts(self, keys, heads: dict, states, env_params, rows, n: int, sets=None,
+                     progress=None, starts=None) -> list[dict]:
         """Success of each head on held-out copies of its own failure context, for B contexts in one
         batched rollout.  Per context j (``states[j]``: C_fail; ``keys[j]``): ``own_copies`` copies of
         C_fail under fresh keys, twice (``decide`` and ``report``: disjoint key sets, so a decision taken
@@ -661,10 +799,24 @@ class Pipeline:
         {set: {head name: success rate}, "budget": int, "outcomes": {set: {head name: [bool] per copy]}},
         "deaths": {set: {head name: death rate}}, "died": {set: {head name: [bool] per copy]}}}: a copy died if
         the agent's health reached 0 within the budget without the subgoal (what the success rate alone cannot
-        tell from running out of budget; a head that trades safety for speed shows here)."""
+        tell from running out of budget; a head that trades safety for speed shows here).
+
+        With ``ppo_starts="subgoal_start"`` (issue #43) the two fresh sets are ``start`` (reported) and
+        ``decide_start`` (the decision): ``starts`` EnvState ``[B, 2, own_copies]`` (start, decide_start), held-out
+        worlds of the context played to the subgoal's start (``subgoal_starts``; disjoint from the PPO bank), each
+        run on the failing world's own params for the subgoal's failure budget from its own start."""
         names = list(heads)
-        B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(OWN_SETS), len(names)
+        own_sets = self.cfg.own_sets
+        sets = own_sets if sets is None else sets
+        use_starts = self.cfg.ppo_starts == "subgoal_start"
+        if use_starts and starts is None:
+            raise ValueError("ppo_starts='subgoal_start': own_contexts needs the held-out subgoal-start worlds (starts)")
+        B, E, S, H = int(np.shape(rows)[0]), self.cfg.own_copies, len(own_sets), len(names)
         budgets = self.own_budgets(states, rows, n)
+        per_copy = np.broadcast_to(budgets[:, None, None], (B, S, E)).copy()
+        if use_starts:
+            rows_b = np.broadcast_to(np.asarray(rows)[:, None, None], (B, 2, E, 3))
+            per_copy[:n, 2:] = self.budgets_of(jax.tree.map(lambda x: x[:n], starts), rows_b[:n], ppo=False)
         key_sh = (B, S, H, E)
         if self._own_init_b is None:
             sp_ = self.sp
@@ -677,7 +829,7 @@ class Pipeline:
             def init_one(k, state, p, fresh):  # -> per (set, copy): start state, params, key
                 k_sets = jax.random.split(k, S)
                 p_rep = _rep(p, E)
-                fresh_p = context_params(p_rep, state)
+                fresh_p = p_rep if use_starts else context_params(p_rep, state)
                 st = jax.tree.map(lambda c, f: jnp.stack([c, c, f[0], f[1]]), _rep(state, E), fresh)
                 pp = jax.tree.map(lambda a, f: jnp.stack([a, a, f, f]), p_rep, fresh_p)
                 wk = jax.vmap(lambda kk: jax.random.split(kk, E))(k_sets)
@@ -704,14 +856,17 @@ class Pipeline:
             self._own_init_b = jax.jit(init)
             self._own_step_b = jax.jit(lambda hw, wk, c, pp, r, t0: rollout_lib.rollout(
                 act, {"backbone": bb, **hw}, wk, c, pp, sp_, OWN_CHUNK, rows=r, step0=t0)[0])
-        fk, fp = self._own_args_b(keys, states, env_params)  # [B, 2, E, 2], [B, E]
-        fp2 = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], (B, 2) + x.shape[1:]).reshape((B * 2 * E,) + x.shape[2:]), fp)
-        fresh = self.reset_worlds(fk.reshape(B * 2 * E, -1), fp2)[0]
-        fresh = jax.tree.map(lambda x: x.reshape((B, 2, E) + x.shape[1:]), fresh)
+        if use_starts:
+            fresh = jax.tree.map(jnp.asarray, starts)
+        else:
+            fk, fp = self._own_args_b(keys, states, env_params)  # [B, 2, E, 2], [B, E]
+            fp2 = jax.tree.map(lambda x: jnp.broadcast_to(x[:, None], (B, 2) + x.shape[1:]).reshape((B * 2 * E,) + x.shape[2:]), fp)
+            fresh = self.reset_worlds(fk.reshape(B * 2 * E, -1), fp2)[0]
+            fresh = jax.tree.map(lambda x: x.reshape((B, 2, E) + x.shape[1:]), fresh)
         c, pp, wk, r, heads_w = self._own_init_b(keys, states, env_params, jnp.asarray(rows, jnp.int32),
                                                  [heads[h] for h in names], fresh)
         step0 = np.asarray(c.state.step)
-        budget_w = np.broadcast_to(budgets[:, None, None, None], key_sh).reshape(-1)
+        budget_w = np.broadcast_to(per_copy[:, :, None, :], key_sh).reshape(-1)
         sizes = compaction.batch_sizes(budget_w.size, self.cfg.own_compact_min, multiple=16)  # whole head tiles
         rows_w = np.arange(budget_w.size)  # the copy (row of the full batch) of each row of the batch now
         won = np.zeros(budget_w.size, bool)
@@ -722,7 +877,7 @@ class Pipeline:
             d = np.asarray(c.died_at)
             won[rows_w], died[rows_w] = w, ~w & (d >= 0) & (d - step0 <= budget_w)
 
-        for i in range(-(-int(budgets.max()) // OWN_CHUNK)):
+        for i in range(-(-int(per_copy.max()) // OWN_CHUNK)):
             c = self._own_step_b(heads_w, wk, c, pp, r, jnp.int32(i * OWN_CHUNK))
             if progress is not None:
                 progress(OWN_CHUNK)
@@ -732,7 +887,7 @@ class Pipeline:
             decided = success | np.asarray(c.done) | (np.asarray(c.state.step) - step0 >= budget_w)
             if bool(decided.all()):
                 if progress is not None:  # every copy is decided: the rest of the budget is not needed
-                    progress(max(0, int(budgets.max()) - (i + 1) * OWN_CHUNK))
+                    progress(max(0, int(per_copy.max()) - (i + 1) * OWN_CHUNK))
                 break
             size = compaction.target_size(sizes, int((~decided).sum()))
             if size < rows_w.size:  # a smaller batch holds the undecided copies: drop decided ones
@@ -746,8 +901,8 @@ class Pipeline:
         won, died = won.reshape(key_sh), died.reshape(key_sh)
         ok, dead = won.mean(-1), died.mean(-1)
         per_set = lambda j, f: {s: {h: f(j, si, hi) for hi, h in enumerate(names)}  # noqa: E731
-                                for si, s in enumerate(OWN_SETS) if s in sets}
-        return [{"budget": int(budgets[j]),
+                                for si, s in enumerate(own_sets) if s in sets}
+        return [{"budget": int(budgets[j]), **({"budget_start": int(per_copy[j, 2:].max())} if use_starts else {}),
                  **per_set(j, lambda j, si, hi: float(ok[j, si, hi])),
                  "outcomes": per_set(j, lambda j, si, hi: [bool(x) for x in won[j, si, hi]]),
                  "deaths": per_set(j, lambda j, si, hi: float(dead[j, si, hi])),

@@ -54,7 +54,8 @@ import numpy as np
 
 from envs import content, tasks as task_lib
 from moec_jax.adapt.pipeline import Pipeline
-from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, OWN_STREAM, PPO_STREAM, Worlds, stream_key
+from moec_jax.adapt import starts as starts_lib
+from moec_jax.adapt.worlds import ADAPT_STREAM, BC_STREAM, OWN_STREAM, PPO_STREAM, START_STREAM, Worlds, stream_key
 from moec_jax.core import bc as bc_lib, consolidation, memory as mem_lib
 from moec_jax.scripted.plans import row_text
 
@@ -91,15 +92,23 @@ def one_sided_sign_p(wins: int, losses: int) -> float:
     return float(sum(math.comb(n, k) for k in range(wins, n + 1)) / 2 ** n)
 
 
+def decision_sets(own: dict) -> tuple[str, ...]:
+    """The own-context sets an insertion decision reads: ``decide_start`` (held-out worlds at the subgoal's start,
+    ``ppo_starts="subgoal_start"``) where the check has it, else ``decide`` and ``decide_fresh``."""
+    return ("decide_start",) if "decide_start" in own else ("decide", "decide_fresh")
+
+
 def insertion_decision(own: dict, level: float = 0.0) -> dict:
     """Which insertion policies admit a new head, from its own-context check (issue #17).
 
-    Reads only the ``decide`` sets (copies of C_fail and fresh worlds of its context, 16 each by default),
-    never ``report`` / ``fresh``, so the reported own-context gain is not selected by the decision.
+    Reads only the decision sets (``decision_sets``), never ``report`` / ``fresh`` / ``start``, so the reported
+    own-context gain is not selected by the decision.
 
-    * ``better``: the head's success over ``decide`` + ``decide_fresh`` is above the base head's, and not
-      below it on ``decide_fresh`` (a head that learnt C_fail's world by heart can win those copies and lose
-      every new world of the context, which is where routing will send it).  ``if_better`` admits these.
+    * ``better``: with ``decide_start`` (issue #43), the head's success there is above the base head's (where
+      routing will send it: held-out worlds of the context at the subgoal's start).  Otherwise the head's success
+      over ``decide`` + ``decide_fresh`` is above the base head's, and not below it on ``decide_fresh`` (a head
+      that learnt C_fail's world by heart can win those copies and lose every new world of the context).
+      ``if_better`` admits these.
     * ``safe``: the head dies on no larger share of the decision copies than the base head (``deaths``:
       the rate of copies whose agent reached 0 health within the subgoal's budget without the subgoal).
       ``if_better_safe`` admits heads that are both.  Ours, not the paper's: Eq. 13's reward does not price a
@@ -117,21 +126,22 @@ def insertion_decision(own: dict, level: float = 0.0) -> dict:
     Returns:
       {"better": bool, "safe": bool | None, "p_better": float | None}.
     """
-    better = (own["decide"]["expert"] + own["decide_fresh"]["expert"]
-              > own["decide"]["base"] + own["decide_fresh"]["base"]
-              and own["decide_fresh"]["expert"] >= own["decide_fresh"]["base"])
+    sets = decision_sets(own)
+    tot = lambda h: sum(own[s][h] for s in sets)  # noqa: E731
+    better = tot("expert") > tot("base")
+    if "decide_fresh" in sets:
+        better = better and own["decide_fresh"]["expert"] >= own["decide_fresh"]["base"]
     p_better = None
     out = own.get("outcomes")
     if out is not None:
-        pairs = [(e, b) for s in ("decide", "decide_fresh") for e, b in zip(out[s]["expert"], out[s]["base"])]
+        pairs = [(e, b) for s in sets for e, b in zip(out[s]["expert"], out[s]["base"])]
         p_better = one_sided_sign_p(sum(e and not b for e, b in pairs), sum(b and not e for e, b in pairs))
     if level > 0:
         if p_better is None:
             raise ValueError("insert_level > 0 needs the own-context check's per-copy outcomes")
         better = better and p_better <= level
     d = own.get("deaths")
-    safe = None if d is None else bool(d["decide"]["expert"] + d["decide_fresh"]["expert"]
-                                       <= d["decide"]["base"] + d["decide_fresh"]["base"])
+    safe = None if d is None else bool(sum(d[s]["expert"] for s in sets) <= sum(d[s]["base"] for s in sets))
     return {"better": bool(better), "safe": safe, "p_better": p_better}
 
 
@@ -187,14 +197,20 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
     init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
     heads, trained = [], []
+    bank = held = split = None
     if chosen:  # head-only PPO of every new expert at once, vmapped over the B stacked heads
         keys = jnp.stack([stream_key(seed, PPO_STREAM, r, j) for j in range(B)])
         states_b = jax.tree.map(lambda x: x[idx], carry.fail_state)
         params_b = jax.tree.map(lambda x: x[fail_world[idx]], worlds.params)
         t0 = time.perf_counter()
+        if cfg.ppo_starts == "subgoal_start":  # issue #43: start where the head will act, in new worlds
+            bank, held, split, gen = subgoal_start_sets(pipe, stream_key(seed, START_STREAM, r), worlds, memory,
+                                                        fail_world[idx], rows[idx], states_b, len(chosen))
+            env_steps += gen["env_steps"]
+            wall["subgoal_starts"], t0 = time.perf_counter() - t0, time.perf_counter()
         with _bar(bars, f"round {r}: PPO of {len(chosen)} experts", len(chosen) * cfg.ppo_updates, "update") as bar:
             results = pipe.train_heads(keys, init_heads, states_b, params_b, rows[idx], len(chosen),
-                                       progress=None if bar is None else bar.update)
+                                       progress=None if bar is None else bar.update, bank=bank)
         wall["ppo"], t0 = time.perf_counter() - t0, time.perf_counter()
         env_steps += len(chosen) * cfg.ppo_envs * m.rollout_len * (cfg.ppo_updates + 1)
         # Own-context check (held-out copies of C_fail and fresh worlds of its context): base vs new head,
@@ -206,7 +222,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         with _bar(bars, f"round {r}: own-context check", own_total, "step") as bar:
             owns = pipe.own_contexts(jnp.stack([stream_key(seed, OWN_STREAM, r, j) for j in range(B)]),
                                      {"base": base_b, "expert": new_heads}, states_b, params_b, rows[idx],
-                                     len(chosen), progress=None if bar is None else bar.update)
+                                     len(chosen), progress=None if bar is None else bar.update, starts=held)
         wall["own_context"], t0 = time.perf_counter() - t0, time.perf_counter()
     for j, i in enumerate(chosen):
         w = int(fail_world[i])
@@ -222,7 +238,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                         "own_after": own["report"]["expert"], "better_on_decide": decision["better"],
                         "safe_on_decide": decision["safe"], "p_better_on_decide": decision["p_better"],
                         "admitted": admits(cfg.insert, decision),
-                        "context": context_words(state_w)})
+                        "context": context_words(state_w),
+                        **({"start_before": own["start"]["base"], "start_after": own["start"]["expert"],
+                            "start_worlds": {"played": cfg.start_worlds, "reached": split[j]["reached"],
+                                             "bank": len(split[j]["bank"])}} if split is not None else {})})
         if progress is not None:
             progress(0)
     mono_metrics = None
@@ -231,7 +250,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         with _bar(bars, f"round {r}: full fine-tuning PPO", mono_updates, "update") as bar:
             st.mono, mono_metrics = pipe.train_mono(stream_key(seed, PPO_STREAM, r, B), st.mono, states_b,
                                                     params_b, rows[idx], len(chosen),
-                                                    progress=None if bar is None else bar.update)
+                                                    progress=None if bar is None else bar.update, bank=bank)
         mono_metrics.pop("curve", None)
         wall["mono"] = time.perf_counter() - t0
     inserted_slots = []
@@ -251,9 +270,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                 inserted_slots.append(s)
                 st.bc_store[s] = t.pop("sample")
                 # stats_k (Sec. 3.3; its first values are ours): the head's held-out outcomes on the decide
-                # fresh worlds of its context, where routing will use it (its training episodes, or copies of
-                # C_fail, would flatter a head that learnt one world by heart), the last history_len kept.
-                seq = t["own"]["outcomes"]["decide_fresh"]["expert"]
+                # fresh worlds of its context (at the subgoal's start with ppo_starts="subgoal_start"), where
+                # routing will use it (its training episodes, or copies of C_fail, would flatter a head that learnt
+                # one world by heart), the last history_len kept.
+                seq = t["own"]["outcomes"][decision_sets(t["own"])[-1]]["expert"]
                 memory = pipe.push_outcomes(memory, [(s, ok_) for ok_ in seq[-m.history_len:]])
             else:
                 t.pop("sample")
@@ -284,6 +304,39 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     })
     st.memory, st.env_steps, st.round = memory, env_steps, r + 1
     return st
+
+
+def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, rows, cfail, n: int):
+    """Issue #43's start states for the B contexts of a round's new heads (the first ``n`` real): fresh worlds of
+    each failing world's task and context played to the failing subgoal's start (``Pipeline.subgoal_starts``,
+    ``start_worlds`` per context), split into the held-out check's two sets and the PPO bank
+    (``starts.split_starts``: disjoint worlds).  A context none of whose worlds reached the start (or a padding
+    row) falls back to copies of its C_fail (``cfail`` EnvState [B]), logged.
+
+    -> (bank: (EnvState [B, M], i32 [B] real entries), held EnvState [B, 2, own_copies] (start, decide_start),
+    split: per real context ``split_starts``' dict, the generation's dict)."""
+    cfg = pipe.cfg
+    B = int(np.shape(rows)[0])
+    gen = pipe.subgoal_starts(key, worlds, np.asarray(world_ids)[:n], np.asarray(rows)[:n], memory, cfg.start_worlds)
+    bank_n = cfg.ppo_start_bank if cfg.ppo_cfail_envs < cfg.ppo_envs else 0
+    split = starts_lib.split_starts(gen["reached"], gen["context"], n, cfg.own_copies, bank_n)
+    T = int(gen["reached"].size)
+    pool = jax.tree.map(lambda a, c: np.concatenate([np.asarray(a), np.asarray(c)]), gen["states"], jax.device_get(cfail))
+    E, M = cfg.own_copies, max(1, bank_n)
+    held_ix = np.tile((T + np.arange(B))[:, None, None], (1, 2, E))
+    bank_ix = np.tile((T + np.arange(B))[:, None], (1, M))
+    sizes = np.zeros(B, np.int32)
+    for j, sp_ in enumerate(split):
+        if sp_["reached"] == 0:
+            pipe.log(f"[adapt] no fresh world of context {j} reached its subgoal's start; its head trains and is "
+                     "checked on copies of C_fail")
+            continue
+        held_ix[j, 0], held_ix[j, 1] = sp_["start"], sp_["decide_start"]
+        if sp_["bank"]:
+            bank_ix[j, :len(sp_["bank"])] = sp_["bank"]
+            sizes[j] = len(sp_["bank"])
+    take = lambda ix: jax.tree.map(lambda x: jnp.asarray(x[ix]), pool)  # noqa: E731
+    return (take(bank_ix), sizes), take(held_ix), split, gen
 
 
 def _bar(bars, desc: str, total: int, unit: str):

@@ -13,7 +13,7 @@ from envs import tasks as task_lib
 from envs.types import EnvParams
 from moec_jax.scripted import planner
 
-ADAPT_STREAM, EVAL_STREAM, PPO_STREAM, BC_STREAM, OWN_STREAM, SOURCE_STREAM = 1, 2, 3, 4, 5, 6
+ADAPT_STREAM, EVAL_STREAM, PPO_STREAM, BC_STREAM, OWN_STREAM, SOURCE_STREAM, START_STREAM = 1, 2, 3, 4, 5, 6, 7
 
 
 @dataclass

@@ -75,6 +75,9 @@ class ControllerSpec:
     ``Pipeline.episode``'s compaction; their indices in ``ControllerCarry.world``); 0: the batch is the whole
     episode.  Action noise and env keys are drawn for all ``worlds`` and each row takes its world's, so a
     world plays the same episode whichever other worlds share its batch.
+    record_starts: the carry holds a subgoal-start snapshot per world (``ControllerCarry.start_state``), taken
+    at the routing step of the first subgoal equal to its ``start_want`` row (the expert learner's start
+    states, ``moec_jax.adapt.starts``; issue #43).
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -92,6 +95,7 @@ class ControllerSpec:
     fail_capacity: int = 128
     copies: int = 1
     worlds: int = 0
+    record_starts: bool = False
 
     def __post_init__(self):
         if self.encoder not in enc_lib.ENCODERS:
@@ -144,6 +148,10 @@ class ControllerCarry:
     teacher TeacherState when ``spec.policy == "teacher"`` (else None); slot_mask ``[N, K]`` bool the
     memory slots each world may be routed to (on top of ``memory.valid``; None: every live slot); world
     ``[N]`` i32 each row's index among the episode's ``spec.worlds`` worlds (None: row r is world r).
+    With ``spec.record_starts`` (else None): start_want ``[N, 3]`` i32 the subgoal row whose start to snapshot
+    (-1: none), start_state EnvState ``[N]`` the world at the routing step of the first subgoal equal to it
+    (where its key z was taken; zeros until then), start_z ``[N, D]`` that key, start_at ``[N]`` i32 the
+    world's step counter there (-1: not reached yet).
     """
 
     state: EnvState
@@ -174,6 +182,10 @@ class ControllerCarry:
     teacher: Any = None
     slot_mask: Any = None
     world: Any = None
+    start_want: Any = None
+    start_state: Any = None
+    start_z: Any = None
+    start_at: Any = None
 
 
 # Carry fields of the whole episode (no world axis): the failure buffer and the per-slot context sums.
@@ -283,7 +295,10 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         fail_row=jnp.zeros((spec.fail_capacity, 3), jnp.int32),
         fail_z=jnp.zeros((spec.fail_capacity, embed_dim), jnp.float32),
         fail_world=jnp.full((spec.fail_capacity,), -1, jnp.int32), fail_n=jnp.int32(0), slot_z_sum=jnp.zeros((spec.moec.capacity, embed_dim), jnp.float32),
-        slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts)
+        slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts,
+        **(dict(start_want=jnp.full((n, 3), -1, jnp.int32), start_state=jax.tree.map(jnp.zeros_like, state),
+                start_z=jnp.zeros((n, embed_dim), jnp.float32), start_at=jnp.full((n,), -1, jnp.int32))
+           if spec.record_starts else {}))
 
 
 def _encode_selected(carry: ControllerCarry, params: EnvParams, cp: ControllerParams, sel, spec: ControllerSpec):
@@ -355,6 +370,14 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # context to the slot's z_bar sums.
     need = (started | (carry.pending & motor)) & ~carry.done
     cache, z, pending, z_sum, z_n = _route(carry, memory, cp, need, rows, spec, params)
+    starts = {}
+    if carry.start_want is not None:  # the subgoal-start snapshot: this (pre-step) state, where z was taken
+        hit = need & ~pending & (carry.start_at < 0) & jnp.all(rows == carry.start_want, axis=-1)
+        starts = dict(start_state=jax.lax.cond(hit.any(), lambda: jax.tree.map(
+                          lambda a, b: jnp.where(_bcast(hit, a), a, b), state, carry.start_state),
+                          lambda: carry.start_state),
+                      start_z=jnp.where(hit[:, None], z, carry.start_z),
+                      start_at=jnp.where(hit, state.step, carry.start_at))
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
     logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)
@@ -407,7 +430,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
         planning=carry.planning + (failed & live & (psi == 0)), control=carry.control + (control & live),
         fail_state=fail_state, fail_row=fail_row, fail_z=fail_z, fail_world=fail_world,
         fail_n=carry.fail_n + jnp.sum(control).astype(jnp.int32),
-        slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state)
+        slot_z_sum=z_sum, slot_z_n=z_n, teacher=teacher_state, **starts)
     # What the card and the per-context reports read: the subgoal row, the routed head's entropy
     # (nats), light and the feet's height at the state the action was chosen in.
     entropy = dagger.masked_entropy(logits)

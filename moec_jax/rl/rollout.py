@@ -183,14 +183,15 @@ def random_policy(params, key, ps, state, obs, cond):
 
 # --------------------------------------------------------------------------- host-side driver
 def run_episodes(step_chunk: Callable, carry, key: jax.Array, horizon: int, chunk: int,
-                 progress=None, key_of=None, on_chunk: Callable | None = None):
+                 progress=None, key_of=None, on_chunk: Callable | None = None, stop: Callable | None = None):
     """The host side of every evaluation: call a jitted ``step_chunk(key, carry)`` (``chunk`` steps
     each) until every world is done (``carry.done`` all true) or ``horizon`` steps have run.
 
     ``key_of(key, i)`` derives chunk ``i``'s key (default ``fold_in(key, i)``); ``progress``: a
     callable taking steps done.  With ``on_chunk``, ``step_chunk`` returns ``(carry, aux)`` (e.g. the
     controller scan's trace) and ``on_chunk(carry, aux)`` sees every chunk's (the MoEC evaluation's
-    expert-episode bookkeeping)."""
+    expert-episode bookkeeping).  ``stop(carry)``: also end after a chunk where it is true (the subgoal-start
+    snapshots, ``Pipeline.subgoal_starts``)."""
     key_of = key_of or jax.random.fold_in
     done = 0
     for i in range(-(-horizon // chunk)):
@@ -203,7 +204,7 @@ def run_episodes(step_chunk: Callable, carry, key: jax.Array, horizon: int, chun
         done += chunk
         if progress is not None:
             progress(chunk)
-        if bool(np.asarray(carry.done).all()):
+        if bool(np.asarray(carry.done).all()) or (stop is not None and stop(carry)):
             break
     if progress is not None and done < horizon:
         progress(horizon - done)

@@ -21,7 +21,10 @@
 * After an episode ends: ``reset_to="fresh"`` generates a new world with ``VecEnv``'s reset policy
   (``"optimistic"``: at most N/64 new worlds per step, the rest copy those; or ``"full"``), or
   ``reset_to="initial"`` restores world ``i``'s saved state ``initial_states[i]`` (the failure
-  point of Sec. 3.3: training resumes from the failure context).
+  point of Sec. 3.3: training resumes from the failure context).  Given a *bank* ``initial_states``
+  ``[N, S]`` instead, world ``i`` starts its ``e``-th episode from ``initial_states[i, e % S]``, so its
+  first S episodes are S different worlds (each with its own cap, ``limits [N, S]``; ours, issue #43: a
+  head then learns its subgoal's context rather than one world).
 
 ``step`` returns the episode's *final* observation next to the observation the policy acts on
 next (the new episode's first one for finished worlds), so PPO can bootstrap truncated episodes
@@ -50,7 +53,10 @@ class SubgoalCarry:
     """state EnvState [N]; params EnvParams [N]; subgoal i32 [N, 3]; ep_len i32 [N];
     initial / initial_obs: saved states [N] and their observations (None unless reset_to='initial');
     limit i32 [N]: each world's episode length cap (None: ``SubgoalEnv.episode_steps`` for all);
-    visits i32 [N, X, Y, Z]: this episode's visits per cell (None unless ``novelty_coef > 0``)."""
+    visits i32 [N, X, Y, Z]: this episode's visits per cell (None unless ``novelty_coef > 0``);
+    with a bank of S start states per world (``init``'s ``initial_states [N, S]``): initial / initial_obs
+    ``[N, S]``, bank_limit i32 ``[N, S]`` each start's cap and draws i32 ``[N]`` the episodes begun so far
+    (the next one starts from slot ``draws % S``); None otherwise."""
 
     state: EnvState
     params: EnvParams
@@ -60,6 +66,8 @@ class SubgoalCarry:
     initial_obs: Optional[Observation] = None
     limit: Optional[jax.Array] = None
     visits: Optional[jax.Array] = None
+    bank_limit: Optional[jax.Array] = None
+    draws: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -116,11 +124,14 @@ class SubgoalEnv:
     def init(self, key: jax.Array, params: EnvParams, subgoal, initial_states: Optional[EnvState] = None,
              limits=None):
         """-> (SubgoalCarry, obs [N]).  ``params`` leaves [N, ...]; ``subgoal`` i32 [N, 3] (or [3], broadcast);
-        ``initial_states`` EnvState [N] to start from (default: fresh worlds); ``limits`` i32 [N] (or a
-        scalar): per-world episode caps instead of ``episode_steps`` (e.g. each subgoal's failure budget)."""
+        ``initial_states`` EnvState [N] to start from (default: fresh worlds), or with ``reset_to="initial"`` a
+        bank EnvState [N, S] (world i's episode e starts from ``[i, e % S]``); ``limits`` i32 [N] (or a
+        scalar; ``[N, S]`` with a bank): per-world episode caps instead of ``episode_steps`` (e.g. each
+        subgoal's failure budget)."""
         n = self.num_envs
         subgoal = jnp.broadcast_to(jnp.asarray(subgoal, jnp.int32), (n, 3))
-        limit = None if limits is None else jnp.broadcast_to(jnp.asarray(limits, jnp.int32), (n,))
+        bank = initial_states is not None and initial_states.pos.ndim == 3  # [N, S] start states per world
+        limit = None if limits is None or bank else jnp.broadcast_to(jnp.asarray(limits, jnp.int32), (n,))
         lead = jax.tree.leaves(params)[0].shape[:1]
         if lead != (n,):
             raise ValueError(f"params must be batched with leading axis num_envs={n} (use envs.batch_params); got {lead}")
@@ -134,6 +145,20 @@ class SubgoalEnv:
         lead = initial_states.pos.shape[:1]
         if lead != (n,):
             raise ValueError(f"initial_states must hold num_envs={n} worlds; got leading axis {lead}")
+        if bank:
+            if self.reset_to != "initial":
+                raise ValueError("a bank of initial_states [N, S] needs reset_to='initial'")
+            S = initial_states.pos.shape[1]
+            flat = lambda t: jax.tree.map(lambda x: x.reshape((n * S,) + x.shape[2:]), t)  # noqa: E731
+            p_flat = jax.tree.map(lambda x: jnp.repeat(x, S, axis=0), params)
+            bank_obs = jax.tree.map(lambda x: x.reshape((n, S) + x.shape[1:]),
+                                    observe_states(flat(initial_states), p_flat, self.sp))
+            bank_limit = (jnp.full((n, S), self.episode_steps, jnp.int32) if limits is None
+                          else jnp.broadcast_to(jnp.asarray(limits, jnp.int32), (n, S)))
+            first = lambda t: jax.tree.map(lambda x: x[:, 0], t)  # noqa: E731
+            return SubgoalCarry(first(initial_states), params, subgoal, jnp.zeros((n,), jnp.int32), initial_states,
+                                bank_obs, bank_limit[:, 0], visits, bank_limit,
+                                jnp.ones((n,), jnp.int32)), first(bank_obs)
         obs = observe_states(initial_states, params, self.sp)
         keep = self.reset_to == "initial"
         return SubgoalCarry(initial_states, params, subgoal, jnp.zeros((n,), jnp.int32),
@@ -167,7 +192,17 @@ class SubgoalEnv:
         truncated = ~terminated & (ep_len >= cap)
         done = terminated | truncated
         out = StepOut(reward, terminated, truncated, done_sub, ts.observation)
-        if self.reset_to == "initial":
+        limit = carry.limit
+        draws = carry.draws
+        if self.reset_to == "initial" and draws is not None:  # the next start of each world's bank
+            rows = jnp.arange(done.shape[0])
+            slot = draws % carry.bank_limit.shape[1]
+            pick = lambda t: jax.tree.map(lambda x: x[rows, slot], t)  # noqa: E731
+            state = _where(done, pick(carry.initial), state)
+            obs = _where(done, pick(carry.initial_obs), ts.observation)
+            limit = jnp.where(done, carry.bank_limit[rows, slot], limit)
+            draws = draws + done.astype(jnp.int32)
+        elif self.reset_to == "initial":
             state = _where(done, carry.initial, state)
             obs = _where(done, carry.initial_obs, ts.observation)
         else:
@@ -183,5 +218,5 @@ class SubgoalEnv:
             obs = ts.observation
         if visits is not None:  # a new episode counts its cells afresh
             visits = jnp.where(done[:, None, None, None], 0, visits)
-        carry = carry.replace(state=state, ep_len=jnp.where(done, 0, ep_len), visits=visits)
+        carry = carry.replace(state=state, ep_len=jnp.where(done, 0, ep_len), visits=visits, limit=limit, draws=draws)
         return carry, obs, out

@@ -230,6 +230,32 @@ def test_subgoal_env_caps_each_world_at_its_own_limit(sp, jit_reset, params):
     np.testing.assert_array_equal(np.asarray(carry.ep_len), [0, 1])
 
 
+def test_subgoal_env_bank_starts_each_episode_from_the_next_world(sp, jit_reset, params):
+    """A bank ``initial_states [N, S]`` (issue #43): world i's episode e starts from ``bank[i, e % S]`` with that
+    start's own cap (``limits [N, S]``), so its first S episodes are S different worlds."""
+    from envs import actions as A
+    from moec_jax.rl.subgoal_env import SubgoalEnv
+    env = SubgoalEnv(2, sp, reset_to="initial", episode_steps=100)
+    worlds = [jit_reset(jax.random.PRNGKey(10 + i), params)[0] for i in range(6)]
+    bank = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((2, 3) + xs[0].shape), *worlds)
+    p2 = jax.tree.map(lambda x: jnp.stack([x, x]), params)
+    row = tasks.subgoal_row("mine", "diamond", 1)  # not reachable in these steps
+    caps = jnp.array([[1, 2, 1], [2, 2, 2]])
+    carry, obs = env.init(jax.random.PRNGKey(1), p2, row, initial_states=bank, limits=caps)
+    step = jax.jit(env.step)
+    which = lambda c: [next(k for k in range(6) if np.array_equal(np.asarray(c.state.blocks[i]),  # noqa: E731
+                                                                   np.asarray(worlds[k].blocks))) for i in range(2)]
+    starts = [which(carry)]
+    for t in range(5):
+        carry, _, out = step(jax.random.PRNGKey(t), carry, jnp.full((2,), A.NOOP, jnp.int32))
+        starts.append(which(carry) if bool(out.truncated.any()) else None)
+    # world 0: caps 1, 2, 1 -> restarts after steps 1, 3, 4, 5 from slots 1, 2, 0, 1 (worlds 1, 2, 0, 1)
+    assert [s[0] for s in starts if s is not None][:1] == [0] and starts[1][0] == 1 and starts[3][0] == 2
+    assert starts[4][0] == 0 and starts[5][0] == 1
+    assert starts[2][1] == 4 and starts[4][1] == 5  # world 1: every second step, slots 1, 2
+    np.testing.assert_array_equal(np.asarray(carry.draws), [5, 3])
+
+
 def test_subgoal_env_death_penalty_only_on_the_dying_step(sp, jit_reset, params):
     """``death_penalty`` (not in the paper, off by default): world 0 stands in lava with 4 health and dies on the
     first step (reward -0.5 there, terminated); world 1 with full health takes lava damage and lives (reward 0);

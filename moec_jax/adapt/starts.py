@@ -1,0 +1,70 @@
+"""Start states of a new expert drawn from its failure's context (issue #43; ours, not the paper's).
+
+Sec. 3.3 trains a new head from the failure point C_fail.  A head so trained learns C_fail's *world*; routing
+sends it to the *start* of its subgoal (where its key z was taken) in new worlds of the same context.  So with
+``ppo_starts="subgoal_start"`` a head's PPO worlds and its own-context check start where it will act: fresh worlds
+of the failing world's task and context (its EnvParams: biome, time of day, inventory, rates), each with a new
+reset key, played by the current controller until the failing subgoal starts, and snapshot at that routing step
+(``Pipeline.subgoal_starts``; ``ControllerCarry.start_state``).
+
+This module holds the host-side bookkeeping: which generated worlds go to the held-out check and which to the
+PPO bank (disjoint), and how a bank is laid out over the PPO worlds (``SubgoalEnv``'s bank ``[N, S]``)."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def split_starts(reached, context, n_contexts: int, own_copies: int, bank: int) -> list[dict]:
+    """Per context, which generated worlds (indices into ``reached``) serve which purpose.
+
+    reached: bool ``[T]``, a generated world reached its subgoal's start; context: i32 ``[T]`` its context
+    (0 ... n_contexts - 1); own_copies: worlds per held-out set; bank: PPO start worlds wanted (0: none).
+
+    The first ``own_copies`` worlds that reached the start are the ``decide_start`` set, the next ``own_copies``
+    the ``start`` (report) set, the rest the PPO bank: three disjoint sets of worlds.  With fewer worlds than
+    that, the held-out sets keep two thirds of them (each set cycling its worlds) and the bank the rest; a bank
+    with no world of its own is empty (``bank`` entries ``[]``: the head trains on C_fail alone).  A context
+    with no world that reached the start gets empty lists (its check falls back to copies of C_fail).
+
+    Returns per context {"decide_start": [own_copies], "start": [own_copies], "bank": [<= bank], "reached": int}.
+    """
+    reached, context = np.asarray(reached, bool), np.asarray(context)
+    out = []
+    for j in range(n_contexts):
+        hits = np.flatnonzero(reached & (context == j))
+        h = hits.size
+        if h == 0:
+            out.append({"decide_start": [], "start": [], "bank": [], "reached": 0})
+            continue
+        need = 2 * own_copies + (1 if bank else 0)
+        held_n = 2 * own_copies if h >= need else max(1, (2 * h) // 3) if bank else h
+        held, rest = hits[:held_n], hits[held_n:]
+        half = max(1, held_n // 2)
+        dec, rep = held[:half], held[half:] if held_n > 1 else held
+        out.append({"decide_start": [int(dec[i % dec.size]) for i in range(own_copies)],
+                    "start": [int(rep[i % rep.size]) for i in range(own_copies)],
+                    "bank": [int(x) for x in rest[:bank]] if bank else [], "reached": int(h)})
+    return out
+
+
+def bank_layout(envs: int, cfail_envs: int, slots: int, bank_size: int) -> np.ndarray:
+    """i32 ``[envs, slots]``: which start each PPO world's episodes begin from, ``-1`` for C_fail and ``b`` for
+    bank entry b of ``bank_size``.  The first ``cfail_envs`` worlds restart at C_fail every episode (Sec. 3.3);
+    bank world i's episode e starts from entry ``(i + e * (envs - cfail_envs)) % bank_size``, so the bank's
+    entries are spread over the first episodes of all its worlds before any repeats.  An empty bank: C_fail."""
+    out = np.full((envs, slots), -1, np.int32)
+    e_b = envs - cfail_envs
+    if bank_size and e_b:
+        i, e = np.meshgrid(np.arange(e_b), np.arange(slots), indexing="ij")
+        out[cfail_envs:] = (i + e * e_b) % bank_size
+    return out
+
+
+def distinct_seen(layout: np.ndarray, draws: np.ndarray) -> int:
+    """Distinct start worlds a head's PPO episodes began from: ``layout`` ``[E, S]`` (``bank_layout``), ``draws``
+    i32 ``[E]`` episodes begun per world (``SubgoalCarry.draws``; world i began from slots ``0 ... min(draws_i,
+    S) - 1``, then cycled).  C_fail (``-1``) counts as one world."""
+    seen = set()
+    for i in range(layout.shape[0]):
+        seen.update(int(x) for x in layout[i, :min(int(draws[i]), layout.shape[1])])
+    return len(seen)
