@@ -178,7 +178,8 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     out["own_context"] = own_context_summary(adaptation)
     first = first_expert_pooled(evals, adaptation)
     out["experts"] = [{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
-                                              "fresh_after", "inserted", "eval_episodes", "eval_successes",
+                                              "fresh_after", "start_before", "start_after", "ppo_distinct_starts",
+                                              "inserted", "eval_episodes", "eval_successes",
                                               "eval_vs_base", "first_vs_base")}
                       for r in expert_rows(adaptation, evals.get("moec"), expert_attribution(evals), first)]
     if first is not None:
@@ -258,6 +259,8 @@ def expert_rows(adaptation: dict, evaluation: dict | None = None, attribution: d
                          "ppo_episode_cap": ppo.get("episode_cap"), "ppo_curve": curve,
                          "own_before": t.get("own_before"), "own_after": t.get("own_after"),
                          "fresh_before": own.get("fresh", {}).get("base"), "fresh_after": own.get("fresh", {}).get("expert"),
+                         "start_before": own.get("start", {}).get("base"), "start_after": own.get("start", {}).get("expert"),
+                         "start_worlds": t.get("start_worlds"), "ppo_distinct_starts": ppo.get("distinct_starts"),
                          "budget": own.get("budget"), **_own_deaths(own)})
             if t.get("slot") is not None:
                 holder[t["slot"]] = len(rows) - 1
@@ -281,7 +284,8 @@ def _own_deaths(own: dict) -> dict:
     (``own["deaths"]``, recorded since the own-context check counts them; None for older runs)."""
     d = own.get("deaths") or {}
     return {"own_deaths_before": d.get("report", {}).get("base"), "own_deaths_after": d.get("report", {}).get("expert"),
-            "fresh_deaths_before": d.get("fresh", {}).get("base"), "fresh_deaths_after": d.get("fresh", {}).get("expert")}
+            "fresh_deaths_before": d.get("fresh", {}).get("base"), "fresh_deaths_after": d.get("fresh", {}).get("expert"),
+            "start_deaths_before": d.get("start", {}).get("base"), "start_deaths_after": d.get("start", {}).get("expert")}
 
 
 def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: dict | None = None,
@@ -322,12 +326,19 @@ def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: 
 
     cols = first is not None
     deaths = any(r["own_deaths_before"] is not None for r in rows)
+    at_start = any(r.get("start_before") is not None for r in rows)
+    if at_start:  # issue #43's check: the fresh column holds the held-out worlds at the subgoal's start
+        rows = [{**r, "fresh_before": r["start_before"], "fresh_after": r["start_after"],
+                 "fresh_deaths_before": r["start_deaths_before"], "fresh_deaths_after": r["start_deaths_after"]}
+                for r in rows]
 
     def died(r):
         return (f"{f(r['own_deaths_before'])} -> {f(r['own_deaths_after'])} / "
                 f"{f(r['fresh_deaths_before'])} -> {f(r['fresh_deaths_after'])}")
     lines = ["Success % of the base head -> the new head on held-out copies of the failure state (report set) and "
-             "on fresh worlds of the same context; each within the subgoal's failure budget. PPO curve: mean success "
+             + ("on held-out new worlds of the same task and context played to the failing subgoal's start (the "
+                "'fresh' column; disjoint from the head's PPO worlds)" if at_start else
+                "on fresh worlds of the same context") + "; each within the subgoal's failure budget. PPO curve: mean success "
              "of the finished PPO episodes per quarter of the updates. Routed: subgoal episodes MoEC's evaluation "
              "routed to the head (its success, its steps). Its worlds: the evaluation worlds that ran the head, "
              "solved by MoEC vs by the base controller on the same worlds and noise (+wins/-losses, exact McNemar p; "
@@ -349,12 +360,14 @@ def expert_table(adaptation: dict, evaluation: dict | None = None, attribution: 
     s = own_context_summary(adaptation)
     if "inserted" in s:
         i = s["inserted"]
+        fk, fw = ("start", "at the subgoal's start") if "start_before" in i else ("fresh", "fresh worlds")
         lines += ["", f"Inserted heads ({i['n']}): own context {100 * i['own_before']:.1f}% -> {100 * i['own_after']:.1f}% "
-                  f"({i['gain_points']:+.1f} points), fresh worlds {100 * i['fresh_before']:.1f}% -> "
-                  f"{100 * i['fresh_after']:.1f}%."
+                  f"({i['gain_points']:+.1f} points), {fw} {100 * i[fk + '_before']:.1f}% -> "
+                  f"{100 * i[fk + '_after']:.1f}%" + (f" ({i['subgoal_start']:+.1f} points)." if fk == "start" else ".")
                   + (f" Died within the budget: own context {100 * i['own_deaths_before']:.1f}% -> "
-                     f"{100 * i['own_deaths_after']:.1f}%, fresh worlds {100 * i['fresh_deaths_before']:.1f}% -> "
-                     f"{100 * i['fresh_deaths_after']:.1f}%." if "own_deaths_before" in i else "")]
+                     f"{100 * i['own_deaths_after']:.1f}%, {fw} {100 * i[fk + '_deaths_before']:.1f}% -> "
+                     f"{100 * i[fk + '_deaths_after']:.1f}%." if "own_deaths_before" in i and fk + "_deaths_before" in i
+                     else "")]
     return "\n".join(lines)
 
 
@@ -376,22 +389,29 @@ def attribution_note(evals: dict) -> list[str]:
             ""]
 
 
+OWN_KEYS = ("own_before", "own_after", "fresh_before", "fresh_after", "start_before", "start_after")
+DEATH_KEYS = ("own_deaths_before", "own_deaths_after", "fresh_deaths_before", "fresh_deaths_after",
+              "start_deaths_before", "start_deaths_after")
+
+
 def own_context_summary(adaptation: dict) -> dict:
-    """Mean own-context success of the base head and of the new heads on the report copies (and the
-    fresh worlds), over every trained head and over the inserted ones; with the mean death rates on the same
-    copies where the run records them."""
+    """Mean own-context success of the base head and of the new heads on the report copies of C_fail and on the
+    fresh worlds of the context (``fresh``: new worlds at the spawn; ``start``: held-out worlds at the subgoal's
+    start, ``adapt.ppo_starts=subgoal_start``, issue #43), over every trained head and over the inserted ones;
+    ``gain_points`` on the C_fail copies and ``subgoal_start`` (expert minus base at the subgoal's start, points)
+    where recorded; with the mean death rates on the same copies where the run records them."""
     rows = [r for r in expert_rows(adaptation) if r["own_before"] is not None]
     out = {"heads": len(rows)}
     for name, sel in (("all", rows), ("inserted", [r for r in rows if r["inserted"]])):
         if sel:
-            out[name] = {"n": len(sel), "own_before": float(np.mean([r["own_before"] for r in sel])),
-                         "own_after": float(np.mean([r["own_after"] for r in sel])),
-                         "fresh_before": float(np.mean([r["fresh_before"] for r in sel])),
-                         "fresh_after": float(np.mean([r["fresh_after"] for r in sel]))}
+            out[name] = {"n": len(sel), **{k: float(np.mean([r[k] for r in sel])) for k in OWN_KEYS
+                                           if all(r.get(k) is not None for r in sel)}}
             out[name]["gain_points"] = 100 * (out[name]["own_after"] - out[name]["own_before"])
+            if "start_after" in out[name]:
+                out[name]["subgoal_start"] = 100 * (out[name]["start_after"] - out[name]["start_before"])
             if all(r["own_deaths_before"] is not None for r in sel):  # runs that record the copies' deaths
-                out[name].update({k: float(np.mean([r[k] for r in sel])) for k in (
-                    "own_deaths_before", "own_deaths_after", "fresh_deaths_before", "fresh_deaths_after")})
+                out[name].update({k: float(np.mean([r[k] for r in sel])) for k in DEATH_KEYS
+                                  if all(r.get(k) is not None for r in sel)})
     return out
 
 

@@ -173,9 +173,12 @@ def pool(runs: list[tuple[dict, dict]]) -> dict:
             entry["deaths"] = {v: sum_counts([d[v] for d in dead]) for v in dead[0] if all(v in d for d in dead)}
         own = [r["summary"].get("own_context", {}).get("inserted", {}) for _, r in runs]
         entry["own_context_gain_points"] = [o.get("gain_points") for o in own]
-        if own and all("own_deaths_before" in o for o in own):  # runs whose own-context check counts deaths
-            entry["own_context_deaths"] = {k: [o[k] for o in own] for k in (
-                "own_deaths_before", "own_deaths_after", "fresh_deaths_before", "fresh_deaths_after")}
+        if own and all("subgoal_start" in o for o in own):  # issue #43's check: the gain at the subgoal's start
+            entry["own_context_subgoal_start"] = [o["subgoal_start"] for o in own]
+        fk = "start" if own and all("start_deaths_before" in o for o in own) else "fresh"
+        if own and all("own_deaths_before" in o and fk + "_deaths_before" in o for o in own):
+            entry["own_context_deaths"] = {k.replace(fk + "_", "fresh_"): [o[k] for o in own] for k in (
+                "own_deaths_before", "own_deaths_after", fk + "_deaths_before", fk + "_deaths_after")}
         entry["merges"] = [r["summary"].get("merges") for _, r in runs]
         out["protocols"][p] = entry
     by_tag = own_context_by_tag([r.get("adaptation", {}) for _, r in runs])
@@ -202,11 +205,20 @@ def own_context_by_tag(adaptations: list[dict]) -> dict | None:
         out.setdefault(tag, [])
         if t.get("inserted"):
             out[tag].append(t["own"])
-    keys = (("report", "report"), ("report_deaths", "report"), ("fresh", "fresh"), ("fresh_deaths", "fresh"))
+    keys = (("report", "report"), ("report_deaths", "report"), ("fresh", "fresh"), ("fresh_deaths", "fresh"),
+            ("start", "start"), ("start_deaths", "start"))
     mean = lambda owns, k, s, h: (float(np.mean([(o["deaths"] if k.endswith("deaths") else o)[s][h] for o in owns]))  # noqa: E731
                                   if owns else None)
+    has = lambda owns, s: all(s in o for o in owns)  # noqa: E731
+
+    def at_start(owns):  # issue #43: each inserted head's gain at the subgoal's start (held-out worlds), points
+        gains = [100 * (o["start"]["expert"] - o["start"]["base"]) for o in owns]
+        return {"gain_points": float(np.mean(gains)) if gains else None,
+                "heads_gaining_15": int(sum(g >= 15 for g in gains))}
+
     return {tag: {"trained": trained[tag], "heads": len(owns),
-                  **{k: {h: mean(owns, k, s, h) for h in ("base", "expert")} for k, s in keys}}
+                  **{k: {h: mean(owns, k, s, h) for h in ("base", "expert")} for k, s in keys if has(owns, s)},
+                  **({"subgoal_start": at_start(owns)} if owns and has(owns, "start") else {})}
             for tag, owns in sorted(out.items())}
 
 
@@ -301,6 +313,10 @@ def markdown(pooled: dict) -> str:
         if gains:
             lines.append(f"- Inserted experts' own-context gain per seed: {', '.join(f'{g:+.1f}' for g in gains)} points "
                          f"(mean {np.mean(gains):+.1f}); merges per seed: {e['merges']}.")
+        if e.get("own_context_subgoal_start"):
+            g = e["own_context_subgoal_start"]
+            lines.append(f"- Inserted experts' gain at the subgoal's start (held-out worlds of the context) per seed: "
+                         f"{', '.join(f'{x:+.1f}' for x in g)} points (mean {np.mean(g):+.1f}).")
         if "own_context_deaths" in e:
             d = {k: np.mean(v) for k, v in e["own_context_deaths"].items()}
             lines.append(f"- Inserted experts' copies that died within the budget (mean over seeds), base head -> "
@@ -313,13 +329,17 @@ def markdown(pooled: dict) -> str:
                   "the new head on the held-out copies of each head's failure state (report set) and on fresh worlds of "
                   "its context (`trained[].own` of each run). A gain on the copies that the fresh worlds do not match is "
                   "specific to C_fail's world, not its context (a reading: the held-out evaluation's worlds are fresh).", "",
+                  "Where the runs used `adapt.ppo_starts=subgoal_start`, the fresh columns are held-out new worlds of the "
+                  "context played to the subgoal's start, and the last column counts the inserted heads that gain at "
+                  "least 15 points there.", "",
                   "| tag | trained | inserted | own copies: success | own copies: died | fresh worlds: success | "
-                  "fresh worlds: died |", "|---|---:|---:|---:|---:|---:|---:|"]
+                  "fresh worlds: died | heads >= +15 at the start |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for tag, t in pooled["own_context_by_tag"].items():
+            fk = "start" if "start" in t else "fresh"  # issue #43's check: held-out worlds at the subgoal's start
             lines.append(f"| {tag} | {t.get('trained', '-')} | {t['heads']} | " + " | ".join(
-                f"{f(t[k]['base'])} -> {f(t[k]['expert'])}" if t["heads"] else "-"
-                for k in ("report", "report_deaths", "fresh", "fresh_deaths"))
-                + " |")
+                f"{f(t[k]['base'])} -> {f(t[k]['expert'])}" if t["heads"] and k in t else "-"
+                for k in ("report", "report_deaths", fk, fk + "_deaths"))
+                + f" | {t['subgoal_start']['heads_gaining_15'] if 'subgoal_start' in t else '-'} |")
         lines.append("")
     lines.append(f"Wall time per run: {', '.join(f'{w:.0f} s' for w in pooled['wall_s'])}.")
     return "\n".join(lines) + "\n"
