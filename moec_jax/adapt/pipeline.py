@@ -74,6 +74,14 @@ class PipelineConfig:
     ppo_critic_warmup: the experts' first PPO updates that train only the head's value branch (``PPOConfig.critic_warmup``;
     not in the paper, 0: off); ppo_normalize_advantages: PPO's per-minibatch advantage normalisation (not in the paper;
     PureJaxRL's default, on);
+    ppo_starts (issue #43; ours): where a new head's PPO episodes and its own-context check's fresh sets start.
+    ``"spawn"``: ``ppo_envs - ppo_fresh_starts`` copies of C_fail and fresh worlds of its context at the spawn,
+    each world restarting where it began (until issue #43); ``"subgoal_start"``: fresh worlds of the failing
+    world's task and context played by the current controller to the failing subgoal's start and snapshot at its
+    routing step (``Pipeline.subgoal_starts``, ``start_worlds`` per head): ``ppo_cfail_share`` of the PPO worlds
+    restart at C_fail, the others begin each episode in the next of ``ppo_start_bank`` such worlds (a bank of
+    ``bank_slots`` per PPO world), and the check's ``start`` / ``decide_start`` sets are ``own_copies`` other ones
+    each (disjoint from the bank); the decision reads ``decide_start``;
     own_compact_min: between calls the own-context check drops its decided copies (success, death or budget
     spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); every copy draws
     its noise from its own key, so its outcome is the full batch's, bitwise on XLA's CPU backend (tested; on other
@@ -336,7 +344,7 @@ class Pipeline:
         return np.array([failure_lib.subgoal_budget(self.cfg.failure, r, int(m))
                          for r, m in zip(rows.reshape(-1, 3), meas)], np.int64).reshape(lead)
 
-    def subgoal_starts(self, key, worlds: Worlds, world_ids, rows, memory, per_context: int) -> dict:
+    def subgoal_starts(self, key, worlds: Worlds, world_ids, rows, memory, per_context: int, progress=None) -> dict:
         """Fresh worlds of each failing world's task and context, played to the failing subgoal's start (issue #43).
 
         For context j (``world_ids[j]``: its world in ``worlds``, ``rows[j]`` its subgoal row), ``per_context``
@@ -345,7 +353,7 @@ class Pipeline:
         (``memory``; nothing is learnt) in batches of the pipeline's n worlds, each until every world of the batch
         has routed its first subgoal equal to its row or is done; each world is snapshot at that routing step
         (``ControllerCarry.start_state``, where its key was taken).  The judge's verdicts of these episodes are
-        not logged (they are not the run's).
+        not logged (they are not the run's).  progress: called with 1 after each batch, or None.
 
         -> {"states": EnvState [T], "reached": bool [T], "z": f32 [T, D], "context": i32 [T], "step": i32 [T],
         "episodes": batches played, "env_steps": their steps}, T = len(world_ids) * per_context (a world that
@@ -366,6 +374,8 @@ class Pipeline:
                         None if worlds.contexts is None else [worlds.contexts[i] for i in w])
             res = self.episode(jax.random.fold_in(key, b), wb, memory, start_want=rows[ctx[sel]],
                                stage="subgoal starts")
+            if progress is not None:
+                progress(1)
             k = min(self.n, T - i0)
             c = res.carry
             parts.append(jax.device_get((jax.tree.map(lambda x: x[:k], c.start_state), c.start_at[:k], c.start_z[:k])))

@@ -197,15 +197,18 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     idx = np.asarray(chosen + [0] * (B - len(chosen)))  # fixed B rows: one compiled shape
     init_heads = pipe._init_heads(memory, g[idx], carry.fail_z[idx], pipe.base_params["head"]) if chosen else None
     heads, trained = [], []
-    bank = held = split = None
+    bank = held = split = gen = None
     if chosen:  # head-only PPO of every new expert at once, vmapped over the B stacked heads
         keys = jnp.stack([stream_key(seed, PPO_STREAM, r, j) for j in range(B)])
         states_b = jax.tree.map(lambda x: x[idx], carry.fail_state)
         params_b = jax.tree.map(lambda x: x[fail_world[idx]], worlds.params)
         t0 = time.perf_counter()
         if cfg.ppo_starts == "subgoal_start":  # issue #43: start where the head will act, in new worlds
-            bank, held, split, gen = subgoal_start_sets(pipe, stream_key(seed, START_STREAM, r), worlds, memory,
-                                                        fail_world[idx], rows[idx], states_b, len(chosen))
+            batches = -(-len(chosen) * cfg.start_worlds // pipe.n)
+            with _bar(bars, f"round {r}: worlds to the subgoal starts", batches, "batch") as bar:
+                bank, held, split, gen = subgoal_start_sets(pipe, stream_key(seed, START_STREAM, r), worlds, memory,
+                                                            fail_world[idx], rows[idx], states_b, len(chosen),
+                                                            progress=None if bar is None else bar.update)
             env_steps += gen["env_steps"]
             wall["subgoal_starts"], t0 = time.perf_counter() - t0, time.perf_counter()
         with _bar(bars, f"round {r}: PPO of {len(chosen)} experts", len(chosen) * cfg.ppo_updates, "update") as bar:
@@ -294,6 +297,9 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
         "distinct_candidates": len(chosen), "trained": trained, "mono": mono_metrics,
         "wall_s": {k: round(v, 1) for k, v in wall.items()},
         "inserted": inserted_slots, "merges": merges, "consolidation_passes": passes,
+        **({"subgoal_starts": {"batches": gen["episodes"], "env_steps": gen["env_steps"],
+                               "played": int(gen["reached"].size), "reached": int(gen["reached"].sum())}}
+           if gen is not None else {}),
         "experts": int(np.asarray(memory.valid).sum()),
         # Eq. 23's two gates for the closest same-subgoal pairs at the end of the round (why merges did not happen).
         "merge_gates": [{"subgoal": content.TAG_NAMES[x["g"]], **{k: v for k, v in x.items() if k != "g"}}
@@ -306,7 +312,7 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
     return st
 
 
-def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, rows, cfail, n: int):
+def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, rows, cfail, n: int, progress=None):
     """Issue #43's start states for the B contexts of a round's new heads (the first ``n`` real): fresh worlds of
     each failing world's task and context played to the failing subgoal's start (``Pipeline.subgoal_starts``,
     ``start_worlds`` per context), split into the held-out check's two sets and the PPO bank
@@ -317,7 +323,8 @@ def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, r
     split: per real context ``split_starts``' dict, the generation's dict)."""
     cfg = pipe.cfg
     B = int(np.shape(rows)[0])
-    gen = pipe.subgoal_starts(key, worlds, np.asarray(world_ids)[:n], np.asarray(rows)[:n], memory, cfg.start_worlds)
+    gen = pipe.subgoal_starts(key, worlds, np.asarray(world_ids)[:n], np.asarray(rows)[:n], memory, cfg.start_worlds,
+                              progress=progress)
     bank_n = cfg.ppo_start_bank if cfg.ppo_cfail_envs < cfg.ppo_envs else 0
     split = starts_lib.split_starts(gen["reached"], gen["context"], n, cfg.own_copies, bank_n)
     T = int(gen["reached"].size)
