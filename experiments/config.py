@@ -168,8 +168,13 @@ class RunConfig:
     # own_compact_min = 128: the own-context check's decided copies leave its batch: the same outcomes on round 0's
     # 1024 copies, 2.3x faster, 1.2x on a first call that compiles the smaller batches
     # (benchmarks/results/own_compaction.jsonl).
+    # ppo_starts = subgoal_start, ppo_cfail_share = 0 (issue #43): a new head trains and is checked on fresh worlds of
+    # its failure's task and context played to the failing subgoal's start, where routing sends it, not on copies of
+    # C_fail.  The share was chosen on selection seed 100 by the mean gain of all trained heads at the subgoal's start
+    # (held-out worlds): share 0 +10.9 points, 1/16 +9.4, 1/2 +9.0; at share 0, 48 updates +8.6 and 4 critic-only
+    # warm-up updates +6.8, so neither (benchmarks/results/runs/headline/selection/, prereg.json beside it).
     adapt: PipelineConfig = PipelineConfig(moec=MoECConfig(), ppo_envs=16, ppo_updates=32, max_new_experts=8,
-                                           own_compact_min=128)
+                                           own_compact_min=128, ppo_starts="subgoal_start", ppo_cfail_share=0.0)
     study: StudyConfig = field(default_factory=StudyConfig)
 
     def __post_init__(self):

@@ -177,10 +177,11 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
     out["own_context"] = own_context_summary(adaptation)
     first = first_expert_pooled(evals, adaptation)
-    out["experts"] = [{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
-                                              "fresh_after", "start_before", "start_after", "ppo_distinct_starts",
-                                              "inserted", "eval_episodes", "eval_successes",
-                                              "eval_vs_base", "first_vs_base")}
+    out["experts"] = [{**{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
+                                                 "fresh_after", "inserted", "eval_episodes", "eval_successes",
+                                                 "eval_vs_base", "first_vs_base")},
+                       # the subgoal-start check (issue #43), where the run made it
+                       **{k: r[k] for k in ("start_before", "start_after", "ppo_distinct_starts") if r.get(k) is not None}}
                       for r in expert_rows(adaptation, evals.get("moec"), expert_attribution(evals), first)]
     if first is not None:
         out["first_expert"] = {k: first[k] for k in ("first_all", "first_agree")} | {

@@ -19,12 +19,14 @@ from moec_jax.infra import checks
 from moec_jax.infra.io import write_json
 
 
-def cut_off(evaluation: dict, cap: int) -> dict:
-    """Per long task of ``evaluation`` (a frozen evaluation's JSON, worlds task-major as in ``tasks``): worlds,
-    successes within its limit, within ``cap`` steps, and the limit it ran under; plus the totals."""
+def cut_off(evaluation: dict, cap: int, task_order: list[str]) -> dict:
+    """Per long task of ``evaluation`` (a frozen evaluation's JSON; its worlds task-major in the run's
+    ``task_order``, ``RunConfig.task_names``): worlds, successes within its limit, within ``cap`` steps, and the
+    limit it ran under; plus the totals."""
     steps, ok = evaluation["world_steps"], evaluation["world_success"]
     out, i = {}, 0
-    for name, t in evaluation["tasks"].items():
+    for name in task_order:
+        t = evaluation["tasks"][name]
         n = t["trials"]
         s, w = steps[i:i + n], ok[i:i + n]
         i += n
@@ -59,13 +61,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.cap < 1:
         ap.error(f"--cap={a.cap} must be >= 1")
+    if a.out:
+        checks.outputs(ap, files={"--out": (a.out, ".json")})
     path = pathlib.Path(a.run_dir) / "evals" / f"{a.variant}.json"
     if not path.is_file():
         ap.error(f"{path} does not exist: give a run directory with evals/{a.variant}.json")
-    if a.out:
-        checks.outputs(ap, files=[a.out])
+    from experiments import config as cfg_lib
     ev = json.loads(path.read_text())
-    res = cut_off(ev, a.cap) | {"run": str(a.run_dir), "variant": a.variant}
+    order = cfg_lib.load_run_config(a.run_dir).task_names()
+    res = cut_off(ev, a.cap, order) | {"run": str(a.run_dir), "variant": a.variant}
     print(markdown(res, a.variant))
     print(json.dumps(res))
     if a.out:

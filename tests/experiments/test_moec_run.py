@@ -20,7 +20,10 @@ TASKS = ("dirt", "wheat_seeds")
 SETTINGS = ["trials=2", "adapt_rounds=2", "adapt.chunk=50", "adapt.ppo_envs=4", "adapt.ppo_updates=1",
             "adapt.max_new_experts=2", "step_limit_short=150", "step_limit_long=150", "adapt.failure.budget=60",
             "adapt.failure.window=25", "adapt.failure.per_unit=0", "thresholds=manual", "adapt.moec.delta_novel=0.05",
-            "adapt.moec.delta_merge=0.877", "adapt.moec.consolidate_every=1", "adapt.insert=always"]
+            "adapt.moec.delta_merge=0.877", "adapt.moec.consolidate_every=1", "adapt.insert=always",
+            # the learner before issue #43 (C_fail copies and fresh worlds at the spawn): its own semantics are tested
+            # here, the subgoal-start learner in test_subgoal_starts.py
+            "adapt.ppo_starts=spawn"]
 
 
 @pytest.fixture(scope="module")
@@ -600,7 +603,8 @@ def test_padding_rows_do_not_change_the_real_experts(pipeline_and_worlds, jit_re
     keys = jax.random.split(jax.random.PRNGKey(7), B)
     heads = jax.tree.map(lambda x: jnp.stack([x] * B), pipe.base_params["head"])
     runners, limits = pipe.expert_runners(keys, heads, states, params, rows, n)
-    assert list(limits[n:]) == [PAD_EPISODE_CAP] * (B - n) and all(0 < c < PAD_EPISODE_CAP for c in limits[:n])
+    assert limits.shape == (B, pipe.cfg.ppo_envs)  # a cap per PPO world (each from its own start state)
+    assert (limits[n:] == PAD_EPISODE_CAP).all() and ((0 < limits[:n]) & (limits[:n] < PAD_EPISODE_CAP)).all()
     # a real row truncates within the rollout, so both versions run the batched bootstrap with different padding
     assert limits[:n].max() < pipe.cfg.moec.rollout_len
     old = runners.replace(env=runners.env.replace(limit=runners.env.limit.at[n:].set(1)))

@@ -134,3 +134,41 @@ def test_round_trains_on_the_bank_and_decides_on_held_out_starts(setup, monkeypa
             hd = {_hash(held, (j, s, e)) for s in range(2) for e in range(cfg.adapt.own_copies)}
             assert b and not b & hd  # the PPO bank and the held-out check share no world
     assert "subgoal_starts" in h["wall_s"]
+
+
+def test_decision_at_the_subgoal_start_reads_decide_start_alone():
+    """With the subgoal-start check the decision is the head's success on ``decide_start`` against the base head's
+    (strictly), the sign test on its paired copies; ``start`` (reported) and C_fail's copies do not decide."""
+    def own(dec, rep=(0.0, 1.0), outcomes=None):
+        o = {"decide": {"base": 0.0, "expert": 1.0}, "report": {"base": rep[0], "expert": rep[1]},
+             "start": {"base": 0.9, "expert": 0.0}, "decide_start": {"base": dec[0], "expert": dec[1]},
+             "deaths": {s: {"base": 0.0, "expert": 0.0} for s in OWN_SETS_STARTS}}
+        if outcomes is not None:
+            o["outcomes"] = {"decide_start": {"expert": outcomes[0], "base": outcomes[1]}}
+        return o
+    assert rounds_lib.decision_sets(own((0.2, 0.3))) == ("decide_start",)
+    assert adapt.insertion_decision(own((0.2, 0.3)))["better"]
+    assert not adapt.insertion_decision(own((0.3, 0.3)))["better"]  # a tie is not better
+    assert not adapt.insertion_decision(own((0.5, 0.25)))["better"]  # C_fail's copies (1.0 vs 0.0) do not count
+    wins = own((0.0, 0.5), outcomes=([True] * 4 + [False] * 4, [False] * 8))
+    assert adapt.insertion_decision(wins, level=0.1)["p_better"] == pytest.approx(1 / 16)
+    assert adapt.insertion_decision(wins, level=0.05)["better"] is False
+
+
+def test_own_context_summary_reports_the_gain_at_the_subgoal_start():
+    from experiments import report, seeds
+    def head(tag, start, inserted=True):
+        own = {"report": {"base": 0.5, "expert": 0.5}, "start": {"base": start[0], "expert": start[1]},
+               "deaths": {"report": {"base": 0.0, "expert": 0.0}, "start": {"base": 0.25, "expert": 0.0}}}
+        return {"task": "t", "subgoal": f"mine {tag} x1", "own": own, "own_before": 0.5, "own_after": 0.5,
+                "inserted": inserted, "ppo": {"distinct_starts": 40}}
+    ad = {"rounds": [{"round": 0, "trained": [head("diamond", (0.1, 0.3)), head("diamond", (0.2, 0.3)),
+                                              head("gold_ore", (0.0, 0.5), inserted=False)]}]}
+    s = report.own_context_summary(ad)
+    assert s["inserted"]["subgoal_start"] == pytest.approx(15.0) and s["all"]["subgoal_start"] == pytest.approx(26.6667, abs=1e-3)
+    assert "fresh_before" not in s["inserted"] and s["inserted"]["start_deaths_before"] == pytest.approx(0.25)
+    by_tag = seeds.own_context_by_tag([ad])
+    assert by_tag["diamond"]["subgoal_start"] == {"gain_points": pytest.approx(15.0), "heads_gaining_15": 1}
+    assert "subgoal_start" not in by_tag["gold_ore"] and by_tag["gold_ore"]["trained"] == 1
+    md = report.expert_table(ad)
+    assert "played to the failing subgoal's start" in md and "(+15.0 points)" in md
