@@ -104,6 +104,7 @@ nav:
           - Three rounds (12-23 to 12-24): research/experts-3-three-rounds.md
           - 32 PPO updates (12-24): research/experts-4-32-updates.md
       - The context-shift track (12-24): research/context-shift.md
+      - Experts that learn their context (12-24): research/expert-learner.md
   - API reference:
       - api/index.md
       - envs: api/envs.md

@@ -13,7 +13,11 @@ is an MLP of the same widths on Craftax's flat symbolic observation (Dense(torso
 Dense(torso) -> relu), the subgoal embedding is a constant zero vector, all actions valid, and the
 same optimistic reset policy (N/64 fresh worlds per step) as ``benchmarks.env_throughput``.
 Prints one JSON line per (env, mode); VoxelCraft rows carry ``ratio_vs_craftax``; ``--breakdown`` adds
-each row's rollout and minibatch-gradient times (``breakdown``).
+each row's rollout and minibatch-gradient times (``breakdown``).  ``--limit`` also times, side by side, the same
+update with the environment replaced by a replay of its own recorded timesteps (``benchmarks.ppo_replay``: no
+world work): ``ratio_vs_limit`` is our SPS over that one (the median of the per-round ratios), ``limit_sps`` the
+replay update's SPS, and ``replay_share`` what the replay's own H steps cost over the replay update's time (a slow
+replay would flatter the ratio; one device only).
 The runner's worlds are split over a ``--devices``-device mesh (default all devices; params and
 optimiser state replicated, ``moec_jax.infra.sharding.jit_update_chunk``); one device is the same code
 on a one-device mesh.
@@ -174,28 +178,73 @@ def finish(row: dict, ppo, first: float, times: list, metrics) -> dict:
                   "finite": bool(jnp.all(metrics.finite == 1.0))}
 
 
-def run_one(name, ppo, runner, params, repeats, mesh=None, parts: bool = False):
-    """One (env, mode) row timed alone (compile, then the median of ``repeats`` calls)."""
+def replay_of(ppo, runner, params):
+    """(replay PPO, its runner): ``ppo`` on ``benchmarks.ppo_replay.ReplayEnv`` of the timesteps ``runner``'s first
+    update would see (the same keys, optimiser state and parameters)."""
+    from benchmarks import ppo_replay
+    rec = jax.jit(lambda r, k: ppo_replay.record(ppo, r, k))(runner, ppo_replay.rollout_key(runner))
+    replay = PPO(ppo.cfg, ppo.policy, ppo_replay.ReplayEnv(ppo.cfg.num_envs))
+    r_runner = replay.init(jax.random.PRNGKey(0), params, rec).replace(key=runner.key, opt_state=runner.opt_state)
+    return replay, r_runner
+
+
+def replay_steps_s(replay, r_runner, repeats: int) -> float:
+    """Seconds of the replay's own ``rollout_len`` steps (no policy): what the limit update spends on its env."""
+    env, H = replay.env, replay.cfg.rollout_len
+    act = jnp.zeros((replay.cfg.num_envs,), jnp.int32)
+
+    def steps(carry):
+        return jax.lax.scan(lambda c, k: env.step(k, c, act)[::2], carry, jax.random.split(jax.random.PRNGKey(0), H))
+
+    return timed(jax.jit(steps), r_runner.env, repeats=max(repeats, 3))[1]
+
+
+def add_limit(row: dict, ppo, res_real, res_limit, replay, r_runner, repeats) -> dict:
+    """``ratio_vs_limit``, ``limit_sps`` and ``replay_share`` of a VoxelCraft row (``--limit``)."""
+    ratios = [tl / tr for tr, tl in zip(res_real[1], res_limit[1])]  # equal steps per call: our SPS / the limit's
+    limit_s = float(np.median(res_limit[1])) / ppo.cfg.updates_per_chunk
+    return row | {"ratio_vs_limit": float(np.median(ratios)), "limit_rounds": [round(x, 3) for x in ratios],
+                  "limit_sps": ppo.cfg.batch_size / limit_s,
+                  "replay_share": replay_steps_s(replay, r_runner, repeats) / limit_s}
+
+
+def run_one(name, ppo, runner, params, repeats, mesh=None, parts: bool = False, limit: bool = False):
+    """One (env, mode) row timed alone (compile, then the median of ``repeats`` calls); with ``limit``, side by
+    side with its replay (``add_limit``)."""
     chunk, sharded, row = prepare(name, ppo, runner, params, mesh)
-    (first, times, (_, m)), = timed_side_by_side({name: (chunk, (sharded,))}, repeats).values()
+    calls = {name: (chunk, (sharded,))}
+    if limit:
+        replay, r_runner = replay_of(ppo, runner, params)
+        calls["limit"] = (jax.jit(replay.update_chunk), (r_runner,))
+    res = timed_side_by_side(calls, repeats)
+    first, times, (_, m) = res[name]
     row = finish(row, ppo, first, times, m)
+    if limit:
+        row = add_limit(row, ppo, res[name], res["limit"], replay, r_runner, repeats)
     if parts:
         row.update(breakdown(ppo, runner, params, repeats))
     return row
 
 
-def run_pair(built: dict, repeats, mesh=None, parts: bool = False) -> dict:
+def run_pair(built: dict, repeats, mesh=None, parts: bool = False, limit: bool = False) -> dict:
     """VoxelCraft and Craftax rows of one mode timed side by side (``common.timed_side_by_side``: their calls
     alternate, A B then B A), so ``ratio_vs_craftax`` is the median of the per-round ratios and
     ``ratio_rounds`` keeps each round's.  built: ``{name: (ppo, runner, params)}``, VoxelCraft first."""
     prep = {k: prepare(k, *v, mesh) for k, v in built.items()}
-    res = timed_side_by_side({k: (c, (r,)) for k, (c, r, _) in prep.items()}, repeats)
+    calls = {k: (c, (r,)) for k, (c, r, _) in prep.items()}
+    vox, cra = list(built)
+    if limit:
+        replay, r_runner = replay_of(*built[vox])
+        calls["limit"] = (jax.jit(replay.update_chunk), (r_runner,))
+    res = timed_side_by_side(calls, repeats)
     rows = {}
-    for k, (first, times, (_, m)) in res.items():
+    for k in built:
+        first, times, (_, m) = res[k]
         rows[k] = finish(prep[k][2], built[k][0], first, times, m)
         if parts:
             rows[k].update(breakdown(built[k][0], built[k][1], built[k][2], repeats))
-    vox, cra = list(built)
+    if limit:
+        rows[vox] = add_limit(rows[vox], built[vox][0], res[vox], res["limit"], replay, r_runner, repeats)
     ratios = [tc / tv for tv, tc in zip(res[vox][1], res[cra][1])]  # equal steps per call: time ratio = SPS ratio
     rows[vox].update(ratio_vs_craftax=float(np.median(ratios)), ratio_rounds=[round(x, 3) for x in ratios])
     return rows
@@ -211,6 +260,8 @@ def main(argv=None):
     ap.add_argument("--compare", choices=["craftax"], default=None)
     ap.add_argument("--breakdown", action="store_true",
                     help="also time each row's rollout and one minibatch gradient (rollout_s, minibatch_grad_s, grads_s)")
+    ap.add_argument("--limit", action="store_true",
+                    help="also time the update on a replay of its recorded timesteps (ratio_vs_limit, replay_share)")
     ap.add_argument("--out", default=None, help=f"write all rows as JSON here (e.g. {RESULTS}); default: print only")
     sharding.add_cli_args(ap)
     a = ap.parse_args(argv)
@@ -221,6 +272,9 @@ def main(argv=None):
         sharding.check_divisible(a.num_envs, mesh)
     except ValueError as e:
         ap.error(str(e))
+    if a.limit and sharding.num_world_shards(mesh) > 1:
+        ap.error(f"--limit runs on one device (the replay's recorded timesteps are not split); got --devices "
+                 f"{sharding.num_world_shards(mesh)}")
     if a.compare == "craftax":
         try:
             import craftax  # noqa: F401
@@ -242,12 +296,13 @@ def main(argv=None):
         if a.compare == "craftax":
             R = max(1, a.num_envs // 64)
             pair = run_pair({"voxelcraft": _voxelcraft(cfg, net, key),
-                             "craftax-classic-symbolic": _craftax(cfg, net, key, R)}, a.repeats, mesh, a.breakdown)
+                             "craftax-classic-symbolic": _craftax(cfg, net, key, R)}, a.repeats, mesh, a.breakdown,
+                            a.limit)
             for row in (pair["craftax-classic-symbolic"], pair["voxelcraft"]):
                 emit(row)
                 rows.append(row)
         else:
-            row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown)
+            row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown, a.limit)
             emit(row)
             rows.append(row)
     if a.out:

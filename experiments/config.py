@@ -97,8 +97,11 @@ class RunConfig:
     devices (``moec_jax.infra.sharding``; 1 = a one-device mesh, the same code); world_size /
     world_height: the random agent's worlds only (MoEC runs in the backbone's world).
     adapt: the pipeline (controller chunk, encoder, judge, routing budget, each new expert's
-    head-only PPO: ``ppo_envs`` worlds x H = 128 steps x ``ppo_updates``, episodes from the saved
-    failure state C_fail, each capped at the subgoal's failure budget from there (``ppo_episode_steps=0``,
+    head-only PPO: ``ppo_envs`` worlds x H = 128 steps x ``ppo_updates``, each episode in a new world of the
+    failure's task and context started at the failing subgoal's start (``ppo_starts=subgoal_start``, the default
+    since issue #43; ``ppo_cfail_share`` of the worlds restart at the saved failure state C_fail instead, 0 by
+    default; ``ppo_starts=spawn`` is the learner before it: C_fail copies and fresh worlds at the spawn),
+    each capped at the subgoal's failure budget from its start (``ppo_episode_steps=0``,
     the default; a positive value caps every episode at that many steps instead); ``own_compact_min``: the
     own-context check's decided copies leave its batch, down to this many rows, the same outcomes), with
     ``adapt.moec`` (MoECConfig) and ``adapt.failure`` (failure thresholds, App. A.3).

@@ -81,7 +81,10 @@ class PipelineConfig:
     routing step (``Pipeline.subgoal_starts``, ``start_worlds`` per head): ``ppo_cfail_share`` of the PPO worlds
     restart at C_fail, the others begin each episode in the next of ``ppo_start_bank`` such worlds (a bank of
     ``bank_slots`` per PPO world), and the check's ``start`` / ``decide_start`` sets are ``own_copies`` other ones
-    each (disjoint from the bank); the decision reads ``decide_start``;
+    each (disjoint from the bank); the decision reads ``decide_start``; start_quorum: a batch of those worlds stops
+    once this share of them has reached the subgoal's start or ended (1.0, the default: all of them; below it the
+    rest count as not reached, a speed knob: the slowest worlds, which can wander to the step limit, set a batch's
+    length; in the default preset's cold run the generation took 218 of 549 s);
     own_compact_min: between calls the own-context check drops its decided copies (success, death or budget
     spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); every copy draws
     its noise from its own key, so its outcome is the full batch's, bitwise on XLA's CPU backend (tested; on other
@@ -113,6 +116,8 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.ppo_starts={self.ppo_starts!r} must be one of {PPO_STARTS}")
         if not 0.0 <= self.ppo_cfail_share <= 1.0:
             raise ValueError(f"PipelineConfig.ppo_cfail_share={self.ppo_cfail_share} must be in [0, 1]")
+        if not 0.0 < self.start_quorum <= 1.0:
+            raise ValueError(f"PipelineConfig.start_quorum={self.start_quorum} must be in (0, 1] (1: wait for every world)")
         if self.ppo_start_bank < 1:
             raise ValueError(f"PipelineConfig.ppo_start_bank={self.ppo_start_bank} must be >= 1")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
@@ -132,6 +137,7 @@ class PipelineConfig:
     ppo_starts: str = "spawn"
     ppo_cfail_share: float = 0.0625
     ppo_start_bank: int = 48
+    start_quorum: float = 1.0
 
     @property
     def ppo_fresh_starts(self) -> int:
@@ -350,7 +356,7 @@ class Pipeline:
         For context j (``world_ids[j]``: its world in ``worlds``, ``rows[j]`` its subgoal row), ``per_context``
         new worlds with that world's EnvParams and plan (new reset keys, so new terrain, ores and mobs; the same
         biome distribution, start time, inventory and rates) play episodes of the current controller
-        (``memory``; nothing is learnt) in batches of the pipeline's n worlds, each until every world of the batch
+        (``memory``; nothing is learnt) in batches of the pipeline's n worlds, each until ``start_quorum`` of the batch
         has routed its first subgoal equal to its row or is done; each world is snapshot at that routing step
         (``ControllerCarry.start_state``, where its key was taken).  The judge's verdicts of these episodes are
         not logged (they are not the run's).  progress: called with 1 after each batch, or None.
@@ -428,7 +434,8 @@ class Pipeline:
         full batch steps ended worlds on to the horizon.  ``result.rows`` lists each chunk's batch size.
 
         start_want: i32 ``[n, 3]``, each world's subgoal row whose start to snapshot (``ControllerCarry.start_state``;
-        needs ``ppo_starts="subgoal_start"``); the episode then ends once every world has reached it or is done."""
+        needs ``ppo_starts="subgoal_start"``); the episode then ends once a ``cfg.start_quorum`` share of its worlds
+        has reached it or is done (1.0: every world)."""
         if worlds.n != self.n:
             raise ValueError(f"this pipeline was built for {self.n} worlds, got {worlds.n}")
         cp = cp or self.cp
@@ -452,7 +459,9 @@ class Pipeline:
             if carry.start_want is None or masks is not None:
                 raise ValueError("start_want needs ppo_starts='subgoal_start' and a plain episode (no masks)")
             carry = carry.replace(start_want=jnp.asarray(start_want, jnp.int32).reshape(self.n, 3))
-            stop = lambda c: bool(((np.asarray(c.start_at) >= 0) | np.asarray(c.done)).all())  # noqa: E731
+            # over the whole batch (compaction may have dropped ended worlds from c): reached or ended
+            reached_all = np.zeros(self.n, bool)
+            stop = lambda c: bool((reached_all | done_all).mean() >= self.cfg.start_quorum)  # noqa: E731
         run = self._run_copies(V)
         n_all = V * self.n
         if self.mesh is not None:
@@ -507,9 +516,13 @@ class Pipeline:
             ids = part["ids"]
             if ids is None:
                 succ_all[:], done_all[:] = np.asarray(c.success), np.asarray(c.done)
+                if stop is not None:
+                    reached_all[:] = np.asarray(c.start_at) >= 0
             else:  # back to the full batch's rows: the trace, the outcomes, the judge's world indices
                 trace = compaction.widen(trace, ids, n_all)
                 succ_all[ids], done_all[ids] = np.asarray(c.success), np.asarray(c.done)
+                if stop is not None:
+                    reached_all[ids] = np.asarray(c.start_at) >= 0
                 a0, r0 = part["marks"]
                 log = self.attribution.entries
                 log[a0:] = [dataclasses.replace(e, world=int(ids[e.world])) for e in log[a0:]]

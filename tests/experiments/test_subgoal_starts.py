@@ -172,3 +172,23 @@ def test_own_context_summary_reports_the_gain_at_the_subgoal_start():
     assert "subgoal_start" not in by_tag["gold_ore"] and by_tag["gold_ore"]["trained"] == 1
     md = report.expert_table(ad)
     assert "played to the failing subgoal's start" in md and "(+15.0 points)" in md
+
+
+def test_start_quorum_stops_a_batch_early(setup):
+    """``start_quorum < 1``: a batch stops once that share of its worlds reached the subgoal or ended (the others
+    count as not reached); never more steps than waiting for all of them."""
+    import dataclasses
+    cfg, pipe, worlds = setup
+    w, row = 0, np.asarray(worlds.plans)[0, 1]  # dirt's second subgoal: later than the first
+    full = pipe.subgoal_starts(jax.random.PRNGKey(8), worlds, [w], [row], pipe.empty_memory(), per_context=4)
+    old = pipe.cfg
+    try:
+        pipe.cfg = dataclasses.replace(old, start_quorum=0.25)
+        part = pipe.subgoal_starts(jax.random.PRNGKey(8), worlds, [w], [row], pipe.empty_memory(), per_context=4)
+    finally:
+        pipe.cfg = old
+    assert part["env_steps"] <= full["env_steps"] and part["reached"].sum() <= full["reached"].sum()
+    assert part["reached"].sum() >= 1 or bool(np.all(~full["reached"]))
+    # the worlds that reached their start did so at the same step as in the full batch (the same episode so far)
+    both = part["reached"] & full["reached"]
+    assert np.array_equal(part["step"][both], full["step"][both])
