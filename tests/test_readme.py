@@ -12,6 +12,8 @@ README = (ROOT / "README.md").read_text()
 BLOCKS = re.findall(r"^```python\n(.*?)^```", README, re.S | re.M)
 SHIFT = "benchmarks/results/runs/shift/pooled/results.json"
 POOLED = {  # README row -> (pooled results, the other variant, protocol)
+    "default, MoEC vs the frozen base controller": (
+        "benchmarks/results/runs/headline/pooled/results.json", "base", "held_out"),
     "default (earlier learner), MoEC vs the frozen base controller": (
         "benchmarks/results/runs/updates_32_d88559a/pooled_18/results.json", "base", "held_out"),
     "default (earlier learner), MoEC vs full fine-tuning": (
