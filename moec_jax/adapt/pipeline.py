@@ -313,7 +313,6 @@ class Pipeline:
         if bank is not None:
             bank_states, sizes = bank
             E, S, Fc = self.cfg.ppo_envs, self.cfg.bank_slots, self.cfg.ppo_cfail_envs
-            M = int(jax.tree.leaves(bank_states)[0].shape[1])
             lay = np.stack([starts_lib.bank_layout(E, Fc, S, int(sz)) for sz in np.asarray(sizes)])  # [B, E, S]
             self._layout = lay
             ix = jnp.asarray(np.maximum(lay, 0))
@@ -324,7 +323,6 @@ class Pipeline:
                 return jax.tree.map(lambda c, b: jnp.where(cf.reshape(cf.shape + (1,) * (b.ndim - 2)), c, b),
                                     _rep(_rep(st, S), E), picked)
 
-            del M
             return jax.vmap(one)(states, bank_states, ix, cf), jax.vmap(lambda p: _rep(p, E))(env_params)
         fresh = None
         if F > 0:
