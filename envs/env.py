@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from envs import actions as A
 from envs import content, crafting, mobs as mob_lib, observation, worldgen
@@ -38,6 +39,15 @@ LAVA_DAMAGE = 4.0
 REGEN_EVERY = 40
 SAFE_FALL = 3
 DAMAGE_SOURCES = ("fall", "lava", "mob")  # step_with_damage's order
+
+
+@struct.dataclass
+class BlockWrite:
+    """One pending block change: ``cell`` [3] i32, ``block`` u8 id, ``do`` bool (no change when False)."""
+
+    cell: jax.Array
+    block: jax.Array
+    do: jax.Array
 
 
 def block_at(blocks, p):
@@ -132,7 +142,8 @@ def _move(state: EnvState, action) -> EnvState:
                          mine_hits=jnp.where(moved, 0, state.mine_hits))
 
 
-def _attack(key, state: EnvState, action) -> EnvState:
+def _attack(key, state: EnvState, action) -> tuple[EnvState, BlockWrite]:
+    """Hit the mob in front, else mine the block in the gaze: (state without the block change, the break)."""
     k_drop, k_mob = jax.random.split(key)
     attack = action == A.ATTACK
     slot, mob_hit = mob_in_front(state)
@@ -157,30 +168,46 @@ def _attack(key, state: EnvState, action) -> EnvState:
     count = jnp.where(alt, 1, lo + jax.random.randint(jax.random.fold_in(k_drop, 1), (), 0, hi - lo + 1))
     give = broken & drops & (drop_item > 0)
     inv = inv.at[drop_item].add(jnp.where(give, count, 0))
-    blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(broken, B["air"], b).astype(jnp.uint8))
-    # Only the mined column can change: update that one cell instead of selecting the whole [X, Z] map.
-    x, z = cell[0], cell[2]
-    heightmap = state.heightmap.at[x, z].set(jnp.where(broken, _column_top(blocks, x, z), state.heightmap[x, z]))
-    return state.replace(
-        blocks=blocks, heightmap=heightmap, inventory=inv, mobs=mobs, kills=kills,
+    state = state.replace(
+        inventory=inv, mobs=mobs, kills=kills,
         mine_target=jnp.where(mine, cell, state.mine_target),
         mine_hits=jnp.where(mine & ~broken, hits, jnp.where(attack, 0, state.mine_hits)),
     )
+    return state, BlockWrite(cell, jnp.uint8(B["air"]), broken)
 
 
-def _place(state: EnvState, action) -> EnvState:
+def _place(state: EnvState, action) -> tuple[EnvState, BlockWrite]:
+    """Place a held block: (state with the item spent, the placement)."""
     idx = action - A.PLACE_START
     is_place = (idx >= 0) & (idx < len(content.PLACEABLE))
     idx = jnp.clip(idx, 0, len(content.PLACEABLE) - 1)
     item, blk = T["place_item"][idx], T["place_block"][idx]
     cell, ok = place_cell(state)
     do = is_place & ok & (state.inventory[item] > 0)
-    old = block_at(state.blocks, cell)
-    blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(do, blk, old).astype(jnp.uint8))
-    heightmap = state.heightmap.at[cell[0], cell[2]].max(jnp.where(do, cell[1] + 1, 0))
-    return state.replace(blocks=blocks, heightmap=heightmap,
-                         inventory=state.inventory.at[item].add(-do.astype(jnp.int32)),
-                         placed=state.placed.at[idx].add(do.astype(jnp.int32)))
+    state = state.replace(inventory=state.inventory.at[item].add(-do.astype(jnp.int32)),
+                          placed=state.placed.at[idx].add(do.astype(jnp.int32)))
+    return state, BlockWrite(cell, blk.astype(jnp.uint8), do)
+
+
+def _write_block(state: EnvState, mined: BlockWrite, placed: BlockWrite) -> EnvState:
+    """Apply the step's one block change (a break or a placement; attack and place are different
+    actions, so at most one happens) and the heightmap cell of its column.
+
+    Why one write after both: ``blocks`` is the step's biggest array (``[X, Y, Z]`` u8 per world) and a
+    scatter updates it in place only when every read of the old array is an input of that scatter.  Two
+    writes, or reads that feed something else (the heightmap's column scan), made XLA copy the whole
+    array before each write: about two thirds of a step at 1024 worlds on a 2-core CPU.  ``_place``
+    therefore reads the blocks from before the attack; with a place action the attack changed nothing.
+    """
+    do = mined.do | placed.do
+    cell = jnp.where(mined.do, mined.cell, placed.cell)
+    value = jnp.where(mined.do, mined.block, placed.block)
+    blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(do, value, block_at(state.blocks, cell)))
+    # Only the changed column's height can change: one cell of the [X, Z] map.
+    x, z = cell[0], cell[2]
+    h = state.heightmap[x, z]
+    h = jnp.where(mined.do, _column_top(blocks, x, z), jnp.where(placed.do, jnp.maximum(h, cell[1] + 1), h))
+    return state.replace(blocks=blocks, heightmap=state.heightmap.at[x, z].set(h))
 
 
 def _use(key, state: EnvState, action) -> EnvState:
@@ -307,8 +334,9 @@ def step_with_damage(key: jax.Array, state: EnvState, action: jax.Array, params:
     k_att, k_use, k_mob = jax.random.split(key, 3)
     action = jnp.asarray(action, jnp.int32)
     state = _move(state, action)
-    state = _attack(k_att, state, action)
-    state = _place(state, action)
+    state, mined = _attack(k_att, state, action)
+    state, placed = _place(state, action)
+    state = _write_block(state, mined, placed)
     state = _use(k_use, state, action)
     state = _equip(state, action)
     state = _craft(state, action, sp)
