@@ -81,6 +81,22 @@ def can_craft(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Arra
     return have & station & fuel_ok
 
 
+def can_craft_one(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Array,
+                  furnace_near: jax.Array, recipe: jax.Array) -> jax.Array:
+    """bool: ``can_craft(...)[recipe]`` for one recipe id (i32), without the other recipes' work.
+
+    The step needs only the chosen recipe's feasibility; ``can_craft`` checks all of them and takes the
+    fuel left after every smelting recipe's inputs (a fifth of a step at 64 worlds).
+    """
+    tags, need = T["rec_in_tag"][recipe], T["rec_in_cnt"][recipe]
+    have = (tag_counts(inventory)[tags] >= need).all()
+    table, furnace = T["rec_table"][recipe], T["rec_furnace"][recipe]
+    station = (~table | table_near) & (~furnace | furnace_near)
+    after = consume(inventory, tags, need)
+    fuel_ok = ~furnace | (fuel_credit >= 1.0) | (after[T["fuel_item"]] > 0).any()
+    return have & station & fuel_ok
+
+
 def consume(inventory: jax.Array, tags: jax.Array, need: jax.Array) -> jax.Array:
     """Inventory after removing ``need[j]`` of each tag ``tags[j]`` (``[J]`` i32 each)."""
     members, take = _take_amounts(inventory, tags, need)

@@ -247,7 +247,7 @@ def _craft(state: EnvState, action, sp: StaticEnvParams) -> EnvState:
     r = jnp.clip(r, 0, content.NUM_RECIPES - 1)
     window = observation.local_window(state.blocks, state.pos, sp)
     table, furnace = observation.stations_in_reach(window, sp)
-    ok = is_craft & crafting.can_craft(state.inventory, state.fuel_credit, table, furnace)[r]
+    ok = is_craft & crafting.can_craft_one(state.inventory, state.fuel_credit, table, furnace, r)
     inv, credit = crafting.apply_recipe(state.inventory, state.fuel_credit, r, ok)
     return state.replace(inventory=inv, fuel_credit=credit)
 

@@ -239,6 +239,30 @@ def test_fuel_helper_and_tag_counts():
     assert int(item) == content.ITEM["oak_log"] and float(val) == 1.5 and bool(ok)
 
 
+
+def test_can_craft_one_equals_can_craft_of_that_recipe():
+    """The step's one-recipe check is ``can_craft``'s row for that recipe, on inventories that make many
+    recipes feasible (recipe inputs, fuels, a little fuel credit) and on sparse ones."""
+    rng = np.random.default_rng(0)
+    n = 64
+    inv = np.zeros((n, content.NUM_ITEMS), np.int32)
+    used = np.unique(np.concatenate([content.TABLES["tag_members"][content.TABLES["rec_in_tag"]].reshape(-1),
+                                     content.TABLES["fuel_item"]]))
+    used = used[used > 0]
+    for i in range(n):
+        pick = rng.choice(used, size=rng.integers(1, 12), replace=False)
+        inv[i, pick] = rng.integers(0, 10 if i % 2 else 3, size=pick.size)
+    credit = rng.choice([0.0, 0.5, 1.0, 2.5], size=n).astype(np.float32)
+    table, furnace = rng.random(n) < 0.7, rng.random(n) < 0.7
+    every = jax.vmap(crafting.can_craft)(jnp.asarray(inv), jnp.asarray(credit), jnp.asarray(table), jnp.asarray(furnace))
+    rec = jnp.arange(content.NUM_RECIPES)
+    one = jax.vmap(lambda i, c, t, f: jax.vmap(lambda r: crafting.can_craft_one(i, c, t, f, r))(rec))(
+        jnp.asarray(inv), jnp.asarray(credit), jnp.asarray(table), jnp.asarray(furnace))
+    np.testing.assert_array_equal(np.asarray(one), np.asarray(every))
+    assert 50 <= int(np.asarray(every).sum()) < np.asarray(every).size // 2  # both outcomes are exercised
+    smelt = np.asarray(content.TABLES["rec_furnace"])
+    assert np.asarray(every)[:, smelt].any() and not np.asarray(every)[:, smelt].all()
+
 # --------------------------------------------------------------------------- held-out check against the data
 def test_ore_generation_matches_the_data_file():
     """Vein size, attempts per chunk and y range of every generated ore are the 1.16 data's."""
