@@ -58,6 +58,8 @@ def _cases(tmp: Path):
         ("experiments.analysis.base_deaths", ["--trials", "0"], "--trials=0"),
         ("experiments.analysis.step_limits", [str(a_dir), "--cap", "0"], "--cap=0"),
         ("experiments.analysis.step_limits", [str(a_dir)], "evals/base.json"),
+        ("experiments.analysis.paper_cost", [str(a_dir), "--trials", "0"], "--trials=0"),
+        ("experiments.analysis.paper_cost", [str(a_dir)], "results.json does not exist"),
         ("experiments.build.pretrain_encoder", ["--steps", "1", "--out", str(tmp / "enc")], "--steps=1"),
         ("experiments.build.pretrain_encoder", ["--out", str(a_file)], "is a file"),
         ("experiments.build.calibrate_encoder", ["--ckpt", BACKBONE, "--out", str(tmp / "cal")], "not a context encoder"),
@@ -122,6 +124,7 @@ def _cases(tmp: Path):
             ("benchmarks.equivalence.eval_batching", [str(a_dir), "--out", NOWHERE + "/x.jsonl"]),
             ("benchmarks.equivalence.own_compaction", ["--out", NOWHERE + "/x.jsonl"]),
             ("experiments.analysis.step_limits", [str(a_dir), "--out", NOWHERE + "/x.json"]),
+            ("experiments.analysis.paper_cost", [str(a_dir), "--out", NOWHERE + "/x.json"]),
         )],
     ]
 

@@ -12,7 +12,7 @@ import pytest
 MAIN_JOB = ["run", "report", "seeds", "watch", "play", "launch", "studies"]
 BUILD = ["train_base", "base_card", "teacher_eval", "make_demos", "pretrain_encoder", "calibrate_encoder"]
 ANALYSIS = ["arms", "route_radius", "merge_keys", "expert_curves", "base_deaths", "expert_attribution", "context_keys",
-            "step_limits"]  # first_expert: a library
+            "step_limits", "paper_cost"]  # first_expert: a library
 EQUIVALENCE = ["eval_batching", "eval_compaction", "eval_sharing", "own_compaction", "clip_fidelity"]
 THROUGHPUT = ["env_throughput", "ppo_throughput", "controller_throughput", "render_throughput", "routing_cost",
               "scaling", "expert_ppo", "compile_log"]
