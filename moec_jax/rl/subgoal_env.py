@@ -164,6 +164,36 @@ class SubgoalEnv:
         return SubgoalCarry(initial_states, params, subgoal, jnp.zeros((n,), jnp.int32),
                             initial_states if keep else None, obs if keep else None, limit, visits), obs
 
+    @property
+    def restore_rows(self) -> int:
+        """How many finished worlds a step restores by scatter (more fall back to a select over all worlds)."""
+        return max(1, self.num_envs // 16)
+
+    def _restore(self, done, state, obs, initial, initial_obs, slot=None):
+        """(state, obs) with every ``done`` world put back to its start: ``initial[i]``, or with a bank
+        ``initial[i, slot[i]]``.  The same worlds as ``_where(done, start, state)``, but when at most
+        ``restore_rows`` finished (almost every step) only those worlds are gathered and scattered: the select
+        read the bank's start of every world and wrote the whole state (the blocks included) on every step."""
+        n, k = done.shape[0], self.restore_rows
+        if slot is None:
+            start = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
+        else:
+            start = lambda t, i: jax.tree.map(lambda x: x[i, slot[i]], t)  # noqa: E731
+
+        def few(args):
+            s, o = args
+            idx = jnp.nonzero(done, size=k, fill_value=n)[0]  # n: not written
+            src = jnp.minimum(idx, n - 1)
+            put = lambda a, b: a.at[idx].set(b, mode="drop")  # noqa: E731
+            return jax.tree.map(put, s, start(initial, src)), jax.tree.map(put, o, start(initial_obs, src))
+
+        def every(args):
+            s, o = args
+            rows = jnp.arange(n)
+            return _where(done, start(initial, rows), s), _where(done, start(initial_obs, rows), o)
+
+        return jax.lax.cond(done.sum() <= k, few, every, (state, obs))
+
     def condition(self, carry: SubgoalCarry) -> jax.Array:
         """The subgoal rows [N, 3] the policy is conditioned on."""
         return carry.subgoal
@@ -197,14 +227,11 @@ class SubgoalEnv:
         if self.reset_to == "initial" and draws is not None:  # the next start of each world's bank
             rows = jnp.arange(done.shape[0])
             slot = draws % carry.bank_limit.shape[1]
-            pick = lambda t: jax.tree.map(lambda x: x[rows, slot], t)  # noqa: E731
-            state = _where(done, pick(carry.initial), state)
-            obs = _where(done, pick(carry.initial_obs), ts.observation)
+            state, obs = self._restore(done, state, ts.observation, carry.initial, carry.initial_obs, slot)
             limit = jnp.where(done, carry.bank_limit[rows, slot], limit)
             draws = draws + done.astype(jnp.int32)
         elif self.reset_to == "initial":
-            state = _where(done, carry.initial, state)
-            obs = _where(done, carry.initial_obs, ts.observation)
+            state, obs = self._restore(done, state, ts.observation, carry.initial, carry.initial_obs)
         else:
             vec = self.vec
 

@@ -256,6 +256,42 @@ def test_subgoal_env_bank_starts_each_episode_from_the_next_world(sp, jit_reset,
     np.testing.assert_array_equal(np.asarray(carry.draws), [5, 3])
 
 
+def test_subgoal_env_restore_equals_the_select_over_all_worlds(sp, jit_reset, params):
+    """``SubgoalEnv._restore`` (scatter of at most ``restore_rows`` finished worlds, else a select) gives the
+    worlds of ``_where(done, start, state)``, with and without a bank, for 0, 1, k, k + 1 and all finished."""
+    from moec_jax.rl.subgoal_env import SubgoalEnv, _where, observe_states
+    n, S = 32, 3
+    env = SubgoalEnv(n, sp, reset_to="initial")
+    k = env.restore_rows
+    assert k == 2
+    one = jit_reset(jax.random.PRNGKey(0), params)[0]
+    grow = lambda x, m: jnp.broadcast_to(x, (m,) + x.shape)  # noqa: E731
+    state = jax.tree.map(lambda x: grow(x, n), one)
+    state = state.replace(step=jnp.arange(n, dtype=jnp.int32), pos=state.pos + jnp.arange(n)[:, None] % 3)
+    bank = jax.tree.map(lambda x: grow(x, n * S).reshape((n, S) + x.shape), one)
+    bank = bank.replace(step=1000 + jnp.arange(n * S, dtype=jnp.int32).reshape(n, S),
+                        blocks=bank.blocks.at[:, :, 0, 0, 0].set(jnp.arange(n * S, dtype=jnp.uint8).reshape(n, S)))
+    p_n = jax.tree.map(lambda x: grow(x, n), params)
+    obs = observe_states(state, p_n, sp)
+    flat = lambda t: jax.tree.map(lambda x: x.reshape((n * S,) + x.shape[2:]), t)  # noqa: E731
+    bank_obs = jax.tree.map(lambda x: x.reshape((n, S) + x.shape[1:]),
+                            observe_states(flat(bank), jax.tree.map(lambda x: jnp.repeat(x, S, 0), p_n), sp))
+    slot = jnp.arange(n, dtype=jnp.int32) % S
+    rows = jnp.arange(n)
+    first = lambda t: jax.tree.map(lambda x: x[:, 1], t)  # noqa: E731
+    restore = jax.jit(env._restore)
+    rng = np.random.default_rng(0)
+    for m in (0, 1, k, k + 1, n):
+        done = jnp.asarray(np.isin(np.arange(n), rng.choice(n, m, replace=False)))
+        for ini, ini_obs, sl in ((bank, bank_obs, slot), (first(bank), first(bank_obs), None)):
+            got = restore(done, state, obs, ini, ini_obs, sl)
+            pick = (lambda t: jax.tree.map(lambda x: x[rows, sl], t)) if sl is not None else (lambda t: t)
+            want = (_where(done, pick(ini), state), _where(done, pick(ini_obs), obs))
+            for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+            assert int((np.asarray(got[0].step) >= 1000).sum()) == m
+
+
 def test_subgoal_env_death_penalty_only_on_the_dying_step(sp, jit_reset, params):
     """``death_penalty`` (not in the paper, off by default): world 0 stands in lava with 4 health and dies on the
     first step (reward -0.5 there, terminated); world 1 with full health takes lava damage and lives (reward 0);
