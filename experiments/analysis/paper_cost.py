@@ -2,7 +2,7 @@
 ``python -m experiments.analysis.paper_cost RUN_DIR [--trials 10] [--out benchmarks/results/paper_cost.json]``.
 
 Reads a finished run's ``results.json`` (its per-phase wall times: each adaptation round's ``episode``,
-``subgoal_starts``, ``ppo`` and ``own_context``; each frozen evaluation's ``wall_s``; each study's; the process
+``subgoal_starts``, ``ppo``, ``own_context`` and ``mono`` (full fine-tuning's PPO); each frozen evaluation's ``wall_s``; each study's; the process
 total ``meta.wall_s``) and writes one row per phase with the time measured and the time extrapolated to
 ``--trials`` trials per task.  The model, stated so it can be checked against a full run:
 
@@ -30,7 +30,7 @@ import sys
 from moec_jax.infra import checks
 from moec_jax.infra.io import write_json
 
-ROUND_PHASES = {"episode": "trials", "subgoal_starts": "fixed", "ppo": "fixed", "own_context": "fixed"}
+ROUND_PHASES = {"episode": "trials", "subgoal_starts": "fixed", "ppo": "fixed", "own_context": "fixed", "mono": "fixed"}
 HEADLINE_ARMS = ("base", "moec", "full_ft")
 
 
@@ -53,7 +53,7 @@ def phases(results: dict) -> list[dict]:
                              "scales": scale, "new_heads": len(r.get("trained") or [])})
     seen_batches = set()
     for name, ev in results.get("evaluations", {}).items():
-        if "same_episode_as" in ev:
+        if "same_episode_as" in ev or "skipped" in ev:  # no episodes of its own (``skipped_evaluations`` lists why)
             continue
         batch = ev.get("batch")
         if batch:  # one batch's wall shared evenly by its variants: count the batch once
@@ -87,8 +87,9 @@ def cost_table(results: dict, trials: int) -> dict:
     def tot(groups):
         sel = [r for r in rows if r["group"] in groups]
         return {"measured_s": sum(r["wall_s"] for r in sel), "at_target_s": sum(r["at_target_s"] for r in sel)}
-    return {"measured_trials": measured, "target_trials": trials, "tasks": len(results["meta"]["config"].get("tasks", [])),
-            "rows": rows, "totals": {"headline": tot({"adaptation", "headline", "rest"}), "additions": tot({"addition"}),
+    return {"measured_trials": measured, "target_trials": trials, "tasks": len(results.get("evaluations", {}).get("base", {}).get("tasks", {})),
+            "rows": rows, "skipped_evaluations": {k: v["skipped"] for k, v in results.get("evaluations", {}).items()
+                                                  if "skipped" in v}, "totals": {"headline": tot({"adaptation", "headline", "rest"}), "additions": tot({"addition"}),
                                      "all": tot({"adaptation", "headline", "addition", "rest"})},
             "meta_wall_s": float(results["meta"]["wall_s"]), "commit": results["meta"].get("commit"),
             "processor": results["meta"].get("processor"), "cpu_kind": results["meta"].get("cpu_kind")}

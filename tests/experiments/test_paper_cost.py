@@ -16,6 +16,7 @@ def _results():
             "base": {"wall_s": 90.0},
             "moec": {"wall_s": 110.0},
             "moec@rerun": {"wall_s": 0.0, "same_episode_as": "moec"},
+            "moec_llm_judge": {"skipped": "no LLM endpoint configured"},
             "groups_ab": {"wall_s": 30.0, "batch": {"variants": ["groups_ab", "no_merge"], "wall_s": 60.0}},
             "no_merge": {"wall_s": 30.0, "batch": {"variants": ["groups_ab", "no_merge"], "wall_s": 60.0}},
         },
@@ -29,6 +30,7 @@ def test_phases_totals_and_extrapolation():
     assert rows["round 0: episode"]["at_target_s"] == pytest.approx(500.0)  # x 10/2
     assert rows["round 0: ppo"]["at_target_s"] == 80.0 and rows["round 0: ppo"]["new_heads"] == 3
     assert "eval moec@rerun" not in rows  # shares moec's episodes
+    assert "eval moec_llm_judge" not in rows and res["skipped_evaluations"] == {"moec_llm_judge": "no LLM endpoint configured"}
     assert rows["eval groups_ab + no_merge"]["wall_s"] == 60.0  # the batch once
     assert rows["eval groups_ab + no_merge"]["group"] == "addition" and rows["eval base"]["group"] == "headline"
     rest = 1000.0 - (100 + 50 + 80 + 20 + 60 + 40 + 90 + 110 + 60 + 200)
