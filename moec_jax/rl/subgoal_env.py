@@ -173,26 +173,40 @@ class SubgoalEnv:
         """(state, obs) with every ``done`` world put back to its start: ``initial[i]``, or with a bank
         ``initial[i, slot[i]]``.  The same worlds as ``_where(done, start, state)``, but when at most
         ``restore_rows`` finished (almost every step) only those worlds are gathered and scattered: the select
-        read the bank's start of every world and wrote the whole state (the blocks included) on every step."""
-        n, k = done.shape[0], self.restore_rows
-        if slot is None:
-            start = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
-        else:
-            start = lambda t, i: jax.tree.map(lambda x: x[i, slot[i]], t)  # noqa: E731
+        read the bank's start of every world and wrote the whole state (the blocks included) on every step.
 
-        def few(args):
-            s, o = args
-            idx = jnp.nonzero(done, size=k, fill_value=n)[0]  # n: not written
+        Under ``jax.vmap`` (the B experts' PPO in one program, ``Pipeline.train_heads``) a batched predicate
+        would turn the ``lax.cond`` into a select that runs both paths; the custom batching rule keeps one
+        cond, taking the scatter path only when every batch member has at most ``restore_rows`` finished."""
+        n, k = done.shape[0], self.restore_rows
+        banked = slot is not None
+        slot = jnp.zeros((n,), jnp.int32) if slot is None else slot
+
+        def start(t, i, sl):
+            return jax.tree.map((lambda x: x[i, sl[i]]) if banked else (lambda x: x[i]), t)
+
+        def few(d, s, o, ini, ini_o, sl):
+            idx = jnp.nonzero(d, size=k, fill_value=n)[0]  # n: not written
             src = jnp.minimum(idx, n - 1)
             put = lambda a, b: a.at[idx].set(b, mode="drop")  # noqa: E731
-            return jax.tree.map(put, s, start(initial, src)), jax.tree.map(put, o, start(initial_obs, src))
+            return jax.tree.map(put, s, start(ini, src, sl)), jax.tree.map(put, o, start(ini_o, src, sl))
 
-        def every(args):
-            s, o = args
+        def every(d, s, o, ini, ini_o, sl):
             rows = jnp.arange(n)
-            return _where(done, start(initial, rows), s), _where(done, start(initial_obs, rows), o)
+            return _where(d, start(ini, rows, sl), s), _where(d, start(ini_o, rows, sl), o)
 
-        return jax.lax.cond(done.sum() <= k, few, every, (state, obs))
+        @jax.custom_batching.custom_vmap
+        def restore(d, s, o, ini, ini_o, sl):
+            return jax.lax.cond(d.sum() <= k, few, every, d, s, o, ini, ini_o, sl)
+
+        @restore.def_vmap
+        def _rule(axis_size, in_batched, d, s, o, ini, ini_o, sl):
+            axes = tuple(jax.tree.map(lambda b: 0 if b else None, ib) for ib in in_batched)
+            fits = (d.sum(-1) <= k).all() if in_batched[0] else d.sum() <= k
+            out = jax.lax.cond(fits, jax.vmap(few, in_axes=axes), jax.vmap(every, in_axes=axes), d, s, o, ini, ini_o, sl)
+            return out, jax.tree.map(lambda _: True, out)
+
+        return restore(done, state, obs, initial, initial_obs, slot)
 
     def condition(self, carry: SubgoalCarry) -> jax.Array:
         """The subgoal rows [N, 3] the policy is conditioned on."""

@@ -290,6 +290,23 @@ def test_subgoal_env_restore_equals_the_select_over_all_worlds(sp, jit_reset, pa
             for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
                 np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
             assert int((np.asarray(got[0].step) >= 1000).sum()) == m
+    # Under vmap (the experts' PPO): one member with few finished and one with many, each as the select gives.
+    dones = jnp.stack([jnp.asarray(np.arange(n) < 1), jnp.asarray(np.arange(n) < k + 3)])
+    two = lambda t: jax.tree.map(lambda x: jnp.stack([x, x]), t)  # noqa: E731
+    got = jax.jit(jax.vmap(env._restore))(dones, two(state), two(obs), two(bank), two(bank_obs), two(slot))
+    for b in range(2):
+        want = (_where(dones[b], jax.tree.map(lambda x: x[rows, slot], bank), state),
+                _where(dones[b], jax.tree.map(lambda x: x[rows, slot], bank_obs), obs))
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(x)[b], np.asarray(y))
+    # both members within restore_rows: the scatter path, batched
+    few_dones = jnp.stack([jnp.asarray(np.arange(n) < 1), jnp.asarray(np.arange(n) < k)])
+    got = jax.jit(jax.vmap(env._restore, in_axes=(0, 0, 0, None, None, None)))(
+        few_dones, two(state), two(obs), bank, bank_obs, slot)
+    for b in range(2):
+        want = _where(few_dones[b], jax.tree.map(lambda x: x[rows, slot], bank), state)
+        for x, y in zip(jax.tree.leaves(got[0]), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(x)[b], np.asarray(y))
 
 
 def test_subgoal_env_death_penalty_only_on_the_dying_step(sp, jit_reset, params):
