@@ -119,7 +119,10 @@ def main(argv=None) -> int:
     path = pathlib.Path(a.run_dir) / "results.json"
     if not path.is_file():
         ap.error(f"{path} does not exist: give a finished run's directory")
-    res = cost_table(json.loads(path.read_text()), a.trials) | {"run": str(a.run_dir)}
+    try:
+        res = cost_table(json.loads(path.read_text()), a.trials) | {"run": str(a.run_dir)}
+    except (ValueError, KeyError, TypeError) as e:  # a broken or foreign results.json (JSONDecodeError is a ValueError)
+        ap.error(f"{path}: not a run's results ({type(e).__name__}: {e})")
     print(markdown(res))
     print(json.dumps(res))
     if a.out:

@@ -28,7 +28,7 @@ def _two_writes(key, state: EnvState, action) -> EnvState:
     return env_lib._write_block(state, NO_WRITE, placed)
 
 
-def test_one_write_equals_break_then_place(jit_reset, jit_step, params, sp):
+def test_one_write_equals_break_then_place(jit_reset, jit_step, params):
     """Every action from every state of a random walk with blocks to place: the states are equal leaf for leaf
     (blocks, heightmap, inventory, mobs, mining progress)."""
     inv = params.init_inventory.at[jnp.asarray([content.ITEM[n] for n in ("dirt", "cobblestone", "crafting_table")])].set(5)
