@@ -52,6 +52,7 @@ ABLATIONS = ("groups", "memory_size", "no_merge", "llm_judge", "plan_errors", "r
 STUDIES = ("sequential", "head_vs_full", "spread")
 JUDGES = ("rule", "llm")
 PLANNERS = ("graph", "llm")
+ABLATION_EPISODES = ("all", "shared")  # RunConfig.ablation_episodes
 
 DEFAULT_TASKS = ("wooden_pickaxe", "stone_pickaxe", "iron_pickaxe", "redstone_torch", "gold_ingot", "diamond_pickaxe",
                  "iron_helmet", "yellow_dye", "cooked_beef", "wheat_seeds")
@@ -135,6 +136,11 @@ class RunConfig:
     ``groups`` and ``memory_size`` ablations) and share a protocol are played as copies of the worlds in one
     episode, this many at a time (:func:`moec_jax.adapt.evaluate_variants`; every copy plays its separate
     evaluation's episode, up to the float rounding of a larger batch); 1 plays each variant alone.
+    ablation_episodes: ``all`` plays every ablation variant; ``shared`` plays only those that cost no episode of
+    their own (a variant whose live slots and protocol repeat the base's or MoEC's, e.g. an expert group with no
+    experts, Fig. 3's 0 % and 100 %, the no-merge arm when nothing merged) and defers the rest: they are listed
+    in ``results.json["deferred"]`` and run as an addition to the finished run with
+    ``--resume RUN --set ablation_episodes=all`` (the paper preset's headline protocol, issue #46).
     """
 
     name: str = "default"
@@ -161,6 +167,7 @@ class RunConfig:
     contexts: tuple[str, ...] = ()
     source_contexts: tuple[str, ...] = ("source",)
     eval_copies: int = 1
+    ablation_episodes: str = "all"
     route_gammas: tuple[float, ...] = (0.6, 0.7, 0.8)
     plan_errors: PlanErrorConfig = PlanErrorConfig(drop_rate=0.3, count_rate=0.3, swap_rate=0.3)
     # ppo_updates = 32: the learning curves of `python -m experiments.analysis.expert_curves`
@@ -181,7 +188,8 @@ class RunConfig:
     study: StudyConfig = field(default_factory=StudyConfig)
 
     def __post_init__(self):
-        for f, allowed in (("agent", AGENTS), ("thresholds", THRESHOLDS), ("planner", PLANNERS)):
+        for f, allowed in (("agent", AGENTS), ("thresholds", THRESHOLDS), ("planner", PLANNERS),
+                           ("ablation_episodes", ABLATION_EPISODES)):
             if getattr(self, f) not in allowed:
                 raise ValueError(f"{f}={getattr(self, f)!r} is not one of {allowed}")
         if self.adapt.encoder not in ENCODERS:
@@ -308,10 +316,14 @@ PRESETS = {
     "smoke": RunConfig(name="smoke", tasks=("dirt", "wheat_seeds"), trials=2, adapt_rounds=1,
                        step_limit_short=300, step_limit_long=300, baselines=(),
                        adapt=_adapt(chunk=100, ppo_envs=8, ppo_updates=2, max_new_experts=2)),
+    # The headline protocol (Table 1 under both protocols) and the Table 2 / Fig. 3 / Fig. 6 variants that share
+    # its episodes; the rest run as additions to the finished run (docs/cli.md, "The paper preset"):
+    #   --resume runs/paper --set ablation_episodes=all             the groups and memory sizes with own episodes
+    #   --resume runs/paper --set ablations=groups,memory_size,no_merge,llm_judge   Table 4's LLM judge
+    #   --resume runs/paper --set studies=sequential,head_vs_full,spread            Table 3, Fig. 5, Fig. 1
     "paper": RunConfig(name="paper", tasks=("all",), trials=10, adapt_rounds=3, step_limit_long=12000,
-                       protocols=("held_out", "rerun"),
-                       ablations=("groups", "memory_size", "no_merge", "llm_judge"), studies=STUDIES,
-                       adapt=_adapt(encoder="clip", compact_min=64)),
+                       protocols=("held_out", "rerun"), ablations=("groups", "memory_size", "no_merge"),
+                       ablation_episodes="shared", adapt=_adapt(encoder="clip", compact_min=64)),
     "random": RunConfig(name="random", agent="random", tasks=("all",), trials=2, adapt=_adapt(chunk=500)),
     # Adaptation and the held-out / rerun evaluations in the target contexts, a third protocol on held-out
     # source worlds; the base, full fine-tuning and MoEC.  16 trials: 8 per task and target context per seed (the

@@ -688,6 +688,28 @@ def _merge_thresholds(cfg) -> tuple[float, float]:
     return m.delta_merge, m.gamma_merge
 
 
+def additions_note(meta: dict) -> list[str]:
+    """The report's lines on the processes that added to the finished run (``meta["additions"]``, ``run.RunClock``):
+    each one's wall time apart from the run's own."""
+    adds = meta.get("additions") or {}
+    if not adds:
+        return []
+    rows = [f"| `--set {k}` | {v['wall_s']:.0f} | {len(v['wall_s_processes'])} | {', '.join(c[:7] for c in v['commits'] if c)} |"
+            for k, v in adds.items()]
+    return ["Additions to the finished run (`--resume`), each timed apart from the wall time above:", "",
+            "| addition | wall s | processes | commit |", "|---|---:|---:|---|", *rows, ""]
+
+
+def deferred_note(results: dict) -> list[str]:
+    """The report's line on the variants a ``ablation_episodes=shared`` run left for an addition."""
+    d = results.get("deferred") or {}
+    if not d:
+        return []
+    how = next(iter(d.values())).split(": ", 1)[-1]
+    return [f"Not played yet ({len(d)} variants with episodes of their own: {', '.join(f'`{n}`' for n in d)}); "
+            f"to add them: `{how}`.", ""]
+
+
 def compile_note(meta: dict) -> str:
     """`` (XLA compile 136 s over 585 programs, 0 of them loaded from the compile cache)`` from ``meta["compile"]``
     (``run.RunClock``);
@@ -763,7 +785,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           ("Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds "
            "(held-out worlds); adaptation rollouts are never evaluated." if getattr(cfg, "protocol", "held_out") == "held_out"
            else "Evaluation re-runs the worlds of the first adaptation round, reset (Sec. 4.1's protocol), with the "
-                "memory read-only and no learning."), "",
+                "memory read-only and no learning."), "", *additions_note(meta), *deferred_note(results),
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
           *protocol_notes(results), *context_section(ev),
           "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
@@ -801,7 +823,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
                "![attribution](fig4_attribution.png)", ""]
     # Table 2's columns in their cumulative order (results.json sorts its keys), rows in the run's task order.
     grp = [f"moec_w_{g}" for g in EXPERT_GROUPS if f"moec_w_{g}" in ev]
-    if grp:
+    if grp and len(grp) == len(EXPERT_GROUPS):  # cumulative: a table with a deferred column would mislead
         cols = ["base"] + grp + ["moec"]
         md += ["## Table 2: expert groups enabled cumulatively (success %)", "",
                "`base` is *w/o memory*: the same planner and judge with no experts.", "",
@@ -809,7 +831,8 @@ def moec_report(results: dict, cfg, out: Path) -> str:
         for t in [n for n in cfg.task_names() if n in ev["moec"]["tasks"]]:
             md.append(f"| {t} | " + " | ".join(_pct(ev[c]["tasks"][t]["success_rate"]) for c in cols) + " |")
         md.append("")
-    pts = fig_memory_size(ev, out / "fig3_memory_size.png")
+    deferred = results.get("deferred") or {}
+    pts = [] if any(n.startswith("moec_mem_") for n in deferred) else fig_memory_size(ev, out / "fig3_memory_size.png")
     if pts:
         figs.append("fig3_memory_size.png")
         md += ["## Fig. 3: expert-memory size", "", "| experts kept % | mean success % |", "|---:|---:|"]

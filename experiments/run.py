@@ -44,7 +44,8 @@ DEFAULT_COMPILE_CACHE = "~/.cache/moec_jax/xla"
 # Keys a resumed run may change (``--resume RUN --set ...``): more (or fewer) evaluations and studies, and how
 # they are batched; the adaptation a run has checkpointed does not depend on them, and finished
 # evaluations are reused.
-RESUME_KEYS = ("ablations", "studies", "eval_copies", "route_gammas", "adapt.compact_min", "adapt.own_compact_min")
+RESUME_KEYS = ("ablations", "ablation_episodes", "studies", "eval_copies", "route_gammas", "adapt.compact_min",
+               "adapt.own_compact_min")
 
 
 def parse(argv=None) -> tuple[cfg_lib.RunConfig, bool]:
@@ -396,7 +397,10 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     play; where the main adaptation merged nothing it is the main memory, so they copy MoEC's evaluation.
     pipe_for: routing overrides (``routing_of``) -> the pipeline of ``cfg.with_routing(**overrides)`` (the
     ``route_radius`` and ``eq18_routing`` variants; routing is compiled in, so each is its own pipeline).
-    worlds_of: protocol -> its worlds (``protocol_worlds``; None: ``worlds`` for every protocol)."""
+    worlds_of: protocol -> its worlds (``protocol_worlds``; None: ``worlds`` for every protocol).
+    With ``cfg.ablation_episodes="shared"`` an ablation variant that would play episodes of its own is left out
+    of the result (``deferred``: the names of ``variants`` it lacks), and so is the no-merge arm's when the main
+    adaptation merged and ``no_merge`` is None."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -411,9 +415,11 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     world_set = lambda how: worlds_of.get(proto(how), worlds)  # noqa: E731
     same_as = adapt.same_episodes(todo, st.memory, cfg.seed, proto)
     merged = adapt.merge_free_rounds(st.history) < len(st.history)
+    # an ablation that needs episodes of its own waits for an addition (--set ablation_episodes=all)
+    own_episodes = lambda name: cfg.ablation_episodes == "shared" and not adapt.is_main(name)  # noqa: E731
     for name, how in todo:
         if how["memory"] == "no_merge":
-            if no_merge is None:
+            if no_merge is None and not own_episodes(name):
                 raise ValueError(f"evaluation {name} needs the adaptation without merging (run_no_merge)")
             if not merged:  # nothing merged: the two arms are one adaptation, one memory
                 same_as[name] = "moec" if proto(how) == cfg.protocol else f"moec@{proto(how)}"
@@ -455,9 +461,14 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
                 record(name, res | {"same_episode_as": src}, 0.0)
                 bar.update(horizon)
                 continue
+            if own_episodes(name):
+                log(f"[run] {name}: deferred, it needs episodes of its own (ablation_episodes=shared)")
+                bar.update(horizon)
+                continue
             if cfg.eval_copies > 1 and adapt.is_maskable(how):
                 batch = [(n2, h2) for n2, h2 in todo[i:] if n2 not in evals and not path(n2).exists()
-                         and n2 not in same_as and adapt.is_maskable(h2) and proto(h2) == proto(how)][:cfg.eval_copies]
+                         and n2 not in same_as and not own_episodes(n2) and adapt.is_maskable(h2)
+                         and proto(h2) == proto(how)][:cfg.eval_copies]
                 if len(batch) > 1:
                     t0 = time.time()
                     names = [n2 for n2, _ in batch]
@@ -572,7 +583,10 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
                             monolithic="full_ft" in cfg.baselines, label="adapt", log=log, metrics=metrics, clock=clock,
                             pin_merge_free="no_merge" in cfg.ablations)
         no_merge = None
-        if "no_merge" in cfg.ablations:
+        if "no_merge" in cfg.ablations and cfg.ablation_episodes == "shared" and adapt.merge_free_rounds(st.history) < len(st.history):
+            log("[run] adapt (no merging): deferred, the main adaptation merged, so the arm needs rounds of its own "
+                "(ablation_episodes=shared)")
+        elif "no_merge" in cfg.ablations:
             no_merge = run_no_merge(pipe, cfg, worlds, st, out, monolithic="full_ft" in cfg.baselines, log=log,
                                     metrics=metrics, clock=clock)
         pipe_for = lambda r: build_pipeline(cfg.with_routing(**r), worlds.n, cache, log=log, planner=llm)  # noqa: E731
@@ -589,6 +603,9 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
                        "env_steps": st.env_steps, "attribution": st.attribution,
                        "memory": adapt.memory_summary(st.memory)},
         "studies": studies,
+        # what an addition (--resume RUN --set ablation_episodes=all) would still play
+        "deferred": {n: f"needs episodes of its own: python -m experiments.run --resume {out} --set ablation_episodes=all"
+                     for n, _ in variants(cfg, st) if n not in evals},
         "meta": meta(cfg, time.time() - t0, out) | (clock.meta() if clock else {}) | {
             "protocol": ("adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
                          "runs with frozen memory and no learning") if cfg.protocol == "held_out" else
@@ -622,18 +639,32 @@ class RunClock:
     """Wall time of a run over all its processes: ``out/wall.json`` holds one entry per process (a
     killed one keeps the time up to its last finished round or evaluation); ``meta()`` sums them.
 
+    A process that resumes a finished run to add to it (``--resume RUN --set ablation_episodes=all``:
+    ``addition`` names it, ``addition_name``) keeps its time apart, under ``additions[addition]`` in
+    ``wall.json`` and ``meta()["additions"]``, with its commit and date: ``meta()["wall_s"]`` stays the time of
+    the run that made the results first (issue #46's headline protocol), and ``headline`` (that run's
+    ``meta`` fields: commit, date, machine) is returned in place of this process's.
+
     It also listens to JAX's compile events (``jax.monitoring``) while it is open, so a run can tell
     its compile time from its run time and see what the persistent compile cache saved
     (``meta()["compile"]``).  ``close()`` removes the listeners; ``main`` closes it when the run ends."""
 
-    def __init__(self, out: Path):
-        self.path, self.t0 = out / "wall.json", time.time()
+    HEADLINE_META = ("commit", "date", "machine", "processor", "cpu_kind", "cpus", "backend", "jax")
+
+    def __init__(self, out: Path, addition: str | None = None, headline: dict | None = None):
+        self.path, self.t0, self.addition = out / "wall.json", time.time(), addition
+        self.headline = {k: headline[k] for k in self.HEADLINE_META if k in (headline or {})}
         try:
             saved = json.loads(self.path.read_text())
             self.before = [float(x) for x in saved["processes"]]
             self.compile_before = [dict(c) for c in saved.get("compile", [])]
-        except (OSError, ValueError, KeyError, TypeError):
-            self.before, self.compile_before = [], []
+            self.additions = {str(k): dict(v) for k, v in saved.get("additions", {}).items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            self.before, self.compile_before, self.additions = [], [], {}
+        if addition is not None:
+            rec = self.additions.setdefault(addition, {"processes": [], "compile": [], "commits": [], "dates": []})
+            rec["commits"] = [*rec.get("commits", []), git_commit()]
+            rec["dates"] = [*rec.get("dates", []), time.strftime("%Y-%m-%d %H:%M:%S")]
         self.compile = dict.fromkeys([*COMPILE_EVENTS.values(), *COMPILE_COUNTS.values()], 0)
         self.tick()  # first: if wall.json cannot be written, no listener is left behind
         jax.monitoring.register_event_duration_secs_listener(self._on_duration)
@@ -656,19 +687,59 @@ class RunClock:
     def own(self) -> float:
         return time.time() - self.t0
 
+    def _records(self) -> tuple[list[float], list[dict], dict]:
+        """(headline processes, their compile records, additions) with this process's time where it belongs."""
+        now, comp = self.own(), dict(self.compile)
+        if self.addition is None:
+            return self.before + [now], self.compile_before + [comp], self.additions
+        adds = dict(self.additions)
+        rec = adds[self.addition]
+        adds[self.addition] = {**rec, "processes": rec["processes"] + [now], "compile": rec["compile"] + [comp]}
+        return self.before, self.compile_before, adds
+
     def tick(self) -> None:
-        write_json(self.path, {"processes": self.before + [self.own()],
-                               "compile": self.compile_before + [dict(self.compile)]})
+        self._write(*self._records())
+
+    def _write(self, procs, comp, adds) -> None:
+        write_json(self.path, {"processes": procs, "compile": comp, **({"additions": adds} if adds else {})})
 
     def processes(self) -> list[float]:
-        return self.before + [self.own()]
+        return self._records()[0]
 
     def meta(self) -> dict:
-        """``wall_s`` (all processes) and ``wall_s_processes`` from one reading of the clock, and
-        ``compile`` (summed over the processes that recorded it) with ``compile_processes``."""
-        procs, comp = self.processes(), self.compile_before + [dict(self.compile)]
-        return {"wall_s": sum(procs), "wall_s_processes": procs, "compile": compile_totals(comp),
-                "compile_processes": comp}
+        """``wall_s`` (all processes of the run itself) and ``wall_s_processes`` from one reading of the clock,
+        ``compile`` (summed over the processes that recorded it) with ``compile_processes``, and
+        ``additions``: per addition its ``wall_s``, ``wall_s_processes``, ``compile``, ``commits`` and ``dates``."""
+        procs, comp, adds = self._records()
+        self._write(procs, comp, adds)  # the same reading in wall.json, so an addition finds the wall_s results.json has
+        out = {"wall_s": sum(procs), "wall_s_processes": procs, "compile": compile_totals(comp),
+               "compile_processes": comp}
+        if adds:
+            out["additions"] = {k: {"wall_s": sum(v["processes"]), "wall_s_processes": v["processes"],
+                                    "compile": compile_totals(v["compile"]), "commits": v.get("commits", []),
+                                    "dates": v.get("dates", [])} for k, v in adds.items()}
+        return self.headline | out
+
+
+def addition_name(out: Path, cfg) -> str | None:
+    """What a resumed process adds to a finished run (``out/results.json`` exists): the ``RESUME_KEYS`` its
+    config changes from the one the results were made with, as ``key=value`` (``ablation_episodes=all``), or
+    ``"resume"`` when it changes none; None when the run has not finished (the process continues it)."""
+    try:
+        done = json.loads((out / "results.json").read_text())["meta"]
+        old = cfg_lib.normalised(done["config"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    new = json.loads(json.dumps(cfg.to_dict()))
+
+    def get(d, key):
+        for part in key.split("."):
+            d = d.get(part) if isinstance(d, dict) else None
+        return d
+
+    fmt = lambda v: ",".join(map(str, v)) if isinstance(v, list) else str(v)  # noqa: E731
+    changed = [f"{k}={fmt(get(new, k))}" for k in RESUME_KEYS if get(old, k) != get(new, k)]
+    return " ".join(changed) or "resume"
 
 
 def has_finished_work(out: Path) -> bool:
@@ -703,7 +774,13 @@ def main(argv=None, cache: dict | None = None) -> int:
     print(f"[run] {cfg.name}: agent={cfg.agent}, {len(cfg.task_names())} tasks x {cfg.trials} trials, "
           f"seed {cfg.seed} -> {out}", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    clock = RunClock(out)
+    addition = addition_name(out, cfg) if resuming else None
+    headline = None
+    if addition is not None:
+        headline = json.loads((out / "results.json").read_text())["meta"]
+        print(f"[run] {out} is finished: this process is an addition ({addition}); its time is recorded under "
+              "meta.additions, apart from the run's own", file=sys.stderr)
+    clock = RunClock(out, addition=addition, headline=headline)
     try:
         res = run_random(cfg, out, clock) if cfg.agent == "random" else run_moec(cfg, out, cache, log=log, clock=clock)
     finally:

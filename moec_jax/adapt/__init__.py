@@ -26,7 +26,7 @@ from moec_jax.adapt.rounds import (AdaptState, adapt_round, admits, decision_set
 from moec_jax.adapt.starts import bank_layout, distinct_seen, split_starts
 from moec_jax.adapt.state import (clean_partial_rounds, latest_round, load_round_memory, load_state, round_path, sample_template,
                                   save_round, save_state)
-from moec_jax.adapt.variants import (MEMORY_FRACTIONS, ROUTING_KEYS, growth_curve, is_maskable, is_plain, is_shipped,
+from moec_jax.adapt.variants import (MEMORY_FRACTIONS, ROUTING_KEYS, growth_curve, is_main, is_maskable, is_plain, is_shipped,
                                     max_batch, merge_free_rounds, protocol_of, route_variant, routing_of,
                                     same_episodes, variant_mask, variants)
 from moec_jax.adapt.worlds import (ADAPT_STREAM, BC_STREAM, EVAL_STREAM, OWN_STREAM, PPO_STREAM, SOURCE_STREAM, START_STREAM,

@@ -73,6 +73,11 @@ def variants(protocols: Iterable[str], baselines: Iterable[str] = (), ablations:
     return out
 
 
+def is_main(name: str) -> bool:
+    """A main variant (``MAIN_VARIANTS``, under any protocol: ``moec@rerun``), not an ablation."""
+    return name.split("@", 1)[0] in MAIN_VARIANTS
+
+
 def routing_of(how: dict) -> dict:
     """The routing overrides of a variant (``{}``: the run's own routing)."""
     return {k: how[k] for k in ROUTING_KEYS if k in how}

@@ -843,3 +843,34 @@ def test_no_merge_arm_is_evaluated_on_its_own_memory(pipeline_and_worlds, tmp_pa
     assert any("nothing merged" in s for s in report.merge_effect({"evaluations": ev2}, cfg))
     with pytest.raises(ValueError, match="without merging"):
         run.run_evaluations(pipe, cfg, worlds, merged, tmp_path / "c", log=lambda *a: None)
+
+
+def test_shared_ablation_episodes_defer_own_episode_variants_to_an_addition(pipeline_and_worlds, tmp_path):
+    """Issue #46: with ``ablation_episodes=shared`` (the paper preset's headline) an ablation variant plays only if
+    it repeats a main variant's live slots (Fig. 3's 0 % is the base's episode, 100 % MoEC's); the others are left
+    out and listed as deferred, and the addition (``ablation_episodes=all``, same folder) plays exactly those,
+    loading the main evaluations instead of re-playing them."""
+    import dataclasses
+    cfg, pipe, worlds = pipeline_and_worlds
+    cfg = dataclasses.replace(cfg, ablations=("memory_size",), baselines=(), protocols=("held_out",),
+                              ablation_episodes="shared")
+    mem = _memory_from_failures(pipe, worlds)
+    st = adapt.AdaptState(memory=mem, mono=None, round=1, history=[{"merges": []}])
+    quiet = lambda *a: None  # noqa: E731
+    ev = run.run_evaluations(pipe, cfg, worlds, st, tmp_path, log=quiet)
+    names = [n for n, _ in run.variants(cfg, st)]
+    assert set(ev) == {"base", "moec", "moec_mem_0", "moec_mem_100"}
+    assert ev["moec_mem_0"]["same_episode_as"] == "base" and ev["moec_mem_100"]["same_episode_as"] == "moec"
+    deferred = [n for n in names if n not in ev]
+    assert deferred and not any(adapt.is_main(n) for n in deferred)  # the masks of 20-80 % differ from 0 and 100
+    assert not any((tmp_path / "evals" / f"{n}.json").exists() for n in deferred)
+    walls = {n: ev[n]["wall_s"] for n in ev}
+    more = run.run_evaluations(pipe, dataclasses.replace(cfg, ablation_episodes="all"), worlds, st, tmp_path, log=quiet)
+    assert set(more) == set(names)
+    assert {n: more[n]["wall_s"] for n in ev} == walls  # loaded from evals/, not re-played
+    assert all("same_episode_as" in more[n] or more[n]["wall_s"] > 0 for n in deferred)
+    # the no-merge arm after a merge, under shared: deferred (no arm given), not an error
+    merged = dataclasses.replace(st, history=[{"merges": [{"kept": 0}]}])
+    nm = dataclasses.replace(cfg, ablations=("no_merge",))
+    ev3 = run.run_evaluations(pipe, nm, worlds, merged, tmp_path / "nm", log=quiet)
+    assert set(ev3) == {"base", "moec"}

@@ -341,3 +341,48 @@ def test_every_tool_that_replays_a_run_builds_its_protocol_worlds_in_their_conte
     assert by["held_out"] is worlds and by["rerun"] is worlds
     assert by["source"].contexts == ["source"] * worlds.n and by["source"].names == worlds.names
     assert run.run_worlds(C.preset("default")).contexts is None
+
+
+def test_an_addition_to_a_finished_run_is_timed_apart_from_it(tmp_path):
+    """Issue #46: a process resuming a finished run with new evaluations records its wall time under
+    ``meta.additions[<what it changed>]``; ``meta.wall_s`` stays the run's own, with the run's commit and date."""
+    import dataclasses
+
+    from experiments import config as cfg_lib
+    assert run.addition_name(tmp_path, cfg_lib.preset("paper")) is None  # nothing finished: it continues the run
+    first = run.RunClock(tmp_path)
+    first.tick()
+    first.close()
+    procs = json.loads((tmp_path / "wall.json").read_text())["processes"]  # what the run's last tick recorded
+    head = {"wall_s": sum(procs), "wall_s_processes": procs}
+    cfg = cfg_lib.preset("paper")
+    write = lambda c, m: (tmp_path / "results.json").write_text(json.dumps({"meta": {**m, "config": c.to_dict()}}))  # noqa: E731
+    write(cfg, {**head, "commit": "a" * 40, "date": "2026-12-24 00:00:00"})
+    assert run.addition_name(tmp_path, cfg) == "resume"
+    more = dataclasses.replace(cfg, ablation_episodes="all")
+    name = run.addition_name(tmp_path, more)
+    assert name == "ablation_episodes=all"
+    both = dataclasses.replace(more, studies=("spread", "sequential"))
+    assert run.addition_name(tmp_path, both) == "ablation_episodes=all studies=spread,sequential"
+    add = run.RunClock(tmp_path, addition=name, headline={"commit": "a" * 40, "date": "2026-12-24 00:00:00"})
+    add.close()
+    m = add.meta()
+    assert m["wall_s"] == head["wall_s"] and m["wall_s_processes"] == head["wall_s_processes"]
+    assert m["commit"] == "a" * 40 and m["date"] == "2026-12-24 00:00:00"
+    rec = m["additions"][name]
+    assert len(rec["wall_s_processes"]) == 1 and rec["wall_s"] > 0 and len(rec["commits"]) == 1
+    again = run.RunClock(tmp_path, addition=name)  # an interrupted addition resumed: its own second process
+    again.close()
+    m2 = again.meta()
+    assert m2["wall_s"] == head["wall_s"] and len(m2["additions"][name]["wall_s_processes"]) == 2
+    saved = json.loads((tmp_path / "wall.json").read_text())
+    assert saved["processes"] == head["wall_s_processes"] and list(saved["additions"]) == [name]
+
+
+def test_ablation_episodes_is_checked_and_the_paper_preset_defers():
+    from experiments import config as cfg_lib
+    p = cfg_lib.preset("paper")
+    assert p.ablation_episodes == "shared" and p.studies == () and "llm_judge" not in p.ablations
+    assert {"groups", "memory_size", "no_merge"} <= set(p.ablations)
+    with pytest.raises(ValueError, match="ablation_episodes='some' is not one of"):
+        cfg_lib.apply_overrides(p, ["ablation_episodes=some"])
