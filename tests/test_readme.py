@@ -59,6 +59,21 @@ def test_status_table_is_the_committed_pooled_results(label):
     assert _row(label) == want
 
 
+PAPER = "benchmarks/results/runs/paper/paper_table.json"
+
+
+def test_paper_scale_table_is_the_committed_paper_run():
+    """The README's paper-scale rows: our base, full fine-tuning and MoEC (held out) per group, and the paper's MoEC,
+    as ``experiments.analysis.paper_table`` wrote them from the committed paper run."""
+    tab = json.loads((ROOT / PAPER).read_text())
+    assert PAPER in README
+    for group, row in tab["table1"].items():
+        ours = row["ours"]
+        want = [group, str(ours["moec"]["tasks"])] + [f"{ours[n]['mean']:.1f}" for n in ("base", "full_ft", "moec")] \
+            + [f"{row['paper']['moec']['mean']:.1f}"]
+        assert _row(group) == want
+
+
 @pytest.mark.parametrize("i", range(len(BLOCKS)))
 def test_readme_python_example_runs(i, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # as a user would, from a folder of their own (nothing written into the checkout)

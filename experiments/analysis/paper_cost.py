@@ -70,9 +70,19 @@ def phases(results: dict) -> list[dict]:
         if isinstance(st, dict) and "wall_s" in st:
             rows.append({"phase": f"study {name}", "group": "addition", "wall_s": float(st["wall_s"]), "scales": "fixed"})
     total = float(results["meta"]["wall_s"])
-    rest = total - sum(r["wall_s"] for r in rows)
+    adds = results["meta"].get("additions") or {}
+    if not adds:  # one run did everything: the rest is its own
+        rest = total - sum(r["wall_s"] for r in rows)
+        rows.append({"phase": "rest of the process (start, loading, report, figures)", "group": "rest",
+                     "wall_s": max(rest, 0.0), "scales": "fixed"})
+        return rows
+    # meta.wall_s is the run's own (the headline protocol); each addition's process is timed apart (run.RunClock)
+    own = total - sum(r["wall_s"] for r in rows if r["group"] != "addition")
+    more = sum(float(a["wall_s"]) for a in adds.values()) - sum(r["wall_s"] for r in rows if r["group"] == "addition")
     rows.append({"phase": "rest of the process (start, loading, report, figures)", "group": "rest",
-                 "wall_s": max(rest, 0.0), "scales": "fixed"})
+                 "wall_s": max(own, 0.0), "scales": "fixed"})
+    rows.append({"phase": "rest of the additions (their processes' start, loading, the no-merge arm's own rounds, "
+                          "reports)", "group": "addition", "wall_s": max(more, 0.0), "scales": "fixed"})
     return rows
 
 

@@ -71,6 +71,9 @@ class PipelineConfig:
     insert_level: with ``if_better`` (and ``if_better_safe``), a new head must also beat the base head by a one-sided
     exact sign test on the paired decision copies at this level (``rounds.insertion_decision``; 0: off, the rates
     alone; a tie is never admitted under a test);
+    ppo_shaping / ppo_shaping_coef: the experts' PPO reward shaping (``SubgoalEnv.shaping``; not in the paper, off):
+    ``"target"`` is potential-based shaping toward the subgoal's target block and ore band
+    (:mod:`moec_jax.rl.shaping`), a signal before a deep-ore head's first success (issue #43);
     ppo_critic_warmup: the experts' first PPO updates that train only the head's value branch (``PPOConfig.critic_warmup``;
     not in the paper, 0: off); ppo_normalize_advantages: PPO's per-minibatch advantage normalisation (not in the paper;
     PureJaxRL's default, on);
@@ -112,6 +115,13 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.insert_level={self.insert_level} must be in [0, 1) (0: no sign test)")
         if self.own_compact_min < 0:
             raise ValueError(f"PipelineConfig.own_compact_min={self.own_compact_min} must be >= 0 (0: off)")
+        if self.ppo_shaping not in subgoal_env.SHAPING:
+            raise ValueError(f"PipelineConfig.ppo_shaping={self.ppo_shaping!r} must be one of {subgoal_env.SHAPING}")
+        if not (self.ppo_shaping_coef >= 0 and np.isfinite(self.ppo_shaping_coef)):
+            raise ValueError(f"PipelineConfig.ppo_shaping_coef={self.ppo_shaping_coef!r} must be finite and >= 0")
+        if (self.ppo_shaping == "none") != (self.ppo_shaping_coef == 0):
+            raise ValueError(f"PipelineConfig.ppo_shaping={self.ppo_shaping!r} with ppo_shaping_coef="
+                             f"{self.ppo_shaping_coef!r}: set both (a shaping and a coefficient > 0) or neither")
         if self.ppo_starts not in PPO_STARTS:
             raise ValueError(f"PipelineConfig.ppo_starts={self.ppo_starts!r} must be one of {PPO_STARTS}")
         if not 0.0 <= self.ppo_cfail_share <= 1.0:
@@ -133,6 +143,8 @@ class PipelineConfig:
     ppo_death_penalty: float = 0.0
     ppo_critic_warmup: int = 0
     ppo_novelty_coef: float = 0.0
+    ppo_shaping: str = "none"
+    ppo_shaping_coef: float = 0.0
     ppo_normalize_advantages: bool = True
     ppo_starts: str = "spawn"
     ppo_cfail_share: float = 0.0625
@@ -597,6 +609,8 @@ class Pipeline:
                                      episode_steps=c.ppo_episode_steps or 1500, death_penalty=c.ppo_death_penalty,
                                      critic_warmup=c.ppo_critic_warmup if mode == "head_only" else 0,
                                      novelty_coef=c.ppo_novelty_coef if mode == "head_only" else 0.0,
+                                     shaping=c.ppo_shaping if mode == "head_only" else "none",
+                                     shaping_coef=c.ppo_shaping_coef if mode == "head_only" else 0.0,
                                      normalize_advantages=c.ppo_normalize_advantages)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None]

@@ -28,10 +28,12 @@ _LAZY = {
     "random_policy": "moec_jax.rl.rollout",
     "rollout_init": "moec_jax.rl.rollout",
     "run_episodes": "moec_jax.rl.rollout",
+    "potential": "moec_jax.rl.shaping",
+    "target_table": "moec_jax.rl.shaping",
     "SubgoalCarry": "moec_jax.rl.subgoal_env",
     "SubgoalEnv": "moec_jax.rl.subgoal_env",
 }
-_MODULES = ('ppo', 'rollout', 'subgoal_env')
+_MODULES = ('ppo', 'rollout', 'shaping', 'subgoal_env')
 
 
 __getattr__, __dir__, __all__ = attach(__name__, _LAZY, _MODULES)

@@ -77,7 +77,7 @@ class PPOConfig:
     episode_steps: int = 1500  # Table 5 short-task step limit, per subgoal episode
     reset_to: str = "fresh"  # 'fresh' | 'initial' (restore the saved failure state)
     reset_mode: str = "optimistic"  # VecEnv fresh-world policy: 'optimistic' | 'full'
-    shaping: str = "none"  # 'none' (Eq. 13 only) | 'progress' (heuristic, off by default)
+    shaping: str = "none"  # 'none' (Eq. 13 only) | 'progress' (heuristic) | 'target' (potential-based, ours); off by default
     shaping_coef: float = 0.0
     death_penalty: float = 0.0  # not in paper (Eq. 13 has none): subtracted on a dying step (SubgoalEnv)
     novelty_coef: float = 0.0  # not in paper: count-based exploration bonus per step (SubgoalEnv), 0: off
@@ -465,6 +465,7 @@ def make_train(cfg: PPOConfig, sp, net: NetworkConfig | None = None, policy: Pol
     policy = policy or Policy(net or NetworkConfig(), sp)
     env = SubgoalEnv(cfg.num_envs, sp, reset_to=cfg.reset_to, reset_mode=cfg.reset_mode,
                      episode_steps=cfg.episode_steps, shaping=cfg.shaping, shaping_coef=cfg.shaping_coef,
+                     shaping_gamma=cfg.discount,
                      death_penalty=cfg.death_penalty, novelty_coef=cfg.novelty_coef)
     return PPO(cfg, policy, env)
 

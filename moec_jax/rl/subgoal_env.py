@@ -4,7 +4,9 @@
 
 * Reward (Eq. 13): ``r_t = 1`` on the step where ``tasks.subgoal_done`` holds in the new state
   (sparse completion).  Optional shaping, off by default: ``shaping="progress"`` adds
-  ``shaping_coef * subgoal_progress(before, after) / count`` (a heuristic, named as such).
+  ``shaping_coef * subgoal_progress(before, after) / count`` (a heuristic, named as such);
+  ``shaping="target"`` adds ``shaping_coef * (shaping_gamma * Phi(s') - Phi(s))``, potential-based shaping
+  with :func:`moec_jax.rl.shaping.potential` (the distance to the subgoal's target and its ore band; ours).
   Optional, off by default and not in the paper: ``death_penalty`` subtracts that much on the step the
   agent dies (under Eq. 13 alone a death costs nothing more than running out of budget, ``adapt.deaths``).
   Optional, off by default and not in the paper: ``novelty_coef`` adds a count-based exploration bonus
@@ -43,9 +45,10 @@ from flax import struct
 from envs import env as env_lib, observation, tasks
 from envs.types import EnvParams, EnvState, Observation, StaticEnvParams
 from envs.wrappers import VecEnv
+from moec_jax.rl import shaping as shaping_lib
 
 RESET_TO = ("fresh", "initial")
-SHAPING = ("none", "progress")
+SHAPING = ("none", "progress", "target")
 
 
 @struct.dataclass
@@ -102,6 +105,7 @@ class SubgoalEnv:
     episode_steps: int = 1500
     shaping: str = "none"
     shaping_coef: float = 0.0
+    shaping_gamma: float = 0.99  # the discount of the return the potential shapes (PPO's)
     death_penalty: float = 0.0
     novelty_coef: float = 0.0
 
@@ -222,6 +226,10 @@ class SubgoalEnv:
         if self.shaping == "progress":
             prog = jax.vmap(tasks.subgoal_progress)(before, state, carry.subgoal)
             reward = reward + self.shaping_coef * prog / jnp.maximum(carry.subgoal[:, 2], 1)
+        elif self.shaping == "target":  # potential-based (Ng et al. 1999): before is this episode's, restored starts too
+            phi = jax.vmap(lambda s, r: shaping_lib.potential(s, r, self.sp))
+            reward = reward + self.shaping_coef * (self.shaping_gamma * phi(state, carry.subgoal)
+                                                   - phi(before, carry.subgoal))
         visits = carry.visits
         if self.novelty_coef:  # only then: the default program is Eq. 13's alone
             x, y, z = state.pos[:, 0], state.pos[:, 1], state.pos[:, 2]

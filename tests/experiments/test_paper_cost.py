@@ -50,3 +50,17 @@ def test_bad_inputs_name_the_value():
     bad["adaptation"]["rounds"][0]["wall_s"]["mystery"] = 1.0
     with pytest.raises(ValueError, match="mystery"):
         cost_table(bad, 10)
+
+
+def test_additions_timed_apart_keep_the_headline_its_own_wall():
+    """A run whose additions ran as their own processes (``meta.additions``): the headline total is meta.wall_s,
+    the additions' total the sum of their walls, each with its own rest."""
+    res = _results()
+    res["meta"]["wall_s"] = 700.0  # the run's own process: rounds 350 + base and moec 200 + rest 150
+    res["meta"]["additions"] = {"ablation_episodes=all": {"wall_s": 100.0}, "studies=spread": {"wall_s": 250.0}}
+    t = cost_table(res, 2)
+    rows = {r["phase"]: r for r in t["rows"]}
+    assert rows["rest of the process (start, loading, report, figures)"]["wall_s"] == pytest.approx(150.0)
+    assert t["totals"]["headline"]["measured_s"] == pytest.approx(700.0)
+    assert t["totals"]["additions"]["measured_s"] == pytest.approx(350.0)  # 60 + 200 + their rest 90
+    assert t["totals"]["all"]["measured_s"] == pytest.approx(1050.0)
