@@ -61,6 +61,7 @@ def _cases(tmp: Path):
         ("experiments.analysis.paper_cost", [str(a_dir), "--trials", "0"], "--trials=0"),
         ("experiments.analysis.paper_cost", [str(a_dir)], "results.json does not exist"),
         ("experiments.analysis.paper_cost", [str(tmp / "broken_run")], "not a run's results"),
+        ("experiments.analysis.paper_table", [str(a_dir)], "not a finished run's results.json"),
         ("experiments.build.pretrain_encoder", ["--steps", "1", "--out", str(tmp / "enc")], "--steps=1"),
         ("experiments.build.pretrain_encoder", ["--out", str(a_file)], "is a file"),
         ("experiments.build.calibrate_encoder", ["--ckpt", BACKBONE, "--out", str(tmp / "cal")], "not a context encoder"),
@@ -126,6 +127,7 @@ def _cases(tmp: Path):
             ("benchmarks.equivalence.own_compaction", ["--out", NOWHERE + "/x.jsonl"]),
             ("experiments.analysis.step_limits", [str(a_dir), "--out", NOWHERE + "/x.json"]),
             ("experiments.analysis.paper_cost", [str(a_dir), "--out", NOWHERE + "/x.json"]),
+            ("experiments.analysis.paper_table", [str(a_dir), "--out", NOWHERE]),
         )],
     ]
 
