@@ -399,8 +399,8 @@ def run_evaluations(pipe, cfg, worlds, st, out: Path, log=print, metrics=None, c
     ``route_radius`` and ``eq18_routing`` variants; routing is compiled in, so each is its own pipeline).
     worlds_of: protocol -> its worlds (``protocol_worlds``; None: ``worlds`` for every protocol).
     With ``cfg.ablation_episodes="shared"`` an ablation variant that would play episodes of its own is left out
-    of the result (``deferred``: the names of ``variants`` it lacks), and so is the no-merge arm's when the main
-    adaptation merged and ``no_merge`` is None."""
+    of the result (``deferred``: the names of ``variants`` it lacks): the no-merge arm's too when the main
+    adaptation merged (whether or not ``no_merge`` is given); when nothing merged it is MoEC's, copied."""
     import jax.numpy as jnp
     from moec_jax.control import controller as C, judge as judge_lib
     from moec_jax.infra.llm_client import LLMConfig
@@ -658,9 +658,16 @@ class RunClock:
             saved = json.loads(self.path.read_text())
             self.before = [float(x) for x in saved["processes"]]
             self.compile_before = [dict(c) for c in saved.get("compile", [])]
-            self.additions = {str(k): dict(v) for k, v in saved.get("additions", {}).items()}
         except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            self.before, self.compile_before, self.additions = [], [], {}
+            saved, self.before, self.compile_before = {}, [], []
+        try:
+            self.additions = {str(k): dict(v) for k, v in saved.get("additions", {}).items()}
+        except (ValueError, TypeError, AttributeError):
+            self.additions = {}
+        if addition is not None and "wall_s_processes" in (headline or {}):
+            # the finished run's own time is what its results.json says (wall.json's last tick may be older)
+            self.before = [float(x) for x in headline["wall_s_processes"]]
+            self.compile_before = [dict(c) for c in headline.get("compile_processes", [])]
         if addition is not None:
             rec = self.additions.setdefault(addition, {"processes": [], "compile": [], "commits": [], "dates": []})
             rec["commits"] = [*rec.get("commits", []), git_commit()]
@@ -774,7 +781,8 @@ def main(argv=None, cache: dict | None = None) -> int:
     print(f"[run] {cfg.name}: agent={cfg.agent}, {len(cfg.task_names())} tasks x {cfg.trials} trials, "
           f"seed {cfg.seed} -> {out}", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    addition = addition_name(out, cfg) if resuming else None
+    # a finished run (results.json) run again, resumed or not, is timed apart from it; the random agent replays all
+    addition = addition_name(out, cfg) if cfg.agent != "random" else None
     headline = None
     if addition is not None:
         headline = json.loads((out / "results.json").read_text())["meta"]

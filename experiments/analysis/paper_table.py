@@ -48,11 +48,16 @@ VARIANTS = ("base", "full_ft", "moec")
 def _group_worlds(evaluation: dict, order: list[str], group: str) -> list[bool]:
     """The world successes of ``group``'s tasks in a frozen evaluation (worlds task-major in the run's task
     ``order``, each task ``trials`` worlds)."""
-    out, i = [], 0
+    out, i, ws = [], 0, evaluation["world_success"]
+    if sum(evaluation["tasks"][t]["trials"] for t in order) != len(ws):
+        raise ValueError(f"the run's {len(ws)} worlds are not its tasks' trials in this task order")
     for t in order:
         n = evaluation["tasks"][t]["trials"]
+        if abs(sum(ws[i:i + n]) / n - evaluation["tasks"][t]["success_rate"]) > 1e-9:  # the order is the run's
+            raise ValueError(f"worlds {i}-{i + n - 1} are not task {t}'s (its success rate differs): the task order "
+                             "is not the one the run was made with")
         if task_lib.get_task(t).group == group:
-            out += list(evaluation["world_success"][i:i + n])
+            out += list(ws[i:i + n])
         i += n
     return out
 

@@ -2,25 +2,31 @@
 
 Not in the paper: Eq. 13's reward is 1 on the step the subgoal completes and 0 otherwise, and a new head for
 ``mine diamond`` from its subgoal's start rarely completes it in 32 updates (issue #43: deep-ore heads gained
-+1.6 to +10.3 points).  Shaping with a potential, ``F = gamma * Phi(s') - Phi(s)`` (Ng, Harada & Russell,
-ICML 1999), gives a signal before the first success and leaves the optimal policies of the shaped MDP those of
-the unshaped one (for the infinite-horizon discounted return; an episode that ends at a truncation keeps a
-bounded bias of ``gamma^T Phi(s_T)``).
++1.6 to +10.3 points).  Shaping with a potential, ``F = gamma * Phi(s') - Phi(s)`` with ``Phi(s') = 0`` when the
+episode terminates (Ng, Harada & Russell, ICML 1999), gives a signal before the first success and leaves the
+optimal policies those of the unshaped return: a terminated episode's shaped return is its Eq. 13 return minus
+``Phi(s_0)``, and at a truncation PPO bootstraps ``V(s_T)``, which learns the shaped value there.
 
-``Phi(s) = -(d_window(s) + d_band(s)) / scale`` for the verbs ``mine`` and ``collect`` (0 for the others):
+``Phi(s) = progress(s) - (d_window(s) + d_band(s)) / scale`` for the verbs ``mine`` and ``collect`` (0 for the
+others):
+
+* ``progress``: ``min(measure, count) / count`` of the subgoal (``tasks.subgoal_measure``), so breaking a target
+  that was in view, and is now counted, does not read as moving away from the targets;
 
 * ``d_window``: the L1 distance from the agent's feet to the nearest cell of a *target* block (one whose drop,
   or alternative drop, is a member of the subgoal's tag: stone and cobblestone for ``cobblestone``) in the
-  ``(2r+1) x (2h+1) x (2r+1)`` window around the agent (the observation's window), or ``2r + h + 1`` when none
-  is in it;
+  ``(2r+1) x (2h+1) x (2r+1)`` window around the agent (the observation's window: ``r = sp.obs_radius``,
+  ``h = sp.obs_half_height``), or ``2r + h + 1`` when none is in it;
 * ``d_band``: how many cells the agent's eye is above the highest layer where a target ore generates
   (``envs.worldgen.ORES``'s Minecraft y range at the world's ``y_scale``): 0 for a target that is not an ore,
   or at depth;
-* ``scale = 2r + h + 1 + sp.shape[1]``, so ``Phi`` lies in ``[-1, 0]``.
+* ``scale = 2r + h + 1 + sp.shape[1]``, so the distance part lies in ``[-1, 0]`` and ``Phi`` in ``[-1, 1]``.
 
-Pure functions over one world (``vmap`` for many); the tables are NumPy constants built once.
+Pure functions over one world (``vmap`` for many); the tables are NumPy constants built once per world shape.
 """
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -33,6 +39,7 @@ from envs.types import EnvState, StaticEnvParams
 SHAPED_VERBS = ("mine", "collect")
 
 
+@functools.lru_cache(maxsize=None)
 def target_table() -> np.ndarray:
     """bool ``[NUM_TAGS, NUM_BLOCKS]``: block b is a target of tag t (its drop or alternative drop is a member)."""
     members = content.TABLES["tag_members"]  # [T, M] item ids, 0-padded
@@ -42,9 +49,11 @@ def target_table() -> np.ndarray:
             if drop == "none" or not blk.breakable:
                 continue
             out[:, b] |= (members == content.ITEM[drop]).any(1)
+    out.setflags(write=False)
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def band_tops(sp: StaticEnvParams) -> np.ndarray:
     """i32 ``[NUM_TAGS]``: the highest grid layer where a target of tag t can generate, as ``worldgen._ores``
     places it (vein centres below ``hi``, cells one above them), or ``sp.shape[1]`` when some target is not an
@@ -60,6 +69,7 @@ def band_tops(sp: StaticEnvParams) -> np.ndarray:
         blocks = [content.BLOCK_NAMES[b] for b in np.nonzero(table[t])[0]]
         if blocks and all(b in tops for b in blocks):
             out[t] = max(tops[b] for b in blocks)
+    out.setflags(write=False)
     return out
 
 
@@ -76,11 +86,14 @@ def target_distance(state: EnvState, row: jax.Array, sp: StaticEnvParams, r: int
     return jnp.minimum(jnp.min(jnp.where(target, dist, none)), none).astype(jnp.float32)
 
 
-def potential(state: EnvState, row: jax.Array, sp: StaticEnvParams, r: int = 4, h: int = 3) -> jax.Array:
-    """f32 ``Phi(s)`` in ``[-1, 0]`` of subgoal ``row`` (verb, tag, count) in one world (module docstring);
+def potential(state: EnvState, row: jax.Array, sp: StaticEnvParams) -> jax.Array:
+    """f32 ``Phi(s)`` in ``[-1, 1]`` of subgoal ``row`` (verb, tag, count) in one world (module docstring);
     0 for verbs other than ``mine`` / ``collect``."""
+    r, h = sp.obs_radius, sp.obs_half_height
     motor = jnp.isin(row[0], jnp.array([tasks.VERB[v] for v in SHAPED_VERBS]))
+    count = jnp.maximum(row[2], 1)
+    progress = jnp.minimum(tasks.subgoal_measure(state, row), count).astype(jnp.float32) / count
     # the eye (pos + 1) level with the band's top layer: a target there can be mined straight ahead
     band = jnp.maximum(state.pos[1] + 1 - jnp.asarray(band_tops(sp))[row[1]], 0).astype(jnp.float32)
     scale = jnp.float32(2 * r + h + 1 + sp.shape[1])
-    return jnp.where(motor, -(target_distance(state, row, sp, r, h) + band) / scale, 0.0)
+    return jnp.where(motor, progress - (target_distance(state, row, sp, r, h) + band) / scale, 0.0)

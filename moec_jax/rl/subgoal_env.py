@@ -5,7 +5,8 @@
 * Reward (Eq. 13): ``r_t = 1`` on the step where ``tasks.subgoal_done`` holds in the new state
   (sparse completion).  Optional shaping, off by default: ``shaping="progress"`` adds
   ``shaping_coef * subgoal_progress(before, after) / count`` (a heuristic, named as such);
-  ``shaping="target"`` adds ``shaping_coef * (shaping_gamma * Phi(s') - Phi(s))``, potential-based shaping
+  ``shaping="target"`` adds ``shaping_coef * (shaping_gamma * Phi(s') - Phi(s))`` (``Phi(s') = 0`` on a
+  terminating step), potential-based shaping
   with :func:`moec_jax.rl.shaping.potential` (the distance to the subgoal's target and its ore band; ours).
   Optional, off by default and not in the paper: ``death_penalty`` subtracts that much on the step the
   agent dies (under Eq. 13 alone a death costs nothing more than running out of budget, ``adapt.deaths``).
@@ -228,8 +229,9 @@ class SubgoalEnv:
             reward = reward + self.shaping_coef * prog / jnp.maximum(carry.subgoal[:, 2], 1)
         elif self.shaping == "target":  # potential-based (Ng et al. 1999): before is this episode's, restored starts too
             phi = jax.vmap(lambda s, r: shaping_lib.potential(s, r, self.sp))
-            reward = reward + self.shaping_coef * (self.shaping_gamma * phi(state, carry.subgoal)
-                                                   - phi(before, carry.subgoal))
+            # Phi of a terminal state is 0 (PPO bootstraps nothing there), so the shaping leaves the optimum alone
+            after = jnp.where(done_sub | ts.terminated, 0.0, phi(state, carry.subgoal))
+            reward = reward + self.shaping_coef * (self.shaping_gamma * after - phi(before, carry.subgoal))
         visits = carry.visits
         if self.novelty_coef:  # only then: the default program is Eq. 13's alone
             x, y, z = state.pos[:, 0], state.pos[:, 1], state.pos[:, 2]

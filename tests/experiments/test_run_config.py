@@ -386,3 +386,20 @@ def test_ablation_episodes_is_checked_and_the_paper_preset_defers():
     assert {"groups", "memory_size", "no_merge"} <= set(p.ablations)
     with pytest.raises(ValueError, match="ablation_episodes='some' is not one of"):
         cfg_lib.apply_overrides(p, ["ablation_episodes=some"])
+
+
+def test_an_addition_takes_the_runs_own_time_from_its_results(tmp_path):
+    """The headline time an addition keeps is the finished run's ``results.json`` meta, even where ``wall.json`` is
+    gone or holds a garbled ``additions`` record."""
+    head = {"wall_s": 12.5, "wall_s_processes": [10.0, 2.5], "compile_processes": [{"compiles": 3}, {"compiles": 1}],
+            "commit": "b" * 40}
+    (tmp_path / "wall.json").write_text(json.dumps({"processes": [1.0], "additions": ["not", "a", "dict"]}))
+    clock = run.RunClock(tmp_path, addition="studies=spread", headline=head)
+    clock.close()
+    m = clock.meta()
+    assert m["wall_s"] == 12.5 and m["wall_s_processes"] == [10.0, 2.5] and m["compile"]["compiles"] == 4
+    assert m["commit"] == "b" * 40 and list(m["additions"]) == ["studies=spread"]
+    (tmp_path / "wall.json").unlink()
+    again = run.RunClock(tmp_path, addition="studies=spread", headline=head)
+    again.close()
+    assert again.meta()["wall_s"] == 12.5

@@ -81,7 +81,8 @@ def test_target_distance_equals_a_brute_force_over_the_window(sp, jit_reset):
 
 def test_target_shaping_adds_the_potential_difference_and_nothing_else(sp, jit_reset):
     """``SubgoalEnv(shaping="target")``'s reward is Eq. 13's plus coef * (gamma * Phi(s') - Phi(s)) on every step
-    (s: the step's start, a restored start included; s': the world after the step, before any restore), with the
+    (s: the step's start, a restored start included; s': the world after the step, before any restore, whose Phi is 0
+    when the episode terminates there), with the
     same worlds step for step as the unshaped env; verbs other than mine and collect get Eq. 13's reward alone."""
     params = tasks.task_params("diamond")
     state = jit_reset(jax.random.PRNGKey(5), params)[0]
@@ -106,7 +107,8 @@ def test_target_shaping_adds_the_potential_difference_and_nothing_else(sp, jit_r
         after = world_step(jax.random.split(k)[0], before, act)  # SubgoalEnv.step's own key split
         cs, _, out_s = s_step(k, cs, act)
         cp, _, out_p = p_step(k, cp, act)
-        want = 2.0 * (0.9 * np.asarray(phi(after, rows)) - np.asarray(phi(before, rows)))
+        end = np.asarray(out_s.terminated)  # Phi of a terminal state is 0
+        want = 2.0 * (0.9 * np.where(end, 0.0, np.asarray(phi(after, rows))) - np.asarray(phi(before, rows)))
         np.testing.assert_allclose(np.asarray(out_s.reward) - np.asarray(out_p.reward), want, rtol=1e-5, atol=1e-7)
         assert want[1] == 0.0  # craft: no potential
         moved += abs(want[0])
@@ -114,6 +116,25 @@ def test_target_shaping_adds_the_potential_difference_and_nothing_else(sp, jit_r
         for leaf_s, leaf_p in zip(jax.tree.leaves(cs.state), jax.tree.leaves(cp.state)):
             np.testing.assert_array_equal(leaf_s, leaf_p)
     assert moved > 0.0
+
+
+def test_potential_counts_progress_and_distance_by_hand(sp, jit_reset):
+    """Phi = min(measure, count) / count - (window distance + band distance) / scale: one cobblestone of two held
+    adds 0.5; a diamond subgoal at the surface adds its band distance; a craft subgoal has no potential."""
+    state = jit_reset(jax.random.PRNGKey(3), tasks.task_params("diamond"))[0]
+    r, h = sp.obs_radius, sp.obs_half_height
+    scale = 2 * r + h + 1 + sp.shape[1]
+    row = jnp.asarray(tasks.subgoal_row("mine", "cobblestone", 2))
+    d = float(shaping.target_distance(state, row, sp, r, h))
+    assert float(shaping.potential(state, row, sp)) == pytest.approx(-d / scale)
+    held = state.replace(inventory=state.inventory.at[content.ITEM["cobblestone"]].set(1))
+    assert float(shaping.potential(held, row, sp)) == pytest.approx(0.5 - d / scale)
+    dia = jnp.asarray(tasks.subgoal_row("mine", "diamond", 1))
+    band = max(int(state.pos[1]) + 1 - int(shaping.band_tops(sp)[content.TAG["diamond"]]), 0)
+    assert band > 0  # the spawn is above the diamond layers
+    want = -(float(shaping.target_distance(state, dia, sp, r, h)) + band) / scale
+    assert float(shaping.potential(state, dia, sp)) == pytest.approx(want)
+    assert float(shaping.potential(state, jnp.asarray(tasks.subgoal_row("craft", "stick", 1)), sp)) == 0.0
 
 
 def test_shaping_settings_are_checked():
