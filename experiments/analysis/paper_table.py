@@ -35,12 +35,22 @@ PAPER_TABLE1 = {
     "Decoration": {"moec": (56.48, 16.56), "jarvis1": (46.67, 23.39), "optimus1": None},
     "Food": {"moec": (50.75, 6.09), "jarvis1": (46.75, 11.16), "optimus1": None},
 }
-# Table 2 (success as a fraction in the paper, % here): w/o memory and MoEC per task.
+# Table 2 (a fraction in the paper, % here): per task, w/o memory, the expert groups enabled cumulatively (log,
+# stone, iron, redstone, gold, diamond; None where the paper prints "-": the task does not involve the group), MoEC.
+TABLE2_COLUMNS = ("base", "log", "stone", "iron", "redstone", "gold", "diamond", "moec")
+_ = None
 PAPER_TABLE2 = {
-    "composter": (82.98, 89.36), "bowl": (93.62, 95.74), "stone_shovel": (86.49, 94.59), "stone": (84.13, 87.30),
-    "chain": (33.90, 45.76), "shears": (32.81, 57.81), "shield": (42.42, 53.03), "golden_helmet": (6.67, 10.67),
-    "piston": (25.32, 30.38), "redstone_torch": (22.47, 28.09), "golden_hoe": (2.90, 5.80),
-    "golden_shovel": (5.48, 8.82), "diamond_pickaxe": (6.65, 8.82), "diamond_axe": (4.23, 8.45),
+    "composter": (82.98, 89.36, _, _, _, _, _, 89.36), "bowl": (93.62, 95.74, _, _, _, _, _, 95.74),
+    "stone_shovel": (86.49, 89.19, 94.59, _, _, _, _, 94.59), "stone": (84.13, 84.13, 87.30, _, _, _, _, 87.30),
+    "chain": (33.90, 37.29, 47.46, 45.76, _, _, _, 45.76), "shears": (32.81, 32.81, 57.81, 57.81, _, _, _, 57.81),
+    "shield": (42.42, 40.91, 43.94, 53.03, _, _, _, 53.03),
+    "golden_helmet": (6.67, 6.67, 8.00, 8.00, _, 10.67, _, 10.67),
+    "piston": (25.32, 26.58, 25.32, 27.85, 30.38, _, _, 30.38),
+    "redstone_torch": (22.47, 24.72, 24.72, 26.97, 28.09, _, _, 28.09),
+    "golden_hoe": (2.90, 1.45, 4.35, 5.80, _, 5.80, _, 5.80),
+    "golden_shovel": (5.48, 5.48, 5.48, 6.85, _, 8.82, _, 8.82),
+    "diamond_pickaxe": (6.65, 6.79, 6.65, 7.80, _, _, 8.82, 8.82),
+    "diamond_axe": (4.23, 4.23, 2.82, 5.63, _, _, 8.45, 8.45),
 }
 VARIANTS = ("base", "full_ft", "moec")
 
@@ -94,10 +104,14 @@ def tables(results: dict) -> dict:
         t1[group] = {"ours": ours, "moec_vs_base": vs_base,
                      "paper": {k: (None if v is None else {"mean": v[0], "std": v[1]}) for k, v in PAPER_TABLE1[group].items()}}
     t2 = {}
-    for task, (wo, moec) in PAPER_TABLE2.items():
-        ours = {n: 100 * ev[n]["tasks"][task]["success_rate"] for n in ("base", "moec") if task in ev[n]["tasks"]} \
-            if "base" in ev else {}
-        t2[task] = {"group": task_lib.get_task(task).group, "ours": ours, "paper": {"base": wo, "moec": moec}}
+    for task, paper in PAPER_TABLE2.items():
+        ours = {}
+        for c in TABLE2_COLUMNS:
+            n = c if c in ("base", "moec") else f"moec_w_{c}"
+            if n in ev and "tasks" in ev[n] and task in ev[n]["tasks"]:
+                ours[c] = 100 * ev[n]["tasks"][task]["success_rate"]
+        t2[task] = {"group": task_lib.get_task(task).group, "ours": ours,
+                    "paper": {c: v for c, v in zip(TABLE2_COLUMNS, paper) if v is not None}}
     trials = sorted({r["trials"] for r in ev["moec"]["tasks"].values()})
     return {"table1": t1, "table2": t2, "variants": names, "trials": trials,
             "tasks": len(ev["moec"]["tasks"])}
@@ -108,23 +122,35 @@ def _cell(r) -> str:
 
 
 def markdown(tab: dict) -> str:
+    """Table 1 once per protocol the run evaluated (the headline's first), then Table 2."""
     names = tab["variants"]
-    moecs = [n for n in names if n.split("@")[0] == "moec"]
-    lines = ["| group | tasks | " + " | ".join(f"ours: {n}" for n in names)
-             + "".join(f" | {n} vs base: +/-, p" for n in moecs) + " | paper: MoEC | paper: JARVIS-1 | paper: Optimus-1 |",
-             "|---|---:|" + "---:|" * (len(names) + len(moecs) + 3)]
-    for g, row in tab["table1"].items():
-        k = max((r["tasks"] for r in row["ours"].values()), default=0)
-        pv = [row["moec_vs_base"].get(n) for n in moecs]
-        lines.append(f"| {g} | {k} | " + " | ".join(_cell(row["ours"].get(n)) for n in names)
-                     + "".join(" | -" if p is None else f" | +{p['wins']} / -{p['losses']}, {p['p_value']:.2g}" for p in pv)
-                     + " | " + " | ".join(_cell(row["paper"][p]) for p in ("moec", "jarvis1", "optimus1")) + " |")
-    lines += ["", "| task | group | ours: w/o memory (base) | ours: MoEC | paper: w/o memory | paper: MoEC |",
-              "|---|---|---:|---:|---:|---:|"]
+    protocols = [""] + sorted({"@" + n.split("@", 1)[1] for n in names if "@" in n})
+    lines = []
+    for p in protocols:
+        cols = [n for n in names if n.split("@", 1)[0] in VARIANTS and n[len(n.split("@", 1)[0]):] == p]
+        moec = f"moec{p}"
+        title = "held-out worlds (the headline protocol)" if not p else f"protocol `{p[1:]}`"
+        lines += [f"Table 1, {title}: success % per group, mean ± std across its tasks", "",
+                  "| group | tasks | " + " | ".join(f"ours: {n.split('@')[0]}" for n in cols)
+                  + " | MoEC vs base: +/-, p | paper: MoEC | paper: JARVIS-1 | paper: Optimus-1 |",
+                  "|---|---:|" + "---:|" * (len(cols) + 4)]
+        for g, row in tab["table1"].items():
+            k = max((r["tasks"] for r in row["ours"].values()), default=0)
+            pv = row["moec_vs_base"].get(moec)
+            lines.append(f"| {g} | {k} | " + " | ".join(_cell(row["ours"].get(n)) for n in cols)
+                         + (" | -" if pv is None else f" | +{pv['wins']} / -{pv['losses']}, {pv['p_value']:.2g}")
+                         + " | " + " | ".join(_cell(row["paper"][q]) for q in ("moec", "jarvis1", "optimus1")) + " |")
+        lines.append("")
+    lines += ["Table 2's tasks, success % held out, ours / the paper's (`w/ <group>`: the expert groups up to it "
+              "enabled; the paper's \"-\": the task does not involve that group)", "",
+              "| task | group | " + " | ".join("w/o memory" if c == "base" else "MoEC" if c == "moec" else f"w/ {c}"
+                                             for c in TABLE2_COLUMNS) + " |",
+              "|---|---|" + "---:|" * len(TABLE2_COLUMNS)]
     for t, row in tab["table2"].items():
-        o = row["ours"]
-        lines.append(f"| {t} | {row['group']} | " + " | ".join(f"{o[n]:.1f}" if n in o else "-" for n in ("base", "moec"))
-                     + f" | {row['paper']['base']:.1f} | {row['paper']['moec']:.1f} |")
+        o, p = row["ours"], row["paper"]
+        cell = lambda c: f"{o[c]:.1f}" if c in o else "·"  # noqa: E731
+        lines.append(f"| {t} | {row['group']} | " + " | ".join(f"{cell(c)} / {p[c]:.1f}" if c in p else f"{cell(c)} / -"
+                                                                 for c in TABLE2_COLUMNS) + " |")
     return "\n".join(lines)
 
 

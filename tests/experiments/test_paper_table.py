@@ -30,17 +30,18 @@ def test_groups_tasks_and_paired_counts_by_hand(tmp_path):
     assert tab["table1"]["Diamond"]["ours"] == {}  # no task of the group in the run
     assert iron["paper"]["moec"] == {"mean": 46.28, "std": 9.78}
     assert tab["table2"]["chain"]["ours"] == {"base": 25.0, "moec": 75.0}
-    assert tab["table2"]["chain"]["paper"] == {"base": 33.90, "moec": 45.76}
+    assert tab["table2"]["chain"]["paper"] == {"base": 33.90, "log": 37.29, "stone": 47.46, "iron": 45.76, "moec": 45.76}
     md = paper_table.markdown(tab)
     assert "| Iron | 2 | 25.0 ± 0.0 | 50.0 ± 25.0 | +2 / -0, 0.5 | 46.3 ± 9.8 |" in md
-    assert "| diamond_axe | Diamond | - | - | 4.2 | 8.4 |" in md
+    assert "| diamond_axe | Diamond | · / 4.2 | · / 4.2 | · / 2.8 | · / 5.6 | · / - | · / - | · / 8.4 | · / 8.4 |" in md
+    assert "| chain | Iron | 25.0 / 33.9 | · / 37.3 |" in md
 
 
 def test_command_writes_both_files_and_refuses_a_run_without_moec(tmp_path, capsys):
     _run(tmp_path)
     assert paper_table.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 0
     assert json.loads((tmp_path / "o" / "paper_table.json").read_text())["tasks"] == 3
-    assert (tmp_path / "o" / "paper_table.md").read_text().startswith("| group |")
+    assert (tmp_path / "o" / "paper_table.md").read_text().startswith("Table 1, held-out worlds")
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "results.json").write_text(json.dumps({"evaluations": {}}))
     with pytest.raises(SystemExit) as e:
