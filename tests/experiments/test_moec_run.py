@@ -366,7 +366,12 @@ def test_killed_and_resumed_run_matches_uninterrupted(ckpts, cache, tmp_path, mo
     assert any(src is not None for src in copied.values())  # six cumulative groups over this tiny run's experts
     assert {k: more["evaluations"][k] for k in cut["evaluations"]} == cut["evaluations"]
     assert more["adaptation"]["rounds"] == cut["adaptation"]["rounds"]
-    assert len(more["meta"]["wall_s_processes"]) == 3
+    # the addition is timed apart: the run's own wall time and processes are the two of before (issue #46)
+    assert more["meta"]["wall_s_processes"] == cut["meta"]["wall_s_processes"]
+    assert more["meta"]["wall_s"] == cut["meta"]["wall_s"] and more["meta"]["commit"] == cut["meta"]["commit"]
+    added = more["meta"]["additions"]["ablations=groups,no_merge"]
+    assert len(added["wall_s_processes"]) == 1 and added["wall_s"] > 0
+    assert "Additions to the finished run" in (tmp_path / "cut" / "report.md").read_text()
     assert "Table 2" in (tmp_path / "cut" / "report.md").read_text()
     # Each expert against the base on its own worlds, from the run's records and re-played from its checkpoints.
     from experiments.analysis import expert_attribution
