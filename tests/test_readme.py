@@ -65,8 +65,12 @@ PAPER = "benchmarks/results/runs/paper/paper_table.json"
 def test_paper_scale_table_is_the_committed_paper_run():
     """The README's paper-scale rows: our base, full fine-tuning and MoEC (held out) per group, and the paper's MoEC,
     as ``experiments.analysis.paper_table`` wrote them from the committed paper run."""
+    from experiments.analysis.paper_table import PAPER_TABLE1
     tab = json.loads((ROOT / PAPER).read_text())
     assert PAPER in README
+    order = [ln.split("|")[1].strip() for ln in README.splitlines()
+             if ln.startswith("| ") and ln.split("|")[1].strip() in PAPER_TABLE1]
+    assert order == list(PAPER_TABLE1)  # the paper's group order
     for group, row in tab["table1"].items():
         ours = row["ours"]
         want = [group, str(ours["moec"]["tasks"])] + [f"{ours[n]['mean']:.1f}" for n in ("base", "full_ft", "moec")] \
