@@ -700,14 +700,13 @@ def additions_note(meta: dict) -> list[str]:
             "| addition | wall s | processes | commit |", "|---|---:|---:|---|", *rows, ""]
 
 
-def deferred_note(results: dict) -> list[str]:
-    """The report's line on the variants a ``ablation_episodes=shared`` run left for an addition."""
-    d = results.get("deferred") or {}
+def deferred_note(results: dict, out: Path) -> list[str]:
+    """The report's line on the variants an ``ablation_episodes=shared`` run left for an addition."""
+    d = results.get("deferred") or []
     if not d:
         return []
-    how = next(iter(d.values())).split(": ", 1)[-1]
     return [f"Not played yet ({len(d)} variants with episodes of their own: {', '.join(f'`{n}`' for n in d)}); "
-            f"to add them: `{how}`.", ""]
+            f"to add them: `python -m experiments.run --resume {out} --set ablation_episodes=all`.", ""]
 
 
 def compile_note(meta: dict) -> str:
@@ -785,7 +784,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
           ("Evaluation is the frozen protocol (Sec. 4.1): memory read-only, no learning, its own seeds "
            "(held-out worlds); adaptation rollouts are never evaluated." if getattr(cfg, "protocol", "held_out") == "held_out"
            else "Evaluation re-runs the worlds of the first adaptation round, reset (Sec. 4.1's protocol), with the "
-                "memory read-only and no learning."), "", *additions_note(meta), *deferred_note(results),
+                "memory read-only and no learning."), "", *additions_note(meta), *deferred_note(results, out),
           "## Table 1: success % by group (mean ± std across tasks)", "", table1(ev, main), "", verdict(ev), "",
           *protocol_notes(results), *context_section(ev),
           "![groups](fig_groups.png)", "", "Judge verdicts in the evaluations: "
@@ -831,8 +830,7 @@ def moec_report(results: dict, cfg, out: Path) -> str:
         for t in [n for n in cfg.task_names() if n in ev["moec"]["tasks"]]:
             md.append(f"| {t} | " + " | ".join(_pct(ev[c]["tasks"][t]["success_rate"]) for c in cols) + " |")
         md.append("")
-    deferred = results.get("deferred") or {}
-    pts = [] if any(n.startswith("moec_mem_") for n in deferred) else fig_memory_size(ev, out / "fig3_memory_size.png")
+    pts = [] if any(n.startswith("moec_mem_") for n in results.get("deferred") or []) else fig_memory_size(ev, out / "fig3_memory_size.png")
     if pts:
         figs.append("fig3_memory_size.png")
         md += ["## Fig. 3: expert-memory size", "", "| experts kept % | mean success % |", "|---:|---:|"]

@@ -603,9 +603,8 @@ def run_moec(cfg, out: Path, cache=None, log=print, clock: RunClock | None = Non
                        "env_steps": st.env_steps, "attribution": st.attribution,
                        "memory": adapt.memory_summary(st.memory)},
         "studies": studies,
-        # what an addition (--resume RUN --set ablation_episodes=all) would still play
-        "deferred": {n: f"needs episodes of its own: python -m experiments.run --resume {out} --set ablation_episodes=all"
-                     for n, _ in variants(cfg, st) if n not in evals},
+        # the variants an addition (--resume RUN --set ablation_episodes=all) would still play
+        "deferred": [n for n, _ in variants(cfg, st) if n not in evals],
         "meta": meta(cfg, time.time() - t0, out) | (clock.meta() if clock else {}) | {
             "protocol": ("adaptation rollouts (seed stream 1) are never evaluated; evaluation (seed stream 2) "
                          "runs with frozen memory and no learning") if cfg.protocol == "held_out" else

@@ -27,17 +27,11 @@ import json
 import pathlib
 import sys
 
+from moec_jax.adapt.variants import is_main
 from moec_jax.infra import checks
 from moec_jax.infra.io import write_json
 
 ROUND_PHASES = {"episode": "trials", "subgoal_starts": "fixed", "ppo": "fixed", "own_context": "fixed", "mono": "fixed"}
-HEADLINE_ARMS = ("base", "moec", "full_ft")
-
-
-def _arm(name: str) -> str:
-    return name.split("@")[0]
-
-
 def phases(results: dict) -> list[dict]:
     """Rows ``{phase, group, wall_s, scales}`` (group: ``adaptation`` / ``headline`` / ``addition`` / ``rest``)
     of a run's results, in the order they ran."""
@@ -62,9 +56,9 @@ def phases(results: dict) -> list[dict]:
                 continue
             seen_batches.add(key)
             wall, label = float(batch["wall_s"]), "eval " + " + ".join(batch["variants"])
-            head = all(_arm(v) in HEADLINE_ARMS for v in batch["variants"])
+            head = all(is_main(v) for v in batch["variants"])
         else:
-            wall, label, head = float(ev.get("wall_s", 0.0)), f"eval {name}", _arm(name) in HEADLINE_ARMS
+            wall, label, head = float(ev.get("wall_s", 0.0)), f"eval {name}", is_main(name)
         rows.append({"phase": label, "group": "headline" if head else "addition", "wall_s": wall, "scales": "trials"})
     for name, st in (results.get("studies") or {}).items():
         if isinstance(st, dict) and "wall_s" in st:

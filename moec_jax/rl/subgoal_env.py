@@ -119,6 +119,8 @@ class SubgoalEnv:
             raise ValueError(f"SubgoalEnv.reset_to={self.reset_to!r} must be one of {RESET_TO}")
         if self.shaping not in SHAPING:
             raise ValueError(f"SubgoalEnv.shaping={self.shaping!r} must be one of {SHAPING}")
+        if not 0.0 <= self.shaping_gamma <= 1.0:
+            raise ValueError(f"SubgoalEnv.shaping_gamma={self.shaping_gamma!r} must be in [0, 1]")
         if self.episode_steps < 1:
             raise ValueError(f"SubgoalEnv.episode_steps={self.episode_steps} must be >= 1")
 

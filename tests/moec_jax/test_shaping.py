@@ -141,6 +141,8 @@ def test_shaping_settings_are_checked():
     from moec_jax.adapt.pipeline import PipelineConfig
     with pytest.raises(ValueError, match="shaping"):
         SubgoalEnv(1, shaping="distance")
+    with pytest.raises(ValueError, match="shaping_gamma=1.5"):
+        SubgoalEnv(1, shaping="target", shaping_coef=1.0, shaping_gamma=1.5)
     with pytest.raises(ValueError, match="set both"):
         PipelineConfig(ppo_shaping="target")
     with pytest.raises(ValueError, match="set both"):
