@@ -328,7 +328,7 @@ PRESETS = {
     # Adaptation and the held-out / rerun evaluations in the target contexts, a third protocol on held-out
     # source worlds; the base, full fine-tuning and MoEC.  16 trials: 8 per task and target context per seed (the
     # timing run, seed 1999 at 8 trials, took 310 s of the 20-minute budget, so the trials were doubled before any
-    # confirmation seed ran: benchmarks/results/runs/shift/prereg.json, "amendments").
+    # confirmation seed ran: benchmarks/results/runs/shift_8c4ec57/prereg.json, "amendments").
     "shift": RunConfig(name="shift", tasks=SHIFT_TASKS, trials=16, contexts=SHIFT_TARGETS, source_contexts=SHIFT_SOURCE,
                        protocols=("held_out", "rerun", "source"), baselines=("full_ft",)),
 }

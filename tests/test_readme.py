@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 BLOCKS = re.findall(r"^```python\n(.*?)^```", README, re.S | re.M)
-SHIFT = "benchmarks/results/runs/shift/pooled/results.json"
+SHIFT = "benchmarks/results/runs/shift_8c4ec57/pooled/results.json"
 POOLED = {  # README row -> (pooled results, the other variant, protocol)
     "default, MoEC vs the frozen base controller": (
         "benchmarks/results/runs/headline/pooled/results.json", "base", "held_out"),
