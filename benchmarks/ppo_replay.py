@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from moec_jax.rl import sampling
+
 
 @struct.dataclass
 class ReplayCarry:
@@ -64,7 +66,7 @@ def record(ppo, runner, key) -> dict:
         k_act, k_env = jax.random.split(k)  # as PPO.rollout
         cond = env.condition(r.env)
         logits, _ = pol.head_from_features(params["head"], pol.features(params["backbone"], r.obs, cond), r.obs)
-        action = jax.random.categorical(k_act, logits).astype(jnp.int32)
+        action = sampling.categorical(k_act, logits).astype(jnp.int32)
         carry, next_obs, out = env.step(k_env, r.env, action)
         return r.replace(env=carry, obs=next_obs), (next_obs, out)
 

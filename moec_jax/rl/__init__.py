@@ -28,12 +28,14 @@ _LAZY = {
     "random_policy": "moec_jax.rl.rollout",
     "rollout_init": "moec_jax.rl.rollout",
     "run_episodes": "moec_jax.rl.rollout",
+    "categorical": "moec_jax.rl.sampling",
+    "first_argmax": "moec_jax.rl.sampling",
     "potential": "moec_jax.rl.shaping",
     "target_table": "moec_jax.rl.shaping",
     "SubgoalCarry": "moec_jax.rl.subgoal_env",
     "SubgoalEnv": "moec_jax.rl.subgoal_env",
 }
-_MODULES = ('ppo', 'rollout', 'shaping', 'subgoal_env')
+_MODULES = ('ppo', 'rollout', 'sampling', 'shaping', 'subgoal_env')
 
 
 __getattr__, __dir__, __all__ = attach(__name__, _LAZY, _MODULES)

@@ -41,6 +41,7 @@ from flax import struct
 from moec_jax.core.config import MoECConfig
 from moec_jax.nets.networks import NetworkConfig, Policy
 from moec_jax.infra.sharding import constrain_worlds
+from moec_jax.rl import sampling
 from moec_jax.rl.subgoal_env import RESET_TO, SHAPING, SubgoalEnv
 
 PyTree = Any
@@ -363,7 +364,7 @@ class PPO:
             cond = env.condition(r.env)
             feats = pol.features(params["backbone"], r.obs, cond)
             logits, value = pol.head_from_features(params["head"], feats, r.obs)
-            action = jax.random.categorical(k_act, logits).astype(jnp.int32)
+            action = sampling.categorical(k_act, logits).astype(jnp.int32)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits, -1), action[:, None], -1)[:, 0]
             carry, next_obs, out = env.step(k_env, r.env, action, )
             final_value = self._final_values(out.truncated, params, out.final_obs, cond)

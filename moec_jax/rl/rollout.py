@@ -34,6 +34,7 @@ from flax import struct
 from envs import env as env_lib, tasks as task_lib
 from envs.types import EnvState, Observation, StaticEnvParams
 from moec_jax.core.routing import apply_grouped
+from moec_jax.rl import sampling
 
 Act = Callable[..., tuple[jax.Array, Any]]
 
@@ -155,7 +156,7 @@ def network_policy(net, greedy: bool = False) -> Act:
     ``net.apply(params, obs, cond)`` (sampled, or the arg-max with ``greedy``)."""
     def act(params, key, ps, state, obs, cond):
         logits, _ = net.apply(params, obs, cond)
-        a = jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits)
+        a = sampling.first_argmax(logits, -1) if greedy else sampling.categorical(key, logits)
         return a.astype(jnp.int32), ps
     return act
 
@@ -169,7 +170,7 @@ def per_world_policy(net, tile: int = 16) -> Act:
         z_o, z_g = net.features(params["backbone"], obs, cond)
         logits, _ = apply_grouped(lambda h, x: net.apply_head(h, *x), params["heads"], params["index"],
                                   (z_o, z_g, obs.action_mask), tile)
-        return jax.vmap(jax.random.categorical)(key, logits).astype(jnp.int32), ps
+        return jax.vmap(sampling.categorical)(key, logits).astype(jnp.int32), ps
     return act
 
 
@@ -177,7 +178,7 @@ def random_policy(params, key, ps, state, obs, cond):
     """Uniform over the valid actions of each world (``obs.action_mask``); one key per world."""
     n = obs.action_mask.shape[0]
     logits = jnp.where(obs.action_mask, 0.0, -jnp.inf)
-    a = jax.vmap(jax.random.categorical)(jax.random.split(key, n), logits)
+    a = jax.vmap(sampling.categorical)(jax.random.split(key, n), logits)
     return a.astype(jnp.int32), ps
 
 

@@ -28,6 +28,7 @@ from envs import env as env_lib
 from envs import tasks as task_lib
 from envs.types import EnvState, StaticEnvParams
 from moec_jax.rl import rollout as rollout_lib
+from moec_jax.rl import sampling
 from moec_jax.scripted import macro as macro_lib, planner
 from moec_jax.scripted import teacher as teacher_lib
 from moec_jax.scripted.plans import advance_pointer
@@ -101,7 +102,7 @@ def dagger_policy(net, sp: StaticEnvParams, beta: float = 0.0, max_searches: int
         k_t, k_l, k_b = jax.random.split(key, 3)
         label, ts, rows, turn = relabel(k_t, ps.teacher, state, sp, max_searches, radius)
         logits, _ = net.apply(params, obs, rows)
-        learner = jnp.argmax(logits, -1) if greedy else jax.random.categorical(k_l, logits)
+        learner = sampling.first_argmax(logits, -1) if greedy else sampling.categorical(k_l, logits)
         take = turn & (jax.random.uniform(k_b, turn.shape) >= beta)
         action = jnp.where(take, learner, label).astype(jnp.int32)
         return action, DaggerState(teacher=ts, label=label, row=rows, learner_turn=turn,
@@ -136,7 +137,7 @@ def plan_policy(net, sp: StaticEnvParams, greedy: bool = False):
         m_act, m_state, _ = jax.vmap(lambda s, r, m: macro_lib.macro_step(s, r, m, sp))(state, rows, ts.macro)
         turn = jax.vmap(macro_lib.is_motor)(rows) & ~jax.vmap(macro_lib.busy)(ts.macro)
         logits, _ = net.apply(params, obs, rows)
-        learner = jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits)
+        learner = sampling.first_argmax(logits, -1) if greedy else sampling.categorical(key, logits)
         action = jnp.where(turn, learner, m_act).astype(jnp.int32)
         macro = jax.tree.map(lambda a, b: jnp.where(turn.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), m_state, ts.macro)
         return action, DaggerState(teacher=ts.replace(macro=macro), label=action, row=rows, learner_turn=turn,
