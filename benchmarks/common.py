@@ -10,6 +10,8 @@ import time
 import jax
 import numpy as np
 
+from moec_jax.infra import prng
+
 
 def machine_info() -> dict:
     """The machine and package versions a benchmark ran on (recorded beside every timing)."""
@@ -33,6 +35,7 @@ def machine_info() -> dict:
         "jax_backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
         "python": sys.version.split()[0],
         "versions": {p: ver(p) for p in ("jax", "jaxlib", "flax", "optax", "brax", "numpy", "craftax")},
+        "threefry": "unrolled" if prng.is_unrolled() else "rolled",  # moec_jax.infra.prng
     }
 
 

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from envs import content, env as env_lib
 from experiments.config import DEFAULT_TASKS
@@ -112,6 +113,7 @@ def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-envs", type=int, nargs="+", default=[64, 256, 1024])
     ap.add_argument("--encoder", nargs="+", default=list(ENCODERS), choices=ENCODERS)

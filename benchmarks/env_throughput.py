@@ -19,6 +19,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from moec_jax.infra import sharding
 
@@ -93,6 +94,7 @@ def run_one(name, reset, step, num_actions, num_envs, steps, seed=0, mesh=None):
 
 
 def main(argv=None):
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024])
     ap.add_argument("--steps", type=int, default=200)

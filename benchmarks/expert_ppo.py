@@ -28,11 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from moec_jax.infra import checks
 
 
 def main(argv=None) -> dict:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     from experiments import config as cfg_lib, run
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="default", help=f"one of {list(cfg_lib.PRESETS)}")

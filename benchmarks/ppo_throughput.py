@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed, timed_side_by_side
 from moec_jax.infra import sharding
 from moec_jax.nets.networks import Head, NetworkConfig, param_report
@@ -120,7 +121,9 @@ class CraftaxEnv:
 
 
 # --------------------------------------------------------------------------- runs
-def _voxelcraft(cfg: PPOConfig, net: NetworkConfig, key):
+def voxelcraft(cfg: PPOConfig, net: NetworkConfig, key):
+    """(PPO, runner, params) of the VoxelCraft rows: ``networks.Policy`` on the subgoal ``log`` in plains / forest
+    worlds of the default StaticEnvParams (fresh optimistic resets)."""
     from envs import tasks
     from envs.types import StaticEnvParams
     sp = StaticEnvParams()
@@ -251,6 +254,7 @@ def run_pair(built: dict, repeats, mesh=None, parts: bool = False, limit: bool =
 
 
 def main(argv=None):
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--rollout-len", type=int, default=128)
@@ -295,14 +299,14 @@ def main(argv=None):
         cfg = cfgs[mode]
         if a.compare == "craftax":
             R = max(1, a.num_envs // 64)
-            pair = run_pair({"voxelcraft": _voxelcraft(cfg, net, key),
+            pair = run_pair({"voxelcraft": voxelcraft(cfg, net, key),
                              "craftax-classic-symbolic": _craftax(cfg, net, key, R)}, a.repeats, mesh, a.breakdown,
                             a.limit)
             for row in (pair["craftax-classic-symbolic"], pair["voxelcraft"]):
                 emit(row)
                 rows.append(row)
         else:
-            row = run_one("voxelcraft", *_voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown, a.limit)
+            row = run_one("voxelcraft", *voxelcraft(cfg, net, key), a.repeats, mesh, a.breakdown, a.limit)
             emit(row)
             rows.append(row)
     if a.out:

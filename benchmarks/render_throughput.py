@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from envs import env as env_lib, render, tasks
 from envs.types import StaticEnvParams
@@ -60,6 +61,7 @@ def parse(argv=None):
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     a = parse(argv)
     n = a.worlds
     sp = StaticEnvParams()

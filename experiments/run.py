@@ -28,6 +28,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from moec_jax.infra import prng
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
 from experiments import config as cfg_lib, report
@@ -180,7 +181,8 @@ def meta(cfg, wall: float, out: Path | None = None) -> dict:
     m = {"config": cfg.to_dict(), "wall_s": wall, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": git_commit(),
          "machine": platform.platform(), "processor": cpu_model(), "cpu_kind": cpu_kind(),
          "cpus": os.cpu_count(), "backend": jax.default_backend(), "jax": jax.__version__,
-         "compile_cache": jax.config.jax_compilation_cache_dir or None}
+         "compile_cache": jax.config.jax_compilation_cache_dir or None,
+         "threefry": "unrolled" if prng.is_unrolled() else "rolled"}
     if out is not None and (out / RELOCATED).exists():
         m["relocated"] = json.loads((out / RELOCATED).read_text())
     return m
@@ -756,6 +758,7 @@ def has_finished_work(out: Path) -> bool:
 
 def main(argv=None, cache: dict | None = None) -> int:
     cfg, resuming = parse(argv)
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     out = Path(cfg.out_root) / cfg.name
     if not resuming and (out / "config.json").exists():
         try:

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from experiments import config as cfg_lib
 from moec_jax import adapt
 from envs import tasks as task_lib
@@ -95,6 +96,7 @@ def failure_thresholds(rows: np.ndarray, z: np.ndarray) -> dict:
 
 def main(argv=None) -> dict:
     cfg, a = parse(argv)
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     from experiments.run import build_pipeline, run_worlds
     t0 = time.perf_counter()
     worlds = run_worlds(cfg)

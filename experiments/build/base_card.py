@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from envs import content
 from envs.contexts import get_context
 from envs import tasks as task_lib
@@ -373,6 +374,7 @@ def context_markdown(res: dict) -> str:
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", default=str(DEFAULT_BACKBONE))
     ap.add_argument("--trials", type=int, default=10)

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from envs import content, tasks as task_lib
 from envs.types import BIOMES, StaticEnvParams
 from experiments.build.demos import save_demos
@@ -178,6 +179,7 @@ def assemble(parts, stats):
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="demos/demos.npz")
     ap.add_argument("--episodes", type=int, default=1024)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from envs import tasks as task_lib
 from envs.contexts import get_context
 from envs.types import StaticEnvParams
@@ -113,6 +114,7 @@ def markdown(res: dict) -> str:
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", nargs="+", default=["all"], help="'all', group names or task names")
     ap.add_argument("--trials", type=int, default=4)

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from moec_jax.infra import prng
 from envs import content, crafting
 from envs.types import StaticEnvParams
 from experiments.build.demos import OBS_FIELDS, DemoSet
@@ -278,6 +279,7 @@ def train_base(out: str, cfg: BaseConfig, log=print, metrics=None) -> dict:
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(DEFAULT_OUT))
     ap.add_argument("--log-dir", default=None)

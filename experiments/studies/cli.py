@@ -8,6 +8,7 @@ from pathlib import Path
 
 import jax
 
+from moec_jax.infra import prng
 from envs import content
 from envs.types import BIOMES
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE as DEFAULT_OUT, load_pretrained
@@ -31,6 +32,7 @@ def _names(text: str, what: str) -> tuple[str, ...]:
 
 
 def main(argv=None) -> int:
+    prng.unroll_threefry_on_cpu()  # the same random bits, no loop per random call on the CPU (moec_jax.infra.prng)
     ap = argparse.ArgumentParser(prog="python -m experiments.studies", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="study", required=True, metavar="{" + ",".join(STUDIES) + "}")

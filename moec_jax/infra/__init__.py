@@ -36,7 +36,7 @@ _LAZY = {
     "read_jsonl": "moec_jax.infra.metrics",
     "read_tensorboard": "moec_jax.infra.metrics",
 }
-_MODULES = ("checkpoint", "checks", "config", "io", "lazy", "llm_client", "metrics", "sharding")
+_MODULES = ("checkpoint", "checks", "config", "io", "lazy", "llm_client", "metrics", "prng", "sharding")
 
 
 __getattr__, __dir__, __all__ = attach(__name__, _LAZY, _MODULES)
