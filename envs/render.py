@@ -35,6 +35,8 @@ FORWARD3 = np.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0, 0, -1]], np.float64) 
 RIGHT3 = np.array([[0, 0, 1], [-1, 0, 0], [0, 0, -1], [1, 0, 0]], np.float64)  # as observation.RIGHT
 UP3 = np.array([0.0, 1.0, 0.0])
 NUM_IDS = content.NUM_BLOCKS + content.NUM_MOB_TYPES  # grid ids after mobs are drawn in
+if NUM_IDS > 256:  # draw_mobs keeps the blocks' uint8
+    raise ValueError(f"{NUM_IDS} block and mob ids do not fit the uint8 grid draw_mobs draws into")
 
 SKY_DAY = np.array([140, 190, 250], np.float32)
 SKY_HORIZON = np.array([205, 225, 250], np.float32)
@@ -152,13 +154,13 @@ def _ray_tables(rp: RenderParams) -> dict[str, np.ndarray]:
 
 
 def draw_mobs(state: EnvState) -> jax.Array:
-    """``[X, Y, Z]`` i32 grid ids: block ids, with living mobs drawn in as
-    ``NUM_BLOCKS + kind`` in their cell and the cell above."""
-    grid = state.blocks.astype(jnp.int32)
+    """``[X, Y, Z]`` grid ids in the blocks' dtype (uint8; ``NUM_IDS`` < 256): block ids, with living mobs drawn in
+    as ``NUM_BLOCKS + kind`` in their cell and the cell above."""
+    grid = state.blocks
     m = state.mobs
     alive = m.kind > 0
     far = jnp.int32(grid.shape[0] + 8)  # out of bounds: dropped
-    ids = content.NUM_BLOCKS + m.kind
+    ids = (content.NUM_BLOCKS + m.kind).astype(grid.dtype)
     for dy in (0, 1):
         x = jnp.where(alive, m.pos[:, 0], far)
         grid = grid.at[x, m.pos[:, 1] + dy, m.pos[:, 2]].set(ids, mode="drop")
@@ -178,6 +180,39 @@ def sky_colour(state: EnvState, params: EnvParams, updir: jax.Array) -> jax.Arra
     return jnp.where(day, day_c, jnp.broadcast_to(SKY_NIGHT, day_c.shape))
 
 
+def ray_hits(state: EnvState, sp: StaticEnvParams, rp: RenderParams = RenderParams()):
+    """The cells every pixel's ray crosses and the first one it hits, for one world.
+
+    -> ``cells [P, N+1, 3]`` i32 (grid coordinates, may lie outside it), ``ids [P, N+1]`` grid ids (mobs drawn
+    in; air outside the grid), ``first [P]`` i32 the index of the first hit (0 where none) and ``any_hit [P]``
+    bool; ``P = H * W``, ``N = rp.num_steps``.  ``first`` is ``argmax(hit, 1)`` of the hit mask
+    (``tests/envs/test_render.py`` checks all four against the 3-index gather and argmax they replaced)."""
+    tabs = _ray_tables(rp)
+    k = state.yaw * 3 + state.pitch
+    off = jnp.asarray(tabs["off"])[k].astype(jnp.int32)  # [P, N+1, 3]
+    t = jnp.asarray(tabs["t"])[k]
+    low = jnp.asarray(tabs["low"])[k]
+    shape = jnp.array(sp.shape, jnp.int32)
+    eye = state.pos + jnp.array([0, 1, 0], jnp.int32)
+    cells = eye[None, None] + off
+    inside = ((cells >= 0) & (cells < shape)).all(-1)
+    # One flat gather: the cells' row-major indices into the [X, Y, Z] grid (a 3-index gather clamps and
+    # combines each index per element and cost about four times as much on the CPU).
+    strides = jnp.array([sp.shape[1] * sp.shape[2], sp.shape[2], 1], jnp.int32)
+    lin = jnp.where(inside, (cells * strides).sum(-1), 0)
+    grid = draw_mobs(state)
+    ids = jnp.where(inside, grid.reshape(-1)[lin], B["air"])  # [P, N+1]
+    idx = jnp.arange(ids.shape[1])[None]
+    valid = (idx > 0) & (t <= rp.max_dist)
+    hit = valid & (ids != B["air"]) & (low < jnp.asarray(_BLOCK_HEIGHT)[ids])
+    # The first hit along each ray, as ``argmax(hit, 1)`` (0 where nothing is hit): a min-reduce, which the CPU
+    # runs several times faster than argmax's index-carrying reduce.
+    steps = hit.shape[1]
+    first = jnp.min(jnp.where(hit, idx, steps), axis=1)  # [P]
+    any_hit = first < steps
+    return cells, ids, jnp.where(any_hit, first, 0), any_hit
+
+
 def render(state: EnvState, params: EnvParams, sp: StaticEnvParams, rp: RenderParams = RenderParams()) -> jax.Array:
     """First-person RGB frame of one world: ``[rp.height, rp.width, 3]`` uint8.
 
@@ -185,24 +220,12 @@ def render(state: EnvState, params: EnvParams, sp: StaticEnvParams, rp: RenderPa
     """
     tabs = _ray_tables(rp)
     k = state.yaw * 3 + state.pitch
-    off = jnp.asarray(tabs["off"])[k].astype(jnp.int32)  # [P, N+1, 3]
     t = jnp.asarray(tabs["t"])[k]
-    low = jnp.asarray(tabs["low"])[k]
     shade = jnp.asarray(tabs["shade"])[k]
     last = jnp.asarray(tabs["last"])[k]
     updir = jnp.asarray(tabs["updir"])[k]
-    shape = jnp.array(sp.shape, jnp.int32)
     eye = state.pos + jnp.array([0, 1, 0], jnp.int32)
-    cells = eye[None, None] + off
-    inside = ((cells >= 0) & (cells < shape)).all(-1)
-    c = jnp.clip(cells, 0, shape - 1)
-    grid = draw_mobs(state)
-    ids = jnp.where(inside, grid[c[..., 0], c[..., 1], c[..., 2]], B["air"])  # [P, N+1]
-    idx = jnp.arange(ids.shape[1])[None]
-    valid = (idx > 0) & (t <= rp.max_dist)
-    hit = valid & (ids != B["air"]) & (low < jnp.asarray(_BLOCK_HEIGHT)[ids])
-    first = jnp.argmax(hit, axis=1)  # [P]
-    any_hit = hit.any(1)
+    cells, ids, first, any_hit = ray_hits(state, sp, rp)
     take = lambda a: jnp.take_along_axis(a, first[:, None], 1)[:, 0]
     hid, ht, hshade = take(ids), take(t), take(shade)
     # Light of the air cell the ray came from (the cell in front of the face it hit).

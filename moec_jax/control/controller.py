@@ -41,6 +41,7 @@ from moec_jax.scripted import plans
 from moec_jax.core.memory import ExpertMemory
 from moec_jax.nets.networks import Policy
 from moec_jax.rl.rollout import track_outcome
+from moec_jax.rl import sampling
 
 PyTree = Any
 BASE, MACRO = -1, -2  # expert codes in the trace besides memory slots
@@ -234,14 +235,15 @@ def posed(state: EnvState, row: jax.Array) -> EnvState:
                          pitch=row[4].astype(state.pitch.dtype), time=row[5].astype(state.time.dtype), mobs=mobs)
 
 
-def _undo(blocks, heightmap, row):
-    """Blocks and heightmap before the step whose pose row is ``row`` (its undo record written back)."""
+def _undo(blocks, heightmap, row, keep=True):
+    """Blocks and heightmap before the step whose pose row is ``row`` (its undo record written back; where
+    ``keep`` is False, bool scalar, the cells keep their values)."""
     u = row[-10:]
     cells, ids, hm = u[:8].reshape(2, 4)[:, :3], u[:8].reshape(2, 4)[:, 3], u[8:]
     for i in (1, 0):  # the attack cell's value wins where the two cells coincide (both were read before)
         c = cells[i]
-        blocks = blocks.at[c[0], c[1], c[2]].set(ids[i].astype(blocks.dtype))
-        heightmap = heightmap.at[c[0], c[2]].set(hm[i].astype(heightmap.dtype))
+        blocks = blocks.at[c[0], c[1], c[2]].set(jnp.where(keep, ids[i].astype(blocks.dtype), blocks[c[0], c[1], c[2]]))
+        heightmap = heightmap.at[c[0], c[2]].set(jnp.where(keep, hm[i].astype(heightmap.dtype), heightmap[c[0], c[2]]))
     return blocks, heightmap
 
 
@@ -249,13 +251,16 @@ def render_clip(state: EnvState, poses: jax.Array, params: EnvParams, spec: Cont
     """``[16, H, W, 3]`` uint8: the frames of one world's pose clip ``poses [16, F]`` (oldest first; the
     newest is ``state``'s).  Frame t's blocks are ``state``'s with the undo records of the steps after t
     written back, newest first, so the frames equal those rendered at their own steps."""
-    def back(bh, row):
-        bh = _undo(*bh, row)
-        return bh, bh
+    T = poses.shape[0]
 
-    _, (bs, hs) = jax.lax.scan(back, (state.blocks, state.heightmap), poses[:-1], reverse=True)
-    bs = jnp.concatenate([bs, state.blocks[None]])
-    hs = jnp.concatenate([hs, state.heightmap[None]])
+    def back(bh, x):  # at index t (newest first): frame t's grid out, then step t-1's undo written back
+        row, keep = x
+        return _undo(*bh, row, keep), bh
+
+    # Row t-1 at index t (index 0's is a copy of row 0, not written), so the scan emits all T grids in order
+    # without a concatenate of the stack (a copy of 16 grids per routed world).
+    prev = (jnp.concatenate([poses[:1], poses[:-1]]), jnp.arange(T) > 0)
+    _, (bs, hs) = jax.lax.scan(back, (state.blocks, state.heightmap), prev, reverse=True)
     return jax.vmap(lambda b, h, r: render_lib.render(posed(state.replace(blocks=b, heightmap=h), r), params,
                                                       spec.sp, spec.render))(bs, hs, poses)
 
@@ -381,7 +386,7 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
     logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)
-    sampled = (jnp.argmax(logits, -1) if spec.greedy
+    sampled = (sampling.first_argmax(logits, -1) if spec.greedy
                else sample_actions(k_act, logits, spec.copies, carry.world, spec.worlds))
     teacher_state = carry.teacher
     if spec.policy == "teacher":
@@ -460,10 +465,10 @@ def sample_actions(key, logits: jax.Array, copies: int = 1, world=None, worlds: 
     its world would draw (bitwise, given its logits)."""
     n = logits.shape[0]
     if copies == 1 and world is None and worlds in (0, n):
-        return jax.random.categorical(key, logits)
+        return sampling.categorical(key, logits)
     base, rows = _noise_rows(n, copies, world, worlds)
     noise = jax.random.gumbel(key, (base,) + logits.shape[1:], logits.dtype)
-    return jnp.argmax(noise[rows] + logits, -1)
+    return sampling.first_argmax(noise[rows] + logits, -1)
 
 
 def world_keys(key, n: int, copies: int = 1, world=None, worlds: int = 0) -> jax.Array:

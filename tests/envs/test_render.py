@@ -125,3 +125,51 @@ def test_top_down(flat, sp):
 def test_render_params_validated(kw):
     with pytest.raises(ValueError, match="RenderParams"):
         render.RenderParams(**kw)
+
+
+def _ray_hits_reference(state, sp, rp):
+    """What ``render`` did before ``ray_hits``: an i32 grid with the mobs drawn in, a 3-index gather of the ray
+    cells and ``argmax`` for the first hit."""
+    tabs = render._ray_tables(rp)
+    k = state.yaw * 3 + state.pitch
+    off = jnp.asarray(tabs["off"])[k].astype(jnp.int32)
+    t, low = jnp.asarray(tabs["t"])[k], jnp.asarray(tabs["low"])[k]
+    shape = jnp.array(sp.shape, jnp.int32)
+    cells = state.pos + jnp.array([0, 1, 0], jnp.int32) + off
+    inside = ((cells >= 0) & (cells < shape)).all(-1)
+    c = jnp.clip(cells, 0, shape - 1)
+    grid = state.blocks.astype(jnp.int32)
+    m = state.mobs
+    for dy in (0, 1):
+        x = jnp.where(m.kind > 0, m.pos[:, 0], grid.shape[0] + 8)
+        grid = grid.at[x, m.pos[:, 1] + dy, m.pos[:, 2]].set(content.NUM_BLOCKS + m.kind, mode="drop")
+    ids = jnp.where(inside, grid[c[..., 0], c[..., 1], c[..., 2]], content.BLOCK["air"])
+    idx = jnp.arange(ids.shape[1])[None]
+    hit = (idx > 0) & (t <= rp.max_dist) & (ids != content.BLOCK["air"]) & (low < jnp.asarray(render._BLOCK_HEIGHT)[ids])
+    return cells, ids, jnp.argmax(hit, axis=1), hit.any(1)
+
+
+def test_ray_hits_equal_the_gather_and_argmax_they_replaced(jit_reset, flat, params, sp):
+    """The flat gather, the uint8 grid and the min-reduce first hit give the same cells, ids and first hits
+    (hence the same frames) as the 3-index gather into an i32 grid and argmax, on every view of worlds with
+    mobs in sight, at the edge of the grid, underground and with nothing hit (looking up into open sky)."""
+    cow, zombie = content.MOB["cow"], content.MOB["zombie"]
+    m = flat.mobs
+    mobs = m.replace(kind=m.kind.at[0].set(cow).at[1].set(zombie),
+                     pos=m.pos.at[0].set(flat.pos + jnp.array([2, 0, 0])).at[1].set(flat.pos + jnp.array([0, 0, 3])),
+                     health=m.health.at[0].set(10.0).at[1].set(10.0))
+    states = [flat.replace(mobs=mobs), jit_reset(jax.random.PRNGKey(3), params)[0],
+              flat.replace(pos=jnp.array([0, flat.pos[1], sp.shape[2] - 1], jnp.int32)),
+              flat.replace(pos=flat.pos.at[1].set(sp.pad_y + 2))]
+    new = jax.jit(lambda s: render.ray_hits(s, sp, RP))
+    ref = jax.jit(lambda s: _ray_hits_reference(s, sp, RP))
+    nothing_hit = 0
+    for s in states:
+        for yaw in range(4):
+            for pitch in range(3):
+                v = s.replace(yaw=jnp.int32(yaw), pitch=jnp.int32(pitch))
+                a, b = new(v), ref(v)
+                for x, y in zip(a, b):
+                    assert np.array_equal(np.asarray(x).astype(np.int64), np.asarray(y).astype(np.int64))
+                nothing_hit += int((~np.asarray(a[3])).sum())
+    assert nothing_hit > 0  # some rays hit nothing (first = 0 on both paths)
