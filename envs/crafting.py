@@ -34,28 +34,10 @@ def _recipes_by_tag() -> np.ndarray:
 RECIPES_BY_TAG = _recipes_by_tag()
 
 
-def _membership() -> np.ndarray:
-    """``[NUM_ITEMS, NUM_TAGS]`` f32: how often each item is listed among each tag's members (0 or 1)."""
-    members = content.TABLES["tag_members"]
-    m = np.zeros((content.NUM_ITEMS, members.shape[0]), np.float32)
-    for tag, row in enumerate(members):
-        for item in row[row > 0]:
-            m[item, tag] += 1
-    m.setflags(write=False)
-    return m
-
-
-MEMBERSHIP = _membership()
-
-
 def tag_counts(inventory: jax.Array) -> jax.Array:
-    """``[NUM_TAGS]`` i32: how many items of each tag the ``[NUM_ITEMS]`` inventory holds.
-
-    The sum over each tag's members as one product with the membership matrix: exact (integer counts far
-    below 2^24 in f32), and under ``vmap`` one small matmul instead of a gather per (world, tag, member),
-    which with the recipe check that reads it was the costliest part of the action mask on the CPU."""
-    return jnp.dot(inventory.astype(jnp.float32), MEMBERSHIP).astype(jnp.int32)
-
+    """``[NUM_TAGS]`` i32: how many items of each tag the ``[NUM_ITEMS]`` inventory holds."""
+    members = T["tag_members"]  # [T, M]
+    return jnp.where(members > 0, inventory[members], 0).sum(-1)
 
 
 def _take_amounts(inventory: jax.Array, tags: jax.Array, need: jax.Array):

@@ -296,18 +296,3 @@ def test_gravel_drops_flint_one_time_in_ten(jit_step, params, base):
     flint, gravel = inv[:, content.ITEM["flint"]], inv[:, content.ITEM["gravel"]]
     assert ((flint + gravel) == 1).all()  # one drop per block, never both
     assert 0.05 <= flint.mean() <= 0.16, flint.mean()  # 10 % (binomial, n = 400: +-3.6 % at 2.4 sigma)
-
-
-def test_tag_counts_equal_the_gather_they_replaced():
-    """``crafting.tag_counts`` (a product with the membership matrix) against the per-member gather and masked sum
-    it replaced, on random inventories up to full stacks, one world and a batch."""
-    members = crafting.T["tag_members"]
-
-    def gather(inv):
-        return jnp.where(members > 0, inv[members], 0).sum(-1)
-
-    inv = jax.random.randint(jax.random.PRNGKey(0), (32, content.NUM_ITEMS), 0, 65)
-    inv = inv * (jax.random.uniform(jax.random.PRNGKey(1), inv.shape) < 0.3)  # mostly empty, as in play
-    assert np.array_equal(jax.jit(jax.vmap(crafting.tag_counts))(inv), jax.vmap(gather)(inv))
-    assert np.array_equal(jax.jit(crafting.tag_counts)(inv[0]), gather(inv[0]))
-    assert crafting.tag_counts(inv[0]).dtype == jnp.int32
