@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 BLOCKS = re.findall(r"^```python\n(.*?)^```", README, re.S | re.M)
-SHIFT = "benchmarks/results/runs/shift_8c4ec57/pooled/results.json"
+SHIFT = "benchmarks/results/runs/shift/pooled/results.json"
 POOLED = {  # README row -> (pooled results, the other variant, protocol)
     "default, MoEC vs the frozen base controller": (
         "benchmarks/results/runs/headline/pooled/results.json", "base", "held_out"),
@@ -18,9 +18,9 @@ POOLED = {  # README row -> (pooled results, the other variant, protocol)
         "benchmarks/results/runs/updates_32_d88559a/pooled_18/results.json", "base", "held_out"),
     "default (earlier learner), MoEC vs full fine-tuning": (
         "benchmarks/results/runs/updates_32_d88559a/full_ft/pooled/results.json", "full_ft", "held_out"),
-    "shift (earlier learner), target contexts: MoEC vs the frozen base": (SHIFT, "base", "held_out"),
-    "shift (earlier learner), target contexts: MoEC vs full fine-tuning": (SHIFT, "full_ft", "held_out"),
-    "shift (earlier learner), source contexts: MoEC vs the frozen base": (SHIFT, "base", "source"),
+    "shift, target contexts: MoEC vs the frozen base": (SHIFT, "base", "held_out"),
+    "shift, target contexts: MoEC vs full fine-tuning": (SHIFT, "full_ft", "held_out"),
+    "shift, source contexts: MoEC vs the frozen base": (SHIFT, "base", "source"),
 }
 
 
