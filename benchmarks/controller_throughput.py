@@ -30,7 +30,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from envs import content, env as env_lib
 from experiments.config import DEFAULT_TASKS
@@ -43,6 +42,7 @@ from moec_jax.infra import checks
 from moec_jax.nets.encoder import ENCODERS
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE, DEFAULT_ENCODER, load_encoder, load_pretrained
 from moec_jax.rl.rollout import random_policy
+from moec_jax.infra import prng
 
 
 def make_worlds(n: int) -> adapt.Worlds:

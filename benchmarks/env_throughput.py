@@ -19,9 +19,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from moec_jax.infra import sharding
+from moec_jax.infra import prng
 
 
 def _voxelcraft(num_envs: int, task: str):

@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from moec_jax.infra import checks
+from moec_jax.infra import prng
 
 
 def main(argv=None) -> dict:

@@ -35,12 +35,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed, timed_side_by_side
 from moec_jax.infra import sharding
 from moec_jax.nets.networks import Head, NetworkConfig, param_report
 from moec_jax.rl.ppo import PPO, PPOConfig, make_train
 from moec_jax.rl.subgoal_env import StepOut
+from moec_jax.infra import prng
 
 RESULTS = Path(__file__).parent / "results" / "ppo_throughput.json"
 

@@ -23,7 +23,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from moec_jax.infra import prng
 from benchmarks.common import emit, machine_info, timed
 from envs import env as env_lib, render, tasks
 from envs.types import StaticEnvParams
@@ -31,6 +30,7 @@ from moec_jax.nets.pretrained import DEFAULT_ENCODER
 from moec_jax.infra.io import write_json
 from moec_jax.nets import clips as clip_lib, context_data as cd, encoder as enc
 from moec_jax.nets import pretrained
+from moec_jax.infra import prng
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 

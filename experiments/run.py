@@ -28,7 +28,6 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from moec_jax.infra import prng
 from envs import tasks as task_lib
 from envs.types import StaticEnvParams
 from experiments import config as cfg_lib, report
@@ -36,6 +35,7 @@ from experiments.analysis import first_expert
 from moec_jax import adapt
 from moec_jax.infra import checks, checkpoint as ckpt_lib
 from moec_jax.infra.io import Progress, cpu_kind, cpu_model, git_commit, json_safe, write_atomic, write_json
+from moec_jax.infra import prng
 
 
 # Compiles are most of a short run on CPU; programs with the judge's host callback are not cached by JAX.

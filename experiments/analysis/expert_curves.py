@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from experiments import config as cfg_lib
 from moec_jax import adapt
 from envs import tasks as task_lib
@@ -38,6 +37,7 @@ from moec_jax.core.config import PAPER_DELTA_MERGE, PAPER_DELTA_NOVEL
 from moec_jax.infra.io import Progress, cpu_model, write_json
 from moec_jax.scripted.plans import row_text
 from moec_jax.infra import checks
+from moec_jax.infra import prng
 
 DEFAULT_OUT = Path("benchmarks/results/expert_curves.json")
 MOTOR = [task_lib.VERB[v] for v in task_lib.MOTOR_VERBS]

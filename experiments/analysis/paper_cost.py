@@ -32,6 +32,8 @@ from moec_jax.infra import checks
 from moec_jax.infra.io import write_json
 
 ROUND_PHASES = {"episode": "trials", "subgoal_starts": "fixed", "ppo": "fixed", "own_context": "fixed", "mono": "fixed"}
+
+
 def phases(results: dict) -> list[dict]:
     """Rows ``{phase, group, wall_s, scales}`` (group: ``adaptation`` / ``headline`` / ``addition`` / ``rest``)
     of a run's results, in the order they ran."""

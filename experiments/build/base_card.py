@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from envs import content
 from envs.contexts import get_context
 from envs import tasks as task_lib
@@ -43,6 +42,7 @@ from moec_jax.infra.io import Progress, cpu_model, git_commit, write_atomic, wri
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE, load_pretrained
 from moec_jax.rl import rollout as rollout_lib
 from moec_jax.scripted import dagger
+from moec_jax.infra import prng
 
 CARD_STREAM = 21
 DEFAULT_OUT = "benchmarks/results/base_card"

@@ -30,13 +30,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from envs import content, tasks as task_lib
 from envs.types import BIOMES, StaticEnvParams
 from experiments.build.demos import save_demos
 from moec_jax.infra import checks
 from moec_jax.infra.io import Progress
 from moec_jax.scripted import planner, teacher
+from moec_jax.infra import prng
 
 
 @dataclass(frozen=True)

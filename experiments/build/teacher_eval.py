@@ -23,7 +23,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from envs import tasks as task_lib
 from envs.contexts import get_context
 from envs.types import StaticEnvParams
@@ -31,6 +30,7 @@ from moec_jax.infra import checks
 from moec_jax.rl.rollout import group_table, task_table
 from moec_jax.infra.io import Progress, write_atomic, write_json
 from moec_jax.scripted import planner, teacher
+from moec_jax.infra import prng
 
 
 def resolve_tasks(selectors) -> list[task_lib.Task]:

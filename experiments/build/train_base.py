@@ -36,7 +36,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from moec_jax.infra import prng
 from envs import content, crafting
 from envs.types import StaticEnvParams
 from experiments.build.demos import OBS_FIELDS, DemoSet
@@ -54,6 +53,7 @@ from moec_jax.nets.networks import NetworkConfig, Policy, param_report
 from moec_jax.nets.pretrained import save_pretrained
 from moec_jax.rl import rollout as rollout_lib
 from moec_jax.scripted import dagger
+from moec_jax.infra import prng
 
 DEMO_STREAM, DAGGER_STREAM = 11, 12  # seeds of training worlds (the card evaluates on other streams)
 

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import jax
 
-from moec_jax.infra import prng
 from envs import content
 from envs.types import BIOMES
 from moec_jax.nets.pretrained import DEFAULT_BACKBONE as DEFAULT_OUT, load_pretrained
@@ -25,6 +24,7 @@ from experiments.studies.sequential import sequential_finetune
 from experiments.studies.spread import outcome_spread
 from moec_jax.infra import config as config_lib
 from moec_jax.infra import checks
+from moec_jax.infra import prng
 
 
 def _names(text: str, what: str) -> tuple[str, ...]:
