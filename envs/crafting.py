@@ -34,10 +34,36 @@ def _recipes_by_tag() -> np.ndarray:
 RECIPES_BY_TAG = _recipes_by_tag()
 
 
+def _tag_index() -> tuple[np.ndarray, np.ndarray]:
+    """(``[NUM_TAGS]`` i32 index of each tag's count in ``_counts_ext``, ``[K]`` i32 ids of the tags with more
+    than one member).  Most tags are one item (124 of 129), so their count is that item's slot; only the K
+    multi-member tags need a sum, and an empty tag reads a trailing zero."""
+    members = content.TABLES["tag_members"]
+    size = (members > 0).sum(-1)
+    multi = np.flatnonzero(size > 1).astype(np.int32)
+    index = np.full((content.NUM_TAGS,), content.NUM_ITEMS + len(multi), np.int32)  # empty -> the zero slot
+    single = size == 1
+    index[single] = members[single].max(-1)
+    index[multi] = content.NUM_ITEMS + np.arange(len(multi))
+    index.setflags(write=False)
+    multi.setflags(write=False)
+    return index, multi
+
+
+TAG_INDEX, MULTI_TAGS = _tag_index()
+
+
+def _counts_ext(inventory: jax.Array) -> jax.Array:
+    """``[NUM_ITEMS + K + 1]`` i32: the inventory, then the K multi-member tags' counts, then 0 (``_tag_index``)."""
+    members = content.TABLES["tag_members"][MULTI_TAGS]  # [K, M] host constant
+    multi = jnp.where(members > 0, inventory[members], 0).sum(-1)
+    return jnp.concatenate([inventory, multi.astype(inventory.dtype), jnp.zeros((1,), inventory.dtype)])
+
+
 def tag_counts(inventory: jax.Array) -> jax.Array:
-    """``[NUM_TAGS]`` i32: how many items of each tag the ``[NUM_ITEMS]`` inventory holds."""
-    members = T["tag_members"]  # [T, M]
-    return jnp.where(members > 0, inventory[members], 0).sum(-1)
+    """``[NUM_TAGS]`` i32: how many items of each tag the ``[NUM_ITEMS]`` inventory holds (the sum over the
+    tag's members; computed through ``_counts_ext`` so that only the multi-member tags are summed)."""
+    return _counts_ext(inventory)[TAG_INDEX]
 
 
 def _take_amounts(inventory: jax.Array, tags: jax.Array, need: jax.Array):
@@ -62,6 +88,24 @@ def fuel_choice(inventory: jax.Array):
     return T["fuel_item"][idx], T["fuel_value"][idx], have.any()
 
 
+def _fuel_sharing_recipes() -> tuple[int, ...]:
+    """Smelting recipes whose inputs can be fuel items (charcoal from logs): only for these can taking the
+    inputs out leave no fuel; for every other smelting recipe the fuel left is the fuel held."""
+    fuel = {int(f) for f in content.TABLES["fuel_item"]}
+    out = []
+    for j in SMELT_IDS:
+        tags = content.TABLES["rec_in_tag"][j][content.TABLES["rec_in_cnt"][j] > 0]
+        items = {int(m) for t in tags for m in content.TABLES["tag_members"][t] if m > 0}
+        if items & fuel:
+            out.append(int(j))
+    return tuple(out)
+
+
+FUEL_SHARING = _fuel_sharing_recipes()
+_IS_SMELT = np.asarray(content.TABLES["rec_furnace"], bool)
+_RECIPE_ID = np.arange(content.NUM_RECIPES)
+
+
 def can_craft(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Array,
               furnace_near: jax.Array) -> jax.Array:
     """``[NUM_RECIPES]`` bool: which recipes can be executed now.
@@ -69,15 +113,21 @@ def can_craft(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Arra
     A recipe needs every input (tags count any member), a crafting table within reach
     for 3x3 recipes, and for smelting a furnace within reach and fuel: either credit
     left from fuel already burnt, or a fuel item that is not needed as an input.
+
+    Written for the CPU's loop fusions (the action mask runs every step): the inputs' counts are one static
+    gather from ``_counts_ext`` (not a gather of summed tag counts, which XLA recomputed per element), and the
+    fuel left after the inputs is the fuel held except for ``FUEL_SHARING``'s recipes, the only ones whose
+    inputs are fuel, each consumed alone; no scatter.  Bit-equal to the all-recipe version it replaced
+    (``tests/envs/test_crafting.py``).
     """
-    counts = tag_counts(inventory)
-    have = (counts[T["rec_in_tag"]] >= T["rec_in_cnt"]).all(-1)
+    counts = _counts_ext(inventory)[TAG_INDEX[content.TABLES["rec_in_tag"]]]  # [R, J]
+    have = (counts >= content.TABLES["rec_in_cnt"]).all(-1)
     station = (~T["rec_table"] | table_near) & (~T["rec_furnace"] | furnace_near)
-    # Fuel left after the inputs are taken out (smelting recipes only).
-    after = jax.vmap(lambda tg, c: consume(inventory, tg, c))(
-        T["rec_in_tag"][SMELT_IDS], T["rec_in_cnt"][SMELT_IDS])
-    fuel_ok = (fuel_credit >= 1.0) | (after[:, T["fuel_item"]] > 0).any(-1)
-    fuel_ok = jnp.ones((content.NUM_RECIPES,), bool).at[SMELT_IDS].set(fuel_ok)
+    credit = fuel_credit >= 1.0
+    fuel_ok = jnp.where(_IS_SMELT, credit | (inventory[T["fuel_item"]] > 0).any(), True)
+    for j in FUEL_SHARING:  # static, one recipe (charcoal) in 1.16.5's data
+        after = consume(inventory, T["rec_in_tag"][j], T["rec_in_cnt"][j])
+        fuel_ok = jnp.where(_RECIPE_ID == j, credit | (after[T["fuel_item"]] > 0).any(), fuel_ok)
     return have & station & fuel_ok
 
 

@@ -263,6 +263,57 @@ def test_can_craft_one_equals_can_craft_of_that_recipe():
     smelt = np.asarray(content.TABLES["rec_furnace"])
     assert np.asarray(every)[:, smelt].any() and not np.asarray(every)[:, smelt].all()
 
+
+def _np_can_craft(inv, credit, table, furnace):
+    """The all-recipe rule in NumPy, as ``can_craft`` was written before its fused form: every tag counted as
+    the sum over its members, and for every smelting recipe the fuel left after taking its inputs greedily."""
+    tb = content.TABLES
+    members = tb["tag_members"]
+    counts = np.where(members > 0, inv[members], 0).sum(-1)
+    have = (counts[tb["rec_in_tag"]] >= tb["rec_in_cnt"]).all(-1)
+    station = (~tb["rec_table"] | table) & (~tb["rec_furnace"] | furnace)
+    fuel_ok = np.ones_like(have)
+    for j in np.flatnonzero(tb["rec_furnace"]):
+        after = inv.copy()
+        for tag, need in zip(tb["rec_in_tag"][j], tb["rec_in_cnt"][j]):
+            for m in members[tag]:
+                if m > 0 and need > 0:
+                    take = min(need, after[m])
+                    after[m] -= take
+                    need -= take
+        fuel_ok[j] = credit >= 1.0 or bool((after[tb["fuel_item"]] > 0).any())
+    return have & station & fuel_ok, counts
+
+
+def test_can_craft_and_tag_counts_equal_the_all_recipe_numpy_rule():
+    """The fused ``can_craft`` (one static gather of counts; consumed inputs only where they can be fuel) and
+    ``tag_counts`` equal the direct rule, including charcoal, whose logs are both input and fuel."""
+    assert crafting.FUEL_SHARING == (content.RECIPES.index(next(r for r in content.RECIPES if r.output == "charcoal")),)
+    rng = np.random.default_rng(1)
+    n = 256
+    inv = np.zeros((n, content.NUM_ITEMS), np.int32)
+    used = np.unique(np.concatenate([content.TABLES["tag_members"][content.TABLES["rec_in_tag"]].reshape(-1),
+                                     content.TABLES["fuel_item"]]))
+    used = used[used > 0]
+    logs = [content.ITEM[k] for k in ("oak_log", "birch_log", "spruce_log")]
+    for i in range(n):
+        pick = rng.choice(used, size=rng.integers(1, 14), replace=False)
+        inv[i, pick] = rng.integers(0, 10 if i % 2 else 3, size=pick.size)
+        if i % 4 == 0:  # logs the only fuel: one log smelts nothing, two do
+            inv[i, content.TABLES["fuel_item"]] = 0
+            inv[i, rng.choice(logs)] = rng.integers(1, 3)
+    credit = rng.choice([0.0, 0.5, 1.0, 2.5], size=n).astype(np.float32)
+    table, furnace = rng.random(n) < 0.7, rng.random(n) < 0.7
+    got = np.asarray(jax.vmap(crafting.can_craft)(jnp.asarray(inv), jnp.asarray(credit), jnp.asarray(table),
+                                                   jnp.asarray(furnace)))
+    counts = np.asarray(jax.vmap(crafting.tag_counts)(jnp.asarray(inv)))
+    ref = [_np_can_craft(inv[i], credit[i], table[i], furnace[i]) for i in range(n)]
+    np.testing.assert_array_equal(got, np.stack([r[0] for r in ref]))
+    np.testing.assert_array_equal(counts, np.stack([r[1] for r in ref]))
+    charcoal = crafting.FUEL_SHARING[0]
+    assert got[:, charcoal].any() and not got[:, charcoal].all()  # both outcomes of the shared-fuel case
+
+
 # --------------------------------------------------------------------------- held-out check against the data
 def test_ore_generation_matches_the_data_file():
     """Vein size, attempts per chunk and y range of every generated ore are the 1.16 data's."""
