@@ -77,6 +77,9 @@ class PipelineConfig:
     ppo_critic_warmup: the experts' first PPO updates that train only the head's value branch (``PPOConfig.critic_warmup``;
     not in the paper, 0: off); ppo_normalize_advantages: PPO's per-minibatch advantage normalisation (not in the paper;
     PureJaxRL's default, on);
+    ppo_sil_coef / ppo_sil_steps: self-imitation of the experts' own successes (``PPOConfig.sil_coef``, Oh et al. 2018,
+    :mod:`moec_jax.rl.sil`; not in the paper, 0: off): after each PPO update, ``ppo_sil_steps`` gradient steps on
+    the transitions of its rollouts that a success followed (issue #43);
     ppo_starts (issue #43; ours): where a new head's PPO episodes and its own-context check's fresh sets start.
     ``"spawn"``: ``ppo_envs - ppo_fresh_starts`` copies of C_fail and fresh worlds of its context at the spawn,
     each world restarting where it began (until issue #43); ``"subgoal_start"``: fresh worlds of the failing
@@ -111,6 +114,10 @@ class PipelineConfig:
         if self.ppo_critic_warmup < 0 or self.ppo_critic_warmup >= self.ppo_updates:
             raise ValueError(f"PipelineConfig.ppo_critic_warmup={self.ppo_critic_warmup} must be in [0, ppo_updates="
                              f"{self.ppo_updates}) (critic-only updates come first; the rest train the policy)")
+        if not (self.ppo_sil_coef >= 0 and np.isfinite(self.ppo_sil_coef)):
+            raise ValueError(f"PipelineConfig.ppo_sil_coef={self.ppo_sil_coef!r} must be finite and >= 0 (0: off)")
+        if self.ppo_sil_steps < 1:
+            raise ValueError(f"PipelineConfig.ppo_sil_steps={self.ppo_sil_steps} must be >= 1")
         if not 0.0 <= self.insert_level < 1.0:
             raise ValueError(f"PipelineConfig.insert_level={self.insert_level} must be in [0, 1) (0: no sign test)")
         if self.own_compact_min < 0:
@@ -146,6 +153,8 @@ class PipelineConfig:
     ppo_shaping: str = "none"
     ppo_shaping_coef: float = 0.0
     ppo_normalize_advantages: bool = True
+    ppo_sil_coef: float = 0.0
+    ppo_sil_steps: int = 4
     ppo_starts: str = "spawn"
     ppo_cfail_share: float = 0.0625
     ppo_start_bank: int = 48
@@ -611,7 +620,9 @@ class Pipeline:
                                      novelty_coef=c.ppo_novelty_coef if mode == "head_only" else 0.0,
                                      shaping=c.ppo_shaping if mode == "head_only" else "none",
                                      shaping_coef=c.ppo_shaping_coef if mode == "head_only" else 0.0,
-                                     normalize_advantages=c.ppo_normalize_advantages)
+                                     normalize_advantages=c.ppo_normalize_advantages,
+                                     sil_coef=c.ppo_sil_coef if mode == "head_only" else 0.0,
+                                     sil_steps=c.ppo_sil_steps)
             ppo = dataclasses.replace(make_train(pc, self.sp, policy=self.policy), mesh=self.mesh)
             self._trainers[mode] = [ppo, jax.jit(ppo.init), None]
         return self._trainers[mode]

@@ -32,10 +32,13 @@ _LAZY = {
     "first_argmax": "moec_jax.rl.sampling",
     "potential": "moec_jax.rl.shaping",
     "target_table": "moec_jax.rl.shaping",
+    "SILBuffer": "moec_jax.rl.sil",
+    "mc_returns": "moec_jax.rl.sil",
+    "sil_loss": "moec_jax.rl.sil",
     "SubgoalCarry": "moec_jax.rl.subgoal_env",
     "SubgoalEnv": "moec_jax.rl.subgoal_env",
 }
-_MODULES = ('ppo', 'rollout', 'sampling', 'shaping', 'subgoal_env')
+_MODULES = ('ppo', 'rollout', 'sampling', 'shaping', 'sil', 'subgoal_env')
 
 
 __getattr__, __dir__, __all__ = attach(__name__, _LAZY, _MODULES)

@@ -41,7 +41,7 @@ from flax import struct
 from moec_jax.core.config import MoECConfig
 from moec_jax.nets.networks import NetworkConfig, Policy
 from moec_jax.infra.sharding import constrain_worlds
-from moec_jax.rl import sampling
+from moec_jax.rl import sampling, sil
 from moec_jax.rl.subgoal_env import RESET_TO, SHAPING, SubgoalEnv
 
 PyTree = Any
@@ -82,6 +82,14 @@ class PPOConfig:
     shaping_coef: float = 0.0
     death_penalty: float = 0.0  # not in paper (Eq. 13 has none): subtracted on a dying step (SubgoalEnv)
     novelty_coef: float = 0.0  # not in paper: count-based exploration bonus per step (SubgoalEnv), 0: off
+    # not in paper (issue #43): self-imitation of the rollouts' own successes (Oh et al. 2018, ``moec_jax.rl.sil``):
+    # after each update, ``sil_steps`` gradient steps of sil_coef * L_sil on ``sil_batch`` rows drawn from a
+    # ``sil_capacity``-row buffer of the transitions with a positive return; head_only only; 0: off
+    sil_coef: float = 0.0
+    sil_value_coef: float = 0.01  # Oh et al.'s beta
+    sil_capacity: int = 4096
+    sil_steps: int = 4
+    sil_batch: int = 256
     updates_per_chunk: int = 1
     total_updates: int = 10
     # not in paper: transitions (obs, cond, action) of the latest update's rollout kept in
@@ -107,7 +115,13 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be in [0, 1]")
         if self.sample_size < 0:
             raise ValueError(f"PPOConfig.sample_size={self.sample_size!r} must be >= 0")
-        for name in ("vf_coef", "ent_coef", "shaping_coef", "death_penalty"):
+        for name in ("sil_capacity", "sil_steps", "sil_batch"):
+            if not getattr(self, name) >= 1:
+                raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.sil_coef and self.mode != "head_only":
+            raise ValueError(f"PPOConfig.sil_coef={self.sil_coef!r} needs mode='head_only' (its buffer keeps the "
+                             f"frozen backbone's features); got mode={self.mode!r}")
+        for name in ("vf_coef", "ent_coef", "shaping_coef", "death_penalty", "sil_coef", "sil_value_coef"):
             if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)!r} must be finite and >= 0")
         for name, allowed in (("mode", MODES), ("reset_to", RESET_TO), ("shaping", SHAPING),
@@ -238,7 +252,8 @@ class RunnerState:
     obs [N] next observation; ep_return f32 [N] running return; key; update i32 updates done;
     nonfinite_at i32 first update whose loss was not finite (-1: none); sample: ``cfg.sample_size``
     transitions {"obs", "cond" i32 [S, 3], "action" i32 [S]} drawn from the latest update's rollout
-    (zeros before the first update; None when ``sample_size`` is 0).
+    (zeros before the first update; None when ``sample_size`` is 0); sil: the self-imitation buffer
+    (``moec_jax.rl.sil.SILBuffer``; None when ``sil_coef`` is 0).
     """
 
     params: PyTree
@@ -250,6 +265,7 @@ class RunnerState:
     update: jax.Array
     nonfinite_at: jax.Array
     sample: Any = None
+    sil: Any = None  # sil.SILBuffer when cfg.sil_coef > 0, else None
 
 
 @struct.dataclass
@@ -269,6 +285,8 @@ class UpdateMetrics:
     total_loss: jax.Array
     grad_norm: jax.Array
     finite: jax.Array
+    sil_loss: jax.Array  # the last self-imitation step's L_sil (0 when off)
+    sil_rows: jax.Array  # valid rows in the self-imitation buffer after this update's rollout (0 when off)
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -325,7 +343,15 @@ class PPO:
                       "cond": jnp.zeros((S, 3), jnp.int32), "action": jnp.zeros((S,), jnp.int32)}
         return RunnerState(params=params, opt_state=self.optimizer().init(self.trainable(params)), env=carry,
                            obs=obs, ep_return=jnp.zeros((n,), jnp.float32), key=k_run,
-                           update=jnp.int32(0), nonfinite_at=jnp.int32(-1), sample=sample)
+                           update=jnp.int32(0), nonfinite_at=jnp.int32(-1), sample=sample,
+                           sil=self._sil_buffer(params, carry, obs))
+
+    def _sil_buffer(self, params, carry, obs):
+        """An empty ``sil.SILBuffer`` shaped like this policy's features and observations, or None (off)."""
+        if not self.cfg.sil_coef:
+            return None
+        feats = jax.eval_shape(self.policy.features, params["backbone"], obs, self.env.condition(carry))
+        return sil.empty(self.cfg.sil_capacity, feats, obs)
 
     def _value(self, params, obs, cond):
         return self.policy.head_from_features(params["head"], self.policy.features(params["backbone"], obs, cond), obs)[1]
@@ -427,7 +453,18 @@ class PPO:
 
         start = (self.trainable(params), runner.opt_state)
         (trainable, opt_state), (info, gnorm) = jax.lax.scan(epoch, start, jax.random.split(k_perm, c.epochs))
+        buf, sil_loss = runner.sil, jnp.float32(0.0)
+        if c.sil_coef:  # (static) fold_in: keys of its own, the update's other draws unchanged
+            ret = sil.mc_returns(traj.reward, traj.terminated, traj.truncated, c.discount).reshape(-1)
+            buf = sil.insert(buf, flat[0].feats, flat[0].obs, flat[0].action, ret, ret > 0)
+            (trainable, opt_state), parts = jax.lax.scan(
+                lambda carry, k: self._sil_step(carry, k, params, buf, warm), (trainable, opt_state),
+                jax.random.split(jax.random.fold_in(k_perm, 2), c.sil_steps))
+            sil_loss = parts[-1]
+            info = (info, parts)  # the finite check covers them
         finite = _tree_finite(info) & _tree_finite(trainable) & (runner.nonfinite_at < 0)
+        if c.sil_coef:
+            info = info[0]
         trainable, opt_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), (trainable, opt_state), start)
         done = traj.terminated | traj.truncated
         n_done = done.sum().astype(jnp.float32)
@@ -437,12 +474,32 @@ class PPO:
             episodes=n_done, reward_per_step=traj.reward.mean(), policy_loss=info.policy.mean(),
             value_loss=info.value.mean(), entropy=info.entropy.mean(), approx_kl=info.approx_kl.mean(),
             clip_frac=info.clip_frac.mean(), total_loss=info.total.mean(), grad_norm=gnorm.mean(),
-            finite=finite.astype(jnp.float32))
+            finite=finite.astype(jnp.float32), sil_loss=sil_loss,
+            sil_rows=(buf.size() if c.sil_coef else jnp.int32(0)).astype(jnp.float32))
         bad_now = ~finite & (runner.nonfinite_at < 0)
         runner = runner.replace(params=self.combine(params, trainable), opt_state=opt_state,
-                                update=runner.update + 1, sample=sample,
+                                update=runner.update + 1, sample=sample, sil=buf,
                                 nonfinite_at=jnp.where(bad_now, runner.update, runner.nonfinite_at))
         return runner, metrics
+
+    def _sil_step(self, carry, key, params, buf, warm):
+        """One self-imitation gradient step (``moec_jax.rl.sil``) on ``sil_batch`` rows of ``buf`` ->
+        ((trainable, opt_state), L_sil f32); during a critic warm-up only the value branch moves, as in PPO's."""
+        c, opt = self.cfg, self.optimizer()
+        trainable, opt_state = carry
+        feats, obs, action, ret, valid = sil.sample(buf, key, c.sil_batch)
+
+        def loss(tr):
+            logits, value = self.policy.head_from_features(self.combine(params, tr)["head"], feats, obs)
+            total, _ = sil.sil_loss(logits, value, action, ret, valid, c.sil_value_coef)
+            return c.sil_coef * total
+
+        value, grads = jax.value_and_grad(loss)(trainable)
+        if c.critic_warmup:
+            grads = jax.tree_util.tree_map_with_path(
+                lambda path, g: g if is_value_leaf(path) else jnp.where(warm, jnp.zeros_like(g), g), grads)
+        updates, opt_state = opt.update(grads, opt_state, trainable)
+        return (optax.apply_updates(trainable, updates), opt_state), value / c.sil_coef
 
     def update_chunk(self, runner: RunnerState):
         """``cfg.updates_per_chunk`` updates in one scan -> (runner, UpdateMetrics with leaves [K])."""

@@ -27,7 +27,9 @@ def test_defaults_are_table5():
 
 @pytest.mark.parametrize("kw, match", [({"mode": "both"}, "mode"), ({"num_minibatches": 3}, "divisible"),
                                        ({"discount": 1.5}, "discount"), ({"lr": 0.0}, "lr"),
-                                       ({"death_penalty": -1.0}, "death_penalty")])
+                                       ({"death_penalty": -1.0}, "death_penalty"),
+                                       ({"sil_coef": 1.0, "mode": "full"}, "head_only"),
+                                       ({"sil_steps": 0}, "sil_steps"), ({"sil_coef": -1.0}, "sil_coef")])
 def test_bad_config_names_field(kw, match):
     with pytest.raises(ValueError, match=match):
         PPOConfig(**kw)
@@ -359,6 +361,31 @@ def test_critic_warmup_moves_only_the_value_branch_then_everything(setup):
     assert any(m[k] for k in m if not value[k]), m  # past the warm-up the policy trains too
     assert all(np.array_equal(np.asarray(x), np.asarray(y))
                for x, y in zip(jax.tree.leaves(runner0.params["backbone"]), jax.tree.leaves(r3.params["backbone"])))
+
+
+def test_self_imitation_fills_its_buffer_from_successes_and_trains_only_the_head(setup, trained):
+    """PPOConfig.sil_coef > 0 (moec_jax.rl.sil): the buffer holds this run's transitions that a success followed
+    (their returns positive, at most 1), the head moves away from the plain PPO run's, the backbone not at all;
+    off (the ``trained`` fixture) the runner carries no buffer and reports 0."""
+    ppo, _, runner0 = setup
+    _, runner_ref, hist_ref, _ = trained
+    assert runner_ref.sil is None and all(h["sil_rows"] == 0.0 and h["sil_loss"] == 0.0 for h in hist_ref)
+    on = make_train(ppo.cfg.replace(sil_coef=1.0, sil_capacity=256, sil_batch=32, sil_steps=2), TINY, policy=ppo.policy)
+    r = on.init(jax.random.PRNGKey(1), runner0.params, batch_params(
+        tasks.task_params("dirt").replace(hostile_spawn_rate=jnp.float32(0.0)), N_ENVS),
+        jnp.asarray(tasks.SUBGOALS["dirt"]), initial_states=runner0.env.initial)
+    assert int(r.sil.size()) == 0
+    r, hist = train(on, r, num_updates=6)
+    rows = [h["sil_rows"] for h in hist]
+    assert rows[0] > 0 and rows == sorted(rows) and rows[-1] <= 256, rows
+    n = int(r.sil.size())
+    ret = np.asarray(r.sil.ret)[:n]
+    assert (ret > 0).all() and (ret <= 1.0).all()
+    assert all(np.isfinite(h["sil_loss"]) for h in hist) and all(h["finite"] == 1.0 for h in hist)
+    assert all(np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(runner0.params["backbone"]), jax.tree.leaves(r.params["backbone"])))
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(runner_ref.params["head"]), jax.tree.leaves(r.params["head"])))
 
 
 def test_subgoal_env_novelty_bonus_counts_cells_per_episode(sp, jit_reset, params):
