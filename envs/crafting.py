@@ -118,7 +118,7 @@ def can_craft(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Arra
     gather from ``_counts_ext`` (not a gather of summed tag counts, which XLA recomputed per element), and the
     fuel left after the inputs is the fuel held except for ``FUEL_SHARING``'s recipes, the only ones whose
     inputs are fuel, each consumed alone; no scatter.  Bit-equal to the all-recipe version it replaced
-    (``tests/envs/test_crafting.py``).
+    (``tests/envs/test_env_rules.py``).
     """
     counts = _counts_ext(inventory)[TAG_INDEX[content.TABLES["rec_in_tag"]]]  # [R, J]
     have = (counts >= content.TABLES["rec_in_cnt"]).all(-1)

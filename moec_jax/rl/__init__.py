@@ -33,7 +33,6 @@ _LAZY = {
     "potential": "moec_jax.rl.shaping",
     "target_table": "moec_jax.rl.shaping",
     "SILBuffer": "moec_jax.rl.sil",
-    "mc_returns": "moec_jax.rl.sil",
     "sil_loss": "moec_jax.rl.sil",
     "SubgoalCarry": "moec_jax.rl.subgoal_env",
     "SubgoalEnv": "moec_jax.rl.subgoal_env",

@@ -453,18 +453,18 @@ class PPO:
 
         start = (self.trainable(params), runner.opt_state)
         (trainable, opt_state), (info, gnorm) = jax.lax.scan(epoch, start, jax.random.split(k_perm, c.epochs))
-        buf, sil_loss = runner.sil, jnp.float32(0.0)
+        buf, sil_losses = runner.sil, jnp.zeros((1,), jnp.float32)
         if c.sil_coef:  # (static) fold_in: keys of its own, the update's other draws unchanged
-            ret = sil.mc_returns(traj.reward, traj.terminated, traj.truncated, c.discount).reshape(-1)
+            # Monte Carlo returns: GAE with lambda = 1 and no critic (moec_jax.rl.sil)
+            zeros = jnp.zeros_like(traj.reward)
+            ret, _ = compute_gae(traj.reward, zeros, traj.terminated, traj.truncated, zeros, zeros[0], c.discount, 1.0)
+            ret = ret.reshape(-1)
             buf = sil.insert(buf, flat[0].feats, flat[0].obs, flat[0].action, ret, ret > 0)
-            (trainable, opt_state), parts = jax.lax.scan(
+            (trainable, opt_state), sil_losses = jax.lax.scan(
                 lambda carry, k: self._sil_step(carry, k, params, buf, warm), (trainable, opt_state),
                 jax.random.split(jax.random.fold_in(k_perm, 2), c.sil_steps))
-            sil_loss = parts[-1]
-            info = (info, parts)  # the finite check covers them
-        finite = _tree_finite(info) & _tree_finite(trainable) & (runner.nonfinite_at < 0)
-        if c.sil_coef:
-            info = info[0]
+        finite = (_tree_finite(info) & _tree_finite(sil_losses) & _tree_finite(trainable)
+                  & (runner.nonfinite_at < 0))
         trainable, opt_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), (trainable, opt_state), start)
         done = traj.terminated | traj.truncated
         n_done = done.sum().astype(jnp.float32)
@@ -474,7 +474,7 @@ class PPO:
             episodes=n_done, reward_per_step=traj.reward.mean(), policy_loss=info.policy.mean(),
             value_loss=info.value.mean(), entropy=info.entropy.mean(), approx_kl=info.approx_kl.mean(),
             clip_frac=info.clip_frac.mean(), total_loss=info.total.mean(), grad_norm=gnorm.mean(),
-            finite=finite.astype(jnp.float32), sil_loss=sil_loss,
+            finite=finite.astype(jnp.float32), sil_loss=sil_losses[-1],
             sil_rows=(buf.size() if c.sil_coef else jnp.int32(0)).astype(jnp.float32))
         bad_now = ~finite & (runner.nonfinite_at < 0)
         runner = runner.replace(params=self.combine(params, trainable), opt_state=opt_state,

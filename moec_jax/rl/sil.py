@@ -9,8 +9,12 @@ from it with Oh et al.'s loss
     L_sil = E[ -log pi(a|s) * (R - V(s))_+ ]  +  beta * E[ 0.5 * (R - V(s))_+^2 ]
 
 (their Eq. 2-4: imitate an action only where its return beat the critic's estimate; the value term pulls V
-up to the returns seen).  Static shapes throughout: the buffer is ``capacity`` rows with a count; new rows
-go in as a ring (oldest overwritten), so its valid rows are always the first ``min(count, capacity)``.
+up to the returns seen).  The returns R are ``ppo.compute_gae``'s advantages with lambda = 1 and every value
+0: R_t = r_t + gamma (1 - done_t) R_{t+1} within the rollout, 0 after its last step (with Eq. 13's non-negative
+reward a lower bound, so a row kept for R > 0 has a success ahead of it in its own episode).
+
+Static shapes throughout: the buffer is ``capacity`` rows with a count; new rows go in as a ring (oldest
+overwritten), so its valid rows are always the first ``min(count, capacity)``.
 
 Head-only PPO only (the experts' mode, Sec. 3.3): a row stores the frozen backbone's features, the
 observation (for its action mask) and the action, so replaying it needs no backbone pass.
@@ -52,21 +56,6 @@ def empty(capacity: int, feats_like, obs_like) -> SILBuffer:
     z = lambda t: jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), t)
     return SILBuffer(feats=z(feats_like), obs=z(obs_like), action=jnp.zeros((capacity,), jnp.int32),
                      ret=jnp.zeros((capacity,), jnp.float32), count=jnp.int32(0), ptr=jnp.int32(0))
-
-
-def mc_returns(reward: jax.Array, terminated: jax.Array, truncated: jax.Array, discount: float) -> jax.Array:
-    """``[T, N]`` f32 discounted Monte Carlo returns within the rollout: R_t = r_t + gamma (1 - done_t) R_{t+1},
-    with R = 0 after the rollout's last step (the tail is not known yet; with Eq. 13's non-negative reward this
-    is a lower bound, so a row kept for R > 0 has a success ahead of it in its own episode)."""
-    cont = 1.0 - (terminated | truncated).astype(jnp.float32)
-
-    def body(r_next, xs):
-        r, c = xs
-        ret = r + discount * c * r_next
-        return ret, ret
-
-    _, ret = jax.lax.scan(body, jnp.zeros(reward.shape[1:], jnp.float32), (reward, cont), reverse=True)
-    return ret
 
 
 def insert(buf: SILBuffer, feats, obs, action: jax.Array, ret: jax.Array, keep: jax.Array) -> SILBuffer:

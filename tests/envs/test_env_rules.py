@@ -240,20 +240,30 @@ def test_fuel_helper_and_tag_counts():
 
 
 
-def test_can_craft_one_equals_can_craft_of_that_recipe():
-    """The step's one-recipe check is ``can_craft``'s row for that recipe, on inventories that make many
-    recipes feasible (recipe inputs, fuels, a little fuel credit) and on sparse ones."""
-    rng = np.random.default_rng(0)
-    n = 64
+def _crafting_inventories(rng, n: int, max_items: int, only_logs_every: int = 0):
+    """(inv i32 [n, NUM_ITEMS], credit f32 [n], table, furnace bool [n]): inventories of recipe inputs and fuels
+    that make many recipes feasible (every other one with larger counts) and sparse ones; with
+    ``only_logs_every`` k, every k-th holds one or two logs as its only fuel (charcoal's shared-fuel case)."""
     inv = np.zeros((n, content.NUM_ITEMS), np.int32)
     used = np.unique(np.concatenate([content.TABLES["tag_members"][content.TABLES["rec_in_tag"]].reshape(-1),
                                      content.TABLES["fuel_item"]]))
     used = used[used > 0]
+    logs = [content.ITEM[k] for k in ("oak_log", "birch_log", "spruce_log")]
     for i in range(n):
-        pick = rng.choice(used, size=rng.integers(1, 12), replace=False)
+        pick = rng.choice(used, size=rng.integers(1, max_items), replace=False)
         inv[i, pick] = rng.integers(0, 10 if i % 2 else 3, size=pick.size)
+        if only_logs_every and i % only_logs_every == 0:
+            inv[i, content.TABLES["fuel_item"]] = 0
+            inv[i, rng.choice(logs)] = rng.integers(1, 3)
     credit = rng.choice([0.0, 0.5, 1.0, 2.5], size=n).astype(np.float32)
     table, furnace = rng.random(n) < 0.7, rng.random(n) < 0.7
+    return inv, credit, table, furnace
+
+
+def test_can_craft_one_equals_can_craft_of_that_recipe():
+    """The step's one-recipe check is ``can_craft``'s row for that recipe, on inventories that make many
+    recipes feasible (recipe inputs, fuels, a little fuel credit) and on sparse ones."""
+    inv, credit, table, furnace = _crafting_inventories(np.random.default_rng(0), 64, 12)
     every = jax.vmap(crafting.can_craft)(jnp.asarray(inv), jnp.asarray(credit), jnp.asarray(table), jnp.asarray(furnace))
     rec = jnp.arange(content.NUM_RECIPES)
     one = jax.vmap(lambda i, c, t, f: jax.vmap(lambda r: crafting.can_craft_one(i, c, t, f, r))(rec))(
@@ -289,21 +299,9 @@ def test_can_craft_and_tag_counts_equal_the_all_recipe_numpy_rule():
     """The fused ``can_craft`` (one static gather of counts; consumed inputs only where they can be fuel) and
     ``tag_counts`` equal the direct rule, including charcoal, whose logs are both input and fuel."""
     assert crafting.FUEL_SHARING == (content.RECIPES.index(next(r for r in content.RECIPES if r.output == "charcoal")),)
-    rng = np.random.default_rng(1)
     n = 256
-    inv = np.zeros((n, content.NUM_ITEMS), np.int32)
-    used = np.unique(np.concatenate([content.TABLES["tag_members"][content.TABLES["rec_in_tag"]].reshape(-1),
-                                     content.TABLES["fuel_item"]]))
-    used = used[used > 0]
-    logs = [content.ITEM[k] for k in ("oak_log", "birch_log", "spruce_log")]
-    for i in range(n):
-        pick = rng.choice(used, size=rng.integers(1, 14), replace=False)
-        inv[i, pick] = rng.integers(0, 10 if i % 2 else 3, size=pick.size)
-        if i % 4 == 0:  # logs the only fuel: one log smelts nothing, two do
-            inv[i, content.TABLES["fuel_item"]] = 0
-            inv[i, rng.choice(logs)] = rng.integers(1, 3)
-    credit = rng.choice([0.0, 0.5, 1.0, 2.5], size=n).astype(np.float32)
-    table, furnace = rng.random(n) < 0.7, rng.random(n) < 0.7
+    # every fourth: logs the only fuel (one log smelts nothing, two do)
+    inv, credit, table, furnace = _crafting_inventories(np.random.default_rng(1), n, 14, only_logs_every=4)
     got = np.asarray(jax.vmap(crafting.can_craft)(jnp.asarray(inv), jnp.asarray(credit), jnp.asarray(table),
                                                    jnp.asarray(furnace)))
     counts = np.asarray(jax.vmap(crafting.tag_counts)(jnp.asarray(inv)))

@@ -6,6 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from moec_jax.rl import sil
+from moec_jax.rl.ppo import compute_gae
+
+
+def mc_returns(r, term, trunc, g):
+    """The returns the PPO update stores (``PPO.update``): GAE with lambda = 1 and every value 0."""
+    z = jnp.zeros_like(r)
+    return compute_gae(r, z, term, trunc, z, z[0], g, 1.0)[0]
 
 
 def test_mc_returns_match_a_numpy_loop_and_stop_at_episode_ends():
@@ -19,13 +26,13 @@ def test_mc_returns_match_a_numpy_loop_and_stop_at_episode_ends():
         for t in reversed(range(T)):
             nxt = r[t, n] + g * (0.0 if (term[t, n] or trunc[t, n]) else nxt)
             ref[t, n] = nxt
-    got = np.asarray(sil.mc_returns(jnp.asarray(r), jnp.asarray(term), jnp.asarray(trunc), g))
+    got = np.asarray(mc_returns(jnp.asarray(r), jnp.asarray(term), jnp.asarray(trunc), g))
     np.testing.assert_allclose(got, ref, rtol=1e-6)
     # hand: a success 2 steps ahead in the same episode is worth g^2; one behind an episode end is not
-    one = np.asarray(sil.mc_returns(jnp.array([[0.0], [0.0], [1.0]]), jnp.array([[False], [False], [True]]),
+    one = np.asarray(mc_returns(jnp.array([[0.0], [0.0], [1.0]]), jnp.array([[False], [False], [True]]),
                                     jnp.zeros((3, 1), bool), 0.5))
     np.testing.assert_allclose(one[:, 0], [0.25, 0.5, 1.0])
-    cut = np.asarray(sil.mc_returns(jnp.array([[0.0], [1.0]]), jnp.array([[True], [True]]), jnp.zeros((2, 1), bool), 0.5))
+    cut = np.asarray(mc_returns(jnp.array([[0.0], [1.0]]), jnp.array([[True], [True]]), jnp.zeros((2, 1), bool), 0.5))
     np.testing.assert_allclose(cut[:, 0], [0.0, 1.0])
 
 
