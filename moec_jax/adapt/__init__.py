@@ -23,7 +23,7 @@ from moec_jax.adapt.evaluation import (EXPERT_GROUPS, PROTOCOLS, evaluate_frozen
 from moec_jax.adapt.pipeline import Pipeline, PipelineConfig, controller_spec
 from moec_jax.adapt.rounds import (AdaptState, adapt_round, admits, decision_sets, growth_candidates, insertion_decision,
                                    subgoal_start_sets)
-from moec_jax.adapt.starts import bank_layout, distinct_seen, split_starts
+from moec_jax.adapt.starts import bank_layout, distinct_seen, split_starts, trail_layout, trail_starts
 from moec_jax.adapt.state import (clean_partial_rounds, latest_round, load_round_memory, load_state, round_path, sample_template,
                                   save_round, save_state)
 from moec_jax.adapt.variants import (MEMORY_FRACTIONS, ROUTING_KEYS, growth_curve, is_main, is_maskable, is_plain, is_shipped,

@@ -91,6 +91,14 @@ class PipelineConfig:
     once this share of them has reached the subgoal's start or ended (1.0, the default: all of them; below it the
     rest count as not reached, a speed knob: the slowest worlds, which can wander to the step limit, set a batch's
     length; in the default preset's cold run the generation took 218 of 549 s);
+    ppo_trail_slots / ppo_trail_len / ppo_trail_stride (issue #43; ours, not the paper's; 0: off): a reverse
+    curriculum after Salimans & Chen (2018) and Florensa et al. (2017).  The subgoal-start episodes play on through
+    the failing subgoal, each world keeping its last ``ppo_trail_len`` states at multiples of ``ppo_trail_stride``
+    steps (``ControllerSpec.trail_len``; one more compiled controller scan); the states before the success of the
+    bank worlds whose segment succeeded (``starts.trail_starts``, at most ``trail_bank`` per head, evenly from the
+    nearest to the success to the farthest) take the first ``ppo_trail_slots`` slots of every bank world's row, so
+    its episodes cycle from near the success, farther back, to the subgoal's start (``starts.trail_layout``: a fixed
+    cycle, not annealed).  The held-out check's worlds are untouched;
     own_compact_min: between calls the own-context check drops its decided copies (success, death or budget
     spent) into a smaller batch, down to this many rows (``compaction.batch_sizes``; 0: never); every copy draws
     its noise from its own key, so its outcome is the full batch's, bitwise on XLA's CPU backend (tested; on other
@@ -137,6 +145,12 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.start_quorum={self.start_quorum} must be in (0, 1] (1: wait for every world)")
         if self.ppo_start_bank < 1:
             raise ValueError(f"PipelineConfig.ppo_start_bank={self.ppo_start_bank} must be >= 1")
+        if self.ppo_trail_slots < 0 or self.ppo_trail_len < 1 or self.ppo_trail_stride < 1:
+            raise ValueError(f"PipelineConfig.ppo_trail_slots={self.ppo_trail_slots} must be >= 0 (0: off), "
+                             f"ppo_trail_len={self.ppo_trail_len} and ppo_trail_stride={self.ppo_trail_stride} >= 1")
+        if self.ppo_trail_slots and self.ppo_starts != "subgoal_start":
+            raise ValueError(f"PipelineConfig.ppo_trail_slots={self.ppo_trail_slots} needs ppo_starts='subgoal_start' "
+                             f"(the trails follow the subgoal-start worlds), got {self.ppo_starts!r}")
         if not 0.0 <= self.ppo_fresh_fraction < 1.0:
             raise ValueError(f"PipelineConfig.ppo_fresh_fraction={self.ppo_fresh_fraction} must be in [0, 1)")
 
@@ -159,6 +173,9 @@ class PipelineConfig:
     ppo_cfail_share: float = 0.0625
     ppo_start_bank: int = 48
     start_quorum: float = 1.0
+    ppo_trail_slots: int = 0
+    ppo_trail_len: int = 8
+    ppo_trail_stride: int = 32
 
     @property
     def ppo_fresh_starts(self) -> int:
@@ -173,9 +190,15 @@ class PipelineConfig:
     @property
     def bank_slots(self) -> int:
         """With ``ppo_starts="subgoal_start"``: start states per PPO world (``SubgoalEnv``'s bank ``[N, S]``), so
-        the ``ppo_start_bank`` subgoal-start worlds of a head are spread over its bank worlds' first episodes."""
+        the ``ppo_start_bank`` subgoal-start worlds of a head are spread over its bank worlds' first episodes; with
+        ``ppo_trail_slots`` that many more come first in each world's row (``starts.trail_layout``)."""
         e_b = self.ppo_envs - self.ppo_cfail_envs
-        return -(-self.ppo_start_bank // e_b) if e_b else 1
+        return (-(-self.ppo_start_bank // e_b) if e_b else 1) + self.ppo_trail_slots
+
+    @property
+    def trail_bank(self) -> int:
+        """Trail starts kept per head (``ppo_trail_slots`` per bank world; 0: off)."""
+        return self.ppo_trail_slots * (self.ppo_envs - self.ppo_cfail_envs)
 
     @property
     def own_sets(self) -> tuple[str, ...]:
@@ -274,7 +297,12 @@ class Pipeline:
         # every phase needs fresh worlds: one compiled reset of RESET_CHUNK worlds serves them all.
         self._reset_chunk = jax.jit(jax.vmap(lambda k, p: env_lib.reset(k, p, sp)))
         self._init = jax.jit(lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, spec, D))
-        self._runs_copies: dict[tuple, Callable] = {}  # (copies V, worlds) -> the controller scan (_run_copies)
+        self._runs_copies: dict[tuple, Callable] = {}  # (copies V, worlds, trail) -> the controller scan (_run_copies)
+        # The subgoal-start episodes' controller with the reverse-curriculum trail (its own compile; None: off).
+        self._trail_spec = (dataclasses.replace(spec, trail_len=cfg.ppo_trail_len, trail_stride=cfg.ppo_trail_stride)
+                            if cfg.ppo_trail_slots else None)
+        self._init_trail = None if self._trail_spec is None else jax.jit(
+            lambda st, obs, p, plans, lens: C.carry_from_states(st, obs, p, plans, lens, self._trail_spec, D))
         self._run = self._run_copies(1)  # every plain episode's scan
         self._gate = jax.jit(lambda mem, g, z: growth.growth_gate(mem, g, z, routing.route(mem, g, z, m), m))
         self._init_heads = jax.jit(
@@ -326,16 +354,28 @@ class Pipeline:
         With ``bank`` (``ppo_starts="subgoal_start"``; issue #43): ``(EnvState [B, M], i32 [B])`` the subgoal-start
         worlds of each context (``subgoal_starts``) and how many of the M are real; the result is then a bank of
         ``bank_slots`` starts per PPO world, ``ppo_cfail_envs`` worlds on C_fail and the rest on the bank
-        (``starts.bank_layout``; a context with an empty bank trains on C_fail alone).
+        (``starts.bank_layout``; a context with an empty bank trains on C_fail alone).  With ``ppo_trail_slots``,
+        ``(EnvState [B, M + Mt], i32 [B], i32 [B] real trail starts, i32 [B, Mt] each one's bank entry)``: the Mt
+        trail starts follow the M entries and take each bank world's first ``ppo_trail_slots`` slots
+        (``starts.trail_layout``).
 
         Args: keys ``[B, 2]``; C_fail ``states`` EnvState [B]; the failing worlds' EnvParams [B].
         Returns (EnvState [B, ppo_envs] or with a bank [B, ppo_envs, bank_slots], EnvParams [B, ppo_envs])."""
         B, F = int(np.shape(keys)[0]), self.cfg.ppo_fresh_starts
         if bank is not None:
-            bank_states, sizes = bank
+            bank_states, sizes = bank[:2]
             E, S, Fc = self.cfg.ppo_envs, self.cfg.bank_slots, self.cfg.ppo_cfail_envs
             lay = np.stack([starts_lib.bank_layout(E, Fc, S, int(sz)) for sz in np.asarray(sizes)])  # [B, E, S]
-            self._layout = lay
+            seen = lay
+            if len(bank) == 4:  # trail starts after the M subgoal-start entries (starts.trail_layout)
+                t_sizes, t_src = np.asarray(bank[2]), np.asarray(bank[3])
+                M = int(np.shape(bank_states.pos)[1]) - t_src.shape[1]
+                lay = np.stack([starts_lib.trail_layout(lay[j], Fc, self.cfg.ppo_trail_slots, int(t_sizes[j]), M)
+                                for j in range(lay.shape[0])])
+                # distinct worlds: a trail start is a later state of one of the bank's worlds
+                seen = np.stack([np.where(lay[j] >= M, t_src[j][np.clip(lay[j] - M, 0, t_src.shape[1] - 1)], lay[j])
+                                 for j in range(lay.shape[0])])
+            self._layout = seen
             ix = jnp.asarray(np.maximum(lay, 0))
             cf = jnp.asarray(lay < 0)
 
@@ -380,8 +420,14 @@ class Pipeline:
         (``ControllerCarry.start_state``, where its key was taken).  The judge's verdicts of these episodes are
         not logged (they are not the run's).  progress: called with 1 after each batch, or None.
 
+        With ``ppo_trail_slots`` (the trail controller, ``ControllerSpec.trail_len`` K) each world plays on until
+        its subgoal's segment after the start has ended (done, a failure on it, or the episode's end; the quorum
+        then counts ended segments), keeping its trail.
+
         -> {"states": EnvState [T], "reached": bool [T], "z": f32 [T, D], "context": i32 [T], "step": i32 [T],
-        "episodes": batches played, "env_steps": their steps}, T = len(world_ids) * per_context (a world that
+        "episodes": batches played, "env_steps": their steps, "trail": None, or with the trail {"states": EnvState
+        [T, K] the ring, "at": i32 [T, K] each entry's step (-1: empty), "ok": bool [T] the subgoal was done after
+        the start, "end": i32 [T] the step it was done at}}, T = len(world_ids) * per_context (a world that
         died or ran out of steps before the subgoal has ``reached`` False and a zero state)."""
         if not self.spec.record_starts:
             raise ValueError("subgoal_starts needs ppo_starts='subgoal_start' (the controller records subgoal starts)")
@@ -403,14 +449,23 @@ class Pipeline:
                 progress(1)
             k = min(self.n, T - i0)
             c = res.carry
-            parts.append(jax.device_get((jax.tree.map(lambda x: x[:k], c.start_state), c.start_at[:k], c.start_z[:k])))
+            part = (c.start_state, c.start_at, c.start_z)
+            if c.trail_state is not None:
+                part += (c.trail_state, c.trail_at, c.seg_ok, c.seg_end)
+            parts.append(jax.device_get(jax.tree.map(lambda x: x[:k], part)))
             env_steps += int(np.asarray(c.steps)[:k].sum())
         del self.attribution.entries[marks[0]:]
         del self.judge.records[marks[1]:]
         self.judge.stage = marks[2]
-        states, at, z = jax.tree.map(lambda *xs: np.concatenate(xs), *parts) if len(parts) > 1 else parts[0]
-        return {"states": states, "reached": np.asarray(at) >= 0, "z": np.asarray(z), "context": ctx,
-                "step": np.asarray(at), "episodes": len(parts), "env_steps": env_steps}
+        cat = jax.tree.map(lambda *xs: np.concatenate(xs), *parts) if len(parts) > 1 else parts[0]
+        states, at, z = cat[:3]
+        out = {"states": states, "reached": np.asarray(at) >= 0, "z": np.asarray(z), "context": ctx,
+               "step": np.asarray(at), "episodes": len(parts), "env_steps": env_steps, "trail": None}
+        if len(cat) > 3:
+            t_states, t_at, ok, end = cat[3:]
+            out["trail"] = {"states": t_states, "at": np.asarray(t_at), "ok": np.asarray(ok) & out["reached"],
+                            "end": np.asarray(end)}
+        return out
 
     def reset_attribution(self) -> None:
         """Forget the judge verdicts logged so far (a cached pipeline reused for a new run)."""
@@ -422,16 +477,17 @@ class Pipeline:
         return mem_lib.create_memory(m.capacity, self.base_params["head"], m.embed_dim, m.history_len)
 
     # ---- one controller episode
-    def _run_copies(self, copies: int, worlds: int = 0) -> Callable:
+    def _run_copies(self, copies: int, worlds: int = 0, trail: bool = False) -> Callable:
         """The jitted controller scan of ``copies`` x n worlds (``ControllerSpec.copies``), or with ``worlds > 0``
         of a compacted batch of an episode's ``worlds`` worlds (``ControllerSpec.worlds``; one compile per batch
-        size); built once per (copies, worlds)."""
-        if (copies, worlds) not in self._runs_copies:
-            spec = dataclasses.replace(self.spec, copies=copies, worlds=worlds)
+        size); with ``trail`` the subgoal-start episodes' scan that also keeps each world's trail
+        (``ControllerSpec.trail_len``, ``ppo_trail_slots``); built once per (copies, worlds, trail)."""
+        if (copies, worlds, trail) not in self._runs_copies:
+            spec = dataclasses.replace(self._trail_spec if trail else self.spec, copies=copies, worlds=worlds)
             chunk, judge = self.cfg.chunk, self.judge
-            self._runs_copies[copies, worlds] = jax.jit(
+            self._runs_copies[copies, worlds, trail] = jax.jit(
                 lambda k, c, p, cp, mem: C.run(k, c, p, cp, mem, spec, chunk, judge=judge))
-        return self._runs_copies[copies, worlds]
+        return self._runs_copies[copies, worlds, trail]
 
     def episode(self, key, worlds: Worlds, memory, cp: C.ControllerParams | None = None, progress=None,
                 stage: str | None = None, on_trace=None, masks=None, compact_min: int | None = None,
@@ -470,7 +526,8 @@ class Pipeline:
         if masks is not None:  # V copies of every world, in copy-major order
             state, ts, env_params, plans, plan_lens = jax.tree.map(
                 lambda x: jnp.concatenate([jnp.asarray(x)] * V), (state, ts, env_params, plans, plan_lens))
-        carry = self._init(state, ts.observation, env_params, plans, plan_lens)
+        trail = start_want is not None and self._trail_spec is not None
+        carry = (self._init_trail if trail else self._init)(state, ts.observation, env_params, plans, plan_lens)
         if masks is not None:
             carry = carry.replace(slot_mask=jnp.asarray(np.repeat(masks, self.n, axis=0)))
         stop = None
@@ -479,9 +536,10 @@ class Pipeline:
                 raise ValueError("start_want needs ppo_starts='subgoal_start' and a plain episode (no masks)")
             carry = carry.replace(start_want=jnp.asarray(start_want, jnp.int32).reshape(self.n, 3))
             # over the whole batch (compaction may have dropped ended worlds from c): reached or ended
+            # with a trail: until the subgoal's segment after the start has ended (or the episode)
             reached_all = np.zeros(self.n, bool)
             stop = lambda c: bool((reached_all | done_all).mean() >= self.cfg.start_quorum)  # noqa: E731
-        run = self._run_copies(V)
+        run = self._run_copies(V, 0, trail)
         n_all = V * self.n
         if self.mesh is not None:
             env_params = sharding.shard_worlds(env_params, self.mesh)
@@ -527,7 +585,7 @@ class Pipeline:
             rows.append(n_all if part["ids"] is None else len(part["ids"]))
             if part["ids"] is None:
                 return run(k, self._place(c), env_params, cp, memory)
-            return self._run_copies(1, n_all)(k, self._place(c), part["params"], cp, memory)
+            return self._run_copies(1, n_all, trail)(k, self._place(c), part["params"], cp, memory)
 
         def on_chunk(c, trace):
             nonlocal usage
@@ -536,12 +594,12 @@ class Pipeline:
             if ids is None:
                 succ_all[:], done_all[:] = np.asarray(c.success), np.asarray(c.done)
                 if stop is not None:
-                    reached_all[:] = np.asarray(c.start_at) >= 0
+                    reached_all[:] = np.asarray(c.seg_over if trail else c.start_at >= 0)
             else:  # back to the full batch's rows: the trace, the outcomes, the judge's world indices
                 trace = compaction.widen(trace, ids, n_all)
                 succ_all[ids], done_all[ids] = np.asarray(c.success), np.asarray(c.done)
                 if stop is not None:
-                    reached_all[ids] = np.asarray(c.start_at) >= 0
+                    reached_all[ids] = np.asarray(c.seg_over if trail else c.start_at >= 0)
                 a0, r0 = part["marks"]
                 log = self.attribution.entries
                 log[a0:] = [dataclasses.replace(e, world=int(ids[e.world])) for e in log[a0:]]

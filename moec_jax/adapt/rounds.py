@@ -244,7 +244,10 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                         "context": context_words(state_w),
                         **({"start_before": own["start"]["base"], "start_after": own["start"]["expert"],
                             "start_worlds": {"played": cfg.start_worlds, "reached": split[j]["reached"],
-                                             "bank": len(split[j]["bank"])}} if split is not None else {})})
+                                             "bank": len(split[j]["bank"]),
+                                             **({k: split[j][k] for k in ("trail", "trail_worlds")}
+                                                if "trail" in split[j] else {})}}
+                           if split is not None else {})})
         if progress is not None:
             progress(0)
     mono_metrics = None
@@ -319,7 +322,12 @@ def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, r
     (``starts.split_starts``: disjoint worlds).  A context none of whose worlds reached the start (or a padding
     row) falls back to copies of its C_fail (``cfail`` EnvState [B]), logged.
 
-    -> (bank: (EnvState [B, M], i32 [B] real entries), held EnvState [B, 2, own_copies] (start, decide_start),
+    With ``ppo_trail_slots`` the bank also carries each head's reverse-curriculum starts (``starts.trail_starts``,
+    at most ``trail_bank``, evenly over its sorted trail; ``Pipeline.start_states``), and each split dict their
+    count ``trail`` and the bank worlds they came from ``trail_worlds``.
+
+    -> (bank: (EnvState [B, M], i32 [B] real entries) or with trails (EnvState [B, M + Mt], i32 [B], i32 [B] real
+    trail starts, i32 [B, Mt] each one's bank entry), held EnvState [B, 2, own_copies] (start, decide_start),
     split: per real context ``split_starts``' dict, the generation's dict)."""
     cfg = pipe.cfg
     B = int(np.shape(rows)[0])
@@ -343,7 +351,24 @@ def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, r
             bank_ix[j, :len(sp_["bank"])] = sp_["bank"]
             sizes[j] = len(sp_["bank"])
     take = lambda ix: jax.tree.map(lambda x: jnp.asarray(x[ix]), pool)  # noqa: E731
-    return (take(bank_ix), sizes), take(held_ix), split, gen
+    bank = (take(bank_ix), sizes)
+    trail, Mt = gen.get("trail"), cfg.trail_bank
+    if trail is not None and Mt:  # reverse-curriculum starts along the bank worlds' successful segments
+        t_ix = np.zeros((B, Mt, 2), np.int64)  # (world, ring slot); padding entries are never laid out
+        t_sizes, t_src = np.zeros(B, np.int32), np.zeros((B, Mt), np.int32)
+        for j, sp_ in enumerate(split):
+            pairs = starts_lib.trail_starts(sp_["bank"], trail["ok"], trail["at"], trail["end"])
+            if len(pairs) > Mt:  # evenly over the sorted trail, from nearest the success to farthest
+                pairs = [pairs[i] for i in np.round(np.linspace(0, len(pairs) - 1, Mt)).astype(int)]
+            sp_["trail"], sp_["trail_worlds"] = len(pairs), len({t for t, _ in pairs})
+            if pairs:
+                where = {w: b for b, w in enumerate(sp_["bank"])}
+                t_ix[j, :len(pairs)] = pairs
+                t_src[j, :len(pairs)] = [where[t] for t, _ in pairs]
+                t_sizes[j] = len(pairs)
+        picked = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[t_ix[..., 0], t_ix[..., 1]]), trail["states"])
+        bank = (jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), bank[0], picked), sizes, t_sizes, t_src)
+    return bank, take(held_ix), split, gen
 
 
 def _bar(bars, desc: str, total: int, unit: str):

@@ -68,3 +68,35 @@ def distinct_seen(layout: np.ndarray, draws: np.ndarray) -> int:
     for i in range(layout.shape[0]):
         seen.update(int(x) for x in layout[i, :min(int(draws[i]), layout.shape[1])])
     return len(seen)
+
+
+def trail_starts(bank, ok, at, end) -> list[tuple[int, int]]:
+    """The reverse-curriculum starts of one head (``adapt.ppo_trail_slots``; ours): states part-way along the
+    controller's own successful segments from the subgoal's start, in its bank worlds only (so they stay disjoint
+    from the held-out check's worlds).
+
+    bank: the head's PPO bank worlds (indices into the generation, ``split_starts``); ok bool ``[T]`` a world's
+    subgoal was done after its start, at step end i32 ``[T]``; at i32 ``[T, K]`` its trail ring's step counters
+    (-1: empty; ``Pipeline.subgoal_starts``' ``trail``).  -> ``(world, ring slot)`` pairs, nearest to the success
+    first (steps ``end - at`` ascending; ties by world, then slot)."""
+    ok, at, end = np.asarray(ok, bool), np.asarray(at), np.asarray(end)
+    out = [(int(end[t] - at[t, k]), int(t), int(k)) for t in bank if ok[t]
+           for k in range(at.shape[1]) if 0 <= at[t, k] < end[t]]
+    return [(t, k) for _, t, k in sorted(out)]
+
+
+def trail_layout(layout: np.ndarray, cfail_envs: int, trail_slots: int, trail_size: int, offset: int) -> np.ndarray:
+    """``layout`` (``bank_layout`` ``[E, S]``) with each bank world's first ``trail_slots`` slots on trail starts
+    (entries ``offset ... offset + trail_size - 1``, nearest to the success first, ``trail_starts``): the sorted
+    trail is cut into ``trail_slots`` runs of about equal length, and slot t of bank world i takes entry
+    ``i % len(run_t)`` of run t, so a world's episodes go from near the success, farther back, to the subgoal's
+    start, and round again.  Slots whose run is empty (fewer trail starts than slots, or none) keep their
+    subgoal-start entry.  -> a new i32 ``[E, S]``."""
+    out = np.array(layout, np.int32)
+    if not trail_size or not trail_slots:
+        return out
+    for t, run in enumerate(np.array_split(np.arange(trail_size), trail_slots)):
+        if run.size:
+            i = np.arange(out.shape[0] - cfail_envs)
+            out[cfail_envs:, t] = offset + run[i % run.size]
+    return out

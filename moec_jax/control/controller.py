@@ -79,6 +79,11 @@ class ControllerSpec:
     record_starts: the carry holds a subgoal-start snapshot per world (``ControllerCarry.start_state``), taken
     at the routing step of the first subgoal equal to its ``start_want`` row (the expert learner's start
     states, ``moec_jax.adapt.starts``; issue #43).
+    trail_len / trail_stride (needs ``record_starts``; 0: off): after that start, while the world still acts on
+    the row, the carry keeps its last ``trail_len`` states at steps that are multiples of ``trail_stride``
+    (``ControllerCarry.trail_state``) and records how the subgoal's segment ended (``seg_ok``: the subgoal was
+    done; or a failure on it, or the episode's end): states part-way along the controller's own successful
+    segments, the reverse-curriculum starts of ``adapt.ppo_trail_slots`` (ours, not the paper's).
     """
 
     sp: StaticEnvParams = StaticEnvParams()
@@ -97,6 +102,8 @@ class ControllerSpec:
     copies: int = 1
     worlds: int = 0
     record_starts: bool = False
+    trail_len: int = 0
+    trail_stride: int = 32
 
     def __post_init__(self):
         if self.encoder not in enc_lib.ENCODERS:
@@ -117,6 +124,10 @@ class ControllerSpec:
             raise ValueError(f"copies={self.copies} needs policy='heads' (the teacher draws its own per-world keys)")
         if self.worlds < 0 or self.worlds % self.copies:
             raise ValueError(f"worlds={self.worlds} must be 0 or a positive multiple of copies={self.copies}")
+        if self.trail_len < 0 or self.trail_stride < 1:
+            raise ValueError(f"trail_len={self.trail_len} must be >= 0 and trail_stride={self.trail_stride} >= 1")
+        if self.trail_len and not self.record_starts:
+            raise ValueError(f"trail_len={self.trail_len} needs record_starts (a trail follows a subgoal start)")
         if self.worlds and self.policy != "heads":
             raise ValueError(f"worlds={self.worlds} needs policy='heads' (the teacher draws its own per-world keys)")
 
@@ -153,6 +164,11 @@ class ControllerCarry:
     (-1: none), start_state EnvState ``[N]`` the world at the routing step of the first subgoal equal to it
     (where its key z was taken; zeros until then), start_z ``[N, D]`` that key, start_at ``[N]`` i32 the
     world's step counter there (-1: not reached yet).
+    With ``spec.trail_len`` K > 0 (else None), after that start: trail_state EnvState ``[N, K]`` a ring of the
+    world's states at steps that are multiples of ``spec.trail_stride`` while it still acts on the row (slot
+    ``j % K`` holds the j-th), trail_at ``[N, K]`` i32 their step counters (-1: empty), trail_n ``[N]`` i32 how
+    many were taken; seg_over ``[N]`` bool the segment has ended: its subgoal was done (seg_ok ``[N]`` bool,
+    at step seg_end ``[N]`` i32), or a failure was detected on it, or the episode ended.
     """
 
     state: EnvState
@@ -187,6 +203,12 @@ class ControllerCarry:
     start_state: Any = None
     start_z: Any = None
     start_at: Any = None
+    trail_state: Any = None
+    trail_at: Any = None
+    trail_n: Any = None
+    seg_over: Any = None
+    seg_ok: Any = None
+    seg_end: Any = None
 
 
 # Carry fields of the whole episode (no world axis): the failure buffer and the per-slot context sums.
@@ -303,7 +325,11 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         slot_z_n=jnp.zeros((spec.moec.capacity,), jnp.int32), teacher=ts,
         **(dict(start_want=jnp.full((n, 3), -1, jnp.int32), start_state=jax.tree.map(jnp.zeros_like, state),
                 start_z=jnp.zeros((n, embed_dim), jnp.float32), start_at=jnp.full((n,), -1, jnp.int32))
-           if spec.record_starts else {}))
+           if spec.record_starts else {}),
+        **(dict(trail_state=jax.tree.map(lambda x: jnp.zeros((n, spec.trail_len) + x.shape[1:], x.dtype), state),
+                trail_at=jnp.full((n, spec.trail_len), -1, jnp.int32), trail_n=zeros_i,
+                seg_over=jnp.zeros((n,), bool), seg_ok=jnp.zeros((n,), bool), seg_end=jnp.full((n,), -1, jnp.int32))
+           if spec.trail_len else {}))
 
 
 def _encode_selected(carry: ControllerCarry, params: EnvParams, cp: ControllerParams, sel, spec: ControllerSpec):
@@ -383,6 +409,21 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
                           lambda: carry.start_state),
                       start_z=jnp.where(hit[:, None], z, carry.start_z),
                       start_at=jnp.where(hit, state.step, carry.start_at))
+    if carry.trail_state is not None:  # the segment after that start: a ring of states until it ends
+        K = spec.trail_len
+        on_row = jnp.all(rows == carry.start_want, axis=-1)
+        open_ = (carry.start_at >= 0) & ~carry.seg_over  # started on an earlier step, not ended yet
+        left = open_ & ~on_row  # the row is no longer acted on at this state: done (or replanned away)
+        left_ok = left & jax.vmap(task_lib.subgoal_done)(state, carry.start_want)
+        write = open_ & on_row & ~carry.done & (state.step % spec.trail_stride == 0)
+        slot = jnp.where(write, carry.trail_n % K, K)  # K: not written (dropped)
+        at_rows = jnp.arange(n)
+        starts.update(
+            trail_state=jax.lax.cond(write.any(), lambda: jax.tree.map(
+                lambda b, x: b.at[at_rows, slot].set(x, mode="drop"), carry.trail_state, state),
+                lambda: carry.trail_state),
+            trail_at=carry.trail_at.at[at_rows, slot].set(state.step, mode="drop"),
+            trail_n=carry.trail_n + write.astype(jnp.int32))
     # Action from the routed head (Eq. 11) on the frozen backbone.
     expert = jnp.where(cache.used_base, -1, jnp.clip(cache.index, 0, memory.capacity - 1))
     logits, _ = spec.net.apply_routed(cp.backbone, memory.heads, cp.base_head, expert, obs, rows, spec.head_tile)
@@ -427,6 +468,14 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     buf = (carry.fail_state, carry.fail_row, carry.fail_z, carry.fail_world)
     fail_state, fail_row, fail_z, fail_world = jax.lax.cond(
         control.any(), lambda: jax.tree.map(lambda b, x: b.at[pos].set(x, mode="drop"), buf, snap), lambda: buf)
+    if carry.trail_state is not None:  # a failure on the row or the episode's end closes the segment
+        acting = open_ & on_row
+        fail_seg = acting & failed & live
+        end_done = acting & done & ~carry.done
+        ok_done = end_done & success & ~carry.success & ~fail_seg  # the task (its last subgoal) done on this step
+        ended = left | fail_seg | end_done
+        starts.update(seg_over=carry.seg_over | ended, seg_ok=carry.seg_ok | left_ok | ok_done,
+                      seg_end=jnp.where(left, state.step, jnp.where(ended, new_state.step, carry.seg_end)))
     code = jnp.where(use_macro, MACRO, jnp.where(cache.used_base, BASE, cache.index))
     new = carry.replace(
         state=new_state, obs=ts.observation, plan=plan, plan_len=plan_len, ptr=ptr, macro=macro_state,

@@ -192,3 +192,80 @@ def test_start_quorum_stops_a_batch_early(setup):
     # the worlds that reached their start did so at the same step as in the full batch (the same episode so far)
     both = part["reached"] & full["reached"]
     assert np.array_equal(part["step"][both], full["step"][both])
+
+
+def test_trail_config_is_checked():
+    from moec_jax.adapt.pipeline import PipelineConfig
+    with pytest.raises(ValueError, match="ppo_trail_slots=2 needs ppo_starts='subgoal_start'"):
+        PipelineConfig(ppo_trail_slots=2)
+    with pytest.raises(ValueError, match="ppo_trail_slots=-1 must be >= 0"):
+        PipelineConfig(ppo_starts="subgoal_start", ppo_trail_slots=-1)
+    c = PipelineConfig(ppo_starts="subgoal_start", ppo_cfail_share=0.0, ppo_trail_slots=2)
+    assert (c.bank_slots, c.trail_bank) == (3 + 2, 32)
+
+
+def test_trail_starts_and_layout_by_hand():
+    """Reverse-curriculum starts: only the bank's worlds whose segment succeeded, entries before the success, nearest
+    first; the layout puts them in each bank world's first slots (near, then farther), C_fail worlds untouched."""
+    ok = np.array([1, 0, 1, 1], bool)
+    at = np.array([[10, 20, -1], [5, 6, 7], [40, 50, 60], [3, -1, -1]])
+    end = np.array([25, 9, 55, 3])
+    # world 0: 25-20=5, 25-10=15; world 1 failed; world 2: 55-50=5, 55-40=15 (60 is after the success);
+    # world 3: its only entry is at the success step; world 2 is not in this head's bank in the second call
+    assert starts_lib.trail_starts([0, 1, 2, 3], ok, at, end) == [(0, 1), (2, 1), (0, 0), (2, 0)]
+    assert starts_lib.trail_starts([0, 1], ok, at, end) == [(0, 1), (0, 0)]
+    lay = starts_lib.bank_layout(4, 1, 3, 5)  # [[-1,-1,-1],[0,3,1],[1,4,2],[2,0,3]]
+    t = starts_lib.trail_layout(lay, 1, 2, 5, offset=8)  # runs [8, 9, 10] and [11, 12]
+    assert t.tolist() == [[-1, -1, -1], [8, 11, 1], [9, 12, 2], [10, 11, 3]]
+    assert np.array_equal(starts_lib.trail_layout(lay, 1, 2, 0, offset=8), lay)  # no trail: the bank as it was
+    assert starts_lib.trail_layout(lay, 1, 2, 1, offset=8).tolist() == [[-1, -1, -1], [8, 3, 1], [8, 4, 2], [8, 0, 3]]
+
+
+def test_trail_follows_the_segment_and_keeps_the_starts(setup):
+    """With ``ppo_trail_slots`` the generation plays each world on through its subgoal: the start snapshots are those
+    of the plain generation on the same keys; each ring entry lies after the start, at a multiple of the stride,
+    before the success of a segment that succeeded, with the subgoal not yet done; a round's sets lay the trail out
+    in the first slot of each PPO bank world."""
+    import dataclasses
+    from moec_jax.adapt.pipeline import Pipeline
+    cfg, pipe, worlds = setup
+    # a failure window as long as the episode, so the tiny random controller has the time to mine its dirt
+    tcfg = dataclasses.replace(pipe.cfg, ppo_trail_slots=1, ppo_trail_len=4, ppo_trail_stride=3,
+                               failure=dataclasses.replace(pipe.cfg.failure, window={v: 150 for v in pipe.cfg.failure.window},
+                                                           budget={v: 150 for v in pipe.cfg.failure.budget}))
+    tp = Pipeline(pipe.policy, pipe.base_params, pipe.cp.encoder, pipe.spec.enc_cfg, tcfg, worlds.n, log=lambda s: None)
+    w, row = 0, np.asarray(worlds.plans)[0, 0]
+    key, mem = jax.random.PRNGKey(8), pipe.empty_memory()
+    plain = pipe.subgoal_starts(key, worlds, [w], [row], mem, per_context=8)
+    gen = tp.subgoal_starts(key, worlds, [w], [row], mem, per_context=8)
+    assert plain["trail"] is None and np.array_equal(gen["step"], plain["step"])
+    for i in np.flatnonzero(gen["reached"]):
+        assert _hash(gen["states"], i) == _hash(plain["states"], i)
+    tr = gen["trail"]
+    assert tr["at"].shape == (8, 4) and gen["env_steps"] >= plain["env_steps"]
+    assert tr["ok"].any(), tr  # the tiny random controller does mine dirt
+    for i in np.flatnonzero(tr["ok"]):
+        for k in np.flatnonzero(tr["at"][i] >= 0):
+            s = jax.tree.map(lambda x: jnp.asarray(x[i, k]), tr["states"])
+            assert gen["step"][i] < tr["at"][i, k] < tr["end"][i] and tr["at"][i, k] % 3 == 0
+            assert int(s.step) == tr["at"][i, k] and not bool(task_lib.subgoal_done(s, jnp.asarray(row)))
+            assert int(s.biome) == int(gen["states"].biome[i])
+    # the round's sets: the trail starts of each head come from its bank worlds and fill the first slot of each
+    # bank world's row; the distinct-world count maps them to those worlds
+    cfail = jax.tree.map(lambda x: jnp.stack([jnp.asarray(x[0])] * 2), gen["states"])
+    bank, held, split, g2 = rounds_lib.subgoal_start_sets(tp, key, worlds, mem, [w, w], [row, row], cfail, 1)
+    assert len(bank) == 4 and split[0]["trail"] == int(bank[2][0]) and 1 <= split[0]["trail_worlds"] <= len(split[0]["bank"])
+    M = tcfg.ppo_start_bank
+    for q in range(int(bank[2][0])):
+        assert split[0]["bank"][int(bank[3][0, q])] in np.flatnonzero(g2["trail"]["ok"])
+        ix = (M + q, int(bank[3][0, q]))
+        a, b = (np.asarray(bank[0].blocks[0, i]) for i in ix)
+        assert (a != b).mean() < 0.01 and int(bank[0].step[0, ix[0]]) > int(bank[0].step[0, ix[1]])  # the same
+        # world, later, a few mined or placed cells apart
+    params = jax.tree.map(lambda x: np.stack([np.asarray(x)[w]] * 2), worlds.params)
+    st, _ = tp.start_states(jax.random.split(key, 2), cfail, params, bank=bank)
+    E, Fc = tcfg.ppo_envs, tcfg.ppo_cfail_envs
+    assert st.pos.shape[:3] == (2, E, tcfg.bank_slots) and tp._layout.shape == (2, E, tcfg.bank_slots)
+    assert (tp._layout[0, Fc:, 0] < int(bank[1][0])).all()  # slot 0: trail starts, counted as their bank worlds
+    for i in range(Fc, E):
+        assert int(st.step[0, i, 0]) > int(g2["step"][split[0]["bank"][int(tp._layout[0, i, 0])]])
