@@ -21,6 +21,7 @@ from envs.env import DAMAGE_SOURCES
 from experiments.stats import bootstrap_diff_ci, fmt_p as _p, paired_counts, sign_test  # noqa: F401 (re-exported)
 from moec_jax.adapt.deaths import death_counts
 from moec_jax.adapt.evaluation import EXPERT_GROUPS
+from moec_jax.adapt.starts import start_overlaps
 from moec_jax.control.attribution import PAPER_STAGE_EDGES, PAPER_STAGE_LABELS, AttributionLog
 
 LABELS = {"base": "Base (frozen, STEVE-1 role)", "full_ft": "Full fine-tune (monolithic)", "moec": "MoEC",
@@ -176,6 +177,11 @@ def summary(evals: dict, adaptation: dict, protocol: str = "held_out") -> dict:
     out["paired"] = pairs
     out["merges"] = int(sum(len(h.get("merges", [])) for h in adaptation.get("rounds", [])))
     out["own_context"] = own_context_summary(adaptation)
+    heads = [t["start_worlds"]["hashes"] for h in adaptation.get("rounds", []) for t in h.get("trained", [])
+             if "hashes" in t.get("start_worlds", {})]
+    if heads:  # issue #43: the PPO banks, decision and report sets and the evaluations share no world
+        ev = [x for e in evals.values() if isinstance(e, dict) for x in e.get("world_hash", [])]
+        out["own_context"]["overlaps"] = start_overlaps(heads, ev)
     first = first_expert_pooled(evals, adaptation)
     out["experts"] = [{**{k: r.get(k) for k in ("round", "subgoal", "own_before", "own_after", "fresh_before",
                                                  "fresh_after", "inserted", "eval_episodes", "eval_successes",

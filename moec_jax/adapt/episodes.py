@@ -200,6 +200,7 @@ class EpisodeResult:
     expert_worlds: list | None = None
     rows: list | None = None
     last: dict | None = None  # each world's final stretch (``deaths.LastSteps.rows``)
+    world_hash: list | None = None  # each row's world at its reset (``starts.world_hashes``)
 
     def copy(self, v: int, copies: int) -> "EpisodeResult":
         """Copy ``v`` of an episode of ``copies`` copies of ``N / copies`` worlds
@@ -214,4 +215,5 @@ class EpisodeResult:
                              expert_episodes=[self.expert_episodes[i] for i in mine], env_steps=int(steps.sum()),
                              carry=None, expert_worlds=[self.expert_worlds[i] - v * n for i in mine],
                              rows=None if self.rows is None else [r // copies for r in self.rows],
-                             last=None if self.last is None else {k: x[rows] for k, x in self.last.items()})
+                             last=None if self.last is None else {k: x[rows] for k, x in self.last.items()},
+                             world_hash=None if self.world_hash is None else self.world_hash[rows])

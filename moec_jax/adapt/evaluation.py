@@ -106,6 +106,7 @@ def summarise(res, worlds: Worlds, trials: int, verdicts: dict, judge_name: str)
             "world_end": ends,
             "world_death": deaths.world_deaths(res.last, ends) if res.last is not None else [None] * len(ends),
             "world_experts": world_experts(res),
+            **({"world_hash": list(res.world_hash)} if res.world_hash is not None else {}),  # starts.world_hashes
             "failures": int(res.failures.sum()), "planning": int(res.planning.sum()),
             "control": int(res.control.sum()), "expert_episodes": len(res.expert_episodes),
             "judge": {"backend": judge_name, **verdicts}}

@@ -425,7 +425,8 @@ class Pipeline:
         then counts ended segments), keeping its trail.
 
         -> {"states": EnvState [T], "reached": bool [T], "z": f32 [T, D], "context": i32 [T], "step": i32 [T],
-        "episodes": batches played, "env_steps": their steps, "trail": None, or with the trail {"states": EnvState
+        "episodes": batches played, "env_steps": their steps, "world_hash": [T] each world's
+        ``starts.world_hashes`` at its reset, "trail": None, or with the trail {"states": EnvState
         [T, K] the ring, "at": i32 [T, K] each entry's step (-1: empty), "ok": bool [T] the subgoal was done after
         the start, "end": i32 [T] the step it was done at}}, T = len(world_ids) * per_context (a world that
         died or ran out of steps before the subgoal has ``reached`` False and a zero state)."""
@@ -435,7 +436,7 @@ class Pipeline:
         ctx = np.repeat(np.arange(world_ids.size), per_context)
         T = ctx.size
         marks = (len(self.attribution.entries), len(self.judge.records), self.judge.stage)
-        parts, env_steps = [], 0
+        parts, env_steps, hashes = [], 0, []
         plans, lens = np.asarray(worlds.plans), np.asarray(worlds.plan_lens)
         for b, i0 in enumerate(range(0, T, self.n)):
             sel = np.minimum(np.arange(i0, i0 + self.n), T - 1)  # the last batch padded with its last world
@@ -453,6 +454,7 @@ class Pipeline:
             if c.trail_state is not None:
                 part += (c.trail_state, c.trail_at, c.seg_ok, c.seg_end)
             parts.append(jax.device_get(jax.tree.map(lambda x: x[:k], part)))
+            hashes += res.world_hash[:k]
             env_steps += int(np.asarray(c.steps)[:k].sum())
         del self.attribution.entries[marks[0]:]
         del self.judge.records[marks[1]:]
@@ -460,7 +462,8 @@ class Pipeline:
         cat = jax.tree.map(lambda *xs: np.concatenate(xs), *parts) if len(parts) > 1 else parts[0]
         states, at, z = cat[:3]
         out = {"states": states, "reached": np.asarray(at) >= 0, "z": np.asarray(z), "context": ctx,
-               "step": np.asarray(at), "episodes": len(parts), "env_steps": env_steps, "trail": None}
+               "step": np.asarray(at), "episodes": len(parts), "env_steps": env_steps, "trail": None,
+               "world_hash": hashes}
         if len(cat) > 3:
             t_states, t_at, ok, end = cat[3:]
             out["trail"] = {"states": t_states, "at": np.asarray(t_at), "ok": np.asarray(ok) & out["reached"],
@@ -522,6 +525,7 @@ class Pipeline:
             V = masks.shape[0]
         k_reset, k_run = jax.random.split(key)
         state, ts = self.reset_worlds(jax.random.split(k_reset, self.n), worlds.params)
+        hashes = starts_lib.world_hashes(jax.device_get(state.blocks)) * V  # every copy plays the same worlds
         env_params, plans, plan_lens = worlds.params, worlds.plans, worlds.plan_lens
         if masks is not None:  # V copies of every world, in copy-major order
             state, ts, env_params, plans, plan_lens = jax.tree.map(
@@ -622,7 +626,7 @@ class Pipeline:
         return EpisodeResult(success=np.asarray(carry.success), steps=steps, ret=np.asarray(carry.ret), failures=np.asarray(carry.failures),
                              planning=np.asarray(carry.planning), control=np.asarray(carry.control), usage=usage,
                              expert_episodes=seg.finish(), env_steps=int(steps.sum()), carry=carry,
-                             expert_worlds=seg.worlds, rows=rows, last=tail.rows())
+                             expert_worlds=seg.worlds, rows=rows, last=tail.rows(), world_hash=hashes)
 
     def _place(self, carry: C.ControllerCarry) -> C.ControllerCarry:
         """Worlds split over the mesh; the per-slot context sums (leading axis K) and the failure

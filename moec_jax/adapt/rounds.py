@@ -245,8 +245,8 @@ def adapt_round(pipe: Pipeline, st: AdaptState, worlds: Worlds, seed: int, *, mo
                         **({"start_before": own["start"]["base"], "start_after": own["start"]["expert"],
                             "start_worlds": {"played": cfg.start_worlds, "reached": split[j]["reached"],
                                              "bank": len(split[j]["bank"]),
-                                             **({k: split[j][k] for k in ("trail", "trail_worlds")}
-                                                if "trail" in split[j] else {})}}
+                                             **{k: split[j][k] for k in ("trail", "trail_worlds", "hashes")
+                                                if k in split[j]}}}
                            if split is not None else {})})
         if progress is not None:
             progress(0)
@@ -347,6 +347,7 @@ def subgoal_start_sets(pipe: Pipeline, key, worlds: Worlds, memory, world_ids, r
                      "checked on copies of C_fail")
             continue
         held_ix[j, 0], held_ix[j, 1] = sp_["start"], sp_["decide_start"]
+        sp_["hashes"] = {k: [gen["world_hash"][i] for i in sp_[k]] for k in ("bank", "start", "decide_start")}
         if sp_["bank"]:
             bank_ix[j, :len(sp_["bank"])] = sp_["bank"]
             sizes[j] = len(sp_["bank"])

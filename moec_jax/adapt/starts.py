@@ -11,6 +11,8 @@ This module holds the host-side bookkeeping: which generated worlds go to the he
 PPO bank (disjoint), and how a bank is laid out over the PPO worlds (``SubgoalEnv``'s bank ``[N, S]``)."""
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 
@@ -99,4 +101,29 @@ def trail_layout(layout: np.ndarray, cfail_envs: int, trail_slots: int, trail_si
         if run.size:
             i = np.arange(out.shape[0] - cfail_envs)
             out[cfail_envs:, t] = offset + run[i % run.size]
+    return out
+
+
+def world_hashes(blocks) -> list[str]:
+    """The identity of each world at its reset: the first 16 hex digits of the SHA-1 of its block grid (u8
+    ``[N, X, Y, Z]``, host or device; terrain, ores and caves come from the world's reset key and params alone).
+    -> N strings.  What the run records for every subgoal-start world and evaluation world (issue #43)."""
+    b = np.ascontiguousarray(np.asarray(blocks))
+    return [hashlib.sha1(b[i].tobytes()).hexdigest()[:16] for i in range(b.shape[0])]
+
+
+def start_overlaps(heads, evaluation_hashes) -> dict:
+    """Are a run's start worlds disjoint?  heads: each trained head's ``start_worlds["hashes"]`` ({"bank",
+    "start", "decide_start"}: lists of ``world_hashes``); evaluation_hashes: the world hashes of every evaluation.
+    -> {"heads": heads checked, "bank_held": heads whose PPO bank shares a world with its held-out sets,
+    "decide_report": heads whose decision and report sets share one (``split_starts`` lets them only when a
+    single world reached the start), "evaluation": heads any of whose start worlds is an evaluation world}."""
+    ev = set(evaluation_hashes)
+    out = {"heads": 0, "bank_held": 0, "decide_report": 0, "evaluation": 0}
+    for h in heads:
+        bank, rep, dec = (set(h.get(k, [])) for k in ("bank", "start", "decide_start"))
+        out["heads"] += 1
+        out["bank_held"] += bool(bank & (rep | dec))
+        out["decide_report"] += bool(rep & dec)
+        out["evaluation"] += bool((bank | rep | dec) & ev)
     return out

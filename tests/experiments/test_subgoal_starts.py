@@ -78,6 +78,7 @@ def test_subgoal_starts_are_new_worlds_of_the_context_at_the_subgoal(setup):
         assert not bool(task_lib.subgoal_done(jax.tree.map(lambda x: jnp.asarray(x[i]), st), jnp.asarray(row)))
         hashes.add(_hash(st, i))
     assert len(hashes) == int(gen["reached"].sum())  # all different worlds
+    assert len(set(gen["world_hash"])) == 6  # and at their resets (the identity the run records)
     assert gen["episodes"] == 2 and gen["env_steps"] > 0  # 6 worlds in batches of the pipeline's 4
 
 
@@ -134,6 +135,15 @@ def test_round_trains_on_the_bank_and_decides_on_held_out_starts(setup, monkeypa
             hd = {_hash(held, (j, s, e)) for s in range(2) for e in range(cfg.adapt.own_copies)}
             assert b and not b & hd  # the PPO bank and the held-out check share no world
     assert "subgoal_starts" in h["wall_s"]
+    # the recorded identities: every head's three sets, and an evaluation's worlds, share no world
+    hs = [t["start_worlds"]["hashes"] for t in h["trained"]]
+    for t, x in zip(h["trained"], hs):
+        assert len(x["bank"]) == t["start_worlds"]["bank"] and len(x["start"]) == len(x["decide_start"]) == cfg.adapt.own_copies
+    ev = adapt.evaluate_frozen(pipe, worlds, cfg.trials, st.memory, seed=0)
+    assert len(set(ev["world_hash"])) == worlds.n
+    ov = starts_lib.start_overlaps([x for x, sp_ in zip(hs, split) if sp_["reached"] >= 2 * cfg.adapt.own_copies + 1],
+                                   ev["world_hash"])
+    assert ov["heads"] >= 1 and ov["bank_held"] == ov["decide_report"] == ov["evaluation"] == 0, ov
 
 
 def test_decision_at_the_subgoal_start_reads_decide_start_alone():
@@ -192,6 +202,15 @@ def test_start_quorum_stops_a_batch_early(setup):
     # the worlds that reached their start did so at the same step as in the full batch (the same episode so far)
     both = part["reached"] & full["reached"]
     assert np.array_equal(part["step"][both], full["step"][both])
+
+
+def test_start_overlaps_by_hand():
+    heads = [{"bank": ["a", "b"], "start": ["c", "c"], "decide_start": ["d"]},  # disjoint
+             {"bank": ["a", "e"], "start": ["e"], "decide_start": ["e"]},  # bank & held, decide & report
+             {"bank": ["f"], "start": ["g"], "decide_start": ["h"]}]  # "g" is an evaluation world
+    assert starts_lib.start_overlaps(heads, ["x", "g"]) == {"heads": 3, "bank_held": 1, "decide_report": 1,
+                                                            "evaluation": 1}
+    assert starts_lib.world_hashes(np.zeros((2, 2, 2, 2), np.uint8))[0] == starts_lib.world_hashes(np.zeros((1, 2, 2, 2), np.uint8))[0]
 
 
 def test_trail_config_is_checked():
