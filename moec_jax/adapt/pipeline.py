@@ -94,7 +94,7 @@ class PipelineConfig:
     ppo_trail_slots / ppo_trail_len / ppo_trail_stride (issue #43; ours, not the paper's; 0: off): a reverse
     curriculum after Salimans & Chen (2018) and Florensa et al. (2017).  The subgoal-start episodes play on through
     the failing subgoal, each world keeping its last ``ppo_trail_len`` states at multiples of ``ppo_trail_stride``
-    steps (``ControllerSpec.trail_len``; one more compiled controller scan); the states before the success of the
+    steps (``ControllerSpec.trail_len``; its own compiled controller scan, per batch size when the episode is compacted); the states before the success of the
     bank worlds whose segment succeeded (``starts.trail_starts``, at most ``trail_bank`` per head, evenly from the
     nearest to the success to the farthest) take the first ``ppo_trail_slots`` slots of every bank world's row, so
     its episodes cycle from near the success, farther back, to the subgoal's start (``starts.trail_layout``: a fixed
@@ -428,7 +428,7 @@ class Pipeline:
         "episodes": batches played, "env_steps": their steps, "world_hash": [T] each world's
         ``starts.world_hashes`` at its reset, "trail": None, or with the trail {"states": EnvState
         [T, K] the ring, "at": i32 [T, K] each entry's step (-1: empty), "ok": bool [T] the subgoal was done after
-        the start, "end": i32 [T] the step it was done at}}, T = len(world_ids) * per_context (a world that
+        the start, "end": i32 [T] the step the segment ended at (done, failed or the episode over; -1: still open)}}, T = len(world_ids) * per_context (a world that
         died or ran out of steps before the subgoal has ``reached`` False and a zero state)."""
         if not self.spec.record_starts:
             raise ValueError("subgoal_starts needs ppo_starts='subgoal_start' (the controller records subgoal starts)")

@@ -116,8 +116,8 @@ def start_overlaps(heads, evaluation_hashes) -> dict:
     """Are a run's start worlds disjoint?  heads: each trained head's ``start_worlds["hashes"]`` ({"bank",
     "start", "decide_start"}: lists of ``world_hashes``); evaluation_hashes: the world hashes of every evaluation.
     -> {"heads": heads checked, "bank_held": heads whose PPO bank shares a world with its held-out sets,
-    "decide_report": heads whose decision and report sets share one (``split_starts`` lets them only when a
-    single world reached the start), "evaluation": heads any of whose start worlds is an evaluation world}."""
+    "decide_report": heads whose decision and report sets share one (``split_starts`` lets them only when its
+    held-out worlds are a single one: one world reached the start, or two with a bank), "evaluation": heads any of whose start worlds is an evaluation world}."""
     ev = set(evaluation_hashes)
     out = {"heads": 0, "bank_held": 0, "decide_report": 0, "evaluation": 0}
     for h in heads:

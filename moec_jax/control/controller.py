@@ -167,8 +167,9 @@ class ControllerCarry:
     With ``spec.trail_len`` K > 0 (else None), after that start: trail_state EnvState ``[N, K]`` a ring of the
     world's states at steps that are multiples of ``spec.trail_stride`` while it still acts on the row (slot
     ``j % K`` holds the j-th), trail_at ``[N, K]`` i32 their step counters (-1: empty), trail_n ``[N]`` i32 how
-    many were taken; seg_over ``[N]`` bool the segment has ended: its subgoal was done (seg_ok ``[N]`` bool,
-    at step seg_end ``[N]`` i32), or a failure was detected on it, or the episode ended.
+    many were taken; seg_over ``[N]`` bool the segment has ended: its subgoal was done (seg_ok ``[N]`` bool), or
+    a failure was detected on it (from the start step on), or the episode ended; seg_end ``[N]`` i32 the step it
+    ended at (-1 while open).
     """
 
     state: EnvState
@@ -413,7 +414,9 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
         K = spec.trail_len
         on_row = jnp.all(rows == carry.start_want, axis=-1)
         open_ = (carry.start_at >= 0) & ~carry.seg_over  # started on an earlier step, not ended yet
-        left = open_ & ~on_row  # the row is no longer acted on at this state: done (or replanned away)
+        # the row is no longer acted on at this state: done (or replanned away); an ended episode's world, which
+        # the full batch steps on, closes nothing
+        left = open_ & ~on_row & ~carry.done
         left_ok = left & jax.vmap(task_lib.subgoal_done)(state, carry.start_want)
         write = open_ & on_row & ~carry.done & (state.step % spec.trail_stride == 0)
         slot = jnp.where(write, carry.trail_n % K, K)  # K: not written (dropped)
@@ -469,10 +472,12 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     fail_state, fail_row, fail_z, fail_world = jax.lax.cond(
         control.any(), lambda: jax.tree.map(lambda b, x: b.at[pos].set(x, mode="drop"), buf, snap), lambda: buf)
     if carry.trail_state is not None:  # a failure on the row or the episode's end closes the segment
-        acting = open_ & on_row
+        acting = (open_ | hit) & on_row  # the start step itself included
         fail_seg = acting & failed & live
         end_done = acting & done & ~carry.done
-        ok_done = end_done & success & ~carry.success & ~fail_seg  # the task (its last subgoal) done on this step
+        # the episode ended on the step that completed the subgoal (e.g. it was the task's last), alive
+        ok_done = (end_done & ~fail_seg & jax.vmap(task_lib.subgoal_done)(new_state, carry.start_want)
+                   & (new_state.health > 0))
         ended = left | fail_seg | end_done
         starts.update(seg_over=carry.seg_over | ended, seg_ok=carry.seg_ok | left_ok | ok_done,
                       seg_end=jnp.where(left, state.step, jnp.where(ended, new_state.step, carry.seg_end)))
