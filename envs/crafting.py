@@ -73,7 +73,11 @@ def _take_amounts(inventory: jax.Array, tags: jax.Array, need: jax.Array):
     """
     members = T["tag_members"][tags]  # [J, M]
     avail = jnp.where(members > 0, inventory[members], 0)
-    before = jnp.cumsum(avail, -1) - avail
+    # What the members before each one hold: a masked sum, not a cumsum (which a CPU runs as a reduce-window
+    # thunk of its own, two per step); integers, so the same numbers.
+    m = members.shape[-1]
+    earlier = np.arange(m)[None, :] < np.arange(m)[:, None]  # [M, M]: column k before row m
+    before = jnp.sum(jnp.where(earlier, avail[..., None, :], 0), -1, dtype=avail.dtype)
     take = jnp.clip(need[:, None] - before, 0, avail)
     return members, take
 

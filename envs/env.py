@@ -58,19 +58,31 @@ def solid(blocks, p):
     return T["blk_solid"][block_at(blocks, p)]
 
 
+def blocks_at(blocks, cells):
+    """``[K]`` u8 ids of the cells ``[K, 3]`` i32, each indexed as :func:`block_at` indexes one, in one gather.
+
+    Why one: on a CPU every gather from the block grid is a thunk of its own; the move and the physics read
+    eight and four cells, which were as many gathers per step."""
+    return blocks[cells[:, 0], cells[:, 1], cells[:, 2]]
+
+
 def _cells(table, state):
     d = jnp.asarray(DIRS)[state.yaw]
     rows = jnp.asarray(table)[state.pitch]  # [2, 2]
     return state.pos[None] + rows[:, :1] * d[None] + rows[:, 1:] * UP[None]
 
 
+def _gaze(cells, b):
+    """(cell, valid, its block) of :func:`attack_target` from the two gaze cells ``[2, 3]`` and their blocks."""
+    hit = (b != B["air"]) & (b != B["water"]) & (b != B["lava"])
+    i = jnp.argmax(hit)
+    return cells[i], hit.any(), b[i]
+
+
 def attack_target(state: EnvState):
     """(cell [3] i32, valid bool): the first non-fluid, non-air cell along the gaze."""
     cells = _cells(ATTACK_CELLS, state)
-    b = jax.vmap(lambda c: block_at(state.blocks, c))(cells)
-    hit = (b != B["air"]) & (b != B["water"]) & (b != B["lava"])
-    i = jnp.argmax(hit)
-    return cells[i], hit.any()
+    return _gaze(cells, blocks_at(state.blocks, cells))[:2]
 
 
 def mob_in_front(state: EnvState):
@@ -84,21 +96,26 @@ def mob_in_front(state: EnvState):
     return jnp.argmax(any_m), any_m.any()
 
 
-def place_cell(state: EnvState):
-    """(cell [3] i32, ok bool): where a placed block would go (replaceable, no mob in it)."""
-    cells = _cells(PLACE_CELLS, state)
+def _free_cell(state: EnvState, cells, b):
+    """(cell, ok) of :func:`place_cell` from the two place cells ``[2, 3]`` and their blocks ``[2]``."""
     m = state.mobs
     mob_cells = jnp.concatenate([m.pos, m.pos + UP])
     mob_alive = jnp.concatenate([m.kind > 0, m.kind > 0])
 
-    def free(c):
+    def free(c, blk):
         occupied = ((mob_cells == c[None]).all(-1) & mob_alive).any()
         agent = (c == state.pos).all() | (c == state.pos + UP).all()
-        return jnp.asarray(REPLACEABLE)[block_at(state.blocks, c)] & ~occupied & ~agent
+        return jnp.asarray(REPLACEABLE)[blk] & ~occupied & ~agent
 
-    ok = jax.vmap(free)(cells)
+    ok = jax.vmap(free)(cells, b)
     i = jnp.argmax(ok)
     return cells[i], ok.any()
+
+
+def place_cell(state: EnvState):
+    """(cell [3] i32, ok bool): where a placed block would go (replaceable, no mob in it)."""
+    cells = _cells(PLACE_CELLS, state)
+    return _free_cell(state, cells, blocks_at(state.blocks, cells))
 
 
 def best_tool(inventory, tool_class):
@@ -118,20 +135,18 @@ def _column_top(blocks, x, z):
 
 
 def _move(state: EnvState, action) -> EnvState:
-    blocks, pos = state.blocks, state.pos
+    pos = state.pos
     d = jnp.asarray(DIRS)[state.yaw]
-    on_ground = solid(blocks, pos - UP)
-    in_water = block_at(blocks, pos) == B["water"]
-
-    def walkable(p):
-        return ~solid(blocks, p) & ~solid(blocks, p + UP)
-
     fwd, back = pos + d, pos - d
-    new = jnp.where((action == A.FORWARD) & walkable(fwd), fwd, pos)
-    new = jnp.where((action == A.BACK) & walkable(back), back, new)
+    b = blocks_at(state.blocks, jnp.stack([pos - UP, pos, pos + 2 * UP, fwd, fwd + UP, fwd + 2 * UP, back, back + UP]))
+    s = T["blk_solid"][b]
+    on_ground, in_water, head_clear = s[0], b[1] == B["water"], ~s[2]
+    walkable_fwd, walkable_up_fwd, walkable_back = ~s[3] & ~s[4], ~s[4] & ~s[5], ~s[6] & ~s[7]
+    new = jnp.where((action == A.FORWARD) & walkable_fwd, fwd, pos)
+    new = jnp.where((action == A.BACK) & walkable_back, back, new)
     # Jump: step up onto a one-block ledge in front, else jump in place (pillaring, swimming).
-    ledge = solid(blocks, fwd) & walkable(fwd + UP) & ~solid(blocks, pos + 2 * UP)
-    can_jump = (on_ground | in_water) & ~solid(blocks, pos + 2 * UP)
+    ledge = s[3] & walkable_up_fwd & head_clear
+    can_jump = (on_ground | in_water) & head_clear
     jump = action == A.JUMP
     new = jnp.where(jump & can_jump & ledge, fwd + UP, jnp.where(jump & can_jump, pos + UP, new))
     airborne = jnp.where(jump & can_jump & ~ledge, 1, state.airborne)
@@ -142,8 +157,11 @@ def _move(state: EnvState, action) -> EnvState:
                          mine_hits=jnp.where(moved, 0, state.mine_hits))
 
 
-def _attack(key, state: EnvState, action) -> tuple[EnvState, BlockWrite]:
-    """Hit the mob in front, else mine the block in the gaze: (state without the block change, the break)."""
+def _attack(key, state: EnvState, action, gaze=None) -> tuple[EnvState, BlockWrite]:
+    """Hit the mob in front, else mine the block in the gaze: (state without the block change, the break).
+
+    ``gaze``: the gaze cells ``[2, 3]`` and their blocks ``[2]`` when the caller gathered them (``step`` reads
+    them with the place cells in one gather); by default read here."""
     k_drop, k_mob = jax.random.split(key)
     attack = action == A.ATTACK
     slot, mob_hit = mob_in_front(state)
@@ -151,8 +169,8 @@ def _attack(key, state: EnvState, action) -> tuple[EnvState, BlockWrite]:
     mobs, inv, killed = mob_lib.damage_mob(k_mob, state.mobs, state.inventory, slot, dmg, attack & mob_hit)
     kills = state.kills.at[killed].add(jnp.where(killed > 0, 1, 0))
     # Mining (only when no mob was hit).
-    cell, has_target = attack_target(state)
-    b = block_at(state.blocks, cell)
+    cells, blks = gaze if gaze is not None else (c := _cells(ATTACK_CELLS, state), blocks_at(state.blocks, c))
+    cell, has_target, b = _gaze(cells, blks)
     mine = attack & ~mob_hit & has_target & T["blk_breakable"][b]
     tier, speed = best_tool(state.inventory, T["blk_tool"][b])
     needed = jnp.maximum(1, -(-T["blk_hits"][b] // speed))  # ceil division
@@ -176,13 +194,15 @@ def _attack(key, state: EnvState, action) -> tuple[EnvState, BlockWrite]:
     return state, BlockWrite(cell, jnp.uint8(B["air"]), broken)
 
 
-def _place(state: EnvState, action) -> tuple[EnvState, BlockWrite]:
-    """Place a held block: (state with the item spent, the placement)."""
+def _place(state: EnvState, action, near=None) -> tuple[EnvState, BlockWrite]:
+    """Place a held block: (state with the item spent, the placement).  ``near``: the place cells ``[2, 3]``
+    and their blocks ``[2]`` when the caller gathered them (as ``_attack``'s ``gaze``)."""
     idx = action - A.PLACE_START
     is_place = (idx >= 0) & (idx < len(content.PLACEABLE))
     idx = jnp.clip(idx, 0, len(content.PLACEABLE) - 1)
     item, blk = T["place_item"][idx], T["place_block"][idx]
-    cell, ok = place_cell(state)
+    cells, blks = near if near is not None else (c := _cells(PLACE_CELLS, state), blocks_at(state.blocks, c))
+    cell, ok = _free_cell(state, cells, blks)
     do = is_place & ok & (state.inventory[item] > 0)
     state = state.replace(inventory=state.inventory.at[item].add(-do.astype(jnp.int32)),
                           placed=state.placed.at[idx].add(do.astype(jnp.int32)))
@@ -198,11 +218,14 @@ def _write_block(state: EnvState, mined: BlockWrite, placed: BlockWrite) -> EnvS
     writes, or reads that feed something else (the heightmap's column scan), made XLA copy the whole
     array before each write: about two thirds of a step at 1024 worlds on a 2-core CPU.  ``_place``
     therefore reads the blocks from before the attack; with a place action the attack changed nothing.
+    A step without a change writes to an x out of range, which the scatter drops (as it drops a real cell
+    out of range), rather than writing back the cell's own block, which took a gather of its own.
     """
     do = mined.do | placed.do
     cell = jnp.where(mined.do, mined.cell, placed.cell)
     value = jnp.where(mined.do, mined.block, placed.block)
-    blocks = state.blocks.at[cell[0], cell[1], cell[2]].set(jnp.where(do, value, block_at(state.blocks, cell)))
+    wx = jnp.where(do, cell[0], state.blocks.shape[0])
+    blocks = state.blocks.at[wx, cell[1], cell[2]].set(value, mode="drop")
     # Only the changed column's height can change: one cell of the [X, Z] map.
     x, z = cell[0], cell[2]
     h = state.heightmap[x, z]
@@ -254,16 +277,18 @@ def _craft(state: EnvState, action, sp: StaticEnvParams) -> EnvState:
 
 def _physics(state: EnvState) -> tuple[EnvState, jax.Array, jax.Array]:
     """Gravity (one cell per step), fall damage on landing, lava. Returns (state, fall damage, lava damage)."""
-    blocks, pos = state.blocks, state.pos
-    in_water = block_at(blocks, pos) == B["water"]
-    grounded = solid(blocks, pos - UP)
+    pos = state.pos
+    b = blocks_at(state.blocks, jnp.stack([pos - 2 * UP, pos - UP, pos, pos + UP]))  # a fall moves one cell down
+    s, is_lava = T["blk_solid"][b], b == B["lava"]
+    in_water = b[2] == B["water"]
+    grounded = s[1]
     falls = (state.airborne == 0) & ~grounded
     pos = jnp.where(falls, pos - UP, pos)
     fall_dist = jnp.where(falls & ~in_water, state.fall_dist + 1, jnp.where(in_water, 0, state.fall_dist))
-    landed = solid(blocks, pos - UP)
+    landed = jnp.where(falls, s[0], s[1])  # solid under the feet after the fall
     fall = jnp.where(landed, jnp.maximum(fall_dist - SAFE_FALL, 0), 0).astype(jnp.float32)
     fall_dist = jnp.where(landed, 0, fall_dist)
-    lava = (block_at(blocks, pos) == B["lava"]) | (block_at(blocks, pos + UP) == B["lava"])
+    lava = jnp.where(falls, is_lava[1] | is_lava[2], is_lava[2] | is_lava[3])  # the feet and head cells
     burn = jnp.where(lava, LAVA_DAMAGE, 0.0)
     return state.replace(pos=pos, fall_dist=fall_dist, airborne=jnp.maximum(state.airborne - 1, 0)), fall, burn
 
@@ -334,8 +359,11 @@ def step_with_damage(key: jax.Array, state: EnvState, action: jax.Array, params:
     k_att, k_use, k_mob = jax.random.split(key, 3)
     action = jnp.asarray(action, jnp.int32)
     state = _move(state, action)
-    state, mined = _attack(k_att, state, action)
-    state, placed = _place(state, action)
+    # The gaze and place cells in one gather (the attack changes no block, so the place reads the same).
+    gaze, spot = _cells(ATTACK_CELLS, state), _cells(PLACE_CELLS, state)
+    near = blocks_at(state.blocks, jnp.concatenate([gaze, spot]))
+    state, mined = _attack(k_att, state, action, (gaze, near[:2]))
+    state, placed = _place(state, action, (spot, near[2:]))
     state = _write_block(state, mined, placed)
     state = _use(k_use, state, action)
     state = _equip(state, action)

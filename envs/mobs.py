@@ -95,22 +95,38 @@ def update(key, state: EnvState, is_day, params, sp: StaticEnvParams):
                      jax.random.uniform(km, chase.shape) < WANDER_PROB) & alive
     adjacent = (jnp.abs(rel[:, 0]) + jnp.abs(rel[:, 2]) <= 1) & (jnp.abs(rel[:, 1]) <= 1)
     move &= ~(chase & adjacent)
-    d = jnp.asarray(MOVES)[jnp.where(chase, chase_dir, wander_dir)]
-    tgt = mobs.pos + d
+    # Every block a move can read, gathered once and before the draws decide the direction: the feet cell and
+    # the cells above and below it at each of the four neighbours and at the mob's own cell ([M, 5, 3]).  The
+    # chosen direction then picks its cells with selects.  Why: a gather whose indices depend on a random
+    # draw has the threefry hash fused into it and recomputed per gather; with the lookups split over nine
+    # gathers this was the mobs' largest cost at 64 worlds on a CPU.  Each cell is the one the per-cell
+    # lookups read (the same index, clamped the same way), so every move is the same.
     up = jnp.array([0, 1, 0], jnp.int32)
-    blocked = solid_at(blocks, tgt)
-    step_up = blocked & ~solid_at(blocks, tgt + up) & ~solid_at(blocks, mobs.pos + up)
+    dy = jnp.array([0, 1, -1], jnp.int32)[:, None] * up  # feet, above, below
+    base = jnp.concatenate([mobs.pos[:, None] + jnp.asarray(MOVES)[None], mobs.pos[:, None]], 1)  # [M, 5, 3]
+    cells = base[:, :, None] + dy[None, None]  # [M, 5, 3, 3]
+    near = blocks[cells[..., 0], cells[..., 1], cells[..., 2]]  # [M, 5, 3] u8
+    sel = jnp.where(chase, chase_dir, wander_dir)
+    pick = lambda a: jnp.sum(jnp.where(jnp.arange(4)[None, :, None] == sel[:, None, None], a[:, :4], 0), 1,
+                             dtype=a.dtype)  # [M, 3]: the chosen neighbour's cells
+    tgt_b, own_b = pick(near), near[:, 4]
+    is_solid = lambda b: T["blk_solid"][b]
+    tgt = mobs.pos + jnp.asarray(MOVES)[sel]
+    blocked = is_solid(tgt_b[:, 0])
+    step_up = blocked & ~is_solid(tgt_b[:, 1]) & ~is_solid(own_b[:, 1])
     tgt = jnp.where(step_up[:, None], tgt + up, tgt)
-    free = ~solid_at(blocks, tgt)
-    not_lava = blocks[tgt[:, 0], tgt[:, 1], tgt[:, 2]] != content.BLOCK["lava"]
+    at_tgt = jnp.where(step_up, tgt_b[:, 1], tgt_b[:, 0])  # the block in the (stepped-up) target cell
+    free = ~is_solid(at_tgt)
+    not_lava = at_tgt != content.BLOCK["lava"]
     agent_cell = (tgt == state.pos[None]).all(-1) | (tgt == (state.pos + up)[None]).all(-1)
     ok = move & free & not_lava & ~agent_cell
     pos = jnp.where(ok[:, None], tgt, mobs.pos)
-    # Gravity (one cell per step; water holds mobs up).
-    below = pos - up
-    water = blocks[pos[:, 0], pos[:, 1], pos[:, 2]] == content.BLOCK["water"]
-    fall = alive & ~solid_at(blocks, below) & ~water
-    pos = jnp.where(fall[:, None], below, pos)
+    # Gravity (one cell per step; water holds mobs up): the block in the cell and below it, wherever the mob is.
+    at_pos = jnp.where(ok, at_tgt, own_b[:, 0])
+    under = jnp.where(ok, jnp.where(step_up, tgt_b[:, 0], tgt_b[:, 2]), own_b[:, 2])
+    water = at_pos == content.BLOCK["water"]
+    fall = alive & ~is_solid(under) & ~water
+    pos = jnp.where(fall[:, None], pos - up, pos)
     # Melee.
     cooldown = jnp.maximum(mobs.cooldown - 1, 0)
     rel = state.pos[None, :] - pos
