@@ -95,23 +95,18 @@ def update(key, state: EnvState, is_day, params, sp: StaticEnvParams):
                      jax.random.uniform(km, chase.shape) < WANDER_PROB) & alive
     adjacent = (jnp.abs(rel[:, 0]) + jnp.abs(rel[:, 2]) <= 1) & (jnp.abs(rel[:, 1]) <= 1)
     move &= ~(chase & adjacent)
-    # Every block a move can read, gathered once and before the draws decide the direction: the feet cell and
-    # the cells above and below it at each of the four neighbours and at the mob's own cell ([M, 5, 3]).  The
-    # chosen direction then picks its cells with selects.  Why: a gather whose indices depend on a random
-    # draw has the threefry hash fused into it and recomputed per gather; with the lookups split over nine
-    # gathers this was the mobs' largest cost at 64 worlds on a CPU.  Each cell is the one the per-cell
-    # lookups read (the same index, clamped the same way), so every move is the same.
+    # Every block a move can read in one gather: the feet cell and the cells above and below it at the target
+    # and at the mob's own cell ([M, 2, 3]).  Each is the cell the per-cell lookups read (the same index,
+    # clamped the same way), so every move is the same; one gather instead of nine costs less per step on a
+    # CPU, where each gather from the block grid is a thunk of its own and misses the cache.
     up = jnp.array([0, 1, 0], jnp.int32)
-    dy = jnp.array([0, 1, -1], jnp.int32)[:, None] * up  # feet, above, below
-    base = jnp.concatenate([mobs.pos[:, None] + jnp.asarray(MOVES)[None], mobs.pos[:, None]], 1)  # [M, 5, 3]
-    cells = base[:, :, None] + dy[None, None]  # [M, 5, 3, 3]
-    near = blocks[cells[..., 0], cells[..., 1], cells[..., 2]]  # [M, 5, 3] u8
     sel = jnp.where(chase, chase_dir, wander_dir)
-    pick = lambda a: jnp.sum(jnp.where(jnp.arange(4)[None, :, None] == sel[:, None, None], a[:, :4], 0), 1,
-                             dtype=a.dtype)  # [M, 3]: the chosen neighbour's cells
-    tgt_b, own_b = pick(near), near[:, 4]
-    is_solid = lambda b: T["blk_solid"][b]
     tgt = mobs.pos + jnp.asarray(MOVES)[sel]
+    dy = jnp.array([0, 1, -1], jnp.int32)[:, None] * up  # feet, above, below
+    cells = jnp.stack([tgt, mobs.pos], 1)[:, :, None] + dy[None, None]  # [M, 2, 3, 3]
+    near = blocks[cells[..., 0], cells[..., 1], cells[..., 2]]  # [M, 2, 3] u8
+    tgt_b, own_b = near[:, 0], near[:, 1]
+    is_solid = lambda b: T["blk_solid"][b]
     blocked = is_solid(tgt_b[:, 0])
     step_up = blocked & ~is_solid(tgt_b[:, 1]) & ~is_solid(own_b[:, 1])
     tgt = jnp.where(step_up[:, None], tgt + up, tgt)
