@@ -106,6 +106,29 @@ def _fuel_sharing_recipes() -> tuple[int, ...]:
 
 
 FUEL_SHARING = _fuel_sharing_recipes()
+COUNT_BOUND = 1 << 20  # counts below this add up exactly in float32 across a tag's members
+
+
+def _recipe_inputs() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The recipes' inputs as two 0/1 matrices: (``[NUM_ITEMS, K]`` f32 members of each distinct (tag, count)
+    input, ``[K]`` f32 its count, ``[K, NUM_RECIPES]`` f32 which recipes name it)."""
+    tags, cnts = content.TABLES["rec_in_tag"], content.TABLES["rec_in_cnt"]
+    keys = sorted({(int(t), int(c)) for t, c in zip(tags[cnts > 0], cnts[cnts > 0])})
+    members = content.TABLES["tag_members"]
+    sel = np.zeros((content.NUM_ITEMS, len(keys)), np.float32)
+    for k, (t, _) in enumerate(keys):
+        sel[members[t][members[t] > 0], k] = 1.0
+    inc = np.zeros((len(keys), content.NUM_RECIPES), np.float32)
+    for r in range(content.NUM_RECIPES):
+        for t, c in zip(tags[r], cnts[r]):
+            if c > 0:
+                inc[keys.index((int(t), int(c))), r] = 1.0
+    for a in (sel, inc):
+        a.setflags(write=False)
+    return sel, np.array([c for _, c in keys], np.float32), inc
+
+
+INPUT_MEMBERS, INPUT_COUNT, INPUT_RECIPES = _recipe_inputs()
 _IS_SMELT = np.asarray(content.TABLES["rec_furnace"], bool)
 _RECIPE_ID = np.arange(content.NUM_RECIPES)
 
@@ -118,14 +141,16 @@ def can_craft(inventory: jax.Array, fuel_credit: jax.Array, table_near: jax.Arra
     for 3x3 recipes, and for smelting a furnace within reach and fuel: either credit
     left from fuel already burnt, or a fuel item that is not needed as an input.
 
-    Written for the CPU's loop fusions (the action mask runs every step): the inputs' counts are one static
-    gather from ``_counts_ext`` (not a gather of summed tag counts, which XLA recomputed per element), and the
-    fuel left after the inputs is the fuel held except for ``FUEL_SHARING``'s recipes, the only ones whose
-    inputs are fuel, each consumed alone; no scatter.  Bit-equal to the all-recipe version it replaced
-    (``tests/envs/test_env_rules.py``).
+    Written for the CPU (the action mask runs every step): each distinct input's tag count is one float32
+    matmul of the inventory with a 0/1 member matrix and the short inputs per recipe a second one
+    (``_recipe_inputs``); the gather of 91 x 4 counts it replaced was a fifth of a step at 64 worlds.  Exact
+    for counts below ``COUNT_BOUND`` (a tag's members then add up below 2**24; a count at or above it reads
+    as ``COUNT_BOUND - 1``, and a negative one, which no step makes, as 0).  The fuel left after the inputs
+    is the fuel held except for ``FUEL_SHARING``'s recipes, the only ones whose inputs are fuel, each consumed
+    alone.  Equal to the all-recipe NumPy rule (``tests/envs/test_env_rules.py``).
     """
-    counts = _counts_ext(inventory)[TAG_INDEX[content.TABLES["rec_in_tag"]]]  # [R, J]
-    have = (counts >= content.TABLES["rec_in_cnt"]).all(-1)
+    held = jnp.clip(inventory, 0, COUNT_BOUND - 1).astype(jnp.float32) @ INPUT_MEMBERS  # [K] each input's tag count
+    have = ((held < INPUT_COUNT).astype(jnp.float32) @ INPUT_RECIPES) == 0  # [R] no input short
     station = (~T["rec_table"] | table_near) & (~T["rec_furnace"] | furnace_near)
     credit = fuel_credit >= 1.0
     fuel_ok = jnp.where(_IS_SMELT, credit | (inventory[T["fuel_item"]] > 0).any(), True)

@@ -312,6 +312,22 @@ def test_can_craft_and_tag_counts_equal_the_all_recipe_numpy_rule():
     assert got[:, charcoal].any() and not got[:, charcoal].all()  # both outcomes of the shared-fuel case
 
 
+def test_can_craft_inputs_are_exact_up_to_the_count_bound():
+    """``can_craft`` counts each input's tag with a float32 matmul (``crafting.INPUT_MEMBERS``): exact for every
+    count below ``crafting.COUNT_BOUND`` (a tag's members then sum below 2**24).  Counts at the thresholds, one
+    below them, and huge ones, against the NumPy rule; what a count at or above the bound reads is its clip."""
+    rng = np.random.default_rng(2)
+    inv, credit, table, furnace = _crafting_inventories(rng, 128, 14, only_logs_every=4)
+    big = rng.random(inv.shape) < 0.1
+    inv = np.where(big, rng.integers(crafting.COUNT_BOUND // 2, crafting.COUNT_BOUND, inv.shape), inv).astype(np.int32)
+    got = np.asarray(jax.vmap(crafting.can_craft)(jnp.asarray(inv), jnp.asarray(credit), jnp.asarray(table),
+                                                   jnp.asarray(furnace)))
+    ref = np.stack([_np_can_craft(inv[i], credit[i], table[i], furnace[i])[0] for i in range(len(inv))])
+    np.testing.assert_array_equal(got, ref)
+    assert got.any() and not got.all()
+    assert crafting.INPUT_MEMBERS.sum(0).max() * (crafting.COUNT_BOUND - 1) < 2 ** 24  # the bound holds for every tag
+
+
 # --------------------------------------------------------------------------- held-out check against the data
 def test_ore_generation_matches_the_data_file():
     """Vein size, attempts per chunk and y range of every generated ore are the 1.16 data's."""
