@@ -101,6 +101,12 @@ def main(argv=None):
         if r is not None and subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{r}^{{commit}}"], cwd=ROOT,
                                             capture_output=True).returncode != 0:
             ap.error(f"--ref {r!r} is not a commit of {ROOT}")
+    if a.out:
+        from moec_jax.infra import checks
+        try:
+            checks.writable_file(a.out, "--out")  # before any compile
+        except ValueError as e:
+            ap.error(str(e))
     names = {"ref": a.ref, "new": a.ref2 or "working tree"}
     built = {"ref": build(load_envs(a.ref, "r0"), a.worlds, a.steps),
              "new": build(load_envs(a.ref2, "r1"), a.worlds, a.steps)}

@@ -18,3 +18,9 @@ def test_a_ref_that_is_no_commit_is_refused(capsys):
     with pytest.raises(SystemExit):
         env_ab.main(["--ref", "no-such-commit-xyz"])
     assert "no-such-commit-xyz" in capsys.readouterr().err
+
+
+def test_an_out_that_is_a_directory_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        env_ab.main(["--ref", "HEAD", "--out", str(tmp_path)])
+    assert "is a directory" in capsys.readouterr().err
