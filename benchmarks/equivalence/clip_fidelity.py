@@ -63,7 +63,7 @@ def measure(n: int, steps: int, every: int, experts: int, backbone: str, encoder
         return c, last, poses, live
 
     def embed(c, last, poses):  # exact and routed embeddings of every world's current clip
-        exact = enc_lib.encode("clip", cp.encoder, c.clip, spec.enc_cfg)
+        exact = enc_lib.encode("clip", cp.encoder, C.context_clip(c, spec), spec.enc_cfg)
         frames = jax.vmap(lambda s, ps, p: C.render_clip(s, ps, p, routed_spec))(last, poses, worlds.params)
         return exact, enc_lib.encode("clip", cp.encoder, frames, spec.enc_cfg)
 

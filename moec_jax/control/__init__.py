@@ -17,6 +17,7 @@ _LAZY = {
     "ControllerParams": "moec_jax.control.controller",
     "ControllerSpec": "moec_jax.control.controller",
     "carry_from_states": "moec_jax.control.controller",
+    "context_clip": "moec_jax.control.controller",
     "expert_usage": "moec_jax.control.controller",
     "init_carry": "moec_jax.control.controller",
     "FailureConfig": "moec_jax.control.failure",

@@ -147,8 +147,10 @@ class ControllerCarry:
 
     plan ``[N, P, 3]`` i32, plan_len, ptr i32; macro MacroState; route RouteCache
     (k* and fallback of the current subgoal); pending bool worlds whose subgoal started
-    but that were not routed yet (more than ``max_routes`` started on one step); clip ``[N, 16, ...]`` frames (uint8) or
-    symbolic rows (f32); z ``[N, D]`` the context embedding at the current subgoal's
+    but that were not routed yet (more than ``max_routes`` started on one step); clip ``[N, 16, ...]`` a ring of the
+    last 16 frames (``clips.ring_push``; the encoder's order by :func:`context_clip`): RGB frames (uint8), pose rows
+    (i32, ``clip_render="routed"``) or ``features.SymbolicFrame`` s; clip_at ``[N]`` i32 the ring slot the next frame
+    goes to; z ``[N, D]`` the context embedding at the current subgoal's
     start; tracker FailureTracker; done / success bool, steps i32 (frozen at the first
     done), ret f32 episode return; failures / planning / control i32 counts;
     fail_state EnvState ``[C]``: a ring buffer of *every* control-failure snapshot (C_fail) of the
@@ -180,7 +182,8 @@ class ControllerCarry:
     macro: macro_lib.MacroState
     route: routing.RouteCache
     pending: jax.Array
-    clip: jax.Array
+    clip: Any
+    clip_at: jax.Array
     z: jax.Array
     tracker: failure.FailureTracker
     done: jax.Array
@@ -225,11 +228,18 @@ def _frame(state: EnvState, obs: Observation, params: EnvParams, spec: Controlle
         return pose_row(state)
     if spec.encoder == "clip":
         return render_lib.render(state, params, spec.sp, spec.render)
-    return features.symbolic_features(obs)
+    return features.symbolic_frame(obs)  # the features are computed at routing only (features.frame_features)
 
 
-def _frame_ndim(spec: ControllerSpec) -> int:
-    return 3 if spec.encoder == "clip" and not _routed_clips(spec) else 1
+def context_clip(carry: ControllerCarry, spec: ControllerSpec, rows=None):
+    """The clips of worlds ``rows`` (i32 ``[m]``; None: all) oldest frame first, as the encoder reads them:
+    ``[m, 16, F]`` f32 symbolic features, ``[m, 16, H, W, 3]`` uint8 frames (``clip_render="every_step"``), or
+    ``[m, 16, F]`` i32 pose rows (``"routed"``: :func:`render_clip` makes their frames)."""
+    take = (lambda x: x) if rows is None else (lambda x: x[rows])  # noqa: E731
+    clip = clip_lib.ring_clip(jax.tree.map(take, carry.clip), take(carry.clip_at))
+    if spec.encoder == "symbolic":
+        return jax.vmap(jax.vmap(features.frame_features))(clip)
+    return clip
 
 
 def pose_row(state: EnvState) -> jax.Array:
@@ -305,7 +315,7 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
     The memory capacity K of ``spec.moec`` sizes the per-slot context sums."""
     n = plan_lens.shape[0]
     frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
-    clip = clip_lib.clip_init(frames, _frame_ndim(spec))
+    clip, clip_at = clip_lib.ring_init(frames)
     fp = spec.failure.params()
     rows = jax.vmap(_row)(plans, jnp.zeros((n,), jnp.int32), plan_lens)
     meas = jax.vmap(task_lib.subgoal_measure)(state, rows)
@@ -316,7 +326,7 @@ def carry_from_states(state: EnvState, obs: Observation, params: EnvParams, plan
         state=state, obs=obs, plan=jnp.asarray(plans, jnp.int32), plan_len=jnp.asarray(plan_lens, jnp.int32),
         ptr=jnp.full((n,), -1, jnp.int32),  # -1: the first step "starts" subgoal 0 and routes it
         macro=jax.vmap(lambda _: macro_lib.MacroState.init())(zeros_i), route=routing.empty_route_cache(n),
-        pending=jnp.zeros((n,), bool), clip=clip, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
+        pending=jnp.zeros((n,), bool), clip=clip, clip_at=clip_at, z=jnp.zeros((n, embed_dim), jnp.float32), tracker=tracker,
         done=jnp.zeros((n,), bool), success=jnp.zeros((n,), bool), steps=zeros_i,
         ret=jnp.zeros((n,), jnp.float32), failures=zeros_i, planning=zeros_i, control=zeros_i,
         fail_state=jax.tree.map(lambda x: jnp.zeros((spec.fail_capacity,) + x.shape[1:], x.dtype), state),
@@ -340,13 +350,13 @@ def _encode_selected(carry: ControllerCarry, params: EnvParams, cp: ControllerPa
     n = carry.ptr.shape[0]
     rows = jnp.minimum(sel, n - 1)
     if not _routed_clips(spec):
-        return enc_lib.encode(spec.encoder, cp.encoder, carry.clip[rows], spec.enc_cfg)
+        return enc_lib.encode(spec.encoder, cp.encoder, context_clip(carry, spec, rows), spec.enc_cfg)
     d = carry.z.shape[-1]
 
     def one(i, z):
         w = rows[i]
         at = lambda t: jax.tree.map(lambda x: x[w], t)  # noqa: E731
-        frames = render_clip(at(carry.state), carry.clip[w], at(params), spec)
+        frames = render_clip(at(carry.state), clip_lib.ring_clip(carry.clip[w], carry.clip_at[w]), at(params), spec)
         return z.at[i].set(enc_lib.encode(spec.encoder, cp.encoder, frames[None], spec.enc_cfg)[0].astype(z.dtype))
 
     return jax.lax.fori_loop(0, jnp.sum(sel < n), one, jnp.zeros((sel.shape[0], d), carry.z.dtype))
@@ -395,8 +405,8 @@ def step(key, carry: ControllerCarry, params: EnvParams, cp: ControllerParams, m
     started = (ptr != carry.ptr) & motor
     # Context clip (App. A.2) and routing at subgoal start (Sec. 3.2).
     frames = jax.vmap(lambda s, o, p: _frame(s, o, p, spec))(state, obs, params)
-    clip = clip_lib.clip_push(carry.clip, frames, _frame_ndim(spec))
-    carry = carry.replace(clip=clip)
+    clip, clip_at = clip_lib.ring_push(carry.clip, carry.clip_at, frames)
+    carry = carry.replace(clip=clip, clip_at=clip_at)
     # A world still waiting from an earlier step is routed now (unless its subgoal ended).  A world whose
     # episode has ended is not routed: it would take a routing decision from a live world and add its
     # context to the slot's z_bar sums.

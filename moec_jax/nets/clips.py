@@ -9,8 +9,9 @@ At episode start the clip is padded by repeating the earliest frame (App. A.2:
 All functions are pure and shape-generic over leading batch axes: a batch of
 worlds keeps ``[B, CLIP_LEN, *frame_shape]`` in the controller's scan carry, and
 :func:`clip_push_reset` re-pads the worlds whose episode just started.  The
-buffer shifts instead of using a ring index so that the stored order is always
-oldest-to-newest (what the encoder reads); a shift of 16 small frames is cheap.
+buffer shifts so that the stored order is always oldest-to-newest (what the encoder reads).
+The controller keeps its worlds' clips in a ring instead (:func:`ring_push`, :func:`ring_clip`): one frame
+written per world and step, the order restored only for the worlds it routes.
 """
 from __future__ import annotations
 
@@ -66,3 +67,36 @@ def clip_push_reset(clip: jax.Array, frame: jax.Array, reset: jax.Array, frame_n
         raise ValueError(f"reset of shape {reset.shape} must match the batch shape {clip.shape[:axis]}")
     r = reset.reshape(reset.shape + (1,) * (clip.ndim - axis))
     return jnp.where(r, fresh, pushed)
+
+
+# ---- The controller's ring of frames.  A shift copies the whole clip every step (``N x 16`` frames), which at
+# 1024 worlds costs more than the frames are worth; the ring writes one frame per world and puts the clip in
+# order only for the few worlds it routes.  Frames may be pytrees (leaves ``[N, *F]``).
+
+def ring_init(frames):
+    """``(ring, at)``: every world's ring holds its frame 16 times (App. A.2's padding at episode start);
+    ``frames`` leaves ``[N, *F]`` -> ring leaves ``[N, CLIP_LEN, *F]``, ``at [N]`` i32 the slot the next frame
+    goes to (the oldest frame's slot)."""
+    ring = jax.tree.map(lambda f: jnp.repeat(f[:, None], CLIP_LEN, axis=1), frames)
+    n = jax.tree.leaves(frames)[0].shape[0]
+    return ring, jnp.zeros((n,), jnp.int32)
+
+
+def ring_push(ring, at: jax.Array, frames):
+    """Write each world's newest frame (leaves ``[N, *F]``) over its oldest: ``(ring, (at + 1) % CLIP_LEN)``."""
+    rows = jnp.arange(at.shape[0])
+    ring = jax.tree.map(lambda r, f: r.at[rows, at].set(f.astype(r.dtype)), ring, frames)
+    return ring, (at + 1) % CLIP_LEN
+
+
+def ring_clip(ring, at: jax.Array):
+    """The clips of ring rows (leaves ``[..., CLIP_LEN, *F]``, ``at [...]`` i32, any leading batch shape) in the
+    order the encoder reads, oldest frame first: frame t is ring slot ``(at + t) % CLIP_LEN``."""
+    at = jnp.asarray(at, jnp.int32)
+    idx = (at[..., None] + jnp.arange(CLIP_LEN, dtype=jnp.int32)) % CLIP_LEN  # [..., 16]
+
+    def order(r):
+        ix = idx.reshape(idx.shape + (1,) * (r.ndim - idx.ndim))
+        return jnp.take_along_axis(r, ix, axis=idx.ndim - 1)
+
+    return jax.tree.map(order, ring)

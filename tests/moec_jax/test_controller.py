@@ -63,7 +63,7 @@ def test_heads_policy_routes_a_matching_expert_and_falls_back_to_base(sp):
     names = ["dirt", "dirt", "wheat_seeds", "wheat_seeds"]
     spec, cp, mem, params, carry = _setup(sp, "heads", names, ["plains"] * 4)
     # One expert for "mine dirt", keyed by world 0's starting context: worlds on dirt route to it.
-    z0 = enc_lib.encode("symbolic", cp.encoder, carry.clip[0])
+    z0 = enc_lib.encode("symbolic", cp.encoder, C.context_clip(carry, spec)[0])
     mem = mem_lib.insert(mem, jnp.int32(tasks.SUBGOALS["dirt"][1]), z0, cp.base_head, jnp.int32(0))[0]
     run = jax.jit(lambda k, c, m: C.run(k, c, params, cp, m, spec, 30))
     out, trace = run(jax.random.PRNGKey(3), carry, mem)
@@ -73,6 +73,25 @@ def test_heads_policy_routes_a_matching_expert_and_falls_back_to_base(sp):
     usage = C.expert_usage(trace, K)
     assert usage.shape == (N, K + 2) and usage.sum() == int(np.asarray(trace["live"]).sum())
     assert np.isfinite(np.asarray(out.z)).all()
+
+
+def test_context_clip_is_the_last_16_observations_features(sp):
+    """The controller's ring of symbolic frames, read by ``context_clip``, is the shifted clip of the features
+    of the observations each step acted on (the padding of the first one included) after every step."""
+    from moec_jax.nets import clips as clip_lib, features
+
+    names = ["dirt", "wheat_seeds", "dirt", "oak_log"]
+    spec, cp, mem, params, carry = _setup(sp, "heads", names, ["plains", "plains", "plains", "forest"])
+    feat = jax.vmap(features.symbolic_features)
+    ref = jax.vmap(lambda f: clip_lib.clip_init(f, 1))(feat(carry.obs))
+    step = jax.jit(lambda k, c: C.step(k, c, params, cp, mem, spec)[0])
+    for t in range(20):
+        ref = jax.vmap(lambda c, f: clip_lib.clip_push(c, f, 1))(ref, feat(carry.obs))
+        carry = step(jax.random.PRNGKey(t), carry)
+        if t in (0, 6, 15, 16, 19):
+            np.testing.assert_array_equal(np.asarray(C.context_clip(carry, spec)), np.asarray(ref), err_msg=f"step {t}")
+    np.testing.assert_array_equal(np.asarray(C.context_clip(carry, spec, jnp.array([3, 1]))), np.asarray(ref[jnp.array([3, 1])]))
+    assert int(np.asarray(carry.clip_at)[0]) == 20 % 16
 
 
 def test_routed_clips_render_the_frames_of_their_own_steps(sp, params, jit_reset):
@@ -128,7 +147,7 @@ def test_routed_clips_route_like_every_step_clips_in_the_controller(sp):
     keys = jax.random.split(jax.random.PRNGKey(2), N)
     c_every = C.init_carry(keys, params, rows, lens, every, D)
     # A memory expert keyed by world 0's first context, so that routing has a real choice to make.
-    z0 = enc_lib.encode("clip", cp.encoder, c_every.clip[:1], ecfg)[0]
+    z0 = enc_lib.encode("clip", cp.encoder, C.context_clip(c_every, every, jnp.arange(1)), ecfg)[0]
     mem = mem_lib.insert(mem, jnp.int32(tasks.SUBGOALS["dirt"][1]), z0, cp.base_head, jnp.int32(0))[0]
     out = {}
     for name, s in (("every", every), ("routed", routed)):

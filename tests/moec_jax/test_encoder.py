@@ -67,6 +67,53 @@ def test_clip_buffer_symbolic_rows_and_errors():
         clip_lib.clip_push_reset(jnp.zeros((2, 16, 2, 2, 3)), jnp.zeros((2, 2, 2, 3)), jnp.zeros((3,), bool))
 
 
+def test_ring_clip_equals_the_shifted_clip():
+    """The controller's ring (one frame written per world and step, pytree frames) read back oldest first
+    equals the shifted clip (``clip_push``) after every push, padding included, for worlds whose ring slots
+    differ."""
+    b = 3
+    frame = lambda i: (jnp.arange(b * 4, dtype=jnp.uint8).reshape(b, 4) + 10 * i,  # noqa: E731
+                       {"f": jnp.full((b, 2), float(i)) + jnp.arange(b)[:, None]})
+    ring, at = clip_lib.ring_init(frame(0))
+    at = at.at[1].set(5)  # a world whose ring slots are rotated (all its slots hold the same first frame)
+    ref = jax.tree.map(lambda f: jax.vmap(lambda x: clip_lib.clip_init(x, x.ndim))(f), frame(0))
+    push = jax.jit(clip_lib.ring_push)
+    for i in range(1, 21):
+        ring, at = push(ring, at, frame(i))
+        ref = jax.tree.map(lambda c, f: jax.vmap(lambda cc, ff: clip_lib.clip_push(cc, ff, ff.ndim))(c, f), ref, frame(i))
+        got = clip_lib.ring_clip(ring, at)
+        for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(r), err_msg=f"push {i}")
+    assert [int(x) for x in at] == [20 % 16, (5 + 20) % 16, 20 % 16]
+    one = clip_lib.ring_clip(jax.tree.map(lambda r: r[2], ring), at[2])  # one world, no batch axis
+    np.testing.assert_array_equal(np.asarray(one[0]), np.asarray(ref[0][2]))
+
+
+def test_symbolic_frame_features_match_numpy(jit_reset, jit_step, params, sp):
+    """``frame_features(symbolic_frame(obs))`` (what the controller computes at routing from its clip) equals
+    a NumPy reference of the symbolic features: sqrt block fractions, mob kinds present, six agent features."""
+    from envs.types import AGENT_FEATURES
+    from moec_jax.nets import features as F
+    s, ts = jit_reset(jax.random.PRNGKey(3), params)
+    obs = [ts.observation]
+    for i, a in enumerate([A.FORWARD, A.TURN_LEFT, A.ATTACK, A.FORWARD, A.JUMP]):
+        s, ts = jit_step(jax.random.PRNGKey(i), s, jnp.int32(a), params)
+        obs.append(ts.observation)
+    obs[-1] = obs[-1].replace(mob_kind=obs[-1].mob_kind.at[:3].set(jnp.array([2, 2, 5], obs[-1].mob_kind.dtype)))
+    got = jax.jit(jax.vmap(lambda o: F.frame_features(F.symbolic_frame(o))))(jax.tree.map(lambda *x: jnp.stack(x), *obs))
+    for o, g in zip(obs, np.asarray(got)):
+        blocks = np.asarray(o.blocks).reshape(-1)
+        hist = np.bincount(blocks, minlength=cd.content.NUM_BLOCKS).astype(np.float32) / blocks.size
+        mobs = np.zeros(cd.content.NUM_MOB_TYPES, np.float32)
+        mobs[np.asarray(o.mob_kind)] = 1.0
+        mobs[0] = 0.0
+        idx = [AGENT_FEATURES.index(n) for n in ("height", "depth_below_surface", "light", "is_day", "in_water", "in_lava")]
+        want = np.concatenate([np.sqrt(hist), mobs, np.asarray(o.agent)[idx]])
+        np.testing.assert_allclose(g, want, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(got[-1, cd.content.NUM_BLOCKS:cd.content.NUM_BLOCKS + 7])[[2, 5]], [1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(jax.jit(F.symbolic_features)(obs[0])))
+
+
 # --------------------------------------------------------------------------- encoders
 @pytest.fixture(scope="session")
 def enc_params():

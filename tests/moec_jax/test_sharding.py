@@ -268,7 +268,7 @@ def _controller_case(mesh, worlds) -> dict:
     carry = jax.jit(lambda s, o, pr: C.carry_from_states(s, o, pr, rows, lens, spec, D))(states, obs, params)
     mem = mem_lib.create_memory(K, p["head"], D, 20)
     # One expert keyed by world 0's starting context, so routing serves a memory slot.
-    z0 = enc_lib.encode("symbolic", cp.encoder, carry.clip[0])
+    z0 = enc_lib.encode("symbolic", cp.encoder, C.context_clip(carry, spec)[0])
     mem = mem_lib.insert(mem, jnp.int32(tasks.SUBGOALS["dirt"][1]), z0, cp.base_head, jnp.int32(0))[0]
     judges = [judge_lib.JudgeCallback(judge_lib.make_judge("rule"), TINY) for _ in range(2)]
     fns = [jax.jit(lambda k, c, pr, cp_, m, j=j: C.run(k, c, pr, cp_, m, spec, steps, judge=j)) for j in judges]
