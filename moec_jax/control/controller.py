@@ -268,32 +268,41 @@ def posed(state: EnvState, row: jax.Array) -> EnvState:
                          pitch=row[4].astype(state.pitch.dtype), time=row[5].astype(state.time.dtype), mobs=mobs)
 
 
-def _undo(blocks, heightmap, row, keep=True):
-    """Blocks and heightmap before the step whose pose row is ``row`` (its undo record written back; where
-    ``keep`` is False, bool scalar, the cells keep their values)."""
-    u = row[-10:]
-    cells, ids, hm = u[:8].reshape(2, 4)[:, :3], u[:8].reshape(2, 4)[:, 3], u[8:]
-    for i in (1, 0):  # the attack cell's value wins where the two cells coincide (both were read before)
-        c = cells[i]
-        blocks = blocks.at[c[0], c[1], c[2]].set(jnp.where(keep, ids[i].astype(blocks.dtype), blocks[c[0], c[1], c[2]]))
-        heightmap = heightmap.at[c[0], c[2]].set(jnp.where(keep, hm[i].astype(heightmap.dtype), heightmap[c[0], c[2]]))
+def clip_grids(state: EnvState, poses: jax.Array):
+    """``(blocks [16, X, Y, Z], heightmap [16, X, Z])``: each frame's grid of one world's pose clip ``poses [16, F]``
+    (oldest first; the newest is ``state``'s).  Frame t's grid is ``state``'s with the undo records of rows
+    ``t .. 14`` written back, newest first, so that at a cell several records name the oldest one's value wins
+    (and within a row, the attack cell's): every frame's writes are made in one scatter of unique cells into 16
+    copies of the grid, not by a scan that emits a grid per step (``tests/moec_jax/test_controller.py`` checks them
+    against that scan)."""
+    T = poses.shape[0]
+    X, Y, Z = state.blocks.shape
+    u = poses[:, -10:]
+    rec = u[:, :8].reshape(T, 2, 4)
+    cells, ids, hm = rec[..., :3].reshape(2 * T, 3), rec[..., 3].reshape(2 * T), u[:, 8:].reshape(2 * T)
+    r = jnp.arange(2 * T) // 2  # record k = 2 r + i: row r's cell i; a smaller k wins where two name one cell
+    t = jnp.arange(T)[:, None]
+    writes = (r[None] >= t) & (r[None] <= T - 2)  # [T, 2T]: frame t takes rows t .. T-2 (row T-1: the state itself)
+    earlier = jnp.arange(2 * T)[:, None] < jnp.arange(2 * T)[None]  # [k', k]: k' < k
+
+    def scatter(grid, target, vals):  # grid [...] -> [T, ...] with each frame's winning writes
+        flat = grid.reshape(-1)
+        lose = jnp.any((target[:, None] == target[None])[None] & earlier[None] & writes[:, :, None], axis=1)  # [T, 2T]
+        at = jnp.where(writes & ~lose, target[None], flat.shape[0])  # out of range: dropped
+        out = jnp.broadcast_to(flat, (T,) + flat.shape).at[t, at].set(
+            jnp.broadcast_to(vals.astype(flat.dtype), at.shape), mode="drop")
+        return out.reshape((T,) + grid.shape)
+
+    blocks = scatter(state.blocks, (cells[:, 0] * Y + cells[:, 1]) * Z + cells[:, 2], ids)
+    heightmap = scatter(state.heightmap, cells[:, 0] * Z + cells[:, 2], hm)
     return blocks, heightmap
 
 
 def render_clip(state: EnvState, poses: jax.Array, params: EnvParams, spec: ControllerSpec) -> jax.Array:
     """``[16, H, W, 3]`` uint8: the frames of one world's pose clip ``poses [16, F]`` (oldest first; the
-    newest is ``state``'s).  Frame t's blocks are ``state``'s with the undo records of the steps after t
-    written back, newest first, so the frames equal those rendered at their own steps."""
-    T = poses.shape[0]
-
-    def back(bh, x):  # at index t (newest first): frame t's grid out, then step t-1's undo written back
-        row, keep = x
-        return _undo(*bh, row, keep), bh
-
-    # Row t-1 at index t (index 0's is a copy of row 0, not written), so the scan emits all T grids in order
-    # without a concatenate of the stack (a copy of 16 grids per routed world).
-    prev = (jnp.concatenate([poses[:1], poses[:-1]]), jnp.arange(T) > 0)
-    _, (bs, hs) = jax.lax.scan(back, (state.blocks, state.heightmap), prev, reverse=True)
+    newest is ``state``'s), each rendered from its grid (:func:`clip_grids`), so the frames equal those
+    rendered at their own steps."""
+    bs, hs = clip_grids(state, poses)
     return jax.vmap(lambda b, h, r: render_lib.render(posed(state.replace(blocks=b, heightmap=h), r), params,
                                                       spec.sp, spec.render))(bs, hs, poses)
 

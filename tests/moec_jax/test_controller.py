@@ -126,6 +126,57 @@ def test_routed_clips_render_the_frames_of_their_own_steps(sp, params, jit_reset
         C.ControllerSpec(clip_render="sometimes")
 
 
+def _clip_grids_scan(state, poses):
+    """What ``render_clip`` did before ``clip_grids`` (kept verbatim as the reference): a reverse scan that emits
+    frame t's grid, then writes step t-1's undo record back (the attack cell last)."""
+    def undo(blocks, heightmap, row, keep=True):
+        u = row[-10:]
+        cells, ids, hm = u[:8].reshape(2, 4)[:, :3], u[:8].reshape(2, 4)[:, 3], u[8:]
+        for i in (1, 0):
+            c = cells[i]
+            blocks = blocks.at[c[0], c[1], c[2]].set(jnp.where(keep, ids[i].astype(blocks.dtype), blocks[c[0], c[1], c[2]]))
+            heightmap = heightmap.at[c[0], c[2]].set(jnp.where(keep, hm[i].astype(heightmap.dtype), heightmap[c[0], c[2]]))
+        return blocks, heightmap
+
+    def back(bh, x):
+        row, keep = x
+        return undo(*bh, row, keep), bh
+
+    T = poses.shape[0]
+    prev = (jnp.concatenate([poses[:1], poses[:-1]]), jnp.arange(T) > 0)
+    return jax.lax.scan(back, (state.blocks, state.heightmap), prev, reverse=True)[1]
+
+
+def test_clip_grids_equal_the_undo_scan_they_replaced(sp, params, jit_reset):
+    """``clip_grids`` (one scatter of each frame's winning undo writes) equals the reverse scan of undo records
+    on pose clips whose records name the same cells many times: the attack and place cell of one row equal,
+    one cell undone by several rows, one column with several cells (the heightmap), and random cells."""
+    state = jit_reset(jax.random.PRNGKey(4), params)[0]
+    X, Y, Z = state.blocks.shape
+    rng = np.random.default_rng(0)
+    row_len = C.pose_row(state).shape[0]
+    clips = []
+    for trial in range(6):
+        poses = np.zeros((16, row_len), np.int32)
+        pool = rng.integers([0, 0, 0], [X, Y, Z], size=(3, 3))  # a few cells, drawn from often
+        pool[1, [0, 2]] = pool[0, [0, 2]]  # two cells of one column
+        for t in range(16):
+            for i in range(2):
+                c = pool[rng.integers(3)] if rng.random() < 0.7 else rng.integers([0, 0, 0], [X, Y, Z])
+                if i == 1 and rng.random() < 0.3:
+                    c = poses[t, -10:-7]  # the place cell equals the attack cell
+                poses[t, -10 + 4 * i:-7 + 4 * i] = c
+                poses[t, -7 + 4 * i] = rng.integers(0, 41)
+                poses[t, -2 + i] = rng.integers(0, Y)
+        clips.append(poses)
+    new = jax.jit(C.clip_grids)
+    ref = jax.jit(_clip_grids_scan)
+    for poses in clips:
+        for got, want in zip(new(state, jnp.asarray(poses)), ref(state, jnp.asarray(poses))):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert (np.asarray(new(state, jnp.asarray(clips[0]))[0][0]) != np.asarray(state.blocks)).any()  # frame 0 differs
+
+
 @pytest.mark.slow  # two compiles of the whole controller with the clip encoder: about 150 s alone, 300 s loaded
 def test_routed_clips_route_like_every_step_clips_in_the_controller(sp):
     """The whole controller with the clip encoder: routed clips (rendered at routing only) give the same
