@@ -17,8 +17,9 @@ Both are timed from the state after a first, untimed call of ``--steps`` steps (
 episode start, where every world routes its first subgoal at once), i.e. in steady state.
 
 One JSON line per (encoder, worlds): ``encoder``, ``num_envs``, ``sps`` (controller env steps / s),
-``env_sps``, ``ratio_vs_env`` (the limit is 1.0), ``compile_s``, ``judge_calls`` and the machine and
-versions.  Nothing is written unless ``--out`` names a file (JSON lines are appended).
+``env_sps``, ``ratio_vs_env`` (the limit is 1.0: the median over ``--repeats`` rounds, each timing the
+controller and the bare world in turn, of the bare world's time over the controller's; ``ratio_rounds``
+each round's), ``compile_s``, ``judge_calls`` and the machine and versions.  Nothing is written unless ``--out`` names a file (JSON lines are appended).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import emit, machine_info, timed
+from benchmarks.common import emit, machine_info, timed_side_by_side
 from envs import content, env as env_lib
 from experiments.config import DEFAULT_TASKS
 from moec_jax import adapt
@@ -88,8 +89,6 @@ def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone
     t0 = time.perf_counter()
     warm = jax.block_until_ready(run(jax.random.PRNGKey(0), carry0))
     first_s = time.perf_counter() - t0
-    _, run_s, _ = timed(run, jax.random.PRNGKey(1), warm, repeats=repeats)
-    compile_s = first_s
 
     sp = policy.sp
 
@@ -103,11 +102,20 @@ def bench(n: int, encoder: str, steps: int, repeats: int, experts: int, backbone
             return (s, ts.observation), None
         return jax.lax.scan(body, (state, obs), jax.random.split(key, steps))[0]
 
-    env_compile_s, env_s, _ = timed(jax.jit(bare), jax.random.PRNGKey(2), warm.state, warm.obs, repeats=repeats)
+    # The controller and the bare world timed in turn, round by round, and the ratio taken per round: on a
+    # shared host whose speed drifts, two blocks of calls timed one after the other gave ratios 0.38-0.50 for
+    # one commit.
+    got = timed_side_by_side({"controller": (run, (jax.random.PRNGKey(1), warm)),
+                              "world": (jax.jit(bare), (jax.random.PRNGKey(2), warm.state, warm.obs))}, repeats)
+    ctl_t, env_t = np.array(got["controller"][1]), np.array(got["world"][1])
+    run_s, env_s = float(np.median(ctl_t)), float(np.median(env_t))
+    compile_s, env_compile_s = first_s, got["world"][0]
+    rounds = env_t / ctl_t
     sps, env_sps = n * steps / run_s, n * steps / env_s
     return {"bench": "controller_throughput", "encoder": encoder, "num_envs": n,
             "clip_render": clip_render if encoder == "clip" else None, "max_routes": spec.max_routes, "steps": steps, "experts": experts,
-            "sps": sps, "env_sps": env_sps, "ratio_vs_env": sps / env_sps, "compile_s": compile_s - run_s, "timed_from_step": steps,
+            "sps": sps, "env_sps": env_sps, "ratio_vs_env": float(np.median(rounds)),
+            "ratio_rounds": [round(float(r), 4) for r in rounds], "repeats": repeats, "compile_s": compile_s - run_s, "timed_from_step": steps,
             "env_compile_s": env_compile_s - env_s, "judge_calls": cb.calls, "machine": machine_info(),
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
@@ -120,7 +128,7 @@ def main(argv=None) -> int:
     ap.add_argument("--clip-render", nargs="+", default=["every_step", "routed"], choices=C.CLIP_RENDERS,
                     help="how the clip encoder's frames are made (ControllerSpec.clip_render); one row each")
     ap.add_argument("--steps", type=int, default=100, help="controller steps per timed call")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5, help="rounds of (controller, bare world) timed in turn")
     ap.add_argument("--experts", type=int, default=32, help="experts in the memory routed over")
     ap.add_argument("--backbone", default=DEFAULT_BACKBONE)
     ap.add_argument("--encoder-ckpt", default=DEFAULT_ENCODER)
