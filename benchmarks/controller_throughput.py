@@ -19,7 +19,8 @@ episode start, where every world routes its first subgoal at once), i.e. in stea
 One JSON line per (encoder, worlds): ``encoder``, ``num_envs``, ``sps`` (controller env steps / s),
 ``env_sps``, ``ratio_vs_env`` (the limit is 1.0: the median over ``--repeats`` rounds, each timing the
 controller and the bare world in turn, of the bare world's time over the controller's; ``ratio_rounds``
-each round's), ``compile_s``, ``judge_calls`` and the machine and versions.  Nothing is written unless ``--out`` names a file (JSON lines are appended).
+each round's), ``compile_s``, ``judge_calls`` and the machine and versions.  Nothing is written unless
+``--out`` names a file (JSON lines are appended).
 """
 from __future__ import annotations
 

@@ -276,7 +276,7 @@ def clip_grids(state: EnvState, poses: jax.Array):
     copies of the grid, not by a scan that emits a grid per step (``tests/moec_jax/test_controller.py`` checks them
     against that scan)."""
     T = poses.shape[0]
-    X, Y, Z = state.blocks.shape
+    _, Y, Z = state.blocks.shape
     u = poses[:, -10:]
     rec = u[:, :8].reshape(T, 2, 4)
     cells, ids, hm = rec[..., :3].reshape(2 * T, 3), rec[..., 3].reshape(2 * T), u[:, 8:].reshape(2 * T)

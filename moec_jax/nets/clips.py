@@ -2,7 +2,7 @@
 
 A clip is ``[CLIP_LEN, *frame_shape]`` with the newest frame last; for the RGB
 encoder a frame is ``[H, W, 3]`` uint8 (``envs.render.render``), for the
-symbolic encoder a ``[F]`` f32 feature row (``moec_jax.nets.encoder.symbolic_features``).
+symbolic encoder a ``[F]`` f32 feature row (``moec_jax.nets.features.symbolic_features``).
 At episode start the clip is padded by repeating the earliest frame (App. A.2:
 "shorter clips at episode start are padded by repeating the earliest frame").
 
@@ -77,7 +77,7 @@ def ring_init(frames):
     """``(ring, at)``: every world's ring holds its frame 16 times (App. A.2's padding at episode start);
     ``frames`` leaves ``[N, *F]`` -> ring leaves ``[N, CLIP_LEN, *F]``, ``at [N]`` i32 the slot the next frame
     goes to (the oldest frame's slot)."""
-    ring = jax.tree.map(lambda f: jnp.repeat(f[:, None], CLIP_LEN, axis=1), frames)
+    ring = jax.tree.map(lambda f: clip_init(f, f.ndim - 1), frames)
     n = jax.tree.leaves(frames)[0].shape[0]
     return ring, jnp.zeros((n,), jnp.int32)
 
